@@ -1,0 +1,32 @@
+"""piml_casadi: learn GP-dPHS models of flexible obstacles and export them to CasADi.
+
+The public API is what this module exports; the submodules' other names are internal.
+"""
+
+from __future__ import annotations
+
+from ._errors import (
+    ConfigError as ConfigError,
+    DataError as DataError,
+    FieldError as FieldError,
+    FieldFileError as FieldFileError,
+    ModelFileError as ModelFileError,
+    PimlError as PimlError,
+    RecordingError as RecordingError,
+)
+from .field import DeflectionField as DeflectionField, nmse as nmse
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "__version__",
+    "ConfigError",
+    "DataError",
+    "DeflectionField",
+    "FieldError",
+    "FieldFileError",
+    "ModelFileError",
+    "PimlError",
+    "RecordingError",
+    "nmse",
+]

@@ -1,0 +1,84 @@
+"""Helpers shared by the CLI commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from .._errors import ConfigError
+
+__all__ = ["CommandResult", "emit", "add_json_flag", "parse_frames", "parse_int_list", "to_jsonable"]
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    """What a command returns: a JSON-serialisable ``data`` object and the human-readable ``text``."""
+
+    data: dict[str, Any]
+    text: str = ""
+    files: list[str] = field(default_factory=list)
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Convert numpy scalars/arrays and non-finite floats to plain JSON values (NaN/inf become null)."""
+    try:
+        import numpy as np
+    except ImportError:  # pragma: no cover
+        np = None
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if np is not None and isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if np is not None and isinstance(obj, np.generic):
+        return to_jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def emit(result: CommandResult, *, as_json: bool) -> None:
+    """Print a command's result: JSON on stdout with ``--json``, else its text."""
+    if as_json:
+        print(json.dumps(to_jsonable(result.data), indent=2))
+    elif result.text:
+        print(result.text)
+
+
+def add_json_flag(parser: argparse.ArgumentParser) -> None:
+    """Add the ``--json`` flag every command takes."""
+    parser.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
+
+
+def parse_frames(spec: str | None) -> tuple[int | None, int | None]:
+    """Parse ``A:B`` (either side may be empty) into a half-open frame range ``[A, B)``."""
+    if spec is None:
+        return None, None
+    parts = spec.split(":")
+    if len(parts) != 2:
+        raise ConfigError(f"`--frames` must look like A:B (for example 102:301); got {spec!r}.")
+    try:
+        a = int(parts[0]) if parts[0].strip() else None
+        b = int(parts[1]) if parts[1].strip() else None
+    except ValueError:
+        raise ConfigError(f"`--frames` must hold integers, like 102:301; got {spec!r}.") from None
+    if a is not None and a < 0 or b is not None and b < 0:
+        raise ConfigError(f"`--frames` must be non-negative; got {spec!r}.")
+    if a is not None and b is not None and b <= a:
+        raise ConfigError(f"`--frames` A:B needs B > A; got {spec!r}.")
+    return a, b
+
+
+def parse_int_list(spec: str, name: str, n: int | None = None) -> list[int]:
+    """Parse a comma-separated list of integers such as ``10,20,30``."""
+    try:
+        vals = [int(v) for v in spec.split(",")]
+    except ValueError:
+        raise ConfigError(f"`{name}` must be comma-separated integers; got {spec!r}.") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"`{name}` needs {n} comma-separated integers; got {spec!r}.")
+    return vals

@@ -1,0 +1,322 @@
+"""The deflection field: the one data type the pipeline passes along.
+
+A :class:`DeflectionField` holds times ``t`` [s], positions ``z`` along the obstacle [m] (from one fixed
+end to the other), the transverse deflection ``s[t, z]`` [m] (positive up), a boolean validity mask of
+the same shape, and metadata (fps, units, source, free-form provenance).
+
+File format (``.npz``, readable by any tool with numpy)::
+
+    t     float64 (T,)      strictly increasing times [s]
+    z     float64 (N,)      strictly increasing positions along the obstacle [m]
+    s     float64 (T, N)    deflection [m], positive up; entries where mask is False are NaN
+    mask  bool    (T, N)    True where s is a valid observation
+    meta  str     ()        JSON object: {"schema_version": 1, "fps": float|null,
+                            "units": {"t": "s", "z": "m", "s": "m"}, "source": str, "provenance": {...}}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from ._errors import DataError, FieldError, FieldFileError
+from ._io import atomic_write_with
+
+__all__ = ["DeflectionField", "SCHEMA_VERSION", "nmse"]
+
+SCHEMA_VERSION = 1
+_UNITS = {"t": "s", "z": "m", "s": "m"}
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class DeflectionField:
+    """Deflection of a flexible obstacle over time and along its length.
+
+    Parameters
+    ----------
+    t : array_like, shape (T,)
+        Strictly increasing sample times [s].
+    z : array_like, shape (N,)
+        Strictly increasing positions along the obstacle [m], from one fixed end to the other.
+    s : array_like, shape (T, N)
+        Transverse deflection [m], positive up. Entries outside ``mask`` are ignored (stored as NaN).
+    mask : array_like of bool, shape (T, N), optional
+        True where ``s`` is a valid observation. Default: where ``s`` is finite.
+    meta : mapping, optional
+        Metadata: ``fps`` (float or None), ``source`` (str) and any JSON-serialisable ``provenance``.
+
+    Raises
+    ------
+    FieldError
+        On wrong shapes, non-monotonic axes, non-finite valid entries or non-serialisable metadata.
+
+    Notes
+    -----
+    The arrays are copied and made read-only, so a field never aliases or modifies its inputs.
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    s: np.ndarray
+    mask: np.ndarray = None  # type: ignore[assignment]
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.t, dtype=float)
+        z = np.asarray(self.z, dtype=float)
+        s = np.asarray(self.s, dtype=float)
+        if t.ndim != 1 or t.size < 1:
+            raise FieldError(f"`t` must be a non-empty 1-D array of times; got shape {t.shape}.")
+        if z.ndim != 1 or z.size < 2:
+            raise FieldError(f"`z` must be a 1-D array of at least 2 positions; got shape {z.shape}.")
+        if not np.all(np.isfinite(t)) or not np.all(np.isfinite(z)):
+            raise FieldError("`t` and `z` must be finite.")
+        if np.any(np.diff(t) <= 0):
+            raise FieldError("`t` must be strictly increasing; sort the frames or drop duplicates.")
+        if np.any(np.diff(z) <= 0):
+            raise FieldError("`z` must be strictly increasing (from one fixed end to the other).")
+        if s.shape != (t.size, z.size):
+            raise FieldError(f"`s` must have shape (len(t), len(z)) = {(t.size, z.size)}; got {s.shape}.")
+        if self.mask is None:
+            mask = np.isfinite(s)
+        else:
+            mask = np.asarray(self.mask)
+            if mask.shape != s.shape:
+                raise FieldError(f"`mask` must have the shape of `s` {s.shape}; got {mask.shape}.")
+            if mask.dtype != bool:
+                raise FieldError(f"`mask` must be boolean; got dtype {mask.dtype}.")
+            if not np.all(np.isfinite(s[mask])):
+                raise FieldError("`s` has NaN or infinite values where `mask` is True; mask them out.")
+        s = np.where(mask, s, np.nan)
+        meta = dict(self.meta)
+        fps = meta.get("fps")
+        if fps is not None and (not np.isfinite(fps) or float(fps) <= 0):
+            raise FieldError(f"`meta['fps']` must be a positive number or None; got {fps!r}.")
+        meta.setdefault("fps", None if fps is None else float(fps))
+        meta.setdefault("source", "unknown")
+        meta.setdefault("provenance", {})
+        meta["units"] = dict(_UNITS)
+        try:
+            json.dumps(meta)
+        except TypeError as exc:
+            raise FieldError(f"`meta` must be JSON-serialisable: {exc}.") from None
+        object.__setattr__(self, "t", _readonly(t))
+        object.__setattr__(self, "z", _readonly(z))
+        object.__setattr__(self, "s", _readonly(s))
+        object.__setattr__(self, "mask", _readonly(mask))
+        object.__setattr__(self, "meta", meta)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_frames(self) -> int:
+        """Number of frames T."""
+        return int(self.t.size)
+
+    @property
+    def n_points(self) -> int:
+        """Number of positions N along the obstacle."""
+        return int(self.z.size)
+
+    @property
+    def fps(self) -> float | None:
+        """Frame rate [1/s] from the metadata, or None when not known."""
+        return self.meta.get("fps")
+
+    @property
+    def length(self) -> float:
+        """Length between the first and last position [m]."""
+        return float(self.z[-1] - self.z[0])
+
+    @property
+    def duration(self) -> float:
+        """Time between the first and last frame [s]."""
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def frame_numbers(self) -> np.ndarray:
+        """Frame numbers in the source's own numbering (``meta['provenance']['frames']``, else 0..T-1)."""
+        frames = self.meta.get("provenance", {}).get("frames")
+        if frames is not None and len(frames) == self.n_frames:
+            return np.asarray(frames, dtype=int)
+        return np.arange(self.n_frames)
+
+    def __repr__(self) -> str:
+        return (
+            f"DeflectionField(frames={self.n_frames}, points={self.n_points}, fps={self.fps}, "
+            f"length={self.length:.4g} m, masked={int((~self.mask).sum())}, source={self.meta['source']!r})"
+        )
+
+    # ------------------------------------------------------------------ derived fields
+    def replace(self, **changes: Any) -> DeflectionField:
+        """Return a new field with some of ``t``, ``z``, ``s``, ``mask``, ``meta`` replaced."""
+        args = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": self.meta}
+        unknown = set(changes) - set(args)
+        if unknown:
+            raise TypeError(f"replace() got unexpected fields {sorted(unknown)}.")
+        args.update(changes)
+        return DeflectionField(**args)
+
+    def select_frames(self, start: int | None = None, stop: int | None = None, step: int = 1) -> DeflectionField:
+        """Frames ``start:stop:step`` by position (0-based, Python slice semantics).
+
+        Raises
+        ------
+        DataError
+            If the selection is empty.
+        """
+        if step < 1:
+            raise DataError(f"`step` must be >= 1; got {step}.")
+        idx = np.arange(self.n_frames)[slice(start, stop, step)]
+        if idx.size == 0:
+            raise DataError(
+                f"Frame selection {start}:{stop}:{step} is empty for a field of {self.n_frames} frames."
+            )
+        meta = dict(self.meta)
+        prov = dict(meta.get("provenance", {}))
+        prov["frames"] = self.frame_numbers[idx].tolist()
+        meta["provenance"] = prov
+        return self.replace(t=self.t[idx], s=self.s[idx], mask=self.mask[idx], meta=meta)
+
+    def split(self, train_frac: float) -> tuple[DeflectionField, DeflectionField]:
+        """Split into the first ``train_frac`` of the frames (train) and the rest (test).
+
+        Raises
+        ------
+        DataError
+            If ``train_frac`` is not in (0, 1) or either part would have fewer than 2 frames.
+        """
+        if not (0.0 < float(train_frac) < 1.0):
+            raise DataError(f"`train_frac` must be in (0, 1); got {train_frac}.")
+        n_train = int(round(train_frac * self.n_frames))
+        if n_train < 2 or self.n_frames - n_train < 1:
+            raise DataError(
+                f"A field of {self.n_frames} frames is too short to split at {train_frac}: "
+                "each part needs frames (train at least 2); use more frames."
+            )
+        return self.select_frames(0, n_train), self.select_frames(n_train, None)
+
+    def resample_z(self, z_new: int | np.ndarray) -> DeflectionField:
+        """Resample along z by a cubic spline per frame (natural ends).
+
+        Parameters
+        ----------
+        z_new : int or array_like
+            Number of evenly spaced positions between the ends, or the positions themselves (within
+            ``[z[0], z[-1]]``).
+
+        Notes
+        -----
+        A frame is resampled from its valid entries only; a new position is masked when it lies outside
+        the span of the valid entries or the frame has fewer than 2 valid entries (nothing is invented
+        beyond the data).
+        """
+        if np.isscalar(z_new):
+            n = int(z_new)  # type: ignore[arg-type]
+            if n < 2:
+                raise DataError(f"Need at least 2 positions to resample; got {n}.")
+            zn = np.linspace(self.z[0], self.z[-1], n)
+        else:
+            zn = np.asarray(z_new, dtype=float)
+            if zn.ndim != 1 or zn.size < 2 or np.any(np.diff(zn) <= 0):
+                raise DataError("`z_new` must be a strictly increasing 1-D array of at least 2 positions.")
+            tol = 1e-12 * max(1.0, abs(self.length))
+            if zn[0] < self.z[0] - tol or zn[-1] > self.z[-1] + tol:
+                raise DataError("`z_new` must lie within the field's span [z[0], z[-1]].")
+        s_new = np.full((self.n_frames, zn.size), np.nan)
+        for i in range(self.n_frames):
+            m = self.mask[i]
+            if m.sum() < 2:
+                continue
+            zi, si = self.z[m], self.s[i, m]
+            if zi.size == 2:
+                vals = np.interp(zn, zi, si)
+            else:
+                vals = CubicSpline(zi, si, bc_type="natural")(zn)
+            inside = (zn >= zi[0] - 1e-12) & (zn <= zi[-1] + 1e-12)
+            s_new[i, inside] = vals[inside]
+        return self.replace(z=zn, s=s_new, mask=np.isfinite(s_new))
+
+    # ------------------------------------------------------------------ file format
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the field to ``path`` (``.npz``) atomically and return the path."""
+        meta = dict(self.meta, schema_version=SCHEMA_VERSION)
+        arrays = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": np.array(json.dumps(meta))}
+        return atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> DeflectionField:
+        """Read a field written by :meth:`save`.
+
+        Raises
+        ------
+        FieldFileError
+            If the file is missing, not an npz, lacks an array, or has an unknown schema version.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FieldFileError(f"Field file `{path}` does not exist.")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = {"t", "z", "s", "mask", "meta"} - set(data.files)
+                if missing:
+                    raise FieldFileError(f"`{path}` is not a deflection field: missing arrays {sorted(missing)}.")
+                arrays = {k: data[k] for k in ("t", "z", "s", "mask")}
+                meta = json.loads(str(data["meta"]))
+        except FieldFileError:
+            raise
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+            raise FieldFileError(f"`{path}` is damaged or not an .npz deflection field ({exc}).") from None
+        if not isinstance(meta, dict):
+            raise FieldFileError(f"`{path}`: `meta` must be a JSON object.")
+        version = meta.pop("schema_version", None)
+        if version != SCHEMA_VERSION:
+            raise FieldFileError(
+                f"`{path}` has schema_version {version!r}; this version of piml_casadi reads {SCHEMA_VERSION}."
+            )
+        try:
+            return cls(t=arrays["t"], z=arrays["z"], s=arrays["s"], mask=arrays["mask"].astype(bool), meta=meta)
+        except FieldError as exc:
+            raise FieldFileError(f"`{path}` holds an invalid field: {exc}") from None
+
+
+def nmse(forecast: np.ndarray, observed: DeflectionField | np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Normalised mean squared error ``mean((forecast - observed)^2) / var(observed)``.
+
+    Over the valid entries (``mask``, or the field's mask) of the test frames and points, against the raw
+    observations (DESIGN.md section 8).
+
+    Raises
+    ------
+    DataError
+        If shapes differ, no entry is valid, or the observations have zero variance.
+    """
+    if isinstance(observed, DeflectionField):
+        obs, m = observed.s, observed.mask if mask is None else mask & observed.mask
+    else:
+        obs = np.asarray(observed, dtype=float)
+        m = np.isfinite(obs) if mask is None else np.asarray(mask, bool)
+    f = np.asarray(forecast, dtype=float)
+    if f.shape != obs.shape:
+        raise DataError(f"forecast shape {f.shape} differs from observed shape {obs.shape}.")
+    if not np.all(np.isfinite(f[m])):
+        raise DataError("forecast has NaN or infinite values where observations are valid.")
+    if not m.any():
+        raise DataError("No valid entry to score: every observation is masked.")
+    var = float(np.var(obs[m]))
+    if var <= 0:
+        raise DataError("Observed deflection has zero variance; NMSE is undefined.")
+    return float(np.mean((f[m] - obs[m]) ** 2) / var)

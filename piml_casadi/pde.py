@@ -1,0 +1,264 @@
+"""Method-of-lines discretization of the string as a distributed port-Hamiltonian system.
+
+The continuous model (DESIGN.md section 3) on ``z in [0, L]`` with fixed ends is
+
+    p_t = d/dz e_q - (R e)_p,    q_t = d/dz e_p,    e = grad h(p, q),
+
+with ``p = s_t`` the momentum density (unit mass density), ``q = s_z`` the strain and ``h`` an energy
+density. This module discretizes it on a **staggered grid**: ``N`` nodes ``z_i = i dz`` carry the
+momentum ``p_i`` (zero at the two fixed ends, so only the ``N - 2`` interior nodes are states) and the
+``N - 1`` cells between them carry the strain ``q_k = (s_{k+1} - s_k) / dz``. The discrete energy is the
+trapezoidal sum
+
+    H(x) = dz * sum_i w_i h(p_i, qbar_i),   qbar_i = mean of the strains of the cells touching node i,
+
+(``w_i = 1/2`` at the ends) and with ``G`` the node-to-cell difference matrix the dynamics are
+
+    dx/dt = (J - R) grad H(x) / dz,   J = [[0, -G^T], [G, 0]],
+
+a finite-dimensional port-Hamiltonian system: ``J`` is exactly skew, ``R`` is symmetric positive
+semidefinite (``c I`` for viscous damping, ``c G^T G`` -- the Dirichlet Laplacian -- for structural
+damping), so ``dH/dt = -dz e_p^T R e_p <= 0`` holds for the discrete system itself, not only in the limit.
+The deflection at the nodes is the cumulative sum of ``q dz`` from the left end; the dynamics conserve
+``sum(q) dz = s(L) - s(0) = 0``, so the right end stays fixed too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
+
+from ._errors import ConfigError, DataError
+from .field import DeflectionField
+
+__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES"]
+
+DAMPING_STRUCTURES = ("viscous", "structural")
+Damping = Literal["viscous", "structural"]
+
+
+class EnergyDensity(Protocol):
+    """An energy density ``h(p, q)`` with its gradient, vectorised over arrays of equal shape."""
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:  # pragma: no cover - protocol
+        """Energy density at each (p, q)."""
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+        """Partial derivatives ``(dh/dp, dh/dq)`` at each (p, q)."""
+
+
+GradFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class PDESolution:
+    """Result of :meth:`StringPDE.solve`.
+
+    Attributes
+    ----------
+    t : ndarray (T,)
+        Output times [s].
+    x : ndarray (T, 2N - 3)
+        States ``(p interior nodes, q cells)``.
+    s : ndarray (T, N)
+        Deflection at the grid nodes [m].
+    success : bool
+        Whether the integrator reached the last time.
+    message : str
+        The integrator's message.
+    nfev : int
+        Right-hand-side evaluations.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    s: np.ndarray
+    success: bool
+    message: str
+    nfev: int
+
+
+class StringPDE:
+    """Staggered-grid port-Hamiltonian discretization of a string with fixed ends.
+
+    Parameters
+    ----------
+    grad : callable or EnergyDensity
+        ``grad(p, q) -> (e_p, e_q)``, vectorised; or an object with ``.grad`` (and optionally ``.h``,
+        needed by :meth:`energy`).
+    n_points : int
+        Number of grid nodes N (>= 3), including the two fixed ends.
+    length : float
+        Distance L between the fixed ends [m].
+    damping : {"viscous", "structural"}
+        ``(R e)_p = c e_p`` or ``(R e)_p = -c d2/dz2 e_p``.
+    c : float
+        Damping coefficient (>= 0).
+    """
+
+    def __init__(
+        self,
+        grad: GradFn | EnergyDensity,
+        *,
+        n_points: int,
+        length: float,
+        damping: Damping = "structural",
+        c: float = 0.0,
+    ) -> None:
+        if int(n_points) < 3:
+            raise ConfigError(f"`n_points` must be >= 3 (two fixed ends and an interior node); got {n_points}.")
+        if not (np.isfinite(length) and length > 0):
+            raise ConfigError(f"`length` must be a positive number of metres; got {length}.")
+        if damping not in DAMPING_STRUCTURES:
+            raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {damping!r}.")
+        if not (np.isfinite(c) and c >= 0):
+            raise ConfigError(f"`c` must be >= 0 (passivity); got {c}.")
+        self.density = None if callable(grad) else grad
+        self._grad: GradFn = grad if callable(grad) else grad.grad
+        self.n_points = int(n_points)
+        self.length = float(length)
+        self.damping: Damping = damping
+        self.c = float(c)
+        self.dz = self.length / (self.n_points - 1)
+        self.z = np.linspace(0.0, self.length, self.n_points)
+        n = self.n_points
+        # G maps interior-node values (ends are zero) to cell differences: (G e)_k = (e_{k+1} - e_k) / dz.
+        G = np.zeros((n - 1, n - 2))
+        idx = np.arange(n - 2)
+        G[idx + 1, idx] = -1.0 / self.dz
+        G[idx, idx] = 1.0 / self.dz
+        self.G = G
+        self.R = self.c * (np.eye(n - 2) if damping == "viscous" else G.T @ G)
+
+    # ------------------------------------------------------------------ state conversions
+    @property
+    def n_state(self) -> int:
+        """Dimension of the state ``(p interior, q cells)``: 2N - 3."""
+        return 2 * self.n_points - 3
+
+    def split_state(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Split states ``x[..., 2N-3]`` into ``p[..., N-2]`` and ``q[..., N-1]``."""
+        return x[..., : self.n_points - 2], x[..., self.n_points - 2 :]
+
+    def node_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Momentum (zero at the ends) and node-averaged strain at every node, shape ``[..., N]``."""
+        p, q = self.split_state(np.asarray(x, dtype=float))
+        zeros = np.zeros(p.shape[:-1] + (1,))
+        p_nodes = np.concatenate([zeros, p, zeros], axis=-1)
+        q_nodes = np.concatenate([q[..., :1], 0.5 * (q[..., 1:] + q[..., :-1]), q[..., -1:]], axis=-1)
+        return p_nodes, q_nodes
+
+    def state_from_deflection(self, s: np.ndarray, v: np.ndarray | None = None) -> np.ndarray:
+        """State from deflection ``s`` and velocity ``v = s_t`` at the N nodes (``v`` default zero).
+
+        The end values are ignored: the ends are fixed, so ``s`` is shifted to zero there by the strain
+        differences and ``p`` is zero at the ends by construction.
+        """
+        s = np.asarray(s, dtype=float)
+        if s.shape[-1] != self.n_points:
+            raise DataError(f"Deflection must have {self.n_points} node values; got shape {s.shape}.")
+        v = np.zeros_like(s) if v is None else np.asarray(v, dtype=float)
+        q = np.diff(s, axis=-1) / self.dz
+        # Remove any net end-to-end offset so that the right end is fixed (sum q dz = 0).
+        q = q - q.mean(axis=-1, keepdims=True)
+        return np.concatenate([v[..., 1:-1], q], axis=-1)
+
+    def deflection(self, x: np.ndarray) -> np.ndarray:
+        """Deflection at the nodes from states ``x[..., 2N-3]``: cumulative ``q dz`` from the left end."""
+        _, q = self.split_state(np.asarray(x, dtype=float))
+        zeros = np.zeros(q.shape[:-1] + (1,))
+        return np.concatenate([zeros, np.cumsum(q, axis=-1) * self.dz], axis=-1)
+
+    # ------------------------------------------------------------------ dynamics and energy
+    def efforts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
+        p_nodes, q_nodes = self.node_values(x)
+        hp, hq = self._grad(p_nodes, q_nodes)
+        hp = np.asarray(hp, dtype=float)
+        hq = np.asarray(hq, dtype=float)
+        e_p = hp[..., 1:-1]
+        e_q = 0.5 * (hq[..., 1:] + hq[..., :-1])
+        return e_p, e_q
+
+    def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
+        """Right-hand side ``dx/dt = (J - R) e`` for one state or a batch ``x[..., 2N-3]``."""
+        e_p, e_q = self.efforts(x)
+        dp = -e_q @ self.G - e_p @ self.R  # -G^T e_q - R e_p (R symmetric), batched on the last axis
+        dq = e_p @ self.G.T
+        return np.concatenate([dp, dq], axis=-1)
+
+    def energy(self, x: np.ndarray) -> np.ndarray:
+        """Discrete energy ``H(x) = dz sum_i w_i h(p_i, qbar_i)`` (needs a density with ``.h``)."""
+        if self.density is None or not hasattr(self.density, "h"):
+            raise ConfigError("energy() needs an energy density with an `h` method, not a bare gradient.")
+        p_nodes, q_nodes = self.node_values(x)
+        h = np.asarray(self.density.h(p_nodes, q_nodes), dtype=float)
+        w = np.ones(self.n_points)
+        w[[0, -1]] = 0.5
+        return self.dz * (h * w).sum(axis=-1)
+
+    def dissipation(self, x: np.ndarray) -> np.ndarray:
+        """Dissipated power ``dz e_p^T R e_p >= 0``, so that ``dH/dt = -dissipation``."""
+        e_p, _ = self.efforts(x)
+        return self.dz * np.einsum("...i,ij,...j->...", e_p, self.R, e_p)
+
+    # ------------------------------------------------------------------ integration
+    def solve(
+        self,
+        x0: np.ndarray,
+        t_eval: np.ndarray,
+        *,
+        method: str = "DOP853",
+        rtol: float = 1e-8,
+        atol: float = 1e-10,
+        max_step: float = np.inf,
+    ) -> PDESolution:
+        """Integrate from ``x0`` at ``t_eval[0]`` with an adaptive solver (``scipy.integrate.solve_ivp``).
+
+        Raises
+        ------
+        DataError
+            If ``x0`` has the wrong size or ``t_eval`` is not strictly increasing.
+        """
+        x0 = np.asarray(x0, dtype=float)
+        t_eval = np.asarray(t_eval, dtype=float)
+        if x0.shape != (self.n_state,):
+            raise DataError(f"`x0` must have shape ({self.n_state},); got {x0.shape}.")
+        if t_eval.ndim != 1 or t_eval.size < 1 or np.any(np.diff(t_eval) <= 0):
+            raise DataError("`t_eval` must be a non-empty, strictly increasing 1-D array of times.")
+        if t_eval.size == 1:
+            return PDESolution(t_eval, x0[None], self.deflection(x0)[None], True, "single time", 0)
+        extra = {"jac": self._numerical_jacobian()} if method in ("Radau", "BDF", "LSODA") else {}
+        sol = solve_ivp(
+            self.rhs, (t_eval[0], t_eval[-1]), x0, t_eval=t_eval, method=method,
+            rtol=rtol, atol=atol, max_step=max_step, **extra,
+        )
+        x = sol.y.T
+        if x.shape[0] < t_eval.size:  # failed early: pad with NaN so shapes stay fixed
+            x = np.vstack([x, np.full((t_eval.size - x.shape[0], self.n_state), np.nan)])
+        return PDESolution(t_eval, x, self.deflection(x), bool(sol.success), str(sol.message), int(sol.nfev))
+
+    def _numerical_jacobian(self) -> Callable[[float, np.ndarray], np.ndarray]:
+        """Jacobian of :meth:`rhs` by central differences, for implicit solvers on stiff grids."""
+
+        def jac(t: float, x: np.ndarray) -> np.ndarray:
+            eps = 1e-7 * max(1.0, float(np.abs(x).max()))
+            E = np.eye(self.n_state) * eps
+            return ((self.rhs(t, x + E) - self.rhs(t, x - E)) / (2 * eps)).T
+
+        return jac
+
+    def to_field(self, sol: PDESolution, z_out: np.ndarray | None = None, meta: dict | None = None) -> DeflectionField:
+        """Deflection field of a solution, at the nodes or interpolated (cubic spline) at ``z_out``."""
+        s = sol.s
+        z = self.z
+        if z_out is not None:
+            z_out = np.asarray(z_out, dtype=float)
+            s = CubicSpline(z, s, axis=1)(z_out)
+            z = z_out
+        return DeflectionField(t=sol.t, z=z, s=s, meta=meta or {})
