@@ -1,0 +1,121 @@
+"""Closed-form energy densities: the posterior mean and the pathwise samples of a GP-dPHS.
+
+Everything a learned Hamiltonian is made of lives here as plain arrays, so that the same object can be
+evaluated with numpy, rebuilt symbolically in CasADi, saved to ``.npz`` and loaded without executing code.
+
+With the SE kernel ``k(x, x') = sigma_f2 * exp(-0.5 (x - x')^T Lambda^-1 (x - x'))`` on ``x = (p, q)``
+and gradient data, the posterior mean of ``h`` is the *gradient-kernel expansion*
+
+    mu_h(x) = sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i,
+
+(``c_i`` the points where the gradient was observed, ``w_i = (M^T alpha)_i``), and a pathwise sample is
+``h0(x) + expansion`` with ``h0`` a random-Fourier-feature draw from the prior,
+
+    h0(x) = amplitude * sum_f a_f cos(omega_f . x + b_f).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["SEGradientExpansion", "RandomFourierFunction", "SampleDensity"]
+
+
+def _as_points(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+    p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+    return np.stack([p.ravel(), q.ravel()], axis=1), p.shape
+
+
+@dataclass(frozen=True, eq=False)
+class SEGradientExpansion:
+    """``h(x) = sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i`` with an SE kernel on ``x = (p, q)``.
+
+    Attributes
+    ----------
+    centres : ndarray (n, 2)
+        Expansion centres ``c_i`` (points ``(p, q)`` where gradients were observed).
+    weights : ndarray (n, 2)
+        Gradient weights ``w_i``.
+    lengthscales : ndarray (2,)
+        SE length scales ``(l_p, l_q)``; ``Lambda = diag(l^2)``.
+    sigma_f2 : float
+        SE signal variance.
+    """
+
+    centres: np.ndarray
+    weights: np.ndarray
+    lengthscales: np.ndarray
+    sigma_f2: float
+
+    def _terms(self, x: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+        inv_l2 = 1.0 / np.asarray(self.lengthscales, dtype=float) ** 2
+        w_scaled = self.weights * inv_l2  # Lambda^-1 w_i
+        val = np.empty(x.shape[0])
+        grad = np.empty_like(x)
+        for a in range(0, x.shape[0], chunk):
+            xa = x[a : a + chunk]
+            r = xa[:, None, :] - self.centres[None, :, :]  # (m, n, 2)
+            k = self.sigma_f2 * np.exp(-0.5 * np.einsum("mnd,d->mn", r * r, inv_l2))
+            rw = np.einsum("mnd,nd->mn", r, w_scaled)  # r^T Lambda^-1 w
+            val[a : a + chunk] = np.einsum("mn,mn->m", k, rw)
+            # d/dx [k r^T L^-1 w] = k (L^-1 w - L^-1 r (r^T L^-1 w))
+            grad[a : a + chunk] = np.einsum("mn,nd->md", k, w_scaled) - inv_l2 * np.einsum("mn,mnd->md", k * rw, r)
+        return val, grad
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Energy density at each ``(p, q)`` (broadcast), up to the unobservable constant."""
+        x, shape = _as_points(p, q)
+        return self._terms(x)[0].reshape(shape)
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dh/dp, dh/dq)`` at each ``(p, q)``, in closed form."""
+        x, shape = _as_points(p, q)
+        g = self._terms(x)[1]
+        return g[:, 0].reshape(shape), g[:, 1].reshape(shape)
+
+
+@dataclass(frozen=True, eq=False)
+class RandomFourierFunction:
+    """``h0(x) = amplitude * sum_f a_f cos(omega_f . x + b_f)``: an RFF draw from the SE prior.
+
+    With ``omega_f ~ N(0, Lambda^-1)``, ``b_f ~ U(0, 2 pi)``, ``a_f ~ N(0, 1)`` and
+    ``amplitude = sqrt(2 sigma_f2 / F)`` its covariance approaches the SE kernel as F grows.
+    """
+
+    omega: np.ndarray  # (F, 2)
+    phase: np.ndarray  # (F,)
+    coef: np.ndarray  # (F,)
+    amplitude: float
+
+    def values_and_grads(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        arg = x @ self.omega.T + self.phase
+        val = self.amplitude * (np.cos(arg) @ self.coef)
+        grad = -self.amplitude * (np.sin(arg) * self.coef) @ self.omega
+        return val, grad
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        x, shape = _as_points(p, q)
+        return self.values_and_grads(x)[0].reshape(shape)
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        x, shape = _as_points(p, q)
+        g = self.values_and_grads(x)[1]
+        return g[:, 0].reshape(shape), g[:, 1].reshape(shape)
+
+
+@dataclass(frozen=True, eq=False)
+class SampleDensity:
+    """A deterministic sample Hamiltonian density: ``prior(x) + correction(x)`` (pathwise conditioning)."""
+
+    prior: RandomFourierFunction
+    correction: SEGradientExpansion
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return self.prior.h(p, q) + self.correction.h(p, q)
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        gp0, gq0 = self.prior.grad(p, q)
+        gp1, gq1 = self.correction.grad(p, q)
+        return gp0 + gp1, gq0 + gq1

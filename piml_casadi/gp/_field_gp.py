@@ -1,0 +1,253 @@
+"""A Gaussian process on the deflection field s(t, z) with closed-form derivative posteriors.
+
+ARD squared-exponential kernel ``k = sigma_f2 exp(-dt^2 / 2 l_t^2 - dz^2 / 2 l_z^2)`` plus white noise,
+hyperparameters by maximising the marginal likelihood (L-BFGS in log space). The posterior mean and
+variance of any mixed derivative ``d^a/dt^a d^b/dz^b s`` come from the derivative kernels
+(:mod:`._se`), never from finite differences of a gridded prediction.
+
+When the field is complete (no masked entry) the Gram matrix is a Kronecker product
+``K_t (x) K_z`` and everything runs on the eigendecompositions of the two small factors: a 160 x 20
+recording costs two eigendecompositions of 160 x 160 and 20 x 20 instead of a Cholesky of 3200 x 3200.
+With masked entries the exact dense path (Cholesky on the valid entries) is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .._errors import ConfigError, DataError
+from ..field import DeflectionField
+from ._se import se_factor, se_prior_derivative_variance
+
+__all__ = ["FieldGP", "FieldGPConfig"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FieldGPConfig:
+    """Options of :class:`FieldGP`.
+
+    Parameters
+    ----------
+    max_iter : int
+        L-BFGS iterations for the hyperparameters.
+    max_dense : int
+        Largest number of valid observations the dense (masked) path accepts; beyond it the field is
+        thinned in time, since an exact Cholesky of more costs seconds per likelihood evaluation.
+    min_noise_ratio : float
+        Lower bound of the noise variance relative to the data variance (keeps the problem well posed).
+    """
+
+    max_iter: int = 200
+    max_dense: int = 2500
+    min_noise_ratio: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.max_iter < 1:
+            raise ConfigError(f"`max_iter` must be >= 1; got {self.max_iter}.")
+        if self.max_dense < 10:
+            raise ConfigError(f"`max_dense` must be >= 10; got {self.max_dense}.")
+        if not (0 < self.min_noise_ratio < 1):
+            raise ConfigError(f"`min_noise_ratio` must be in (0, 1); got {self.min_noise_ratio}.")
+
+
+class FieldGP:
+    """GP regression of a deflection field with analytic derivative posteriors.
+
+    Parameters
+    ----------
+    config : FieldGPConfig, optional
+        Optimiser options.
+
+    Attributes
+    ----------
+    lengthscales_ : tuple of float
+        ``(l_t [s], l_z [m])``.
+    sigma_f2_ : float
+        Signal variance [m^2].
+    noise_var_ : float
+        Observation noise variance [m^2].
+    log_marginal_likelihood_ : float
+        Log evidence at the optimum.
+    """
+
+    def __init__(self, config: FieldGPConfig | None = None) -> None:
+        self.config = config or FieldGPConfig()
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, field: DeflectionField, *, hyperparameters: dict | None = None) -> FieldGP:
+        """Learn hyperparameters (unless given) and condition on the valid entries of ``field``.
+
+        Parameters
+        ----------
+        field : DeflectionField
+            Observations.
+        hyperparameters : dict, optional
+            ``{"lengthscales": (l_t, l_z), "sigma_f2": ..., "noise_var": ...}`` to skip the optimisation.
+
+        Returns
+        -------
+        FieldGP
+            ``self``.
+        """
+        if field.n_frames < 2:
+            raise DataError("The field GP needs at least 2 frames.")
+        n_valid = int(field.mask.sum())
+        if n_valid < 4:
+            raise DataError("The field GP needs at least 4 valid observations; every frame is masked.")
+        self.t0_ = float(field.t[0])
+        t = field.t - self.t0_
+        z = field.z.copy()
+        self.complete_ = bool(field.mask.all())
+        if not self.complete_ and n_valid > self.config.max_dense:
+            raise DataError(
+                f"{n_valid} valid observations with masked entries exceed `max_dense` = "
+                f"{self.config.max_dense}; select fewer frames or resample to fewer points."
+            )
+        self._t, self._z = t, z
+        y = field.s
+        var_y = float(np.var(y[field.mask]))
+        if var_y <= 0:
+            raise DataError("The field has zero variance; nothing to learn.")
+        self._y, self._mask = y, field.mask
+        if hyperparameters is None:
+            theta0 = self._initial_theta(field, var_y)
+            lo = np.log([1e-4 * max(field.duration, 1e-3), 1e-3 * field.length, 1e-6 * var_y,
+                         self.config.min_noise_ratio * var_y])
+            hi = np.log([10 * max(field.duration, 1e-3), 10 * field.length, 1e3 * var_y, var_y])
+            res = minimize(self._nll, np.clip(theta0, lo, hi), method="L-BFGS-B",
+                           bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
+            theta = res.x
+        else:
+            lt, lz = hyperparameters["lengthscales"]
+            theta = np.log([lt, lz, hyperparameters["sigma_f2"], hyperparameters["noise_var"]])
+        self._condition(theta)
+        self.log_marginal_likelihood_ = -float(self._nll(theta))
+        return self
+
+    def _initial_theta(self, field: DeflectionField, var_y: float) -> np.ndarray:
+        # Dominant temporal frequency from the spectrum of the frame-mean-removed data: an SE length
+        # scale near a sixth of the period fits a sinusoid well and starts L-BFGS in the right basin.
+        s = np.where(field.mask, field.s, 0.0)
+        dt = float(np.median(np.diff(field.t)))
+        spec = np.abs(np.fft.rfft(s - s.mean(axis=0), axis=0)).sum(axis=1)
+        freqs = np.fft.rfftfreq(field.n_frames, dt)
+        f_dom = freqs[1 + int(np.argmax(spec[1:]))] if spec.size > 1 else 1.0 / max(field.duration, dt)
+        lt = 1.0 / (6.0 * max(f_dom, 1e-6))
+        return np.log([lt, field.length / 4, var_y, 1e-2 * var_y])
+
+    def _factors(self, theta: np.ndarray) -> tuple[float, float, float, float]:
+        lt, lz, sf2, sn2 = np.exp(theta)
+        return float(lt), float(lz), float(sf2), float(sn2)
+
+    def _nll(self, theta: np.ndarray) -> float:
+        lt, lz, sf2, sn2 = self._factors(theta)
+        if self.complete_:
+            lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
+            lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
+            D = np.clip(lam_t, 0, None)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
+            Yt = Qt.T @ self._y @ Qz
+            return float(0.5 * np.sum(Yt**2 / D) + 0.5 * np.sum(np.log(D)) + 0.5 * D.size * np.log(2 * np.pi))
+        K, yv = self._dense_gram(lt, lz, sf2, sn2)
+        try:
+            L = np.linalg.cholesky(K)
+        except np.linalg.LinAlgError:
+            return 1e25
+        a = np.linalg.solve(L, yv)
+        return float(0.5 * a @ a + np.log(np.diag(L)).sum() + 0.5 * yv.size * np.log(2 * np.pi))
+
+    def _valid_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ti, zi = np.nonzero(self._mask)
+        return self._t[ti], self._z[zi], self._y[ti, zi]
+
+    def _dense_gram(self, lt: float, lz: float, sf2: float, sn2: float) -> tuple[np.ndarray, np.ndarray]:
+        tv, zv, yv = self._valid_points()
+        K = sf2 * se_factor(tv, tv, lt) * se_factor(zv, zv, lz)
+        K[np.diag_indices_from(K)] += sn2
+        return K, yv
+
+    def _condition(self, theta: np.ndarray) -> None:
+        lt, lz, sf2, sn2 = self._factors(theta)
+        self.lengthscales_ = (lt, lz)
+        self.sigma_f2_ = sf2
+        self.noise_var_ = sn2
+        if self.complete_:
+            lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
+            lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
+            D = np.clip(lam_t, 0, None)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
+            self._Qt, self._Qz, self._W = Qt, Qz, 1.0 / D
+            self._alpha = Qt @ ((Qt.T @ self._y @ Qz) * self._W) @ Qz.T  # (nt, nz)
+        else:
+            K, yv = self._dense_gram(lt, lz, sf2, sn2)
+            self._L = np.linalg.cholesky(K)
+            self._alpha_v = np.linalg.solve(self._L.T, np.linalg.solve(self._L, yv))
+
+    # ------------------------------------------------------------------ prediction
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "sigma_f2_"):
+            raise ConfigError("This FieldGP is not fitted yet; call `fit(field)` first.")
+
+    def predict_grid(
+        self, t: np.ndarray, z: np.ndarray, *, dt: int = 0, dz: int = 0, return_var: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (and variance) of ``d^dt/dt^dt d^dz/dz^dz s`` on the grid ``t x z``.
+
+        Returns
+        -------
+        mean : ndarray (len t, len z)
+        var : ndarray (len t, len z), only with ``return_var``
+        """
+        self._check_fitted()
+        t = np.atleast_1d(np.asarray(t, dtype=float)) - self.t0_
+        z = np.atleast_1d(np.asarray(z, dtype=float))
+        lt, lz = self.lengthscales_
+        kt = self.sigma_f2_ * se_factor(t, self._t, lt, dt, 0)  # (m_t, n_t)
+        kz = se_factor(z, self._z, lz, dz, 0)  # (m_z, n_z)
+        prior = self.sigma_f2_ * se_prior_derivative_variance(lt, dt) * se_prior_derivative_variance(lz, dz)
+        if self.complete_:
+            mean = kt @ self._alpha @ kz.T
+            if not return_var:
+                return mean
+            U = (self._Qt.T @ kt.T) ** 2  # (n_t, m_t)
+            V = (self._Qz.T @ kz.T) ** 2  # (n_z, m_z)
+            var = prior - U.T @ self._W @ V
+            return mean, np.clip(var, 0.0, None)
+        ti, zi = np.nonzero(self._mask)
+        Kx = (kt[:, None, ti] * kz[None, :, zi]).reshape(-1, ti.size)
+        mean = (Kx @ self._alpha_v).reshape(t.size, z.size)
+        if not return_var:
+            return mean
+        v = np.linalg.solve(self._L, Kx.T)
+        var = prior - np.sum(v * v, axis=0).reshape(t.size, z.size)
+        return mean, np.clip(var, 0.0, None)
+
+    def predict(
+        self, t: np.ndarray, z: np.ndarray, *, dt: int = 0, dz: int = 0, return_var: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Posterior mean (and variance) of a derivative of ``s`` at scattered points ``(t_k, z_k)``."""
+        self._check_fitted()
+        t, z = np.broadcast_arrays(np.asarray(t, dtype=float), np.asarray(z, dtype=float))
+        shape = t.shape
+        tf, zf = t.ravel() - self.t0_, z.ravel()
+        lt, lz = self.lengthscales_
+        kt = self.sigma_f2_ * se_factor(tf, self._t, lt, dt, 0)
+        kz = se_factor(zf, self._z, lz, dz, 0)
+        prior = self.sigma_f2_ * se_prior_derivative_variance(lt, dt) * se_prior_derivative_variance(lz, dz)
+        if self.complete_:
+            mean = np.einsum("ka,ab,kb->k", kt, self._alpha, kz)
+            if not return_var:
+                return mean.reshape(shape)
+            U = self._Qt.T @ kt.T
+            V = self._Qz.T @ kz.T
+            var = prior - np.einsum("ak,ab,bk->k", U**2, self._W, V**2)
+            return mean.reshape(shape), np.clip(var, 0.0, None).reshape(shape)
+        ti, zi = np.nonzero(self._mask)
+        Kx = kt[:, ti] * kz[:, zi]
+        mean = Kx @ self._alpha_v
+        if not return_var:
+            return mean.reshape(shape)
+        v = np.linalg.solve(self._L, Kx.T)
+        var = prior - np.sum(v * v, axis=0)
+        return mean.reshape(shape), np.clip(var, 0.0, None).reshape(shape)
