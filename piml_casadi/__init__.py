@@ -15,6 +15,14 @@ from ._errors import (
     RecordingError as RecordingError,
 )
 from .field import DeflectionField as DeflectionField, nmse as nmse
+from .sim import (
+    StickConfig as StickConfig,
+    StringConfig as StringConfig,
+    StringDensity as StringDensity,
+    simulate_stick as simulate_stick,
+    simulate_string as simulate_string,
+    stick_dataset as stick_dataset,
+)
 
 __version__ = "0.1.0"
 
@@ -28,5 +36,11 @@ __all__ = [
     "ModelFileError",
     "PimlError",
     "RecordingError",
+    "StickConfig",
+    "StringConfig",
+    "StringDensity",
     "nmse",
+    "simulate_stick",
+    "simulate_string",
+    "stick_dataset",
 ]
