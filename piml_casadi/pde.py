@@ -7,18 +7,24 @@ The continuous model (DESIGN.md section 3) on ``z in [0, L]`` with fixed ends is
 with ``p = s_t`` the momentum density (unit mass density), ``q = s_z`` the strain and ``h`` an energy
 density. This module discretizes it on a **staggered grid**: ``N`` nodes ``z_i = i dz`` carry the
 momentum ``p_i`` (zero at the two fixed ends, so only the ``N - 2`` interior nodes are states) and the
-``N - 1`` cells between them carry the strain ``q_k = (s_{k+1} - s_k) / dz``. The discrete energy is the
-trapezoidal sum
+``N - 1`` cells between them carry the strain ``q_k = (s_{k+1} - s_k) / dz``. The discrete energy pairs
+each cell's strain with the momentum at each of its two nodes (a midpoint rule on the half cells):
 
-    H(x) = dz * sum_i w_i h(p_i, qbar_i),   qbar_i = mean of the strains of the cells touching node i,
+    H(x) = dz * sum_k [h(p_k, q_k) + h(p_{k+1}, q_k)] / 2,
 
-(``w_i = 1/2`` at the ends) and with ``G`` the node-to-cell difference matrix the dynamics are
+which for a separable density ``h = K(p) + V(q)`` is exactly ``dz sum_i K(p_i) + dz sum_k V(q_k)``, the
+classical staggered energy. With ``G`` the node-to-cell difference matrix and ``e = grad H / dz`` the
+dynamics are
 
-    dx/dt = (J - R) grad H(x) / dz,   J = [[0, -G^T], [G, 0]],
+    dx/dt = (J - R) e,   J = [[0, -G^T], [G, 0]],
 
 a finite-dimensional port-Hamiltonian system: ``J`` is exactly skew, ``R`` is symmetric positive
 semidefinite (``c I`` for viscous damping, ``c G^T G`` -- the Dirichlet Laplacian -- for structural
 damping), so ``dH/dt = -dz e_p^T R e_p <= 0`` holds for the discrete system itself, not only in the limit.
+For the linear string ``h = p^2/2 + T q^2/2`` mode ``n`` has the frequency
+``omega_n = (2 sqrt(T) / dz) sin(k_n dz / 2)``, ``k_n = n pi / L``: relative error ``-(k_n dz)^2 / 24``, and
+the ``N - 2`` frequencies are distinct and increasing (no spurious slow grid modes; an earlier version
+averaged the strain to the nodes, which made mode ``N - 1 - n`` as slow as mode ``n``).
 The deflection at the nodes is the cumulative sum of ``q dz`` from the left end; the dynamics conserve
 ``sum(q) dz = s(L) - s(0) = 0``, so the right end stays fixed too.
 """
@@ -175,14 +181,20 @@ class StringPDE:
         return np.concatenate([zeros, np.cumsum(q, axis=-1) * self.dz], axis=-1)
 
     # ------------------------------------------------------------------ dynamics and energy
+    def _pairs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per cell: momentum at its left node, at its right node, and its strain, each ``[..., N-1]``."""
+        p_nodes, _ = self.node_values(x)
+        _, q = self.split_state(np.asarray(x, dtype=float))
+        return p_nodes[..., :-1], p_nodes[..., 1:], q
+
     def efforts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
-        p_nodes, q_nodes = self.node_values(x)
-        hp, hq = self._grad(p_nodes, q_nodes)
-        hp = np.asarray(hp, dtype=float)
-        hq = np.asarray(hq, dtype=float)
-        e_p = hp[..., 1:-1]
-        e_q = 0.5 * (hq[..., 1:] + hq[..., :-1])
+        p_left, p_right, q = self._pairs(x)
+        hp_l, hq_l = (np.asarray(a, dtype=float) for a in self._grad(p_left, q))
+        hp_r, hq_r = (np.asarray(a, dtype=float) for a in self._grad(p_right, q))
+        # Interior node i is the right node of cell i-1 and the left node of cell i.
+        e_p = 0.5 * (hp_r[..., :-1] + hp_l[..., 1:])
+        e_q = 0.5 * (hq_l + hq_r)
         return e_p, e_q
 
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
@@ -193,14 +205,12 @@ class StringPDE:
         return np.concatenate([dp, dq], axis=-1)
 
     def energy(self, x: np.ndarray) -> np.ndarray:
-        """Discrete energy ``H(x) = dz sum_i w_i h(p_i, qbar_i)`` (needs a density with ``.h``)."""
+        """Discrete energy ``H(x) = dz sum_k [h(p_k, q_k) + h(p_{k+1}, q_k)] / 2`` (needs ``.h``)."""
         if self.density is None or not hasattr(self.density, "h"):
             raise ConfigError("energy() needs an energy density with an `h` method, not a bare gradient.")
-        p_nodes, q_nodes = self.node_values(x)
-        h = np.asarray(self.density.h(p_nodes, q_nodes), dtype=float)
-        w = np.ones(self.n_points)
-        w[[0, -1]] = 0.5
-        return self.dz * (h * w).sum(axis=-1)
+        p_left, p_right, q = self._pairs(x)
+        h = np.asarray(self.density.h(p_left, q), dtype=float) + np.asarray(self.density.h(p_right, q), dtype=float)
+        return 0.5 * self.dz * h.sum(axis=-1)
 
     def dissipation(self, x: np.ndarray) -> np.ndarray:
         """Dissipated power ``dz e_p^T R e_p >= 0``, so that ``dH/dt = -dissipation``."""
