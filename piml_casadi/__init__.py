@@ -15,6 +15,7 @@ from ._errors import (
     RecordingError as RecordingError,
 )
 from .field import DeflectionField as DeflectionField, nmse as nmse
+from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
 from .sim import (
     StickConfig as StickConfig,
     StringConfig as StringConfig,
@@ -39,7 +40,10 @@ __all__ = [
     "StickConfig",
     "StringConfig",
     "StringDensity",
+    "TrackedPoints",
+    "import_points",
     "nmse",
+    "read_points",
     "simulate_stick",
     "simulate_string",
     "stick_dataset",

@@ -36,6 +36,25 @@ SCHEMA_VERSION = 1
 _UNITS = {"t": "s", "z": "m", "s": "m"}
 
 
+def _as_real_array(value: Any, name: str) -> np.ndarray:
+    """``value`` as a float array, or a FieldError naming the argument (never a numpy traceback)."""
+    if np.iscomplexobj(value):
+        raise FieldError(f"`{name}` must be real; got complex values.")
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise FieldError(f"`{name}` must be an array of numbers ({exc}).") from None
+
+
+def _json_default(obj: Any) -> Any:
+    """Convert numpy scalars and arrays in metadata to plain JSON values."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, copy=True)
     a.setflags(write=False)
@@ -76,9 +95,7 @@ class DeflectionField:
     meta: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        t = np.asarray(self.t, dtype=float)
-        z = np.asarray(self.z, dtype=float)
-        s = np.asarray(self.s, dtype=float)
+        t, z, s = (_as_real_array(getattr(self, name), name) for name in ("t", "z", "s"))
         if t.ndim != 1 or t.size < 1:
             raise FieldError(f"`t` must be a non-empty 1-D array of times; got shape {t.shape}.")
         if z.ndim != 1 or z.size < 2:
@@ -102,17 +119,26 @@ class DeflectionField:
             if not np.all(np.isfinite(s[mask])):
                 raise FieldError("`s` has NaN or infinite values where `mask` is True; mask them out.")
         s = np.where(mask, s, np.nan)
+        if not isinstance(self.meta, Mapping):
+            raise FieldError(f"`meta` must be a mapping (dict); got {type(self.meta).__name__}.")
         meta = dict(self.meta)
         fps = meta.get("fps")
-        if fps is not None and (not np.isfinite(fps) or float(fps) <= 0):
-            raise FieldError(f"`meta['fps']` must be a positive number or None; got {fps!r}.")
-        meta.setdefault("fps", None if fps is None else float(fps))
+        if fps is not None:
+            if isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating)):
+                raise FieldError(f"`meta['fps']` must be a positive number or None; got {fps!r}.")
+            if not (np.isfinite(fps) and float(fps) > 0):
+                raise FieldError(f"`meta['fps']` must be a positive number or None; got {fps!r}.")
+        meta["fps"] = None if fps is None else float(fps)
         meta.setdefault("source", "unknown")
         meta.setdefault("provenance", {})
+        if not isinstance(meta["provenance"], Mapping):
+            raise FieldError(f"`meta['provenance']` must be a mapping; got {type(meta['provenance']).__name__}.")
         meta["units"] = dict(_UNITS)
         try:
-            json.dumps(meta)
-        except TypeError as exc:
+            # A JSON round trip deep-copies the metadata (no aliasing of the caller's nested dicts) and makes
+            # it exactly what save/load will give back (tuples become lists, numpy scalars plain numbers).
+            meta = json.loads(json.dumps(meta, default=_json_default))
+        except (TypeError, ValueError) as exc:
             raise FieldError(f"`meta` must be JSON-serialisable: {exc}.") from None
         object.__setattr__(self, "t", _readonly(t))
         object.__setattr__(self, "z", _readonly(z))
@@ -210,7 +236,7 @@ class DeflectionField:
         return self.select_frames(0, n_train), self.select_frames(n_train, None)
 
     def resample_z(self, z_new: int | np.ndarray) -> DeflectionField:
-        """Resample along z by a cubic spline per frame (natural ends).
+        """Resample along z by a cubic spline per frame (not-a-knot ends: exact for cubic polynomials).
 
         Parameters
         ----------
@@ -245,7 +271,9 @@ class DeflectionField:
             if zi.size == 2:
                 vals = np.interp(zn, zi, si)
             else:
-                vals = CubicSpline(zi, si, bc_type="natural")(zn)
+                # not-a-knot, not natural: a natural spline forces s'' = 0 at the ends of the valid span,
+                # which is wrong wherever that span is not the fixed ends, and errs O(h^2) there.
+                vals = CubicSpline(zi, si, bc_type="not-a-knot")(zn)
             inside = (zn >= zi[0] - 1e-12) & (zn <= zi[-1] + 1e-12)
             s_new[i, inside] = vals[inside]
         return self.replace(z=zn, s=s_new, mask=np.isfinite(s_new))
@@ -293,25 +321,32 @@ class DeflectionField:
             raise FieldFileError(f"`{path}` holds an invalid field: {exc}") from None
 
 
-def nmse(forecast: np.ndarray, observed: DeflectionField | np.ndarray, mask: np.ndarray | None = None) -> float:
+def nmse(
+    forecast: np.ndarray | DeflectionField,
+    observed: DeflectionField | np.ndarray,
+    mask: np.ndarray | None = None,
+) -> float:
     """Normalised mean squared error ``mean((forecast - observed)^2) / var(observed)``.
 
-    Over the valid entries (``mask``, or the field's mask) of the test frames and points, against the raw
-    observations (DESIGN.md section 8).
+    Over the valid entries (finite observations, i.e. the field's mask, and ``mask`` when given) of the
+    test frames and points, against the raw observations (DESIGN.md section 8). ``var`` is the population
+    variance over the same entries, so forecasting the observations' mean gives exactly 1.
 
     Raises
     ------
     DataError
         If shapes differ, no entry is valid, or the observations have zero variance.
     """
-    if isinstance(observed, DeflectionField):
-        obs, m = observed.s, observed.mask if mask is None else mask & observed.mask
-    else:
-        obs = np.asarray(observed, dtype=float)
-        m = np.isfinite(obs) if mask is None else np.asarray(mask, bool)
-    f = np.asarray(forecast, dtype=float)
+    obs = observed.s if isinstance(observed, DeflectionField) else np.asarray(observed, dtype=float)
+    f = forecast.s if isinstance(forecast, DeflectionField) else np.asarray(forecast, dtype=float)
     if f.shape != obs.shape:
         raise DataError(f"forecast shape {f.shape} differs from observed shape {obs.shape}.")
+    m = np.isfinite(obs)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != obs.shape or mask.dtype != bool:
+            raise DataError(f"`mask` must be a boolean array of shape {obs.shape}; got {mask.dtype} {mask.shape}.")
+        m = m & mask
     if not np.all(np.isfinite(f[m])):
         raise DataError("forecast has NaN or infinite values where observations are valid.")
     if not m.any():

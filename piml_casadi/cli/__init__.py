@@ -21,6 +21,7 @@ __all__ = ["main", "build_parser"]
 # Modules providing the subcommands, in the order `--help` lists them.
 _COMMAND_MODULES = (
     "_simulate",
+    "_import_points",
 )
 
 

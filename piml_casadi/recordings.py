@@ -1,0 +1,345 @@
+"""Import real recordings: tracked centreline points of a spring, as a :class:`DeflectionField`.
+
+The tracked-points format (the paper's public data release, ``aligned_center_points.mat``) is a MATLAB
+v5 file with three arrays of equal length: ``x`` (image column), ``y`` (image row, grows downward) and
+``z`` (0-based frame index). A frame holds a fixed number of tracked points (100 in the release), sorted
+by ``x``, with duplicates.
+
+Geometry of the import (see :func:`import_points`)::
+
+    end A (left)  o----------------------------------o  end B (right)      chord, length L = length_m
+                   \\__ u along the chord __/                              s = deflection perpendicular
+                         centreline  ~~~~                                   to the chord, positive up
+
+The fixed ends are estimated once per recording as the median, over all frames, of each frame's
+extreme (first and last de-duplicated) point; the chord A-B defines the z axis (0 at A, L at B),
+``px_per_m = |B - A| / length_m`` converts pixels to metres, and each frame's centreline is resampled
+at N chord-evenly spaced positions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import scipy.io
+from scipy.interpolate import PchipInterpolator
+
+from ._errors import ConfigError, RecordingError
+from .field import DeflectionField
+
+__all__ = ["TrackedPoints", "read_points", "import_points", "DEFAULT_FPS", "DEFAULT_LENGTH_M"]
+
+#: Frame rate of the shared recordings [1/s] (Blackfly S camera at 226 fps).
+DEFAULT_FPS = 226.0
+#: Length of the spring between its fixed ends [m] (41.91 cm).
+DEFAULT_LENGTH_M = 0.4191
+
+EndsMode = Literal["recording", "frame"]
+
+
+@dataclass(frozen=True, eq=False)
+class TrackedPoints:
+    """Raw tracked points of a recording, per frame, in pixels.
+
+    Attributes
+    ----------
+    source : str
+        Path of the file the points were read from.
+    n_frames : int
+        Number of frames of the recording, ``max(z) + 1`` (frames are numbered ``0 .. n_frames - 1``).
+    points : tuple of ndarray
+        ``points[k]`` is a float array of shape ``(m_k, 2)`` with columns ``(x, y)`` = (image column, image
+        row) of frame ``k``, in file order; non-finite entries are dropped, duplicates kept. A frame with
+        no entry in the file has shape ``(0, 2)``.
+    """
+
+    source: str
+    n_frames: int
+    points: tuple[np.ndarray, ...]
+
+    def usable(self, frame: int) -> np.ndarray:
+        """De-duplicated points of ``frame`` sorted by column then row, shape ``(m, 2)``."""
+        p = self.points[frame]
+        if p.shape[0] == 0:
+            return p
+        return np.unique(p, axis=0)
+
+    def repeated_frames(self) -> np.ndarray:
+        """Frame numbers whose points are identical to those of the previous frame.
+
+        The shared recordings repeat about 40% of their frames exactly (a frame the tracker did not
+        update), which matters for anything that differentiates in time.
+        """
+        rep = [
+            k for k in range(1, self.n_frames)
+            if self.points[k].shape[0] > 0
+            and self.points[k].shape == self.points[k - 1].shape
+            and np.array_equal(self.points[k], self.points[k - 1])
+        ]
+        return np.asarray(rep, dtype=int)
+
+
+def read_points(path: str | os.PathLike[str]) -> TrackedPoints:
+    """Read a tracked-points ``.mat`` file (arrays ``x``, ``y``, ``z``).
+
+    Parameters
+    ----------
+    path : path-like
+        MATLAB v5 file with equal-length numeric arrays ``x`` (column), ``y`` (row), ``z`` (0-based frame).
+
+    Returns
+    -------
+    TrackedPoints
+        The points grouped by frame.
+
+    Raises
+    ------
+    RecordingError
+        If the file is missing or not a MATLAB file, lacks one of ``x``/``y``/``z``, the arrays differ in
+        length or are empty, or the frame indices are not non-negative integers.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(f"Recording `{path}` does not exist or is not a file.")
+    try:
+        data = scipy.io.loadmat(str(path))
+    except Exception as exc:  # scipy raises several unrelated types (ValueError, MatReadError, OSError, ...)
+        raise RecordingError(f"`{path}` is not a readable MATLAB .mat file ({type(exc).__name__}: {exc}).") from None
+    missing = [k for k in ("x", "y", "z") if k not in data]
+    if missing:
+        found = sorted(k for k in data if not k.startswith("__"))
+        raise RecordingError(
+            f"`{path}` is not a tracked-points recording: missing array(s) {missing} (found {found}); "
+            "it needs `x` (column), `y` (row) and `z` (frame index)."
+        )
+    arrays = {}
+    for k in ("x", "y", "z"):
+        a = np.asarray(data[k])
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise RecordingError(f"`{path}`: array `{k}` must be real numbers; got dtype {a.dtype}.")
+        arrays[k] = a.astype(float).ravel()
+    sizes = {k: v.size for k, v in arrays.items()}
+    if len(set(sizes.values())) != 1:
+        raise RecordingError(f"`{path}`: arrays `x`, `y`, `z` must have equal length; got {sizes}.")
+    if sizes["z"] == 0:
+        raise RecordingError(f"`{path}`: the recording is empty (no tracked points).")
+    fz = arrays["z"]
+    if not np.all(np.isfinite(fz)) or np.any(fz < 0) or np.any(fz != np.round(fz)):
+        raise RecordingError(f"`{path}`: `z` must hold non-negative integer frame indices.")
+    fz = fz.astype(np.int64)
+    xy = np.column_stack([arrays["x"], arrays["y"]])
+    n_frames = int(fz.max()) + 1
+    order = np.argsort(fz, kind="stable")  # keeps the file order within a frame
+    bounds = np.searchsorted(fz[order], np.arange(n_frames + 1))
+    points = []
+    for k in range(n_frames):
+        p = xy[order[bounds[k] : bounds[k + 1]]]
+        p = p[np.all(np.isfinite(p), axis=1)]
+        p.setflags(write=False)
+        points.append(p)
+    return TrackedPoints(source=str(path), n_frames=n_frames, points=tuple(points))
+
+
+def _check_options(n_points: int, fps: float, length_m: float, min_points: int, max_gap: float, ends: str) -> None:
+    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 3:
+        raise ConfigError(f"`n_points` must be an integer >= 3 (both ends and one inside); got {n_points!r}.")
+    if not (np.isfinite(fps) and fps > 0):
+        raise ConfigError(f"`fps` must be a positive frame rate; got {fps!r}.")
+    if not (np.isfinite(length_m) and length_m > 0):
+        raise ConfigError(f"`length_m` must be a positive length in metres; got {length_m!r}.")
+    if min_points < 2:
+        raise ConfigError(f"`min_points` must be >= 2; got {min_points!r}.")
+    if not (0 < max_gap <= 1):
+        raise ConfigError(f"`max_gap` must be a fraction of the length in (0, 1]; got {max_gap!r}.")
+    if ends not in ("recording", "frame"):
+        raise ConfigError(f"`ends` must be 'recording' or 'frame'; got {ends!r}.")
+
+
+def _frame_range(frames: tuple[int | None, int | None] | None, n_frames: int) -> tuple[int, int]:
+    a, b = (None, None) if frames is None else frames
+    a = 0 if a is None else int(a)
+    b = n_frames if b is None else int(b)
+    if a < 0 or b > n_frames or b <= a:
+        raise ConfigError(
+            f"Frame range {a}:{b} is outside the recording, which has frames 0..{n_frames - 1}; "
+            f"give A:B with 0 <= A < B <= {n_frames}."
+        )
+    return a, b
+
+
+def _recording_ends(rec: TrackedPoints, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Median over frames of each frame's first and last de-duplicated point (the fixed ends)."""
+    firsts, lasts = [], []
+    for k in range(rec.n_frames):
+        p = rec.usable(k)
+        if p.shape[0] >= min_points:
+            firsts.append(p[0])
+            lasts.append(p[-1])
+    if not firsts:
+        raise RecordingError(
+            f"`{rec.source}`: no frame has {min_points} or more distinct points; cannot locate the ends."
+        )
+    return np.median(np.asarray(firsts), axis=0), np.median(np.asarray(lasts), axis=0)
+
+
+def _resample_frame(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, u_nodes: np.ndarray, min_points: int, max_gap_px: float
+) -> np.ndarray:
+    """Deflection [px, positive up] at the chord positions ``u_nodes`` [px], NaN where not observed.
+
+    The end nodes are the fixed ends: 0 by definition. An inner node is NaN when it lies outside the
+    span of the frame's points or inside a gap between consecutive points wider than ``max_gap_px``.
+    """
+    out = np.full(u_nodes.size, np.nan)
+    if p.shape[0] < min_points:
+        return out
+    chord = b - a
+    length_px = float(np.hypot(*chord))
+    e = chord / length_px
+    up = np.array([e[1], -e[0]])  # perpendicular with a negative row component: up in the image
+    rel = p - a
+    u = rel @ e
+    v = rel @ up
+    # Several points can share a chord coordinate (a vertical run of pixels): average them so that the
+    # centreline is a function of u.
+    u_unique, inverse = np.unique(u, return_inverse=True)
+    v_mean = np.bincount(inverse, weights=v) / np.bincount(inverse)
+    if u_unique.size < min_points:
+        return out
+    inner = u_nodes[1:-1]
+    if u_unique.size >= 3:
+        vals = PchipInterpolator(u_unique, v_mean, extrapolate=False)(inner)
+    else:  # two distinct points (min_points == 2): a straight segment
+        vals = np.interp(inner, u_unique, v_mean, left=np.nan, right=np.nan)
+    j = np.searchsorted(u_unique, inner)
+    j = np.clip(j, 1, u_unique.size - 1)
+    gap = u_unique[j] - u_unique[j - 1]
+    vals[gap > max_gap_px] = np.nan
+    out[1:-1] = vals
+    out[0] = out[-1] = 0.0
+    return out
+
+
+def import_points(
+    path: str | os.PathLike[str],
+    *,
+    frames: tuple[int | None, int | None] | None = None,
+    n_points: int = 20,
+    fps: float = DEFAULT_FPS,
+    length_m: float = DEFAULT_LENGTH_M,
+    ends: EndsMode = "recording",
+    min_points: int = 5,
+    max_gap: float = 0.25,
+    mask_repeated: bool = False,
+) -> DeflectionField:
+    """Import a tracked-points recording as a deflection field.
+
+    Parameters
+    ----------
+    path : path-like
+        Tracked-points ``.mat`` file (see :func:`read_points`).
+    frames : (A, B), optional
+        Half-open frame range ``[A, B)`` in the recording's own numbering; either side may be None.
+        Default: all frames. The paper's window of ``rightdown`` is ``(102, 301)``.
+    n_points : int, default 20
+        Number N of positions, evenly spaced along the chord from one end (z = 0) to the other
+        (z = ``length_m``), both ends included.
+    fps : float, default 226.0
+        Frame rate [1/s]; frame k is at time ``t = k / fps`` (the recording's own clock).
+    length_m : float, default 0.4191
+        Length between the fixed ends [m]; sets the pixel scale ``px_per_m = |B - A| / length_m``.
+    ends : {"recording", "frame"}, default "recording"
+        Where the fixed ends are. ``"recording"``: one pair for the whole recording, the median over all
+        its frames of each frame's first and last de-duplicated point (robust to the tracker's end points,
+        which wander by 10 to 30 px and jump by up to 80 px when the spring leaves the image edge).
+        ``"frame"``: each frame's own extreme points (the chord then tilts with the motion).
+    min_points : int, default 5
+        A frame with fewer distinct usable points is masked entirely.
+    max_gap : float, default 0.25
+        An inner position that falls in a gap between consecutive tracked points wider than this
+        fraction of the length is masked (not interpolated across).
+    mask_repeated : bool, default False
+        Mask frames whose points repeat the previous frame's exactly (the tracker did not update them).
+
+    Returns
+    -------
+    DeflectionField
+        ``t`` [s], ``z`` [m], ``s`` [m] positive up, and the mask. The end positions hold 0 (the fixed
+        ends) in every frame that is not masked. ``meta['provenance']`` records the source file and its
+        SHA-256, the frame numbers, the ends in pixels, ``px_per_m``, and the repeated frames.
+
+    Raises
+    ------
+    RecordingError
+        If the file cannot be read as a tracked-points recording (see :func:`read_points`).
+    ConfigError
+        If ``frames`` lies outside the recording or an option is out of range.
+
+    Notes
+    -----
+    Per frame: drop non-finite points, de-duplicate, project the points on the chord (coordinate ``u``)
+    and its upward normal (deflection ``v``; image rows grow downward, so up is towards smaller rows),
+    average points that share a ``u``, and resample ``v(u)`` at the N chord positions with a monotone
+    cubic (PCHIP) interpolant, which follows the tracked points without overshoot. Nothing is
+    extrapolated: positions outside the span of a frame's points are masked.
+    """
+    _check_options(n_points, float(fps), float(length_m), int(min_points), float(max_gap), ends)
+    rec = read_points(path)
+    first, stop = _frame_range(frames, rec.n_frames)
+    if ends == "recording":
+        a_rec, b_rec = _recording_ends(rec, int(min_points))
+        if not np.hypot(*(b_rec - a_rec)) > 0:
+            raise RecordingError(f"`{rec.source}`: the two ends coincide; the chord has zero length.")
+        px_per_m = float(np.hypot(*(b_rec - a_rec))) / float(length_m)
+    repeated = rec.repeated_frames()
+    repeated_in = repeated[(repeated >= first) & (repeated < stop)]
+    rep_set = set(repeated_in.tolist()) if mask_repeated else set()
+    frame_numbers = np.arange(first, stop)
+    z = np.linspace(0.0, float(length_m), int(n_points))
+    s = np.full((frame_numbers.size, z.size), np.nan)
+    scales = []
+    for i, k in enumerate(frame_numbers):
+        if k in rep_set:
+            continue
+        p = rec.usable(int(k))
+        if ends == "frame":
+            if p.shape[0] < min_points:
+                continue
+            a, b = p[0], p[-1]
+            length_px = float(np.hypot(*(b - a)))
+            if length_px <= 0:
+                continue
+            scale = length_px / float(length_m)
+            scales.append(scale)
+        else:
+            a, b, scale = a_rec, b_rec, px_per_m
+        s[i] = _resample_frame(p, a, b, z * scale, int(min_points), float(max_gap) * float(length_m) * scale) / scale
+    mask = np.isfinite(s)
+    provenance = {
+        "kind": "tracked-points",
+        "file": Path(rec.source).name,
+        "path": str(Path(rec.source).resolve()),
+        "sha256": hashlib.sha256(Path(rec.source).read_bytes()).hexdigest(),
+        "frames": frame_numbers.tolist(),
+        "recording_frames": rec.n_frames,
+        "ends": ends,
+        "length_m": float(length_m),
+        "interpolation": "pchip",
+        "min_points": int(min_points),
+        "max_gap": float(max_gap),
+        "mask_repeated": bool(mask_repeated),
+        "repeated_frames": repeated_in.tolist(),
+    }
+    if ends == "recording":
+        provenance["ends_px"] = [a_rec.tolist(), b_rec.tolist()]
+        provenance["px_per_m"] = px_per_m
+    else:
+        provenance["ends_px"] = None
+        provenance["px_per_m"] = float(np.median(scales)) if scales else None
+    meta = {"fps": float(fps), "source": f"recording:{Path(rec.source).name}", "provenance": provenance}
+    return DeflectionField(t=frame_numbers / float(fps), z=z, s=s, mask=mask, meta=meta)
