@@ -214,7 +214,7 @@ def stick_dataset(*, n_trajectories: int, seed: int = 0, **config_overrides: obj
     seed : int
         Base seed (non-negative).
     **config_overrides
-        Fields of :class:`StickConfig` other than ``seed``.
+        Fields of :class:`StickConfig` other than ``seed`` (which is the base seed above).
 
     Returns
     -------
@@ -228,8 +228,6 @@ def stick_dataset(*, n_trajectories: int, seed: int = 0, **config_overrides: obj
     """
     _check_int("n_trajectories", n_trajectories, 1)
     _check_int("seed", seed, 0)
-    if "seed" in config_overrides:
-        raise ConfigError("Pass the base seed as `seed=`; per-trajectory seeds are derived from it.")
     base = _resolve(None, config_overrides)
     children = np.random.SeedSequence(seed).spawn(n_trajectories)
     # 53-bit seeds stay exact in any JSON reader.
