@@ -51,7 +51,8 @@ def _crossing_times(t: np.ndarray, y: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("damping", ["viscous", "structural"])
 def test_port_hamiltonian_structure(damping: str) -> None:
     """rhs = (J - R) e with J skew, R symmetric PSD, and e = grad H / dz (finite differences)."""
-    pde = StringPDE(StringDensity(tension=TENSION, stiffening=30.0), n_points=12, length=LENGTH, damping=damping, c=0.02)
+    density = StringDensity(tension=TENSION, stiffening=30.0)
+    pde = StringPDE(density, n_points=12, length=LENGTH, damping=damping, c=0.02)
     n, m = pde.n_points - 2, pde.n_points - 1
     J = np.block([[np.zeros((n, n)), -pde.G.T], [pde.G, np.zeros((m, m))]])
     R = np.zeros_like(J)

@@ -14,6 +14,7 @@ from piml_casadi import ConfigError, DeflectionField
 from piml_casadi.cli import main
 from piml_casadi.pde import StringPDE
 from piml_casadi.sim import (
+    DEFAULT_HALF_LIFE,
     DEFAULT_LENGTH,
     StickConfig,
     StringConfig,
@@ -70,8 +71,8 @@ def test_default_tension_gives_4hz_fundamental() -> None:
 
 
 @pytest.mark.parametrize("damping", ["structural", "viscous"])
-def test_default_damping_halves_mode1_in_1p5s(damping: str) -> None:
-    """The linearised fine grid's mode-1 eigenvalue has real part -ln 2 / 1.5 s.
+def test_default_damping_matches_half_life(damping: str) -> None:
+    """The linearised fine grid's mode-1 eigenvalue has real part -ln 2 / DEFAULT_HALF_LIFE.
 
     The discrete mode-1 damping is c k_d^2 / 2 (structural) with k_d = (2/dz) sin(k dz / 2), so it differs
     from the continuum value by (k dz)^2 / 12 relative (1e-3 for 41 nodes); viscous damping is exact.
@@ -85,7 +86,7 @@ def test_default_damping_halves_mode1_in_1p5s(damping: str) -> None:
     lam = np.linalg.eigvals(A)
     lam = lam[lam.imag > 1e-6]
     mode1 = lam[np.argmin(lam.imag)]
-    assert_allclose(-mode1.real, math.log(2) / 1.5, rtol=2e-3)
+    assert_allclose(-mode1.real, math.log(2) / DEFAULT_HALF_LIFE, rtol=2e-3)
 
 
 def test_density_validation() -> None:
@@ -173,6 +174,13 @@ def test_simulate_string_undamped_conserves_energy() -> None:
     # Bound as in test_pde.test_energy_conserved_without_damping: 2 rtol per DOP853 step.
     assert drift < 2 * (sim.nfev / 12) * sim.config.rtol
     assert_array_equal(sim.field.s, sim.clean.s)
+
+
+def test_integrator_error_far_below_noise(short_sim) -> None:
+    """The default tolerances against rtol 1e-12: the difference is the integrator's own error."""
+    tight = simulate_string(rtol=1e-12, atol=1e-14, **FAST)
+    err = np.abs(tight.clean.s - short_sim.clean.s).max()
+    assert err < 1e-3 * short_sim.config.noise_std, err
 
 
 def test_simulate_string_frequency_near_4hz(short_sim) -> None:

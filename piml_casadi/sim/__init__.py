@@ -13,6 +13,7 @@ from ._stick import (
     stick_dataset as stick_dataset,
 )
 from ._string import (
+    DEFAULT_HALF_LIFE as DEFAULT_HALF_LIFE,
     DEFAULT_LENGTH as DEFAULT_LENGTH,
     DEFAULT_TENSION as DEFAULT_TENSION,
     StringConfig as StringConfig,
@@ -24,6 +25,7 @@ from ._string import (
 )
 
 __all__ = [
+    "DEFAULT_HALF_LIFE",
     "DEFAULT_LENGTH",
     "DEFAULT_TENSION",
     "StickConfig",

@@ -34,6 +34,7 @@ __all__ = [
     "pluck_shape",
     "DEFAULT_LENGTH",
     "DEFAULT_TENSION",
+    "DEFAULT_HALF_LIFE",
 ]
 
 #: Distance between the fixed ends of the recorded spring [m] (DESIGN.md section 8).
@@ -41,9 +42,10 @@ DEFAULT_LENGTH = 0.4191
 #: Tension per unit density [m^2/s^2] giving the recorded spring's fundamental of 4.0 Hz:
 #: the linear wave speed is sqrt(T), so f1 = sqrt(T) / (2 L) and T = (2 L f1)^2.
 DEFAULT_TENSION = (2.0 * DEFAULT_LENGTH * 4.0) ** 2
-#: Time in which the first mode's amplitude halves with the default damping [s]; the recordings lose
-#: roughly half of their first-mode amplitude in one to two seconds.
-_DEFAULT_HALF_LIFE = 1.5
+#: Time in which the first mode's amplitude halves with the default damping [s]. The first proper
+#: orthogonal mode of the recordings (frames 102 onwards, 20 points) decays with a Hilbert-envelope
+#: half-life of 0.95 s (rightdown) and 1.22 s (leftdown).
+DEFAULT_HALF_LIFE = 1.1
 
 
 def _check_positive(name: str, value: float) -> None:
@@ -61,7 +63,7 @@ def _check_int(name: str, value: int, minimum: int) -> None:
         raise ConfigError(f"`{name}` must be an integer >= {minimum}; got {value!r}.")
 
 
-def default_damping(damping: str, *, length: float = DEFAULT_LENGTH, half_life: float = _DEFAULT_HALF_LIFE) -> float:
+def default_damping(damping: str, *, length: float = DEFAULT_LENGTH, half_life: float = DEFAULT_HALF_LIFE) -> float:
     """Damping coefficient that halves the first mode's amplitude in ``half_life`` seconds.
 
     For small damping the amplitude of mode ``n`` decays as ``exp(-gamma_n t)`` with
@@ -169,7 +171,8 @@ class StringConfig:
         Damping structure (DESIGN.md section 3); the recordings favour structural damping.
     c : float or None
         Damping coefficient (>= 0; 0 conserves energy). None picks :func:`default_damping` for the
-        damping structure and length: the first mode's amplitude halves in 1.5 s.
+        damping structure and length: the first mode's amplitude halves in ``DEFAULT_HALF_LIFE`` = 1.1 s,
+        as in the recordings.
     pluck_at : float
         Where the string is pulled, as a fraction of the length (strictly between 0 and 1).
     amplitude : float
@@ -183,8 +186,8 @@ class StringConfig:
     fine_points : int
         Nodes of the fine simulation grid (>= n_points and >= 5).
     rtol, atol : float
-        Tolerances of the adaptive integrator (DOP853). The defaults keep the integrator's error near
-        1e-8 of the deflection, five orders below the observation noise and the learning error.
+        Tolerances of the adaptive integrator (DOP853). With the defaults the integrator's error is
+        below 1e-8 m (measured against rtol 1e-12 over 1 s: 3.7e-9 m), five orders below the 1 mm noise.
     seed : int
         Seed of the observation noise (non-negative); the clean field does not depend on it.
 
@@ -228,7 +231,9 @@ class StringConfig:
             object.__setattr__(self, "c", default_damping(self.damping, length=self.length))
         _check_nonneg("c", self.c)
         if not (isinstance(self.pluck_at, (int, float)) and 0.0 < self.pluck_at < 1.0):
-            raise ConfigError(f"`pluck_at` must be a fraction of the length strictly between 0 and 1; got {self.pluck_at!r}.")
+            raise ConfigError(
+                f"`pluck_at` must be a fraction of the length strictly between 0 and 1; got {self.pluck_at!r}."
+            )
         if not (isinstance(self.amplitude, (int, float)) and math.isfinite(self.amplitude)):
             raise ConfigError(f"`amplitude` must be a finite number of metres; got {self.amplitude!r}.")
         if abs(self.amplitude) > self.length:
@@ -351,10 +356,13 @@ def simulate_string(config: StringConfig | None = None, **overrides: object) -> 
     The string is integrated with DOP853 (an explicit 8th-order adaptive Runge-Kutta method) on
     ``fine_points`` nodes with ``rtol``/``atol`` from the config; dense output at the frame times avoids
     any step-size dependence of the sampling. The discretization error of the fine grid on the first
-    mode's frequency is about ``(pi / (fine_points - 1))^2 / 24`` relative (4e-5 for 101 nodes), and the
-    cubic-spline interpolation to the observed points adds an error of order ``dz^4 s''''``, far below
-    the 1 mm noise. The observed field's metadata has source ``"simulate:string"`` and its provenance
-    holds the full configuration and the true density parameters.
+    mode's frequency is about ``(pi / (fine_points - 1))^2 / 24`` relative (4e-5 for 101 nodes); against
+    a 401-node grid the default 101-node run differs by at most 3e-5 m over 1 s (second order in dz, so
+    that is also about its distance from the continuous string), 3% of the 1 mm noise. The cubic-spline
+    interpolation to the observed points adds an error of order ``dz^4 s''''``, below 1e-5 m.
+
+    The observed field's metadata has source ``"simulate:string"`` and its provenance holds the full
+    configuration and the true density parameters.
 
     Examples
     --------
@@ -412,8 +420,7 @@ def simulate_string(config: StringConfig | None = None, **overrides: object) -> 
             "integrator": {"method": "DOP853", "rtol": config.rtol, "atol": config.atol, "nfev": sol.nfev},
         },
     }
-    clean_meta = dict(meta, source="simulate:string")
-    clean_meta["provenance"] = dict(meta["provenance"], noise="none")
+    clean_meta = dict(meta, provenance=dict(meta["provenance"], noise="none"))
     field = DeflectionField(t=t, z=z_out, s=s_noisy, meta=meta)
     clean = DeflectionField(t=t, z=z_out, s=s_clean, meta=clean_meta)
     return StringSimulation(
