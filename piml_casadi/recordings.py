@@ -161,7 +161,13 @@ def _check_options(n_points: int, fps: float, length_m: float, min_points: int, 
 
 
 def _frame_range(frames: tuple[int | None, int | None] | None, n_frames: int) -> tuple[int, int]:
-    a, b = (None, None) if frames is None else frames
+    try:
+        a, b = (None, None) if frames is None else frames
+    except (TypeError, ValueError):
+        raise ConfigError(f"`frames` must be a pair (A, B) of frame numbers or None; got {frames!r}.") from None
+    for v in (a, b):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer))):
+            raise ConfigError(f"`frames` must hold integers or None; got {frames!r}.")
     a = 0 if a is None else int(a)
     b = n_frames if b is None else int(b)
     if a < 0 or b > n_frames or b <= a:

@@ -90,6 +90,10 @@ def test_paper_window(capsys, tmp_path, shared_data_dir):
     f = DeflectionField.load(out_path)
     assert f.s.shape == (199, 20)
     assert_array_equal(f.frame_numbers, np.arange(102, 301))
+    code, out, _ = run(capsys, "import-points", str(shared_data_dir / "rightdown.mat"), "-o", str(out_path),
+                       "--frames", "102:301", "--mask-repeated", "--json")
+    data = json.loads(out)
+    assert code == 0 and data["masked_frames"] == data["repeated_frames"] == 82
 
 
 # ---------------------------------------------------------------------- bad input

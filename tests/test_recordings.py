@@ -235,6 +235,8 @@ def test_input_file_not_modified(synthetic):
         ({"frames": (30, None)}, "outside the recording"),
         ({"frames": (-1, 5)}, "outside the recording"),
         ({"frames": (5, 5)}, "outside the recording"),
+        ({"frames": (1.5, 5)}, "must hold integers"),
+        ({"frames": 5}, "must be a pair"),
     ],
 )
 def test_bad_options(synthetic, kwargs, match):

@@ -23,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "resample each frame at N positions evenly spaced along the chord between the fixed ends, "
             "measure the deflection perpendicular to the chord in metres (positive up) and write a "
             "deflection field. The ends are the median over all frames of each frame's extreme points. "
-            "Frames with too few distinct points are masked, never invented."
+            "Frames with too few distinct points are masked, never invented. With --json, "
+            "masked_frames is the number of frames with at least one masked entry."
         ),
     )
     p.add_argument("recording", metavar="REC.mat", help="tracked-points recording (.mat with x, y, z)")
