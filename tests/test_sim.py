@@ -202,10 +202,28 @@ def test_simulate_string_deterministic_by_seed() -> None:
     assert np.abs(a.field.s - c.field.s).max() > 1e-4
 
 
-def test_damping_override_rederives_c() -> None:
+def test_default_c_rederived_only_when_default() -> None:
     cfg = StringConfig(damping="viscous")
     assert cfg.c == default_damping("viscous")
     assert StringConfig(damping="viscous", c=0.3).c == 0.3
+    base = StringConfig(**{**FAST, "duration": 0.05})
+    sim = simulate_string(base, damping="viscous", length=0.3)
+    assert sim.config.c == default_damping("viscous", length=0.3)
+    sim = simulate_string(StringConfig(**{**FAST, "duration": 0.05, "c": 0.01}), length=0.3)
+    assert sim.config.c == 0.01  # a c the user chose is kept
+    stick = simulate_stick(duration=0.05, length=0.6)
+    assert stick.meta["provenance"]["config"]["pendulum_length"] == pytest.approx(0.4)
+    chosen = StickConfig(duration=0.05, pendulum_length=0.1)
+    assert simulate_stick(chosen, length=0.6).meta["provenance"]["config"]["pendulum_length"] == 0.1
+
+
+def test_numpy_scalars_are_normalised() -> None:
+    cfg = StringConfig(n_points=np.int64(10), fps=np.float32(100.0), duration=np.float64(0.05), fine_points=41)
+    assert type(cfg.n_points) is int and type(cfg.fps) is float and type(cfg.duration) is float
+    sim = simulate_string(cfg)
+    assert sim.field.meta["provenance"]["config"]["fps"] == 100.0
+    stick = StickConfig(n_points=np.int32(5), max_angle=np.float32(0.1))
+    assert type(stick.n_points) is int and type(stick.max_angle) is float
 
 
 @pytest.mark.parametrize(

@@ -31,7 +31,7 @@ import numpy as np
 
 from .._errors import ConfigError
 from ..field import DeflectionField
-from ._string import DEFAULT_LENGTH, _check_int, _check_nonneg, _check_positive
+from ._string import DEFAULT_LENGTH, _check_int, _check_nonneg, _check_positive, _normalise, _real
 
 __all__ = ["StickConfig", "simulate_stick", "stick_dataset", "stick_angles"]
 
@@ -87,19 +87,18 @@ class StickConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_int("n_points", self.n_points, 2)
-        _check_positive("fps", self.fps)
-        _check_positive("duration", self.duration)
-        _check_positive("length", self.length)
-        _check_positive("gravity", self.gravity)
+        _normalise(self, "n_points", _check_int("n_points", self.n_points, 2))
+        for name in ("fps", "duration", "length", "gravity"):
+            _normalise(self, name, _check_positive(name, getattr(self, name)))
         if self.pendulum_length is None:
-            object.__setattr__(self, "pendulum_length", 2.0 * self.length / 3.0)
-        _check_positive("pendulum_length", self.pendulum_length)
-        if not (isinstance(self.max_angle, (int, float)) and 0.0 < self.max_angle < math.pi / 2):
-            raise ConfigError(f"`max_angle` must be in (0, pi/2) radians; got {self.max_angle!r}.")
-        _check_nonneg("angular_velocity_noise", self.angular_velocity_noise)
-        _check_int("substeps", self.substeps, 1)
-        _check_int("seed", self.seed, 0)
+            _normalise(self, "pendulum_length", 2.0 * self.length / 3.0)
+        _normalise(self, "pendulum_length", _check_positive("pendulum_length", self.pendulum_length))
+        _normalise(self, "max_angle", _real("max_angle", self.max_angle, low=0.0, high=math.pi / 2))
+        _normalise(
+            self, "angular_velocity_noise", _check_nonneg("angular_velocity_noise", self.angular_velocity_noise)
+        )
+        _normalise(self, "substeps", _check_int("substeps", self.substeps, 1))
+        _normalise(self, "seed", _check_int("seed", self.seed, 0))
 
     @property
     def n_frames(self) -> int:
@@ -161,7 +160,8 @@ def simulate_stick(config: StickConfig | None = None, **overrides: object) -> De
     config : StickConfig, optional
         The configuration; default ``StickConfig()``.
     **overrides
-        Fields of :class:`StickConfig` to change.
+        Fields of :class:`StickConfig` to change. When ``length`` changes and ``pendulum_length`` is not
+        given, a default ``pendulum_length`` is re-derived for it.
 
     Returns
     -------
@@ -247,7 +247,11 @@ def _resolve(config: StickConfig | None, overrides: dict) -> StickConfig:
     if unknown:
         raise ConfigError(f"Unknown StickConfig fields {sorted(unknown)}; see help(StickConfig).")
     fields = asdict(config)
-    if "length" in overrides and "pendulum_length" not in overrides:
-        fields["pendulum_length"] = None  # re-derive from the new length
+    if (
+        "length" in overrides
+        and "pendulum_length" not in overrides
+        and math.isclose(config.pendulum_length, 2.0 * config.length / 3.0)
+    ):
+        fields["pendulum_length"] = None  # the default was in use: re-derive it from the new length
     fields.update(overrides)
     return StickConfig(**fields)

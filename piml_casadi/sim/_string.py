@@ -15,6 +15,7 @@ Gaussian noise. Because the density is known, a learned Hamiltonian can be compa
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -48,19 +49,49 @@ DEFAULT_TENSION = (2.0 * DEFAULT_LENGTH * 4.0) ** 2
 DEFAULT_HALF_LIFE = 1.1
 
 
-def _check_positive(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-        raise ConfigError(f"`{name}` must be a positive finite number; got {value!r}.")
+def _real(
+    name: str,
+    value: object,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    closed: str = "",
+) -> float:
+    """``value`` as a float after checking it is a finite real number in the range (bounds open unless
+    ``closed`` holds "low"/"high"); raise ConfigError naming ``name`` otherwise."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
+    if ok and low is not None:
+        ok = float(value) >= low if "low" in closed else float(value) > low
+    if ok and high is not None:
+        ok = float(value) <= high if "high" in closed else float(value) < high
+    if not ok:
+        if low is not None and high is not None:
+            rng = f"in {'[' if 'low' in closed else '('}{low:g}, {high:g}{']' if 'high' in closed else ')'}"
+        elif low is not None:
+            rng = f"{'>=' if 'low' in closed else '>'} {low:g}"
+        else:
+            rng = "finite"
+        raise ConfigError(f"`{name}` must be a finite number {rng}; got {value!r}.")
+    return float(value)
 
 
-def _check_nonneg(name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-        raise ConfigError(f"`{name}` must be a non-negative finite number; got {value!r}.")
+def _check_positive(name: str, value: object) -> float:
+    return _real(name, value, low=0.0)
 
 
-def _check_int(name: str, value: int, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+def _check_nonneg(name: str, value: object) -> float:
+    return _real(name, value, low=0.0, closed="low")
+
+
+def _check_int(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise ConfigError(f"`{name}` must be an integer >= {minimum}; got {value!r}.")
+    return int(value)
+
+
+def _normalise(obj: object, name: str, value: object) -> None:
+    """Store a validated value as a plain Python number (JSON-serialisable provenance)."""
+    object.__setattr__(obj, name, value)
 
 
 def default_damping(damping: str, *, length: float = DEFAULT_LENGTH, half_life: float = DEFAULT_HALF_LIFE) -> float:
@@ -117,8 +148,8 @@ class StringDensity:
     stiffening: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_positive("tension", self.tension)
-        _check_nonneg("stiffening", self.stiffening)
+        _normalise(self, "tension", _check_positive("tension", self.tension))
+        _normalise(self, "stiffening", _check_nonneg("stiffening", self.stiffening))
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Energy density at each ``(p, q)`` (broadcasting numpy arrays)."""
@@ -215,41 +246,32 @@ class StringConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_int("n_points", self.n_points, 3)
-        _check_int("fine_points", self.fine_points, 5)
+        _normalise(self, "n_points", _check_int("n_points", self.n_points, 3))
+        _normalise(self, "fine_points", _check_int("fine_points", self.fine_points, 5))
         if self.fine_points < self.n_points:
             raise ConfigError(
                 f"`fine_points` ({self.fine_points}) must be >= `n_points` ({self.n_points}): the fine grid "
                 "must resolve at least the observed points."
             )
-        _check_positive("fps", self.fps)
-        _check_positive("duration", self.duration)
-        _check_positive("length", self.length)
+        for name in ("fps", "duration", "length", "tension"):
+            _normalise(self, name, _check_positive(name, getattr(self, name)))
+        _normalise(self, "stiffening", _check_nonneg("stiffening", self.stiffening))
         if self.damping not in DAMPING_STRUCTURES:
             raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {self.damping!r}.")
         if self.c is None:
-            object.__setattr__(self, "c", default_damping(self.damping, length=self.length))
-        _check_nonneg("c", self.c)
-        if not (isinstance(self.pluck_at, (int, float)) and 0.0 < self.pluck_at < 1.0):
-            raise ConfigError(
-                f"`pluck_at` must be a fraction of the length strictly between 0 and 1; got {self.pluck_at!r}."
-            )
-        if not (isinstance(self.amplitude, (int, float)) and math.isfinite(self.amplitude)):
-            raise ConfigError(f"`amplitude` must be a finite number of metres; got {self.amplitude!r}.")
+            _normalise(self, "c", default_damping(self.damping, length=self.length))
+        _normalise(self, "c", _check_nonneg("c", self.c))
+        _normalise(self, "pluck_at", _real("pluck_at", self.pluck_at, low=0.0, high=1.0))
+        _normalise(self, "amplitude", _real("amplitude", self.amplitude))
         if abs(self.amplitude) > self.length:
             raise ConfigError(
                 f"`amplitude` ({self.amplitude} m) must not exceed the length ({self.length} m) in magnitude."
             )
-        if not (isinstance(self.pluck_width, (int, float)) and 0.0 <= self.pluck_width <= 0.25):
-            raise ConfigError(f"`pluck_width` must be a fraction of the length in [0, 0.25]; got {self.pluck_width!r}.")
-        _check_nonneg("noise_std", self.noise_std)
+        _normalise(self, "pluck_width", _real("pluck_width", self.pluck_width, low=0.0, high=0.25, closed="lowhigh"))
+        _normalise(self, "noise_std", _check_nonneg("noise_std", self.noise_std))
         for name in ("rtol", "atol"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
-                raise ConfigError(f"`{name}` must be in (0, 1); got {v!r}.")
-        _check_int("seed", self.seed, 0)
-        # The density validates tension and stiffening.
-        StringDensity(tension=self.tension, stiffening=self.stiffening)
+            _normalise(self, name, _real(name, getattr(self, name), low=0.0, high=1.0))
+        _normalise(self, "seed", _check_int("seed", self.seed, 0))
 
     @property
     def density(self) -> StringDensity:
@@ -336,7 +358,8 @@ def simulate_string(config: StringConfig | None = None, **overrides: object) -> 
     config : StringConfig, optional
         The configuration; default ``StringConfig()``.
     **overrides
-        Fields of :class:`StringConfig` to change (``simulate_string(duration=0.5)``).
+        Fields of :class:`StringConfig` to change (``simulate_string(duration=0.5)``). When ``damping``
+        or ``length`` changes and ``c`` is not given, a default ``c`` is re-derived for them.
 
     Returns
     -------
@@ -377,8 +400,12 @@ def simulate_string(config: StringConfig | None = None, **overrides: object) -> 
         if unknown:
             raise ConfigError(f"Unknown StringConfig fields {sorted(unknown)}; see help(StringConfig).")
         fields = asdict(config)
-        if "damping" in overrides and "c" not in overrides:
-            fields["c"] = None  # re-derive the default for the new structure
+        if (
+            "c" not in overrides
+            and {"damping", "length"} & set(overrides)
+            and math.isclose(config.c, default_damping(config.damping, length=config.length))
+        ):
+            fields["c"] = None  # the default c was in use: re-derive it for the new structure or length
         fields.update(overrides)
         config = StringConfig(**fields)
     elif not isinstance(config, StringConfig):
