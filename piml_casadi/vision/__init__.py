@@ -1,0 +1,64 @@
+"""Camera to deflection field: extract a flexible obstacle's centreline from video, and a synthetic camera.
+
+Public API
+----------
+extract_video, extract_frames, ExtractConfig, ExtractionResult, CentrelineTracker
+    Segment the obstacle by colour, measure its centreline with sub-pixel accuracy at N positions along
+    the chord between its fixed ends, and return a :class:`~piml_casadi.DeflectionField`.
+ColourRange, DEFAULT_RED
+    Soft HSV colour ranges (the default is saturated red, hue through 0).
+smooth_field, SmoothingResult
+    Temporal Kalman/RTS smoothing per point with noise levels estimated by maximum likelihood.
+render_video, render_frames, RenderConfig, RenderResult, SpringGeometry, field_profile, scene_geometry
+    The synthetic camera: a field drawn as a shaded, anti-aliased coiled spring on a textured background
+    with sensor noise and lossy compression, with known ground truth.
+probe_video, FrameReader, VideoWriter, VideoInfo
+    Video input (threaded decoding) and atomic output through OpenCV.
+"""
+
+from __future__ import annotations
+
+from ._centreline import Chord as Chord
+from ._extract import (
+    CentrelineTracker as CentrelineTracker,
+    ExtractConfig as ExtractConfig,
+    ExtractionResult as ExtractionResult,
+    extract_frames as extract_frames,
+    extract_video as extract_video,
+)
+from ._render import (
+    RenderConfig as RenderConfig,
+    RenderResult as RenderResult,
+    SpringGeometry as SpringGeometry,
+    field_profile as field_profile,
+    render_frames as render_frames,
+    render_video as render_video,
+    scene_geometry as scene_geometry,
+)
+from ._segment import DEFAULT_RED as DEFAULT_RED, ColourRange as ColourRange
+from ._smooth import SmoothingResult as SmoothingResult, smooth_field as smooth_field
+from ._video import FrameReader as FrameReader, VideoInfo as VideoInfo, VideoWriter as VideoWriter, probe_video as probe_video
+
+__all__ = [
+    "CentrelineTracker",
+    "Chord",
+    "ColourRange",
+    "DEFAULT_RED",
+    "ExtractConfig",
+    "ExtractionResult",
+    "FrameReader",
+    "RenderConfig",
+    "RenderResult",
+    "SmoothingResult",
+    "SpringGeometry",
+    "VideoInfo",
+    "VideoWriter",
+    "extract_frames",
+    "extract_video",
+    "field_profile",
+    "probe_video",
+    "render_frames",
+    "render_video",
+    "scene_geometry",
+    "smooth_field",
+]

@@ -1,0 +1,484 @@
+"""Sub-pixel centreline of a band seen in an image, measured across a chord.
+
+Coordinates: image ``(x, y)`` with x to the right and y down, pixel centres at integers. A chord from
+end 1 to end 2 defines ``u`` (distance along the chord from end 1, pixels) and ``v`` (distance from the
+chord, pixels, positive to the left of the direction end 1 -> end 2 as seen on screen: "up" for a chord
+running left to right).
+
+The measurement samples the image in a strip that follows a prior curve ``v_prior(u)`` (the previous
+frame's centreline), one column per pixel along the chord and ``2K + 1`` rows across it, with
+``cv2.remap``. In each column the centroid across the chord of a soft colour score is the band's
+centre: the coil is a projected helix seen side on, so its band is symmetric about the centreline.
+Per sample position along the chord, a weighted local quadratic fit over the columns within one
+diameter averages out the coil's stripes without the bias a plain average has on a curved band.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .._errors import DataError
+from ._segment import ColourRange
+
+__all__ = ["Chord", "ColumnProfile", "measure_columns", "measure_scanlines", "fit_samples", "coarse_mask", "mask_centres", "coarse_curve", "find_ends"]
+
+
+@dataclass(frozen=True)
+class Chord:
+    """The straight line between the two fixed ends (image coordinates, pixels)."""
+
+    p1: np.ndarray
+    p2: np.ndarray
+
+    def __post_init__(self) -> None:
+        p1 = np.asarray(self.p1, dtype=float).reshape(2)
+        p2 = np.asarray(self.p2, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(p1)) and np.all(np.isfinite(p2))) or np.hypot(*(p2 - p1)) < 4.0:
+            raise DataError(f"The ends {p1.tolist()} and {p2.tolist()} must be finite and at least 4 pixels apart.")
+        object.__setattr__(self, "p1", p1)
+        object.__setattr__(self, "p2", p2)
+
+    @property
+    def length(self) -> float:
+        """Distance between the ends [px]."""
+        return float(np.hypot(*(self.p2 - self.p1)))
+
+    @property
+    def eu(self) -> np.ndarray:
+        """Unit vector from end 1 to end 2."""
+        return (self.p2 - self.p1) / self.length
+
+    @property
+    def ev(self) -> np.ndarray:
+        """Unit normal, 90 degrees counter-clockwise on screen from ``eu`` (up for a left-to-right chord)."""
+        eu = self.eu
+        return np.array([eu[1], -eu[0]])
+
+    def to_image(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Image points ``(..., 2)`` of chord coordinates ``u, v``."""
+        u = np.asarray(u, dtype=float)[..., None]
+        v = np.asarray(v, dtype=float)[..., None]
+        return self.p1 + u * self.eu + v * self.ev
+
+    def to_chord(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chord coordinates ``(u, v)`` of image points ``xy`` of shape ``(..., 2)``."""
+        d = np.asarray(xy, dtype=float) - self.p1
+        return d @ self.eu, d @ self.ev
+
+
+@dataclass(frozen=True)
+class ColumnProfile:
+    """Per-column result of :func:`measure_columns` (one column per pixel along the chord).
+
+    Attributes
+    ----------
+    u : ndarray (n,)
+        Column positions along the chord [px].
+    v : ndarray (n,)
+        Centroid across the chord [px] (NaN where the column holds no score).
+    mass : ndarray (n,)
+        Sum of the score across the column divided by 255: the band's visible extent [px].
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    mass: np.ndarray
+
+
+def _strip_maps(chord: Chord, u: np.ndarray, base: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    k = np.arange(-half, half + 1, dtype=np.float32)[:, None]
+    vv = base.astype(np.float32)[None, :] + k
+    eu, ev = chord.eu.astype(np.float32), chord.ev.astype(np.float32)
+    ux = (np.float32(chord.p1[0]) + u.astype(np.float32) * eu[0])[None, :]
+    uy = (np.float32(chord.p1[1]) + u.astype(np.float32) * eu[1])[None, :]
+    return ux + vv * ev[0], uy + vv * ev[1]
+
+
+def measure_columns(
+    frame: np.ndarray,
+    chord: Chord,
+    u: np.ndarray,
+    v_prior: np.ndarray,
+    half: int,
+    colour: ColourRange,
+    *,
+    band_half: np.ndarray | None = None,
+    blur: bool = True,
+) -> ColumnProfile:
+    """Centroid of the colour score across the chord in each column of a strip around ``v_prior``.
+
+    Parameters
+    ----------
+    frame : ndarray (H, W, 3) uint8
+        BGR image.
+    chord : Chord
+        The chord.
+    u : ndarray (n,)
+        Column positions along the chord [px].
+    v_prior : ndarray (n,)
+        Centre of the strip in each column [px] (the expected centreline).
+    half : int
+        Half height of the strip [px]: the band must lie within ``v_prior +- half``.
+    colour : ColourRange
+        What counts as the obstacle's colour.
+    band_half : ndarray (n,), optional
+        Half extent of the band across the chord [px]. When given, a second pass keeps only the score
+        within ``band_half + 2`` of each column's first centroid, which drops other objects of the same
+        colour that entered the strip.
+    blur : bool
+        Smooth each column of the strip with a 3-tap Gaussian across the chord before scoring (reduces
+        the sensor noise; symmetric, so it does not move a centroid; never across columns, whose rows
+        are offset from each other).
+
+    Returns
+    -------
+    ColumnProfile
+    """
+    base = np.rint(v_prior).astype(np.int32)
+    mx, my = _strip_maps(chord, u, base, half)
+    strip = cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    if blur:
+        strip = cv2.GaussianBlur(strip, (1, 3), 0)
+    w = colour.score(strip).astype(np.float32)
+    k = np.arange(-half, half + 1, dtype=np.float32)
+    m0 = w.sum(axis=0)
+    m1 = k @ w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = m1 / m0
+    if band_half is not None:
+        keep = np.abs(k[:, None] - np.nan_to_num(c)[None, :]) <= (band_half + 2.0)[None, :]
+        w = w * keep
+        m0 = w.sum(axis=0)
+        m1 = k @ w
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = m1 / m0
+    c = np.where(m0 > 0, c, np.nan)
+    return ColumnProfile(u=u, v=base + c.astype(float), mass=m0.astype(float) / 255.0)
+
+
+def measure_scanlines(
+    frame: np.ndarray,
+    scan: np.ndarray,
+    prior: np.ndarray,
+    half: int,
+    colour: ColourRange,
+    *,
+    vertical: bool,
+    band_half: np.ndarray | None = None,
+    blur: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid of the colour score along image columns (or rows) in a strip around ``prior``.
+
+    The fast path of the tracker: the strip is gathered with nearest-pixel ``cv2.remap`` from whole
+    pixels (no interpolation), one image column per integer ``scan`` position (image rows when
+    ``vertical``, for a chord closer to vertical than to horizontal).
+
+    Parameters
+    ----------
+    frame : ndarray (H, W, 3) uint8
+    scan : ndarray of int (n,)
+        Image columns (rows when ``vertical``) to measure.
+    prior : ndarray (n,)
+        Expected centre, an image row (column when ``vertical``) per scan line.
+    half : int
+        Half height of the strip [px].
+    colour : ColourRange
+    vertical : bool
+        Scan image rows instead of columns.
+    band_half : ndarray (n,), optional
+        Half extent of the band along each scan line; enables the second pass that keeps only the score
+        within ``band_half + 2`` of the first centroid.
+    blur : bool
+        3-tap Gaussian along each scan line before scoring.
+
+    Returns
+    -------
+    centre : ndarray (n,)
+        Centroid (image row, or column when ``vertical``), NaN where the scan line holds no score.
+    mass : ndarray (n,)
+        Score sum / 255: the band's extent along the scan line [px].
+    """
+    base = np.rint(prior).astype(np.int32)
+    k = np.arange(-half, half + 1, dtype=np.int32)
+    n = scan.size
+    lines = np.empty((2 * half + 1, n, 2), np.int16)
+    across = np.clip(base[None, :] + k[:, None], -1, 32000)
+    along = np.broadcast_to(scan.astype(np.int32)[None, :], across.shape)
+    if vertical:
+        lines[..., 0], lines[..., 1] = across, along
+    else:
+        lines[..., 0], lines[..., 1] = along, across
+    strip = cv2.remap(frame, lines, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+    if blur:
+        strip = cv2.GaussianBlur(strip, (1, 3), 0)
+    w = colour.score(strip).astype(np.float32)
+    kf = k.astype(np.float32)
+    m0 = w.sum(axis=0)
+    m1 = kf @ w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = m1 / m0
+    if band_half is not None:
+        keep = np.abs(kf[:, None] - np.nan_to_num(c)[None, :]) <= (band_half + 2.0)[None, :]
+        w *= keep
+        m0 = w.sum(axis=0)
+        m1 = kf @ w
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = m1 / m0
+    c = np.where(m0 > 0, c, np.nan)
+    return base + c.astype(float), m0.astype(float) / 255.0
+
+
+def fit_samples(
+    u: np.ndarray,
+    v: np.ndarray,
+    weight: np.ndarray,
+    valid: np.ndarray,
+    u_samples: np.ndarray,
+    window: float,
+    *,
+    min_valid_fraction: float = 0.8,
+    u_range: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centreline at ``u_samples`` from per-column centroids by a weighted local quadratic fit.
+
+    Each sample uses the columns with ``|u - c| <= window / 2`` around a centre ``c`` that equals the
+    sample's position, shifted inwards near the ends of ``u_range`` (default: the span of ``u``) so that
+    the window stays inside. A sample is valid only when at least ``min_valid_fraction`` of the columns
+    in its window are valid and there are valid columns on both sides of it (for a shifted window at
+    an end: anywhere in it), so nothing is extrapolated across a gap.
+
+    Parameters
+    ----------
+    u, v : ndarray (n,)
+        Column positions along the chord (increasing) and centroids across it [px].
+    weight : ndarray (n,)
+        Weight of each column (its score mass).
+    valid : ndarray of bool (n,)
+    u_samples : ndarray (m,)
+        Where to evaluate the centreline [px].
+    window : float
+        Width of each fit's window along the chord [px].
+
+    Returns
+    -------
+    v_samples : ndarray (m,)
+        Centreline across the chord [px] (NaN where not valid).
+    valid_samples : ndarray of bool (m,)
+    """
+    n = u.size
+    lo_u, hi_u = (float(u[0]), float(u[-1])) if u_range is None else u_range
+    hw = 0.5 * float(window)
+    centre = np.clip(u_samples, lo_u + hw, hi_u - hw)
+    uu = np.maximum.accumulate(u)
+    i0 = np.searchsorted(uu, centre - hw, side="left")
+    i1 = np.searchsorted(uu, centre + hw, side="right")
+    width = int(max(1, np.max(i1 - i0)))
+    idx = i0[:, None] + np.arange(width)[None, :]
+    inwin = idx < i1[:, None]
+    idx = np.minimum(idx, n - 1)
+    d = (u[idx] - u_samples[:, None]) / max(hw, 1.0)
+    ok = valid[idx] & inwin
+    wgt = np.where(ok, weight[idx], 0.0)
+    vv = np.where(ok, v[idx], 0.0)
+    count = np.maximum(inwin.sum(axis=1), 1)
+    frac = ok.sum(axis=1) / count
+    shifted = np.abs(centre - u_samples) > 1e-9
+    left = (ok & (d <= 0)).any(axis=1) | shifted
+    right = (ok & (d >= 0)).any(axis=1) | shifted
+    good = (frac >= min_valid_fraction) & left & right & (ok.sum(axis=1) >= 3)
+    # Weighted least squares of v on (1, d, d^2); the intercept is the value at the sample.
+    X = np.stack([np.ones_like(d), d, d * d], axis=-1)
+    A = np.einsum("mk,mki,mkj->mij", wgt, X, X)
+    b = np.einsum("mk,mki,mk->mi", wgt, X, vv)
+    out = np.full(u_samples.size, np.nan)
+    if good.any():
+        Ag = A[good] + 1e-9 * np.eye(3)[None]
+        sol = np.linalg.solve(Ag, b[good][..., None])[..., 0]
+        out[good] = sol[:, 0]
+    return out, good & np.isfinite(out)
+
+
+def coarse_mask(frame: np.ndarray, colour: ColourRange, *, min_area: int = 30) -> np.ndarray:
+    """Cleaned hard mask of the colour at half resolution (for acquisition; 4 times fewer pixels).
+
+    ``min_area`` is in full-resolution pixels.
+    """
+    h, w = frame.shape[:2]
+    small = cv2.resize(frame, (max(1, w // 2), max(1, h // 2)), interpolation=cv2.INTER_AREA)
+    return clean_mask(colour.score(small), min_area=max(4, min_area // 4))
+
+
+def mask_centres(mask_small: np.ndarray, *, vertical: bool) -> np.ndarray:
+    """Centre of a half-resolution mask in each of its columns (rows when ``vertical``).
+
+    Returns the points ``(x, y)`` in full-resolution image coordinates, shape (n, 2), only for the
+    columns (rows) that hold mask pixels.
+    """
+    m = (mask_small > 0).astype(np.float32)
+    if vertical:
+        m0 = m.sum(axis=1)
+        m1 = m @ np.arange(m.shape[1], dtype=np.float32)
+    else:
+        m0 = m.sum(axis=0)
+        m1 = np.arange(m.shape[0], dtype=np.float32) @ m
+    idx = np.nonzero(m0 > 0)[0]
+    c = m1[idx] / m0[idx]
+    # A half-resolution pixel i covers full-resolution pixels 2i and 2i + 1: its centre is 2i + 0.5.
+    along, across = 2.0 * idx + 0.5, 2.0 * c + 0.5
+    return np.stack([across, along], axis=-1) if vertical else np.stack([along, across], axis=-1)
+
+
+def coarse_curve(points: np.ndarray, chord: Chord, u: np.ndarray) -> np.ndarray | None:
+    """Interpolate points (image coordinates) into a curve ``v(u)`` across the chord; None if too few."""
+    if len(points) < 5:
+        return None
+    pu, pv = chord.to_chord(points)
+    order = np.argsort(pu, kind="stable")
+    return np.interp(u, pu[order], pv[order])
+
+
+def largest_components(mask: np.ndarray, *, keep_fraction: float = 0.15, min_area: int = 30) -> np.ndarray:
+    """Binary mask of the connected components at least ``keep_fraction`` of the largest one's area."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(mask)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    big = int(areas.max())
+    if big < min_area:
+        return np.zeros_like(mask)
+    keep = np.zeros(n, np.uint8)
+    keep[1:][areas >= max(min_area, keep_fraction * big)] = 255
+    return keep[labels]
+
+
+def clean_mask(score: np.ndarray, *, min_area: int = 30) -> np.ndarray:
+    """Hard mask of a score image: threshold at one half, open (3 x 3), keep the large components."""
+    mask = np.where(score >= 128, np.uint8(255), np.uint8(0))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    return largest_components(mask, min_area=min_area)
+
+
+def rough_ends(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The two ends of an elongated mask: the extremes along its principal axis.
+
+    Returns ``(p1, p2)`` (in the mask's pixel coordinates) ordered left to right (top to bottom for a
+    near-vertical obstacle), or None when the mask is empty or not elongated.
+    """
+    pts = cv2.findNonZero(mask)
+    if pts is None or len(pts) < 10:
+        return None
+    xy = pts.reshape(-1, 2).astype(float)
+    mean = xy.mean(axis=0)
+    d = xy - mean
+    cov = d.T @ d / len(d)
+    evals, evecs = np.linalg.eigh(cov)
+    if evals[1] <= 4.0 * max(evals[0], 1e-9):
+        return None
+    axis = evecs[:, 1]
+    if abs(axis[0]) >= abs(axis[1]):
+        axis = axis * np.sign(axis[0])
+    else:
+        axis = axis * np.sign(axis[1])
+    t = d @ axis
+    lo, hi = t.min(), t.max()
+    p1 = xy[t <= lo + 1.5].mean(axis=0)
+    p2 = xy[t >= hi - 1.5].mean(axis=0)
+    return p1, p2
+
+
+def find_ends(
+    frame: np.ndarray,
+    colour: ColourRange,
+    *,
+    blur: bool = True,
+    min_area: int = 30,
+) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Locate the two ends of the band in one frame with sub-pixel accuracy.
+
+    The rough ends (extremes of the cleaned mask along its principal axis) define a provisional chord,
+    extended a little beyond each end. Along it the band's visible extent per column ramps from zero to
+    its full value at each end; the end lies where it reaches one half (linear interpolation between
+    columns). Across the chord, each end is where a straight line fitted to the column centroids next
+    to it meets it: a string's curvature vanishes at a fixed end. Two rounds.
+
+    Returns
+    -------
+    (p1, p2, diameter_px) or None
+        The ends (image coordinates) and the band's median extent across the chord, or None when the
+        frame shows no elongated band of the colour.
+    """
+    mask = coarse_mask(frame, colour, min_area=min_area)
+    ends = rough_ends(mask)
+    if ends is None:
+        return None
+    p1, p2 = 2.0 * ends[0] + 0.5, 2.0 * ends[1] + 0.5
+    vertical = abs(p2[1] - p1[1]) > abs(p2[0] - p1[0])
+    points = mask_centres(mask, vertical=vertical)
+    area = 4.0 * float(np.count_nonzero(mask))
+    diameter = None
+    for _ in range(2):
+        chord = Chord(p1, p2)
+        ext = 8.0 if diameter is None else max(8.0, 0.5 * diameter)
+        u = np.arange(-ext, chord.length + ext + 0.5, 1.0)
+        prior = coarse_curve(points, chord, u)
+        if prior is None:
+            return None
+        thick = area / max(chord.length, 1.0)
+        half = int(np.ceil(1.5 * thick + 4.0))
+        prof = measure_columns(frame, chord, u, prior, half, colour, blur=blur)
+        fin = np.isfinite(prof.v)
+        if fin.sum() < 10:
+            return None
+        slope = np.gradient(np.interp(u, u[fin], prof.v[fin]), u)
+        extent = prof.mass / np.sqrt(1.0 + np.clip(slope, -5, 5) ** 2)
+        inner = (u > 0.2 * chord.length) & (u < 0.8 * chord.length)
+        diameter = float(np.median(extent[inner]))
+        if not np.isfinite(diameter) or diameter < 1.0:
+            return None
+        # Redness R - (G + B) / 2 is linear in the colour, so across an end the column sums of the
+        # bilinearly sampled strip ramp linearly with the pixel coverage, unlike the (saturating) score.
+        base = np.rint(prior).astype(np.int32)
+        mx, my = _strip_maps(chord, u, base, half)
+        strip = cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+        red = strip[:, :, 2] - 0.5 * (strip[:, :, 0] + strip[:, :, 1])
+        k = np.arange(-half, half + 1, dtype=np.float32)[:, None]
+        centre = np.interp(u, u[fin], prof.v[fin]) - base
+        band = np.abs(k - centre[None, :]) <= 0.5 * diameter * np.sqrt(1.0 + slope**2)[None, :] + 2.0
+        r_sum = (red * band).sum(axis=0)
+        new = []
+        for side in (0, 1):
+            order = np.arange(u.size) if side == 0 else np.arange(u.size)[::-1]
+            e = extent[order]
+            above = np.nonzero(e >= 0.5 * diameter)[0]
+            if above.size == 0 or above[0] < 3:
+                return None
+            i0 = above[0]
+            r = r_sum[order]
+            n_ref = max(3, int(round(0.5 * diameter)))
+            inside = float(np.median(r[i0 + 2 : i0 + 2 + n_ref]))
+            outside = float(np.median(r[max(0, i0 - 2 - n_ref) : i0 - 2]))
+            level = 0.5 * (inside + outside)
+            if not inside > outside:
+                return None
+            j = i0 - 2 + int(np.nonzero(r[i0 - 2 : i0 + 3] >= level)[0][0]) if (r[i0 - 2 : i0 + 3] >= level).any() else i0
+            j = max(j, 1)
+            r0, r1 = r[j - 1], r[j]
+            frac = float(np.clip((level - r0) / max(r1 - r0, 1e-9), 0.0, 1.0))
+            ui = u[order[j - 1]] + (u[order[j]] - u[order[j - 1]]) * frac
+            # Straight-line fit of the centroids over the next two diameters inwards.
+            span = max(10.0, 2.0 * diameter)
+            start = 2.0
+            if side == 0:
+                sel = (u >= ui + start) & (u <= ui + start + span)
+            else:
+                sel = (u <= ui - start) & (u >= ui - start - span)
+            sel &= np.isfinite(prof.v) & (extent > 0.7 * diameter)
+            if sel.sum() < 5:
+                return None
+            coef = np.polyfit(u[sel] - ui, prof.v[sel], 1)
+            new.append(chord.to_image(ui, coef[1]))
+        p1, p2 = new
+    return p1, p2, float(diameter)

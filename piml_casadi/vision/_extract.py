@@ -1,0 +1,639 @@
+"""From a camera recording to a deflection field: the extraction pipeline.
+
+Per frame: sample a strip that follows the previous frame's centreline (predicted with its velocity),
+score the obstacle's colour softly, take per-column centroids across the chord, check each column's
+band extent against the obstacle's diameter (occluded or missing columns fail), and fit the centreline
+at N positions evenly spaced along the chord (sub-pixel). When the track is lost (or at the start), the
+whole region of interest is segmented (threshold, opening, large connected components) to acquire the
+band again. The two fixed ends are found in the first good frames (median of per-frame sub-pixel
+estimates) unless given, and held fixed.
+
+Decoding runs in a reader thread (OpenCV releases the GIL), and only the strip around the obstacle is
+processed, so on two cores the pipeline runs at about the decoder's speed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .._errors import ConfigError, DataError, RecordingError
+from .._io import check_writable
+from ..field import DeflectionField
+from ._centreline import (
+    Chord,
+    coarse_curve,
+    coarse_mask,
+    find_ends,
+    fit_samples,
+    mask_centres,
+    measure_columns,
+    measure_scanlines,
+)
+from ._segment import DEFAULT_RED, ColourRange
+from ._smooth import smooth_field
+from ._video import FrameReader, VideoWriter, fourcc_for, probe_video
+
+__all__ = ["ExtractConfig", "ExtractionResult", "CentrelineTracker", "extract_video", "extract_frames"]
+
+
+def _pos_or_none(name: str, value: float | None) -> None:
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ConfigError(f"`{name}` must be a positive finite number; got {value!r}.")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExtractConfig:
+    """How to turn a recording into a deflection field.
+
+    Parameters
+    ----------
+    n_points : int
+        Positions along the chord, evenly spaced from one fixed end to the other (both included).
+    length_m : float, optional
+        Known distance between the fixed ends [m]; sets the scale. Give this or ``px_per_m``.
+    px_per_m : float, optional
+        Image scale [pixels per metre]. Give this or ``length_m``.
+    ends : (x1, y1, x2, y2), optional
+        The fixed ends in image coordinates [px]; default: found in the first good frames.
+    colour : ColourRange
+        HSV range of the obstacle (default: saturated red, hue through 0).
+    roi : (x, y, w, h), optional
+        Only this rectangle of the frame is searched.
+    smooth : bool
+        Smooth each point over time (Kalman/RTS, noise levels estimated by maximum likelihood).
+    fps : float, optional
+        Frame rate [1/s]; default: the one stored in the video.
+    end_frames : int
+        Good frames whose end estimates are combined (median).
+    min_extent, max_extent : float
+        A column is valid when its band extent across the chord is within these fractions of the
+        diameter (outside: occluded, cut, or merged with something of the same colour).
+    """
+
+    n_points: int = 20
+    length_m: float | None = None
+    px_per_m: float | None = None
+    ends: tuple[float, float, float, float] | None = None
+    colour: ColourRange = DEFAULT_RED
+    roi: tuple[int, int, int, int] | None = None
+    smooth: bool = False
+    fps: float | None = None
+    end_frames: int = 5
+    min_extent: float = 0.7
+    max_extent: float = 1.35
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_points, bool) or not isinstance(self.n_points, (int, np.integer)) or self.n_points < 3:
+            raise ConfigError(f"`n_points` must be an integer >= 3; got {self.n_points!r}.")
+        _pos_or_none("length_m", self.length_m)
+        _pos_or_none("px_per_m", self.px_per_m)
+        _pos_or_none("fps", self.fps)
+        if (self.length_m is None) == (self.px_per_m is None):
+            raise ConfigError(
+                "Give exactly one of `length_m` (the known distance between the fixed ends) and `px_per_m` "
+                f"(the image scale); got length_m={self.length_m!r}, px_per_m={self.px_per_m!r}."
+            )
+        if self.ends is not None:
+            e = tuple(float(v) for v in self.ends)
+            if len(e) != 4 or not all(math.isfinite(v) for v in e):
+                raise ConfigError(f"`ends` must be four finite numbers x1,y1,x2,y2; got {self.ends!r}.")
+            if math.hypot(e[2] - e[0], e[3] - e[1]) < 8.0:
+                raise ConfigError(f"`ends` {e} are less than 8 pixels apart; give the two fixed ends of the obstacle.")
+            object.__setattr__(self, "ends", e)
+        if self.roi is not None:
+            r = tuple(self.roi)
+            if len(r) != 4 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in r):
+                raise ConfigError(f"`roi` must be four integers x,y,w,h; got {self.roi!r}.")
+            if r[0] < 0 or r[1] < 0 or r[2] < 8 or r[3] < 8:
+                raise ConfigError(f"`roi` {r} must have x, y >= 0 and a width and height of at least 8 pixels.")
+            object.__setattr__(self, "roi", tuple(int(v) for v in r))
+        if not isinstance(self.colour, ColourRange):
+            raise ConfigError(f"`colour` must be a ColourRange; got {type(self.colour).__name__}.")
+        if isinstance(self.end_frames, bool) or not isinstance(self.end_frames, int) or self.end_frames < 1:
+            raise ConfigError(f"`end_frames` must be a positive integer; got {self.end_frames!r}.")
+        if not (0.0 < self.min_extent < 1.0 < self.max_extent):
+            raise ConfigError(
+                f"Need 0 < min_extent < 1 < max_extent; got {self.min_extent!r}, {self.max_extent!r}."
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExtractionResult:
+    """What :func:`extract_video` measured.
+
+    Attributes
+    ----------
+    field : DeflectionField
+        Deflection [m] perpendicular to the chord, positive up, at ``n_points`` positions from end 1 to
+        end 2; masked where the obstacle was not seen.
+    ends_px : ndarray (2, 2)
+        The fixed ends (full-frame image coordinates, pixels).
+    px_per_m : float
+        Image scale used.
+    diameter_px : float
+        The obstacle's apparent diameter [px].
+    points_px : ndarray (T, N, 2)
+        Image coordinates of the sample points (NaN where masked), for drawing.
+    processing_fps : float
+        Frames per second of the whole extraction, decoding included.
+    fps : float
+        The recording's frame rate.
+    smoothing : SmoothingResult or None
+        Noise estimates of the temporal smoother, when it ran.
+    """
+
+    field: DeflectionField
+    ends_px: np.ndarray
+    px_per_m: float
+    diameter_px: float
+    points_px: np.ndarray
+    processing_fps: float
+    fps: float
+    smoothing: object | None = field(default=None, repr=False)
+
+    @property
+    def masked_fraction(self) -> float:
+        """Fraction of the (frame, position) entries that are masked."""
+        return float(1.0 - self.field.mask.mean())
+
+
+class CentrelineTracker:
+    """Frame-by-frame centreline measurement along a fixed chord.
+
+    Parameters
+    ----------
+    chord : Chord
+        The line between the fixed ends (coordinates of the frames given to :meth:`process`).
+    diameter_px : float
+        The obstacle's apparent diameter [px].
+    n_points : int
+        Sample positions from end 1 to end 2.
+    colour : ColourRange
+        The obstacle's colour.
+    config : ExtractConfig
+        Validity thresholds.
+
+    Notes
+    -----
+    The tracker keeps the previous centreline and its velocity as the prior for the next frame; call
+    :meth:`process` on the frames in order.
+    """
+
+    def __init__(self, chord: Chord, diameter_px: float, n_points: int, colour: ColourRange, config: ExtractConfig):
+        self.chord = chord
+        self.diameter = float(diameter_px)
+        self.colour = colour
+        self.config = config
+        # Scan image columns for a chord closer to horizontal, image rows otherwise.
+        self.vertical = abs(chord.eu[1]) > abs(chord.eu[0])
+        ax = 1 if self.vertical else 0
+        lo, hi = sorted((chord.p1[ax], chord.p2[ax]))
+        self.scan = np.arange(int(math.ceil(lo)), int(math.floor(hi)) + 1)
+        self._scan_f = self.scan.astype(float)
+        self.u_samples = np.linspace(0.0, chord.length, n_points)
+        self.window = max(5.0, self.diameter)
+        self._prior: np.ndarray | None = None
+        self._velocity = np.zeros(self.scan.size)
+        self._margin = self.diameter
+        self.min_area = max(10, int(0.5 * self.diameter * self.diameter))
+
+    def _points(self, cross: np.ndarray) -> np.ndarray:
+        if self.vertical:
+            return np.stack([cross, self._scan_f], axis=-1)
+        return np.stack([self._scan_f, cross], axis=-1)
+
+    def _acquire(self, frame: np.ndarray) -> np.ndarray | None:
+        pts = mask_centres(coarse_mask(frame, self.colour, min_area=self.min_area), vertical=self.vertical)
+        ax = 1 if self.vertical else 0
+        if len(pts) < 0.1 * self.scan.size:
+            return None
+        order = np.argsort(pts[:, ax], kind="stable")
+        return np.interp(self._scan_f, pts[order, ax], pts[order, 1 - ax])
+
+    def process(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Measure one frame.
+
+        Returns
+        -------
+        v : ndarray (N,)
+            Centreline across the chord at the sample positions [px], NaN where masked.
+        valid : ndarray of bool (N,)
+        points : ndarray (n_scan, 2)
+            Per-scan-line centre in image coordinates (NaN where not valid), for drawing.
+        """
+        acquired = False
+        if self._prior is None:
+            prior = self._acquire(frame)
+            if prior is None:
+                n = self.u_samples.size
+                return np.full(n, np.nan), np.zeros(n, bool), np.full((self.scan.size, 2), np.nan)
+            self._velocity[:] = 0.0
+            self._margin = self.diameter
+            acquired = True
+        else:
+            prior = self._prior + self._velocity
+        slope = np.gradient(prior, self._scan_f)
+        band_half = 0.5 * self.diameter * np.sqrt(1.0 + np.clip(slope, -4.0, 4.0) ** 2)
+        half = int(math.ceil(float(band_half.max()) + self._margin + 2.0))
+        centre, mass = measure_scanlines(
+            frame, self.scan, prior, half, self.colour, vertical=self.vertical, band_half=band_half
+        )
+        fin = np.isfinite(centre)
+        if fin.sum() >= 0.2 * self.scan.size:
+            slope = np.gradient(np.interp(self._scan_f, self._scan_f[fin], centre[fin]), self._scan_f)
+        sec = np.sqrt(1.0 + np.clip(slope, -4.0, 4.0) ** 2)
+        extent = mass / sec
+        inside = np.abs(centre - np.rint(prior)) + 0.5 * self.diameter * sec <= half - 0.5
+        valid = (
+            fin
+            & inside
+            & (extent >= self.config.min_extent * self.diameter)
+            & (extent <= self.config.max_extent * self.diameter)
+        )
+        xy = self._points(np.where(fin, centre, prior))
+        u, v = self.chord.to_chord(xy)
+        order = np.argsort(u, kind="stable") if np.any(np.diff(u) < 0) else slice(None)
+        v_s, ok_s = fit_samples(
+            u[order], v[order], mass[order], valid[order], self.u_samples, self.window,
+            u_range=(0.0, self.chord.length),
+        )
+        if valid.mean() >= 0.5:
+            new = np.interp(self._scan_f, self._scan_f[valid], centre[valid])
+            if not acquired and self._prior is not None:
+                err = np.abs(new - prior)[valid]
+                self._margin = float(np.clip(3.0 * np.max(err) + 3.0, 4.0, 0.3 * self.chord.length))
+                self._velocity = np.where(valid, new - self._prior, 0.0)
+            else:
+                self._velocity[:] = 0.0
+                self._margin = max(4.0, 0.5 * self.diameter)
+            # A long run of invalid scan lines was bridged by a straight line: widen the search there.
+            runs = np.diff(np.concatenate([[0], (~valid).astype(np.int8), [0]]))
+            starts, stops = np.nonzero(runs == 1)[0], np.nonzero(runs == -1)[0]
+            if starts.size:
+                self._margin = max(self._margin, 0.15 * float(np.max(stops - starts)))
+            self._prior = new
+        else:
+            self._prior = None
+        xy[~valid] = np.nan
+        return np.where(ok_s, v_s, np.nan), ok_s, xy
+
+
+def _roi_bounds(roi: tuple[int, int, int, int] | None, width: int, height: int) -> tuple[int, int, int, int]:
+    if roi is None:
+        return 0, 0, width, height
+    x, y, w, h = roi
+    if x + w > width or y + h > height:
+        raise ConfigError(
+            f"`roi` {roi} lies (partly) outside the {width} x {height} frame; give x + w <= {width} and "
+            f"y + h <= {height}."
+        )
+    return x, y, w, h
+
+
+def _median_ends(estimates: list[tuple[np.ndarray, np.ndarray, float]]) -> tuple[np.ndarray, np.ndarray, float]:
+    p1 = np.median(np.stack([e[0] for e in estimates]), axis=0)
+    p2 = np.median(np.stack([e[1] for e in estimates]), axis=0)
+    d = float(np.median([e[2] for e in estimates]))
+    return p1, p2, d
+
+
+def _diameter_along(frame: np.ndarray, chord: Chord, colour: ColourRange) -> float | None:
+    """Apparent diameter of the band along a given chord (for user-given ends)."""
+    mask = coarse_mask(frame, colour)
+    u = np.arange(0.0, chord.length, 1.0)
+    prior = coarse_curve(mask_centres(mask, vertical=abs(chord.eu[1]) > abs(chord.eu[0])), chord, u)
+    if prior is None:
+        return None
+    thick = 4.0 * float(np.count_nonzero(mask)) / max(chord.length, 1.0)
+    prof = measure_columns(frame, chord, u, prior, int(math.ceil(1.5 * thick + 6.0)), colour)
+    vf = np.isfinite(prof.v)
+    if vf.sum() < 0.3 * u.size:
+        return None
+    slope = np.gradient(np.interp(u, u[vf], prof.v[vf]), u)
+    ext = prof.mass / np.sqrt(1.0 + np.clip(slope, -4.0, 4.0) ** 2)
+    inner = (u > 0.2 * chord.length) & (u < 0.8 * chord.length) & vf
+    if inner.sum() < 5:
+        return None
+    return float(np.median(ext[inner]))
+
+
+def extract_frames(
+    frames: Iterator[np.ndarray] | Sequence[np.ndarray],
+    config: ExtractConfig,
+    *,
+    fps: float,
+    frame_size: tuple[int, int] | None = None,
+    source: str = "frames",
+    on_frame=None,
+    progress: bool = False,
+    total: int | None = None,
+) -> ExtractionResult:
+    """Extract the deflection field from BGR frames (see :func:`extract_video` for a file).
+
+    Parameters
+    ----------
+    frames : iterable of ndarray (H, W, 3) uint8
+        The frames in order.
+    config : ExtractConfig
+        Options.
+    fps : float
+        Frame rate [1/s].
+    frame_size : (width, height), optional
+        Checked against the frames (and the ROI) when given.
+    source : str
+        Recorded in the field's metadata.
+    on_frame : callable, optional
+        Called as ``on_frame(frame, points_xy, valid, columns_xy)`` for each frame after measuring it
+        (full-frame coordinates), for example to draw a preview.
+    progress : bool
+        Show a progress bar on stderr.
+    total : int, optional
+        Expected number of frames, for the progress bar.
+
+    Returns
+    -------
+    ExtractionResult
+
+    Raises
+    ------
+    RecordingError
+        If there are no frames or their size changes.
+    ConfigError
+        If the ROI or the ends lie outside the frame.
+    DataError
+        If no frame shows the colour (check the HSV range) or the ends cannot be found.
+    """
+    if not isinstance(config, ExtractConfig):
+        raise ConfigError(f"`config` must be an ExtractConfig; got {type(config).__name__}.")
+    _pos_or_none("fps", fps)
+    t_start = time.perf_counter()
+    it = iter(frames)
+    try:
+        first = next(it)
+    except StopIteration:
+        raise RecordingError(f"`{source}` has no frames; nothing to extract.") from None
+    if first.ndim != 3 or first.shape[2] != 3 or first.dtype != np.uint8:
+        raise RecordingError(f"Frames must be BGR uint8 images (H, W, 3); got {first.shape} {first.dtype}.")
+    height, width = first.shape[:2]
+    if frame_size is not None and frame_size != (width, height):
+        raise RecordingError(f"`{source}` frames are {width} x {height}, not {frame_size[0]} x {frame_size[1]}.")
+    x0, y0, w, h = _roi_bounds(config.roi, width, height)
+    offset = np.array([x0, y0], float)
+
+    def crop(fr: np.ndarray) -> np.ndarray:
+        if fr.shape[:2] != (height, width):
+            raise RecordingError(f"`{source}`: frame size changed from {width} x {height} to {fr.shape[1]} x {fr.shape[0]}.")
+        return fr if config.roi is None else fr[y0 : y0 + h, x0 : x0 + w]
+
+    bar = tqdm(total=total, desc="extract", unit="frame", disable=not progress, leave=False)
+    buffered: list[np.ndarray] = [first]
+    colour = config.colour
+    # ---- the fixed ends: given, or found in the first good frames
+    if config.ends is not None:
+        e = np.array(config.ends, float).reshape(2, 2)
+        for p in e:
+            if not (x0 <= p[0] <= x0 + w - 1 and y0 <= p[1] <= y0 + h - 1):
+                raise ConfigError(
+                    f"The end {tuple(p)} lies outside the frame or the ROI ({x0},{y0},{w},{h}); give ends inside it."
+                )
+        p1, p2 = e[0] - offset, e[1] - offset
+        if abs(p2[0] - p1[0]) >= abs(p2[1] - p1[1]) and p2[0] < p1[0] or (
+            abs(p2[0] - p1[0]) < abs(p2[1] - p1[1]) and p2[1] < p1[1]
+        ):
+            p1, p2 = p2, p1
+        chord = Chord(p1, p2)
+        diameter = None
+        for fr in buffered:
+            diameter = _diameter_along(crop(fr), chord, colour)
+        while diameter is None and len(buffered) < 120:
+            try:
+                fr = next(it)
+            except StopIteration:
+                break
+            buffered.append(fr)
+            diameter = _diameter_along(crop(fr), chord, colour)
+        if diameter is None:
+            raise DataError(
+                f"No frame of `{source}` shows a band of the colour HSV {colour.lower}..{colour.upper} along the "
+                "given ends; check `--hsv-lower/--hsv-upper`, `--ends` and `--roi`."
+            )
+    else:
+        estimates = []
+        scanned = 0
+        idx = 0
+        while len(estimates) < config.end_frames:
+            if idx < len(buffered):
+                fr = buffered[idx]
+            else:
+                if scanned >= 240:
+                    break
+                try:
+                    fr = next(it)
+                except StopIteration:
+                    break
+                buffered.append(fr)
+            idx += 1
+            scanned += 1
+            est = find_ends(crop(fr), colour, min_area=30)
+            if est is not None:
+                estimates.append(est)
+        if not estimates:
+            raise DataError(
+                f"No obstacle of the colour HSV {colour.lower}..{colour.upper} was found in the first {scanned} "
+                f"frame(s) of `{source}`; check `--hsv-lower/--hsv-upper` and `--roi`, or give `--ends`."
+            )
+        p1, p2, diameter = _median_ends(estimates)
+        chord = Chord(p1, p2)
+    length_px = chord.length
+    if config.length_m is not None:
+        px_per_m = length_px / config.length_m
+        length_m = float(config.length_m)
+    else:
+        px_per_m = float(config.px_per_m)  # type: ignore[arg-type]
+        length_m = length_px / px_per_m
+    tracker = CentrelineTracker(chord, diameter, config.n_points, colour, config)
+
+    rows_v: list[np.ndarray] = []
+    rows_ok: list[np.ndarray] = []
+
+    def handle(fr: np.ndarray) -> None:
+        v, ok, cols = tracker.process(crop(fr))
+        rows_v.append(v)
+        rows_ok.append(ok)
+        if on_frame is not None:
+            pts = chord.to_image(tracker.u_samples, np.nan_to_num(v)) + offset
+            on_frame(fr, pts, ok, cols + offset)
+        bar.update(1)
+
+    try:
+        for fr in buffered:
+            handle(fr)
+        buffered.clear()
+        for fr in it:
+            handle(fr)
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t_start
+    V = np.array(rows_v)
+    OK = np.array(rows_ok)
+    if not OK.any():
+        raise DataError(
+            f"The obstacle was not measured in any frame of `{source}`; check the HSV range, the ROI and the ends."
+        )
+    T = V.shape[0]
+    ends_full = np.stack([chord.p1 + offset, chord.p2 + offset])
+    meta = {
+        "fps": float(fps),
+        "source": f"extract:{source}",
+        "provenance": {
+            "frames": list(range(T)),
+            "ends_px": ends_full.tolist(),
+            "px_per_m": float(px_per_m),
+            "length_m": float(length_m),
+            "diameter_px": float(diameter),
+            "n_points": int(config.n_points),
+            "hsv_lower": list(colour.lower),
+            "hsv_upper": list(colour.upper),
+            "roi": None if config.roi is None else list(config.roi),
+            "ends_given": config.ends is not None,
+            "deflection": "perpendicular to the chord from end 1 to end 2, positive up (to the left of end 1 -> end 2)",
+        },
+    }
+    fld = DeflectionField(
+        t=np.arange(T) / float(fps),
+        z=tracker.u_samples / px_per_m,
+        s=np.where(OK, V / px_per_m, np.nan),
+        mask=OK,
+        meta=meta,
+    )
+    smoothing = None
+    if config.smooth:
+        smoothing = smooth_field(fld)
+        fld = smoothing.field
+    pts = chord.to_image(tracker.u_samples[None, :], fld.s * px_per_m) + offset
+    pts[~fld.mask] = np.nan
+    return ExtractionResult(
+        field=fld,
+        ends_px=ends_full,
+        px_per_m=float(px_per_m),
+        diameter_px=float(diameter),
+        points_px=pts,
+        processing_fps=T / max(elapsed, 1e-9),
+        fps=float(fps),
+        smoothing=smoothing,
+    )
+
+
+def _draw_preview(frame: np.ndarray, pts: np.ndarray, ok: np.ndarray, cols: np.ndarray, thickness: int) -> np.ndarray:
+    out = frame.copy()
+    fin = np.all(np.isfinite(cols), axis=1)
+    # Draw the valid stretches of the per-column centreline.
+    idx = np.nonzero(fin)[0]
+    if idx.size:
+        breaks = np.nonzero(np.diff(idx) > 1)[0] + 1
+        for seg in np.split(idx, breaks):
+            if seg.size >= 2:
+                poly = np.rint(cols[seg] * 16).astype(np.int32).reshape(-1, 1, 2)
+                cv2.polylines(out, [poly], False, (255, 255, 0), thickness, cv2.LINE_AA, shift=4)
+    r = max(2, 2 * thickness)
+    for p, good in zip(pts, ok):
+        c = (int(round(p[0] * 16)), int(round(p[1] * 16)))
+        if good:
+            cv2.circle(out, c, r * 16, (0, 255, 0), thickness, cv2.LINE_AA, shift=4)
+        else:
+            cv2.drawMarker(out, (int(round(p[0])), int(round(p[1]))), (0, 0, 255), cv2.MARKER_TILTED_CROSS, 3 * r, thickness)
+    return out
+
+
+def extract_video(
+    path: str | os.PathLike[str],
+    config: ExtractConfig,
+    *,
+    preview: str | os.PathLike[str] | None = None,
+    progress: bool = False,
+    queue_size: int = 16,
+) -> ExtractionResult:
+    """Extract the deflection field from a video file.
+
+    Parameters
+    ----------
+    path : path-like
+        The recording (any format this OpenCV build decodes, such as .mp4 or .avi).
+    config : ExtractConfig
+        Options (points, scale, ends, colour, ROI, smoothing).
+    preview : path-like, optional
+        Also write the video with the detected centreline (cyan) and sample points (green circles; red
+        crosses where masked) drawn on it (``.mp4`` or ``.avi``), atomically.
+    progress : bool
+        Show a progress bar on stderr.
+    queue_size : int
+        Frames the reader thread decodes ahead.
+
+    Returns
+    -------
+    ExtractionResult
+
+    Raises
+    ------
+    RecordingError
+        If the file is missing, unreadable or empty.
+    ConfigError
+        On inconsistent options (ROI outside the frame, unknown frame rate, bad preview name).
+    DataError
+        If the obstacle's colour is not found.
+
+    Notes
+    -----
+    Nothing is written unless the whole extraction succeeds.
+    """
+    if not isinstance(config, ExtractConfig):
+        raise ConfigError(f"`config` must be an ExtractConfig; got {type(config).__name__}.")
+    info = probe_video(path)
+    fps = config.fps if config.fps is not None else info.fps
+    if not (fps and math.isfinite(fps) and fps > 0):
+        raise ConfigError(f"Video `{path}` does not state its frame rate; give it with `fps` (`--fps`).")
+    _roi_bounds(config.roi, info.width, info.height)
+    if preview is not None:
+        fourcc_for(preview)
+        check_writable(preview)
+        if Path(preview).resolve() == Path(path).resolve():
+            raise ConfigError("The preview file must not be the input video.")
+    writer = None
+    on_frame = None
+    if preview is not None:
+        writer = VideoWriter(preview, fps=float(fps), size=(info.width, info.height))
+        thick = max(1, int(round(info.width / 640)))
+
+        def on_frame(fr, pts, ok, cols):  # noqa: ANN001, ANN202
+            writer.write(_draw_preview(fr, pts, ok, cols, thick))
+
+    try:
+        with FrameReader(path, queue_size=queue_size) as reader:
+            result = extract_frames(
+                reader,
+                config,
+                fps=float(fps),
+                frame_size=(info.width, info.height),
+                source=Path(path).name,
+                on_frame=on_frame,
+                progress=progress,
+                total=info.n_frames or None,
+            )
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if writer is not None:
+        writer.close()
+    return result
