@@ -201,34 +201,53 @@ def measure_scanlines(
     mass : ndarray (n,)
         Score sum / 255: the band's extent along the scan line [px].
     """
-    base = np.rint(prior).astype(np.int32)
-    k = np.arange(-half, half + 1, dtype=np.int32)
-    n = scan.size
-    lines = np.empty((2 * half + 1, n, 2), np.int16)
-    across = np.clip(base[None, :] + k[:, None], -1, 32000)
-    along = np.broadcast_to(scan.astype(np.int32)[None, :], across.shape)
+    base = np.rint(prior).astype(np.float32)
+    kf = np.arange(-half, half + 1, dtype=np.float32)
+    across = base[None, :] + kf[:, None]
+    along = _along_map(scan, half)
     if vertical:
-        lines[..., 0], lines[..., 1] = across, along
+        strip = cv2.remap(frame, across, along, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     else:
-        lines[..., 0], lines[..., 1] = along, across
-    strip = cv2.remap(frame, lines, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        strip = cv2.remap(frame, along, across, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     if blur:
         strip = cv2.GaussianBlur(strip, (1, 3), 0)
     w = colour.score(strip).astype(np.float32)
-    kf = k.astype(np.float32)
     m0 = w.sum(axis=0)
-    m1 = kf @ w
+    m1, m2 = np.stack([kf, kf * kf]) @ w
     with np.errstate(invalid="ignore", divide="ignore"):
         c = m1 / m0
+        var = m2 / m0 - c * c
     if band_half is not None:
-        keep = np.abs(kf[:, None] - np.nan_to_num(c)[None, :]) <= (band_half + 2.0)[None, :]
-        w *= keep
-        m0 = w.sum(axis=0)
-        m1 = kf @ w
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = m1 / m0
+        # Score beyond the band (another object of the colour in the strip) shows as a spread larger
+        # than a uniform band's (extent^2 / 12, plus the soft edges); only those lines get a second pass.
+        ext = m0 / 255.0
+        bad = np.nonzero(np.nan_to_num(var) > ext * ext / 12.0 * 1.3 + 1.0)[0]
+        if bad.size:
+            wb = w[:, bad]
+            keep = np.abs(kf[:, None] - c[bad][None, :]) <= (band_half[bad] + 2.0)[None, :]
+            wb = wb * keep
+            m0b = wb.sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                c[bad] = (kf @ wb) / m0b
+            m0[bad] = m0b
     c = np.where(m0 > 0, c, np.nan)
     return base + c.astype(float), m0.astype(float) / 255.0
+
+
+_ALONG_CACHE: dict[tuple[int, int, int, int], np.ndarray] = {}
+
+
+def _along_map(scan: np.ndarray, half: int) -> np.ndarray:
+    """The constant coordinate of each scan line, repeated over the strip's rows (cached, read-only)."""
+    key = (int(scan[0]), int(scan[-1]), int(scan.size), int(half))
+    m = _ALONG_CACHE.get(key)
+    if m is None:
+        if len(_ALONG_CACHE) > 64:
+            _ALONG_CACHE.clear()
+        m = np.ascontiguousarray(np.broadcast_to(scan.astype(np.float32)[None, :], (2 * half + 1, scan.size)))
+        m.setflags(write=False)
+        _ALONG_CACHE[key] = m
+    return m
 
 
 def fit_samples(

@@ -295,7 +295,8 @@ def _roi_bounds(roi: tuple[int, int, int, int] | None, width: int, height: int) 
     x, y, w, h = roi
     if x + w > width or y + h > height:
         raise ConfigError(
-            f"`roi` {roi} lies (partly) outside the {width} x {height} frame; give x + w <= {width} and "
+            f"The ROI (`roi`, `--roi`) {roi} lies (partly) outside the {width} x {height} frame; give "
+            f"x + w <= {width} and "
             f"y + h <= {height}."
         )
     return x, y, w, h

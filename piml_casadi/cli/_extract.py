@@ -1,0 +1,128 @@
+"""``piml-casadi extract VIDEO -o FIELD.npz``: measure a flexible obstacle's deflection field from video."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from .._errors import ConfigError
+from .._io import check_writable
+from ._common import CommandResult, add_json_flag, parse_int_list
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``extract`` command."""
+    p = subparsers.add_parser(
+        "extract",
+        help="extract the deflection field of a coloured obstacle (spring, cable, hose) from a video",
+        description=(
+            "Segment the obstacle by colour (soft HSV score), measure its centreline with sub-pixel accuracy "
+            "at N positions evenly spaced along the chord between its two fixed ends (both included), and "
+            "write the deflection perpendicular to the chord (positive up, metres) as a .npz deflection "
+            "field. Positions where the obstacle is occluded or missing are masked. The ends are found in "
+            "the first good frames unless given."
+        ),
+    )
+    p.add_argument("video", help="input video (.mp4, .avi or another format OpenCV decodes)")
+    p.add_argument("-o", "--output", required=True, metavar="FIELD.npz", help="output deflection field")
+    p.add_argument("--points", type=int, default=20, help="positions along the chord, ends included (default 20)")
+    scale = p.add_mutually_exclusive_group()
+    scale.add_argument("--length-m", type=float, default=None, help="known distance between the fixed ends [m]")
+    scale.add_argument("--px-per-m", type=float, default=None, help="image scale [pixels per metre]")
+    p.add_argument("--ends", default=None, metavar="X1,Y1,X2,Y2", help="fixed ends in pixels (default: detected)")
+    p.add_argument("--hsv-lower", default=None, metavar="H,S,V", help="lower HSV bound (default 170,90,40)")
+    p.add_argument("--hsv-upper", default=None, metavar="H,S,V", help="upper HSV bound (default 10,255,255)")
+    p.add_argument("--roi", default=None, metavar="X,Y,W,H", help="search only this rectangle of the frame")
+    p.add_argument("--smooth", action="store_true", help="Kalman/RTS smoothing over time, noise by max. likelihood")
+    p.add_argument("--fps", type=float, default=None, help="frame rate [1/s] (default: read from the file)")
+    p.add_argument("--preview", default=None, metavar="OUT.mp4", help="also write the video with the centreline drawn")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def _floats(spec: str, name: str, n: int) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in spec.split(","))
+    except ValueError:
+        raise ConfigError(f"`{name}` must be {n} comma-separated numbers; got {spec!r}.") from None
+    if len(vals) != n:
+        raise ConfigError(f"`{name}` needs {n} comma-separated numbers; got {spec!r}.")
+    return vals
+
+
+def build_config(args: argparse.Namespace) -> Any:
+    """The :class:`~piml_casadi.vision.ExtractConfig` the options describe (validated)."""
+    from ..vision import DEFAULT_RED, ColourRange, ExtractConfig
+
+    if args.length_m is None and args.px_per_m is None:
+        raise ConfigError("Give the scale: `--length-m` (distance between the fixed ends) or `--px-per-m`.")
+    if (args.hsv_lower is None) != (args.hsv_upper is None):
+        raise ConfigError("Give both `--hsv-lower` and `--hsv-upper`, or neither (default: saturated red).")
+    colour = DEFAULT_RED
+    if args.hsv_lower is not None:
+        try:
+            colour = ColourRange(
+                lower=tuple(parse_int_list(args.hsv_lower, "--hsv-lower", 3)),
+                upper=tuple(parse_int_list(args.hsv_upper, "--hsv-upper", 3)),
+            )
+        except ConfigError as exc:
+            raise ConfigError(str(exc).replace("`lower`", "`--hsv-lower`").replace("`upper`", "`--hsv-upper`")) from None
+    ends = None if args.ends is None else _floats(args.ends, "--ends", 4)
+    roi = None if args.roi is None else tuple(parse_int_list(args.roi, "--roi", 4))
+    try:
+        return ExtractConfig(
+            n_points=args.points,
+            length_m=args.length_m,
+            px_per_m=args.px_per_m,
+            ends=ends,
+            colour=colour,
+            roi=roi,
+            smooth=args.smooth,
+            fps=args.fps,
+        )
+    except ConfigError as exc:
+        msg = str(exc)
+        for dest, flag in (("n_points", "--points"), ("length_m", "--length-m"), ("px_per_m", "--px-per-m"),
+                           ("ends", "--ends"), ("roi", "--roi"), ("fps", "--fps")):
+            msg = msg.replace(f"`{dest}`", f"`{flag}`")
+        raise ConfigError(msg) from None
+
+
+def run(args: argparse.Namespace) -> CommandResult:
+    """Extract, write the field (and the preview), and summarise."""
+    from ..vision import extract_video
+
+    if not str(args.output).endswith(".npz"):
+        raise ConfigError(f"`-o` must name a .npz file; got `{args.output}`.")
+    config = build_config(args)
+    out = check_writable(args.output)
+    if Path(args.video).exists() and out.resolve() == Path(args.video).resolve():
+        raise ConfigError("`-o` must not be the input video.")
+    if args.preview is not None and Path(args.preview).resolve() == out.resolve():
+        raise ConfigError("`--preview` and `-o` must be different files.")
+    result = extract_video(args.video, config, preview=args.preview, progress=not args.no_progress)
+    result.field.save(out)
+    data = {
+        "frames": result.field.n_frames,
+        "points": result.field.n_points,
+        "fps": result.fps,
+        "masked_fraction": result.masked_fraction,
+        "px_per_m": result.px_per_m,
+        "processing_fps": result.processing_fps,
+        "length_m": result.field.length,
+        "ends_px": result.ends_px.tolist(),
+        "diameter_px": result.diameter_px,
+        "output": str(out),
+        "preview": None if args.preview is None else str(args.preview),
+    }
+    text = (
+        f"Extracted {data['frames']} frames x {data['points']} points from `{args.video}` "
+        f"({data['masked_fraction']:.1%} masked) at {data['processing_fps']:.0f} frames/s; "
+        f"scale {data['px_per_m']:.1f} px/m, ends {[[round(v, 2) for v in e] for e in data['ends_px']]} -> `{out}`"
+        + (f"; preview `{args.preview}`" if args.preview else "")
+    )
+    return CommandResult(data=data, text=text, files=[str(out)] + ([str(args.preview)] if args.preview else []))

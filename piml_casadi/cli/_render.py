@@ -1,0 +1,93 @@
+"""``piml-casadi render FIELD.npz -o VIDEO.mp4``: film a deflection field with the synthetic camera."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from .._errors import ConfigError
+from ._common import CommandResult, add_json_flag, parse_frames
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``render`` command."""
+    p = subparsers.add_parser(
+        "render",
+        help="draw a deflection field as a video of a coiled red spring (synthetic camera with ground truth)",
+        description=(
+            "Draw each frame of a deflection field as a coiled spring seen side on (a projected helix with "
+            "the recordings' proportions, shaded, anti-aliased) between two clamp posts on a textured "
+            "background, add Gaussian sensor noise, and write a lossy video (.mp4: mp4v, .avi: MJPG). "
+            "Deterministic for a given seed."
+        ),
+    )
+    p.add_argument("field", metavar="FIELD.npz", help="complete deflection field (no masked entries)")
+    p.add_argument("-o", "--output", required=True, metavar="VIDEO.mp4", help="output video (.mp4 or .avi)")
+    p.add_argument("--width", type=int, default=1280, help="frame width in pixels (default 1280)")
+    p.add_argument("--height", type=int, default=720, help="frame height in pixels (default 720)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA", help="sensor noise std, 8-bit levels (default 0)")
+    p.add_argument("--occlude", default=None, metavar="T0:T1", help="frames [T0, T1) in which an occluder hides part")
+    p.add_argument("--occlude-span", default=None, metavar="A:B",
+                   help="part of the chord the occluder covers, fractions (default 0.35:0.55; 0:1 hides all)")
+    p.add_argument("--tilt", type=float, default=0.0, help="chord angle in degrees, counter-clockwise (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the background and the noise (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> CommandResult:
+    """Render the video and summarise the geometry (the ground truth for extraction)."""
+    from ..field import DeflectionField
+    from ..vision import RenderConfig, render_video
+    from ..vision._video import fourcc_for
+
+    fourcc_for(args.output)
+    occlude = None
+    if args.occlude is not None:
+        a, b = parse_frames(args.occlude)
+        if a is None or b is None:
+            raise ConfigError(f"`--occlude` needs both frames, like 20:40; got {args.occlude!r}.")
+        occlude = (a, b)
+    kwargs: dict[str, Any] = {}
+    if args.occlude_span is not None:
+        try:
+            lo, hi = (float(v) for v in args.occlude_span.split(":"))
+        except ValueError:
+            raise ConfigError(f"`--occlude-span` must look like 0.35:0.55; got {args.occlude_span!r}.") from None
+        kwargs["occluder_span"] = (lo, hi)
+    try:
+        config = RenderConfig(
+            width=args.width, height=args.height, noise_sigma=args.noise, occlude=occlude,
+            tilt_deg=args.tilt, seed=args.seed, **kwargs,
+        )
+    except ConfigError as exc:
+        msg = str(exc)
+        for dest, flag in (("noise_sigma", "--noise"), ("occlude", "--occlude"), ("tilt_deg", "--tilt"),
+                           ("occluder_span", "--occlude-span"), ("seed", "--seed")):
+            msg = msg.replace(f"`{dest}`", f"`{flag}`")
+        raise ConfigError(msg) from None
+    field = DeflectionField.load(args.field)
+    res = render_video(field, args.output, config, progress=not args.no_progress)
+    g = res.geometry
+    data = {
+        "frames": res.n_frames,
+        "fps": res.fps,
+        "width": config.width,
+        "height": config.height,
+        "ends_px": g.ends_px.tolist(),
+        "px_per_m": g.px_per_m,
+        "length_m": g.length_m,
+        "diameter_px": g.diameter_px,
+        "noise_sigma": config.noise_sigma,
+        "occlude": None if occlude is None else list(occlude),
+        "output": str(res.path),
+    }
+    text = (
+        f"Rendered {res.n_frames} frames ({config.width} x {config.height}, {res.fps:g} fps) to `{res.path}`; "
+        f"ends {[[round(v, 2) for v in e] for e in g.ends_px]} px, {g.px_per_m:.1f} px/m, "
+        f"spring {g.diameter_px:.1f} px wide"
+    )
+    return CommandResult(data=data, text=text, files=[str(res.path)])
