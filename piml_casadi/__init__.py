@@ -14,6 +14,7 @@ from ._errors import (
     PimlError as PimlError,
     RecordingError as RecordingError,
 )
+from .conformal import ConformalMonitor as ConformalMonitor, MonitorConfig as MonitorConfig, calibrate_band as calibrate_band
 from .field import DeflectionField as DeflectionField, nmse as nmse
 from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
 from .sim import (
@@ -30,17 +31,20 @@ __version__ = "0.1.0"
 __all__ = [
     "__version__",
     "ConfigError",
+    "ConformalMonitor",
     "DataError",
     "DeflectionField",
     "FieldError",
     "FieldFileError",
     "ModelFileError",
+    "MonitorConfig",
     "PimlError",
     "RecordingError",
     "StickConfig",
     "StringConfig",
     "StringDensity",
     "TrackedPoints",
+    "calibrate_band",
     "import_points",
     "nmse",
     "read_points",

@@ -403,6 +403,19 @@ class SwitchCalibration:
         d = _check_delta(delta, "switch_delta")
         return cls(statistics=_ro(q), run_length=m, horizon=h, delta=d, threshold=conformal_threshold(q, d, what="calibration streams"))
 
+    @classmethod
+    def from_statistics(
+        cls, statistics: Any, *, run_length: int, horizon: int, delta: float
+    ) -> SwitchCalibration:
+        """Calibrate from stored run statistics ``Q_H`` (one per calibration stream, see :func:`run_statistic`)."""
+        q = np.sort(_as_scores(statistics, "statistics"))
+        m = int(run_length)
+        if m < 1 or int(horizon) < m:
+            raise ConfigError(f"Need 1 <= run_length <= horizon; got {run_length!r} and {horizon!r}.")
+        d = _check_delta(delta, "switch_delta")
+        thr = conformal_threshold(q, d, what="calibration streams")
+        return cls(statistics=_ro(q), run_length=m, horizon=int(horizon), delta=d, threshold=thr)
+
     @property
     def size(self) -> int:
         """Number ``K_s`` of calibration streams."""
@@ -814,8 +827,15 @@ class ConformalMonitor:
         """A fresh stateful stream (see :class:`MonitorStream`)."""
         return MonitorStream(self)
 
-    def run(self, field: DeflectionField) -> MonitorResult:
-        """Monitor every window (stride 1) of ``field`` as a stream from its first frame.
+    def score(self, field: DeflectionField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scores of every window (stride 1) of ``field``, with each window's first and last frame number.
+
+        Returns
+        -------
+        scores : numpy.ndarray, shape (W,)
+            NaN where the history is masked or no forecast frame is valid.
+        start_frames, end_frames : numpy.ndarray of int, shape (W,)
+            First history frame and last observed frame, in the field's own numbering.
 
         Raises
         ------
@@ -825,21 +845,29 @@ class ConformalMonitor:
         frames = self.prepare(field)
         h, w = self.predictor.n_history, self.predictor.n_horizon
         hist, fut = sliding_windows(frames, h, w)
-        scores, forecasts = self._score_batch(hist, fut)
-        stream = self.stream()
-        steps = [stream._advance(float(s), f) for s, f in zip(scores, forecasts)]
+        scores, _ = self._score_batch(hist, fut)
         numbers = field.frame_numbers
-        starts = numbers[: len(steps)]
-        ends = numbers[h + w - 1 : h + w - 1 + len(steps)]
-        ood = np.array([st.ood for st in steps], dtype=bool)
+        n = scores.size
+        return scores, numbers[:n].copy(), numbers[h + w - 1 : h + w - 1 + n].copy()
+
+    def decide(self, scores: Any, start_frames: Any, end_frames: Any) -> MonitorResult:
+        """p-values, flags and the persistent decision for a stream of window scores (in check order)."""
+        sc = np.asarray(scores, dtype=float)
+        starts = np.asarray(start_frames, dtype=int)
+        ends = np.asarray(end_frames, dtype=int)
+        if sc.ndim != 1 or starts.shape != sc.shape or ends.shape != sc.shape:
+            raise DataError("`scores`, `start_frames` and `end_frames` must be 1-D arrays of one length.")
+        stream = self.stream()
+        empty = np.empty((self.predictor.n_horizon, 0))
+        steps = [stream._advance(float(v), empty) for v in sc]
         first = next((int(ends[i]) for i, st in enumerate(steps) if st.switched), None)
         return MonitorResult(
             window_start_frames=_ro(starts, int),
             window_end_frames=_ro(ends, int),
-            scores=_ro(scores),
+            scores=_ro(sc),
             p_values=_ro([st.p_value for st in steps]),
             flags=_ro([st.flag for st in steps], bool),
-            ood=_ro(ood, bool),
+            ood=_ro([st.ood for st in steps], bool),
             first_ood_frame=first,
             delta=self.calibration.delta,
             threshold=self.calibration.threshold,
@@ -848,6 +876,18 @@ class ConformalMonitor:
             switch_calibration_size=0 if self.switch is None else self.switch.size,
             run_length=self.config.run_length,
         )
+
+    def run(self, field: DeflectionField) -> MonitorResult:
+        """Monitor every window (stride 1) of ``field`` as a stream from its first frame.
+
+        Equivalent to feeding the windows one by one to :meth:`stream` ``.update``.
+
+        Raises
+        ------
+        DataError
+            If the field has fewer frames than one window.
+        """
+        return self.decide(*self.score(field))
 
 
 def calibration_scores(

@@ -305,3 +305,18 @@ def test_inputs_not_modified() -> None:
     ConformalCalibration.from_scores(cal, 0.5)
     conformal_pvalues(cal, [1.5])
     np.testing.assert_array_equal(cal, before)
+
+
+def test_run_equals_streaming_updates() -> None:
+    mon = _monitor(delta=0.1, run_length=2)
+    fld = _walk_field(7, n_frames=30)
+    fld = fld.replace(s=np.asarray(fld.s) * np.linspace(1, 30, 30)[:, None])  # growing steps: switches midway
+    res = mon.run(fld)
+    frames = mon.prepare(fld)
+    st = mon.stream()
+    steps = [st.update(frames[i : i + 3], frames[i + 3 : i + 5]) for i in range(res.n_windows)]
+    np.testing.assert_allclose([s.score for s in steps], res.scores)
+    np.testing.assert_allclose([s.p_value for s in steps], res.p_values)
+    np.testing.assert_array_equal([s.flag for s in steps], res.flags)
+    np.testing.assert_array_equal([s.ood for s in steps], res.ood)
+    assert res.declared_ood

@@ -22,6 +22,8 @@ __all__ = ["main", "build_parser"]
 _COMMAND_MODULES = (
     "_simulate",
     "_import_points",
+    "_train_nominal",
+    "_detect",
     "_render",
     "_extract",
 )

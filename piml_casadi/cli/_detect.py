@@ -1,0 +1,192 @@
+"""``piml-casadi detect FIELD.npz|REC.mat``: conformal OOD monitoring of the nominal predictor."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._errors import ConfigError, DataError
+from .._io import atomic_path, check_writable
+from ..conformal import MonitorConfig, MonitorResult
+from ..field import DeflectionField
+from ._common import CommandResult, add_json_flag, parse_frames
+
+__all__ = ["register", "load_input", "plot_monitor"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``detect`` command."""
+    p = subparsers.add_parser(
+        "detect",
+        help="flag out-of-distribution motion with the nominal LSTM's conformal monitor",
+        description=(
+            "Forecast every window of 10 frames -> 5 frames with the nominal LSTM, score it (max over the 5 "
+            "steps of the per-step RMS error, span-normalised), compare with the conformal threshold "
+            "calibrated on held-out stick trajectories (k = ceil((K+1)(1-delta))-th smallest calibration "
+            "score) and report per-window p-values and flags, and the persistent decision: OOD once RUN "
+            "consecutive windows exceed both the threshold and the stream-calibrated switch level (false "
+            "switch probability <= SWITCH_DELTA on in-distribution streams within the calibrated horizon). "
+            "The calibration scores are read from the model directory (computed at training time)."
+        ),
+    )
+    p.add_argument("input", metavar="FIELD.npz|REC.mat", help="deflection field (.npz) or tracked-points recording (.mat)")
+    p.add_argument("--delta", type=float, default=0.05, help="per-window miscoverage level in (0, 1) (default 0.05)")
+    p.add_argument(
+        "--switch-delta", type=float, default=0.01, help="bound on the false-switch probability (default 0.01)"
+    )
+    p.add_argument("--run-length", type=int, default=3, help="consecutive flagged windows to declare OOD (default 3)")
+    p.add_argument("--frames", default=None, metavar="A:B", help="half-open frame range in the input's own numbering")
+    p.add_argument(
+        "--points", type=int, default=None,
+        help="points to import from a .mat recording (default: the model's count, 100)",
+    )
+    p.add_argument("--model", default=None, metavar="DIR", help="model directory (default: the shipped models/)")
+    p.add_argument(
+        "--recompute-calibration", action="store_true",
+        help="recompute the calibration scores from the recorded calibration trajectories (about a minute)",
+    )
+    p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores against threshold over time")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def load_input(path: str, frames: tuple[int | None, int | None], n_points: int) -> DeflectionField:
+    """Read a ``.npz`` field or import a ``.mat`` recording, restricted to the frame range ``[A, B)``.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown file type or a frame range that selects nothing.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".mat":
+        from ..recordings import import_points
+
+        return import_points(p, frames=frames if frames != (None, None) else None, n_points=n_points)
+    if suffix != ".npz":
+        raise ConfigError(f"`{path}`: give a deflection field (.npz) or a tracked-points recording (.mat).")
+    field = DeflectionField.load(p)
+    a, b = frames
+    if a is None and b is None:
+        return field
+    nums = field.frame_numbers
+    sel = np.ones(nums.size, dtype=bool)
+    if a is not None:
+        sel &= nums >= a
+    if b is not None:
+        sel &= nums < b
+    idx = np.flatnonzero(sel)
+    if idx.size == 0:
+        raise ConfigError(
+            f"`--frames` {a}:{b} selects no frame of `{path}` (its frames are {int(nums[0])}..{int(nums[-1])})."
+        )
+    return field.select_frames(int(idx[0]), int(idx[-1]) + 1)
+
+
+def plot_monitor(result: MonitorResult, path: str | Path, *, title: str = "") -> Path:
+    """Plot window scores against the threshold and decision level over time; write PNG atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    x = result.window_end_frames
+    sc = np.asarray(result.scores, dtype=float)
+    ax.semilogy(x, sc, ".-", lw=0.8, ms=3, label="window score")
+    if np.isfinite(result.threshold):
+        ax.axhline(result.threshold, color="tab:orange", ls="--", label=f"threshold (delta = {result.delta:g})")
+    if np.isfinite(result.switch_threshold) and result.switch_threshold > result.threshold:
+        ax.axhline(result.switch_threshold, color="tab:red", ls=":", label="switch level")
+    fl = np.asarray(result.flags, dtype=bool)
+    if fl.any():
+        ax.plot(x[fl], sc[fl], "x", color="tab:red", ms=5, label="flagged")
+    if result.first_ood_frame is not None:
+        ax.axvspan(result.first_ood_frame, x[-1], color="tab:red", alpha=0.08, label="declared OOD")
+        ax.axvline(result.first_ood_frame, color="tab:red", lw=1)
+    ax.set_xlabel("frame (last observed frame of the window)")
+    ax.set_ylabel("score (span-normalised RMS)")
+    ax.set_title(title or "conformal OOD monitor")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def result_json(result: MonitorResult) -> dict[str, Any]:
+    """The ``--json`` object (exactly the documented keys)."""
+    windows = [
+        {
+            "start_frame": int(s),
+            "end_frame": int(e),
+            "score": None if not math.isfinite(sc) else float(sc),
+            "p_value": None if not math.isfinite(p) else float(p),
+            "flag": bool(f),
+            "ood": bool(o),
+        }
+        for s, e, sc, p, f, o in zip(
+            result.window_start_frames, result.window_end_frames, result.scores, result.p_values, result.flags, result.ood
+        )
+    ]
+    return {
+        "delta": result.delta,
+        "threshold": result.threshold,
+        "calibration_size": result.calibration_size,
+        "windows": windows,
+        "flags": int(np.sum(result.flags)),
+        "ood": result.declared_ood,
+        "first_ood_frame": result.first_ood_frame,
+    }
+
+
+def run(args: argparse.Namespace) -> CommandResult:
+    """Run ``detect``."""
+    from ..nominal import load_monitor, load_nominal
+
+    cfg = MonitorConfig(delta=args.delta, switch_delta=args.switch_delta, run_length=args.run_length)
+    if args.points is not None and args.points < 3:
+        raise ConfigError(f"`--points` must be at least 3; got {args.points}.")
+    if args.plot is not None:
+        if Path(args.plot).suffix.lower() != ".png":
+            raise ConfigError(f"`--plot` must name a .png file; got {args.plot!r}.")
+        check_writable(args.plot)
+    frames = parse_frames(args.frames)
+    model_dir = args.model
+    n_points = args.points or load_nominal(model_dir).n_points
+    field = load_input(args.input, frames, n_points)
+    monitor = load_monitor(model_dir, config=cfg, recompute=args.recompute_calibration, progress=True)
+    span = monitor.predictor.n_history + monitor.predictor.n_horizon
+    if field.n_frames < span:
+        raise DataError(
+            f"`{args.input}` has {field.n_frames} frames in the selected range; one window needs {span} "
+            f"({monitor.predictor.n_history} history + {monitor.predictor.n_horizon} forecast)."
+        )
+    result = monitor.run(field)
+    files: list[str] = []
+    if args.plot is not None:
+        files.append(str(plot_monitor(result, args.plot, title=f"detect: {Path(args.input).name}")))
+    data = result_json(result)
+    thr = "inf (calibration set too small)" if not math.isfinite(result.threshold) else f"{result.threshold:.4g}"
+    lines = [
+        f"{Path(args.input).name}: {result.n_windows} windows (frames {int(result.window_start_frames[0])}"
+        f"..{int(result.window_end_frames[-1])}), threshold {thr} at delta {result.delta:g} "
+        f"(K = {result.calibration_size} calibration windows)",
+        f"flagged windows: {data['flags']} ({100 * data['flags'] / max(result.n_windows, 1):.1f}%), "
+        f"median score {np.nanmedian(result.scores):.4g}",
+        (
+            f"OOD declared at frame {result.first_ood_frame} (run of {result.run_length} windows above "
+            f"{monitor.decision_level:.4g}; false-switch bound {monitor.config.switch_delta:g})"
+            if result.declared_ood
+            else "no OOD declared (in distribution)"
+        ),
+    ]
+    if files:
+        lines.append(f"wrote {files[0]}")
+    return CommandResult(data=data, text="\n".join(lines), files=files)

@@ -1,0 +1,204 @@
+"""Forecasting baselines built on the nominal LSTM: ``nominal-lstm`` and ``lstm-retrained``.
+
+Both are plain forecasting objects with the scikit-learn shape used by the evaluation protocol
+(DESIGN.md section 8): ``fit(train_field)`` returns self, ``predict(n_steps)`` forecasts the ``n_steps``
+frames that follow the last training frame (causal: only training frames are used), in metres, on the
+training field's own positions ``z``. The LSTM forecasts 5 frames at a time and is rolled out
+autoregressively for longer horizons.
+
+- ``nominal-lstm``: the shipped nominal model as is (no retraining), the predictor the conformal monitor
+  watches.
+- ``lstm-retrained``: the paper's retrained-LSTM comparison: a copy of the nominal network fine-tuned
+  (all weights, Adam, seeded) on every full window of the training frames of the new data.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .._errors import ConfigError, DataError
+from ..conformal import sliding_windows
+from ..field import DeflectionField
+from ._model import NominalLSTM, _check_int
+from ._shipped import load_nominal
+
+__all__ = ["NominalLSTMForecaster", "RetrainConfig", "RetrainedLSTMForecaster", "BASELINES", "make_baseline"]
+
+
+class NominalLSTMForecaster:
+    """``nominal-lstm``: forecasts with the nominal LSTM, without retraining.
+
+    Parameters
+    ----------
+    model : NominalLSTM, optional
+        Default: the shipped model (:func:`load_nominal`).
+
+    Attributes
+    ----------
+    model_ : NominalLSTM
+        The network used for forecasting (set by :meth:`fit`).
+    train_ : DeflectionField
+        The training field the forecast continues.
+    """
+
+    name = "nominal-lstm"
+
+    def __init__(self, model: NominalLSTM | None = None) -> None:
+        self.model = model
+
+    def _base(self) -> NominalLSTM:
+        return self.model if self.model is not None else load_nominal()
+
+    def fit(self, train: DeflectionField) -> NominalLSTMForecaster:
+        """Remember ``train`` (the model is not changed); returns self.
+
+        Raises
+        ------
+        DataError
+            If ``train`` has fewer frames than the model's history or fewer than 3 points.
+        """
+        base = self._base()
+        _check_train(base, train)
+        self.model_ = base
+        self.train_ = train
+        return self
+
+    def predict(self, n_steps: int) -> np.ndarray:
+        """Forecast the ``n_steps`` frames after the training frames, shape (n_steps, N) [m].
+
+        Raises
+        ------
+        DataError
+            If :meth:`fit` was not called or the last history frames are masked.
+        """
+        if not hasattr(self, "model_"):
+            raise DataError(f"Call fit(train_field) before predict() on {type(self).__name__}.")
+        return self.model_.forecast(self.train_, n_steps)
+
+
+def _check_train(model: NominalLSTM, train: DeflectionField) -> None:
+    if not isinstance(train, DeflectionField):
+        raise DataError(f"`train` must be a DeflectionField; got {type(train).__name__}.")
+    if train.n_points < 3:
+        raise DataError(f"The training field has {train.n_points} points; the LSTM needs at least 3.")
+    if train.n_frames < model.n_history:
+        raise DataError(f"The training field has {train.n_frames} frames; the LSTM needs at least {model.n_history}.")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RetrainConfig:
+    """Fine-tuning of ``lstm-retrained``.
+
+    Parameters
+    ----------
+    epochs : int
+        Passes over the training windows.
+    learning_rate : float
+        Adam step.
+    batch_size : int
+    seed : int
+        Seed of the batch order.
+    """
+
+    epochs: int = 200
+    learning_rate: float = 1e-3
+    batch_size: int = 64
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_int("epochs", self.epochs, 1)
+        _check_int("batch_size", self.batch_size, 1)
+        _check_int("seed", self.seed, 0)
+        if not (isinstance(self.learning_rate, (int, float)) and 0 < self.learning_rate < 1):
+            raise ConfigError(f"`learning_rate` must be in (0, 1); got {self.learning_rate!r}.")
+
+
+class RetrainedLSTMForecaster(NominalLSTMForecaster):
+    """``lstm-retrained``: the nominal architecture fine-tuned on the training frames of the new data.
+
+    Parameters
+    ----------
+    model : NominalLSTM, optional
+        Starting point (default: the shipped model); it is copied, never modified.
+    config : RetrainConfig, optional
+
+    Attributes
+    ----------
+    model_ : NominalLSTM
+        The fine-tuned copy.
+    losses_ : list of float
+        Mean training loss per epoch (scaled units).
+    """
+
+    name = "lstm-retrained"
+
+    def __init__(self, model: NominalLSTM | None = None, config: RetrainConfig | None = None) -> None:
+        super().__init__(model)
+        self.config = config or RetrainConfig()
+
+    def fit(self, train: DeflectionField) -> RetrainedLSTMForecaster:
+        """Fine-tune a copy of the network on every full window of ``train``; returns self.
+
+        Raises
+        ------
+        DataError
+            If ``train`` has no window of ``n_history + n_horizon`` valid frames.
+        """
+        base = self._base()
+        _check_train(base, train)
+        model = base.copy()
+        hist, fut = sliding_windows(model.prepare(train), model.n_history, model.n_horizon)
+        ok = np.all(np.isfinite(hist), axis=(1, 2)) & np.all(np.isfinite(fut), axis=(1, 2))
+        if not ok.any():
+            raise DataError(
+                f"The training field has no window of {model.n_history + model.n_horizon} fully valid frames to retrain on."
+            )
+        x = torch.as_tensor(hist[ok] / model.scale, dtype=torch.float32)
+        y = torch.as_tensor(fut[ok] / model.scale, dtype=torch.float32)
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed)
+        net = model.net
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+        losses: list[float] = []
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            net.train()
+            for _ in range(cfg.epochs):
+                order = rng.permutation(x.shape[0])
+                total = 0.0
+                for b in range(0, x.shape[0], cfg.batch_size):
+                    idx = torch.as_tensor(order[b : b + cfg.batch_size])
+                    loss = torch.mean((net(x[idx]) - y[idx]) ** 2)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    total += float(loss.detach()) * idx.numel()
+                losses.append(total / x.shape[0])
+            net.eval()
+        model.meta = dict(model.meta, retrained={"windows": int(ok.sum()), "config": cfg.__dict__.copy(), "final_loss": losses[-1]})
+        self.model_ = model
+        self.train_ = train
+        self.losses_ = losses
+        return self
+
+
+#: Baselines by the name ``evaluate --methods`` uses.
+BASELINES = {"nominal-lstm": NominalLSTMForecaster, "lstm-retrained": RetrainedLSTMForecaster}
+
+
+def make_baseline(name: str, *, model_dir: str | os.PathLike[str] | None = None) -> NominalLSTMForecaster:
+    """A baseline by name (``"nominal-lstm"`` or ``"lstm-retrained"``), with the model from ``model_dir``.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown name.
+    """
+    if name not in BASELINES:
+        raise ConfigError(f"Unknown baseline {name!r}; choose one of {sorted(BASELINES)}.")
+    model = load_nominal(model_dir) if model_dir is not None else None
+    return BASELINES[name](model)

@@ -1,0 +1,368 @@
+"""Training of the nominal LSTM on the stick data set D0, with held-out validation, test and calibration sets.
+
+Four disjoint, seeded sets of stick trajectories (:func:`piml_casadi.sim.stick_dataset`) are drawn with
+base seeds ``seed``, ``seed + 1``, ``seed + 2`` and ``seed + 3``: training, validation (loss curve),
+conformal calibration (never seen in training), held-out test (the error recorded in the metadata).
+Every window of ``n_history + n_horizon`` consecutive frames of a training trajectory is a training
+sample. The calibration scores (one window per calibration trajectory at a seeded uniform offset, and
+every window's score of each calibration trajectory for the stream-level switch calibration) are
+computed once here and stored in ``<name>_calibration.npz`` beside the weights, so that monitoring
+starts without any forecasting.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .._errors import ConfigError, DataError
+from .._io import atomic_write_with
+from ..conformal import SwitchCalibration, calibration_scores, sliding_windows, window_scores
+from ..field import DeflectionField
+from ._model import LSTMConfig, NominalLSTM, _check_int, sha256_file
+
+__all__ = ["TrainConfig", "TrainResult", "train_nominal", "stack_frames", "heldout_error", "CALIBRATION_SUFFIX"]
+
+CALIBRATION_SUFFIX = "_calibration.npz"
+#: Run lengths whose switch statistics are stored with the model.
+_RUN_LENGTHS = (1, 2, 3, 4, 5)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """What :func:`train_nominal` does.
+
+    Parameters
+    ----------
+    n_trajectories : int
+        Training trajectories. The default 221 trajectories of 453 frames (2 s at 226 fps) give 100,113
+        frames of 100 points, the size of the paper's D0.
+    n_validation, n_calibration, n_test : int
+        Held-out trajectories for the loss curve, the conformal calibration (>= 1) and the recorded
+        held-out error.
+    epochs : int
+        Passes over all training windows.
+    batch_size : int
+    learning_rate : float
+        Initial Adam step; a cosine schedule takes it down to 1% over the epochs.
+    seed : int
+        Seed of everything: data sets, initialisation, batch order and calibration offsets.
+    threads : int
+        torch intra-op threads during training (1 is fastest on a shared 2-core machine).
+    lstm : LSTMConfig
+        Architecture.
+    stick : dict
+        Overrides of :class:`piml_casadi.sim.StickConfig` for all four sets (default: none).
+    """
+
+    n_trajectories: int = 221
+    n_validation: int = 20
+    n_calibration: int = 1000
+    n_test: int = 20
+    epochs: int = 20
+    batch_size: int = 512
+    learning_rate: float = 2e-3
+    seed: int = 0
+    threads: int = 1
+    lstm: LSTMConfig = field(default_factory=LSTMConfig)
+    stick: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check_int("n_trajectories", self.n_trajectories, 1)
+        _check_int("n_validation", self.n_validation, 1)
+        _check_int("n_calibration", self.n_calibration, 1)
+        _check_int("n_test", self.n_test, 1)
+        _check_int("epochs", self.epochs, 1)
+        _check_int("batch_size", self.batch_size, 1)
+        _check_int("seed", self.seed, 0)
+        _check_int("threads", self.threads, 1)
+        if not (isinstance(self.learning_rate, (int, float)) and 0 < self.learning_rate < 1):
+            raise ConfigError(f"`learning_rate` must be in (0, 1); got {self.learning_rate!r}.")
+        if not isinstance(self.lstm, LSTMConfig):
+            raise ConfigError("`lstm` must be an LSTMConfig.")
+        if "seed" in self.stick or "n_points" in self.stick:
+            raise ConfigError("`stick` may not override `seed` or `n_points` (set by the training config).")
+        object.__setattr__(self, "stick", dict(self.stick))
+
+    def dataset_seeds(self) -> dict[str, int]:
+        """Base seeds of the four trajectory sets."""
+        return {"train": self.seed, "validation": self.seed + 1, "calibration": self.seed + 2, "test": self.seed + 3}
+
+    def calibration_window_seed(self) -> int:
+        """Seed of the calibration windows' offsets."""
+        return self.seed + 4
+
+
+@dataclass(frozen=True, eq=False)
+class TrainResult:
+    """Outcome of :func:`train_nominal`.
+
+    Attributes
+    ----------
+    model : NominalLSTM
+    weights_path, meta_path, calibration_path : Path
+    train_losses, validation_losses : list of float
+        Per-epoch mean training loss and validation loss (MSE in the network's scaled units).
+    heldout : dict
+        Held-out test errors (see :func:`heldout_error`).
+    seconds : dict
+        Wall time of the phases.
+    """
+
+    model: NominalLSTM
+    weights_path: Path
+    meta_path: Path
+    calibration_path: Path
+    train_losses: list[float]
+    validation_losses: list[float]
+    heldout: dict[str, Any]
+    seconds: dict[str, float]
+
+
+def _dataset(n: int, seed: int, n_points: int, stick: dict) -> list[DeflectionField]:
+    from ..sim import stick_dataset  # the simulator is only needed for training
+
+    return stick_dataset(n_trajectories=n, seed=seed, n_points=n_points, **stick)
+
+
+def stack_frames(model: NominalLSTM, fields: list[DeflectionField]) -> np.ndarray:
+    """Prepared frames of equally long fields, shape (n_fields, T, n_points).
+
+    Raises
+    ------
+    DataError
+        If the fields differ in length or have masked entries.
+    """
+    arrs = [model.prepare(f) for f in fields]
+    if len({a.shape for a in arrs}) != 1:
+        raise DataError("Training fields must all have the same number of frames.")
+    out = np.stack(arrs)
+    if not np.all(np.isfinite(out)):
+        raise DataError("Training fields have masked entries; the nominal model trains on full frames.")
+    return out
+
+
+def heldout_error(model: NominalLSTM, fields: list[DeflectionField]) -> dict[str, float]:
+    """Errors of the model over every window of ``fields`` (span-normalised units).
+
+    Returns
+    -------
+    dict
+        ``rmse`` (over all windows, steps and points), ``nmse`` (mean squared error divided by the
+        variance of the observed frames), ``mean_score`` (mean window score, max over steps of the
+        per-step RMS), ``windows`` (count).
+    """
+    h, w = model.n_history, model.n_horizon
+    err2, obs, scores = [], [], []
+    for f in fields:
+        hist, fut = sliding_windows(model.prepare(f), h, w)
+        pred = model.predict(hist)
+        err2.append(((pred - fut) ** 2).ravel())
+        obs.append(fut.ravel())
+        scores.append(window_scores(pred, fut))
+    e, o, s = np.concatenate(err2), np.concatenate(obs), np.concatenate(scores)
+    return {
+        "rmse": float(np.sqrt(e.mean())),
+        "nmse": float(e.mean() / np.var(o)),
+        "mean_score": float(s.mean()),
+        "windows": int(s.size),
+    }
+
+
+def _gather(frames: torch.Tensor, idx: np.ndarray, span: int) -> torch.Tensor:
+    traj = torch.as_tensor(idx[:, 0])
+    start = torch.as_tensor(idx[:, 1])
+    t = start[:, None] + torch.arange(span)[None, :]
+    return frames[traj[:, None], t]  # (B, span, N)
+
+
+def train_nominal(
+    config: TrainConfig | None = None,
+    *,
+    out_dir: str | os.PathLike[str],
+    name: str = "nominal_lstm",
+    progress: bool = True,
+) -> TrainResult:
+    """Train the nominal LSTM on D0, calibrate the conformal scores, and write the model files.
+
+    Parameters
+    ----------
+    config : TrainConfig, optional
+    out_dir : path-like
+        Existing, writable directory for ``<name>.pt``, ``<name>.json`` and ``<name>_calibration.npz``.
+    name : str
+        File stem.
+    progress : bool
+        Show tqdm progress bars on stderr.
+
+    Returns
+    -------
+    TrainResult
+
+    Raises
+    ------
+    ConfigError
+        If ``out_dir`` is not a writable directory or the configuration is invalid.
+    """
+    cfg = config or TrainConfig()
+    out = Path(out_dir)
+    if not out.is_dir() or not os.access(out, os.W_OK):
+        raise ConfigError(f"`out_dir` `{out}` must be an existing, writable directory; create it first.")
+    seeds = cfg.dataset_seeds()
+    lc = cfg.lstm
+    span = lc.n_history + lc.n_horizon
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    seconds: dict[str, float] = {}
+    try:
+        t0 = time.perf_counter()
+        train_f = _dataset(cfg.n_trajectories, seeds["train"], lc.n_points, cfg.stick)
+        val_f = _dataset(cfg.n_validation, seeds["validation"], lc.n_points, cfg.stick)
+        probe = NominalLSTM(lc)
+        frames_np = stack_frames(probe, train_f)
+        if frames_np.shape[1] < span:
+            raise DataError(f"Stick trajectories have {frames_np.shape[1]} frames; a window needs {span}.")
+        scale = float(np.std(frames_np))
+        if not scale > 0:
+            raise DataError("The training frames have zero variance; check the stick configuration.")
+        val_np = stack_frames(probe, val_f)
+        seconds["data"] = time.perf_counter() - t0
+
+        t1 = time.perf_counter()
+        torch.manual_seed(cfg.seed)
+        model = NominalLSTM(lc, scale=scale, seed=cfg.seed)
+        net = model.net
+        frames = torch.as_tensor(frames_np / scale, dtype=torch.float32)
+        val = torch.as_tensor(val_np / scale, dtype=torch.float32)
+        n_win = frames_np.shape[1] - span + 1
+        all_idx = np.stack(np.meshgrid(np.arange(frames_np.shape[0]), np.arange(n_win), indexing="ij"), -1).reshape(-1, 2)
+        val_idx = np.stack(np.meshgrid(np.arange(val_np.shape[0]), np.arange(val_np.shape[1] - span + 1), indexing="ij"), -1).reshape(-1, 2)
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate)
+        steps_per_epoch = math.ceil(all_idx.shape[0] / cfg.batch_size)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch, eta_min=0.01 * cfg.learning_rate)
+        rng = np.random.default_rng(cfg.seed)
+        train_losses: list[float] = []
+        val_losses: list[float] = []
+        bar = tqdm(range(cfg.epochs), desc="train nominal LSTM", unit="epoch", disable=not progress)
+        for _ in bar:
+            net.train()
+            order = rng.permutation(all_idx.shape[0])
+            total = 0.0
+            for b in range(steps_per_epoch):
+                idx = all_idx[order[b * cfg.batch_size : (b + 1) * cfg.batch_size]]
+                win = _gather(frames, idx, span)
+                pred = net(win[:, : lc.n_history])
+                loss = torch.mean((pred - win[:, lc.n_history :]) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                total += float(loss.detach()) * idx.shape[0]
+            train_losses.append(total / all_idx.shape[0])
+            net.eval()
+            with torch.no_grad():
+                vl = 0.0
+                for b in range(0, val_idx.shape[0], 8192):
+                    win = _gather(val, val_idx[b : b + 8192], span)
+                    vl += float(torch.sum(torch.mean((net(win[:, : lc.n_history]) - win[:, lc.n_history :]) ** 2, dim=(1, 2))))
+                val_losses.append(vl / val_idx.shape[0])
+            bar.set_postfix(train=f"{train_losses[-1]:.3g}", val=f"{val_losses[-1]:.3g}")
+        net.eval()
+        seconds["training"] = time.perf_counter() - t1
+
+        t2 = time.perf_counter()
+        test_f = _dataset(cfg.n_test, seeds["test"], lc.n_points, cfg.stick)
+        heldout = heldout_error(model, test_f)
+        cal_f = _dataset(cfg.n_calibration, seeds["calibration"], lc.n_points, cfg.stick)
+        per_window, streams = calibration_scores(
+            model, tqdm(cal_f, desc="calibration scores", unit="traj", disable=not progress),
+            reduce="max", seed=cfg.calibration_window_seed(),
+        )
+        if len({s.size for s in streams}) != 1:
+            raise DataError("Calibration trajectories differ in length.")
+        n_checks = int(streams[0].size)
+        run_stats = np.stack(
+            [SwitchCalibration.from_streams(streams, run_length=m, delta=0.5).statistics for m in _RUN_LENGTHS]
+        )
+        seconds["calibration"] = time.perf_counter() - t2
+    finally:
+        torch.set_num_threads(old_threads)
+
+    cal_path = atomic_write_with(
+        out / f"{name}{CALIBRATION_SUFFIX}",
+        lambda f: np.savez_compressed(
+            f, window_scores=per_window, run_lengths=np.asarray(_RUN_LENGTHS), run_statistics=run_stats
+        ),
+    )
+    stick_cfg = _stick_config_dict(lc.n_points, cfg.stick)
+    model.meta = {
+        "description": "Nominal 10-in-5-out LSTM trained on the pendulum-stick data set D0 (piml_casadi.sim.stick_dataset).",
+        "training": {
+            "data": "piml_casadi.sim.stick_dataset",
+            "stick_config": stick_cfg,
+            "dataset_seeds": seeds,
+            "seed": cfg.seed,
+            "n_trajectories": cfg.n_trajectories,
+            "frames": int(frames_np.shape[0] * frames_np.shape[1]),
+            "frames_per_trajectory": int(frames_np.shape[1]),
+            "windows": int(all_idx.shape[0]),
+            "n_validation": cfg.n_validation,
+            "epochs": cfg.epochs,
+            "batch_size": cfg.batch_size,
+            "optimizer": "Adam",
+            "learning_rate": cfg.learning_rate,
+            "schedule": "cosine annealing per step to 1% of the initial rate",
+            "loss": "mean squared error of the scaled forecast (s / L / scale)",
+            "threads": cfg.threads,
+            "torch_version": torch.__version__,
+            "final_train_loss": train_losses[-1],
+            "final_validation_loss": val_losses[-1],
+            "train_losses": train_losses,
+            "validation_losses": val_losses,
+            "seconds": {k: round(v, 2) for k, v in seconds.items()},
+        },
+        "heldout": dict(heldout, n_trajectories=cfg.n_test, dataset_seed=seeds["test"], units="span-normalised s / L"),
+        "calibration": {
+            "file": cal_path.name,
+            "sha256": sha256_file(cal_path),
+            "n_trajectories": cfg.n_calibration,
+            "dataset_seed": seeds["calibration"],
+            "window_seed": cfg.calibration_window_seed(),
+            "windows_per_trajectory": n_checks,
+            "switch_horizon": n_checks,
+            "score": "max over the forecast steps of the per-step RMS error over the points (span-normalised)",
+            "reduce": "max",
+            "contents": "window_scores (K,): the score of one window per calibration trajectory at a seeded "
+            "uniform offset; run_lengths (M,) = 1..5 and run_statistics (M, K), sorted per row: for each run length "
+            "m the stream statistic max_t min(R_t-m+1..R_t) of each calibration trajectory over all its "
+            "windows_per_trajectory checks (the switch calibration); other run lengths need recompute",
+        },
+        "normalisation": {},
+    }
+    wpath, mpath = model.save(out, name)
+    return TrainResult(
+        model=model,
+        weights_path=wpath,
+        meta_path=mpath,
+        calibration_path=cal_path,
+        train_losses=train_losses,
+        validation_losses=val_losses,
+        heldout=heldout,
+        seconds=seconds,
+    )
+
+
+def _stick_config_dict(n_points: int, overrides: dict) -> dict[str, Any]:
+    from ..sim import StickConfig
+
+    d = asdict(StickConfig(n_points=n_points, **overrides))
+    d.pop("seed", None)
+    return d
