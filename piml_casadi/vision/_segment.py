@@ -55,7 +55,7 @@ class ColourRange:
     lower: tuple[int, int, int] = (170, 90, 40)
     upper: tuple[int, int, int] = (10, 255, 255)
     hue_ramp: float = 6.0
-    sat_ramp: float = 40.0
+    sat_ramp: float = 80.0
     val_ramp: float = 30.0
 
     def __post_init__(self) -> None:
