@@ -28,6 +28,8 @@ calibration trajectories (each monitored from its start over ``H`` checks) the s
 the conformal threshold of the ``Q`` values at level ``switch_delta``. The stream is declared OOD, and
 stays OOD (latched), at the first check where the last ``m`` window scores all exceed
 ``max(threshold, C_s)``, i.e. a run of ``m`` per-window flags that also clears the stream-calibrated level.
+A window that cannot be scored (masked history frames, or no valid observed entry) gets a NaN score and
+p-value, is never flagged, and breaks a run.
 Because the declaration within ``H`` checks implies ``Q_H > C_s``, an in-distribution stream exchangeable
 with the calibration trajectories switches within its first ``H`` checks with probability at most
 ``switch_delta`` (exact, finite-sample; beyond ``H`` checks the bound is not claimed). One chance
@@ -737,15 +739,24 @@ class ConformalMonitor:
             raise ConfigError(
                 "`predictor` must provide n_history, n_horizon, prepare(field) and predict(history)."
             )
-        cfg = config or MonitorConfig(delta=calibration.delta)
-        if switch is not None and switch.run_length != cfg.run_length:
+        if config is None:
             cfg = MonitorConfig(
-                delta=calibration.delta, switch_delta=switch.delta, run_length=switch.run_length, reduce=cfg.reduce
+                delta=calibration.delta,
+                switch_delta=0.01 if switch is None else switch.delta,
+                run_length=3 if switch is None else switch.run_length,
             )
-        elif cfg.delta != calibration.delta:
-            cfg = MonitorConfig(
-                delta=calibration.delta, switch_delta=cfg.switch_delta, run_length=cfg.run_length, reduce=cfg.reduce
-            )
+        else:
+            cfg = config
+            if cfg.delta != calibration.delta:
+                raise ConfigError(
+                    f"`config.delta` = {cfg.delta} differs from the calibration's delta = {calibration.delta}; "
+                    "use calibration.with_delta(config.delta)."
+                )
+            if switch is not None and (cfg.run_length != switch.run_length or cfg.switch_delta != switch.delta):
+                raise ConfigError(
+                    f"`config` (run_length {cfg.run_length}, switch_delta {cfg.switch_delta}) does not match the "
+                    f"switch calibration (run_length {switch.run_length}, switch_delta {switch.delta})."
+                )
         self.predictor = predictor
         self.calibration = calibration
         self.switch = switch

@@ -18,7 +18,7 @@ import numpy as np
 from .._errors import ConfigError, ModelFileError
 from ..conformal import ConformalCalibration, ConformalMonitor, MonitorConfig, SwitchCalibration, calibration_scores
 from ._model import NominalLSTM, sha256_file
-from ._train import CALIBRATION_SUFFIX, _dataset
+from ._train import _dataset
 
 __all__ = ["default_model_dir", "load_nominal", "load_monitor", "DEFAULT_NAME", "MODEL_DIR_ENV"]
 

@@ -237,7 +237,6 @@ def train_nominal(
         seconds["data"] = time.perf_counter() - t0
 
         t1 = time.perf_counter()
-        torch.manual_seed(cfg.seed)
         model = NominalLSTM(lc, scale=scale, seed=cfg.seed)
         net = model.net
         frames = torch.as_tensor(frames_np / scale, dtype=torch.float32)
