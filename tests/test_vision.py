@@ -404,8 +404,8 @@ def test_chord_round_trip():
     assert v_up > 0
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_smoother_estimates_noise_and_reduces_error(seed):
+@pytest.mark.parametrize("seed, order", [(0, "auto"), (1, "auto"), (2, "velocity"), (3, "acceleration")])
+def test_smoother_estimates_noise_and_reduces_error(seed, order):
     rng = np.random.default_rng(seed)
     fps, T, N = 226.0, 400, 6
     t = np.arange(T) / fps
@@ -415,7 +415,8 @@ def test_smoother_estimates_noise_and_reduces_error(seed):
     obs = truth + rng.normal(size=truth.shape) * sigma
     mask = rng.uniform(size=obs.shape) > 0.1
     fld = DeflectionField(t=t, z=z, s=np.where(mask, obs, np.nan), mask=mask, meta={"fps": fps})
-    res = smooth_field(fld)
+    res = smooth_field(fld, order=order)
+    assert all(m in ("velocity", "acceleration") for m in res.model)
     # Maximum likelihood recovers each point's noise level: 400 frames give a relative standard error
     # of about 1/sqrt(2 * 360) = 4 %; 15 % leaves room for the smoother's own bias.
     np.testing.assert_allclose(res.measurement_std, sigma, rtol=0.15)
@@ -423,3 +424,14 @@ def test_smoother_estimates_noise_and_reduces_error(seed):
     raw = np.sqrt(np.mean((obs - truth)[mask] ** 2))
     sm = np.sqrt(np.mean((res.field.s - truth)[mask] ** 2))
     assert sm < 0.6 * raw
+
+
+def test_smoother_errors():
+    fld = DeflectionField(t=np.arange(4) / 10.0, z=[0.0, 1.0], s=np.zeros((4, 2)), meta={"fps": 10.0})
+    with pytest.raises(DataError, match="at least 5 frames"):
+        smooth_field(fld)
+    fld = DeflectionField(t=[0, 1, 2, 3, 5, 6], z=[0.0, 1.0], s=np.zeros((6, 2)))
+    with pytest.raises(DataError, match="evenly spaced"):
+        smooth_field(fld)
+    with pytest.raises(DataError, match="order"):
+        smooth_field(fld, order="jerk")

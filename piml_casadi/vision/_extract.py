@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,7 +39,7 @@ from ._centreline import (
     measure_scanlines,
 )
 from ._segment import DEFAULT_RED, ColourRange
-from ._smooth import smooth_field
+from ._smooth import SmoothingResult, smooth_field
 from ._video import FrameReader, VideoWriter, fourcc_for, probe_video
 
 __all__ = ["ExtractConfig", "ExtractionResult", "CentrelineTracker", "extract_video", "extract_frames"]
@@ -89,7 +89,7 @@ class ExtractConfig:
     roi: tuple[int, int, int, int] | None = None
     smooth: bool = False
     fps: float | None = None
-    end_frames: int = 5
+    end_frames: int = 3
     min_extent: float = 0.7
     max_extent: float = 1.35
 
@@ -160,7 +160,7 @@ class ExtractionResult:
     points_px: np.ndarray
     processing_fps: float
     fps: float
-    smoothing: object | None = field(default=None, repr=False)
+    smoothing: SmoothingResult | None = field(default=None, repr=False)
 
     @property
     def masked_fraction(self) -> float:
@@ -330,13 +330,13 @@ def _diameter_along(frame: np.ndarray, chord: Chord, colour: ColourRange) -> flo
 
 
 def extract_frames(
-    frames: Iterator[np.ndarray] | Sequence[np.ndarray],
+    frames: Iterable[np.ndarray],
     config: ExtractConfig,
     *,
     fps: float,
     frame_size: tuple[int, int] | None = None,
     source: str = "frames",
-    on_frame=None,
+    on_frame: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], None] | None = None,
     progress: bool = False,
     total: int | None = None,
 ) -> ExtractionResult:
@@ -409,9 +409,9 @@ def extract_frames(
                     f"The end {tuple(p)} lies outside the frame or the ROI ({x0},{y0},{w},{h}); give ends inside it."
                 )
         p1, p2 = e[0] - offset, e[1] - offset
-        if abs(p2[0] - p1[0]) >= abs(p2[1] - p1[1]) and p2[0] < p1[0] or (
-            abs(p2[0] - p1[0]) < abs(p2[1] - p1[1]) and p2[1] < p1[1]
-        ):
+        # End 1 is the left end (the top one for a chord closer to vertical), as when they are found.
+        axis = 0 if abs(p2[0] - p1[0]) >= abs(p2[1] - p1[1]) else 1
+        if p2[axis] < p1[axis]:
             p1, p2 = p2, p1
         chord = Chord(p1, p2)
         diameter = None
@@ -616,7 +616,7 @@ def extract_video(
         writer = VideoWriter(preview, fps=float(fps), size=(info.width, info.height))
         thick = max(1, int(round(info.width / 640)))
 
-        def on_frame(fr, pts, ok, cols):  # noqa: ANN001, ANN202
+        def on_frame(fr: np.ndarray, pts: np.ndarray, ok: np.ndarray, cols: np.ndarray) -> None:
             writer.write(_draw_preview(fr, pts, ok, cols, thick))
 
     try:

@@ -1,9 +1,9 @@
 """Temporal smoothing of a deflection field: a Kalman filter and RTS smoother per point.
 
 Each point's deflection follows a constant-velocity model with white acceleration noise (spectral
-density ``q``) and is observed with white noise (variance ``r``); the RTS smoother of this model is the
-cubic smoothing spline in time. Both noise levels are estimated from the data of each point by
-maximum likelihood: for a given ratio ``lambda = q / r`` the likelihood of the innovations is maximised
+density ``q``; its RTS smoother is the cubic smoothing spline in time) or a constant-acceleration model
+with white jerk (a quintic spline), and is observed with white noise (variance ``r``). Both noise
+levels, and the model, are estimated from the data of each point by maximum likelihood: for a given ratio ``lambda = q / r`` the likelihood of the innovations is maximised
 by a closed-form ``r``, so only ``lambda`` is searched (on a log grid refined by a parabola), for all
 points at once. Masked entries are skipped by the filter and stay masked in the output.
 """
@@ -29,38 +29,61 @@ class SmoothingResult:
     field : DeflectionField
         The smoothed field (same mask as the input).
     measurement_std : ndarray (N,)
-        Estimated observation noise standard deviation per point [m].
-    accel_std : ndarray (N,)
-        Estimated white-acceleration noise intensity per point, ``sqrt(q)`` [m s^-1.5].
+        Estimated observation noise standard deviation per point [m] (NaN where not smoothed).
+    process_std : ndarray (N,)
+        Estimated process noise intensity per point, ``sqrt(q)`` (white acceleration [m s^-1.5] or
+        white jerk [m s^-2.5], by the point's model).
+    model : tuple of str or None
+        The state model used at each point ("velocity" or "acceleration"; None where not smoothed).
     """
 
     field: DeflectionField
     measurement_std: np.ndarray
-    accel_std: np.ndarray
+    process_std: np.ndarray
+    model: tuple
 
 
-def _filter(y: np.ndarray, m: np.ndarray, dt: float, lam: np.ndarray, *, store: bool = False):
+def _model(order: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Transition matrix and unit process-noise covariance of an integrated white-noise model.
+
+    ``order`` 2: constant velocity, white acceleration; 3: constant acceleration, white jerk.
+    """
+    if order == 2:
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        Q = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+    else:
+        F = np.array([[1.0, dt, dt**2 / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        Q = np.array(
+            [
+                [dt**5 / 20.0, dt**4 / 8.0, dt**3 / 6.0],
+                [dt**4 / 8.0, dt**3 / 3.0, dt**2 / 2.0],
+                [dt**3 / 6.0, dt**2 / 2.0, dt],
+            ]
+        )
+    return F, Q
+
+
+def _filter(y: np.ndarray, m: np.ndarray, F: np.ndarray, Qb: np.ndarray, lam: np.ndarray, *, store: bool = False):
     """Kalman filter with r = 1 and q = lam for every column of ``y`` (shape (T, B)).
 
     Returns the concentrated quantities (sum of nu^2 / S, sum of log S, count) per column and, with
     ``store``, the filtered and predicted means and covariances.
     """
     T, B = y.shape
-    F = np.array([[1.0, dt], [0.0, 1.0]])
-    Qb = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+    k = F.shape[0]
     big = 1e6 * (np.nanvar(np.where(m, y, np.nan)) + 1.0) if m.any() else 1e6
-    x = np.zeros((B, 2))
-    P = np.zeros((B, 2, 2))
-    P[:, 0, 0] = P[:, 1, 1] = big
+    x = np.zeros((B, k))
+    P = np.zeros((B, k, k))
+    P[:, np.arange(k), np.arange(k)] = big
     n_upd = np.zeros(B, int)
     ssq = np.zeros(B)
     slog = np.zeros(B)
     cnt = np.zeros(B)
     if store:
-        xf = np.zeros((T, B, 2))
-        Pf = np.zeros((T, B, 2, 2))
-        xp = np.zeros((T, B, 2))
-        Pp = np.zeros((T, B, 2, 2))
+        xf = np.zeros((T, B, k))
+        Pf = np.zeros((T, B, k, k))
+        xp = np.zeros((T, B, k))
+        Pp = np.zeros((T, B, k, k))
     Q = lam[:, None, None] * Qb[None]
     for t in range(T):
         if t > 0:
@@ -72,8 +95,8 @@ def _filter(y: np.ndarray, m: np.ndarray, dt: float, lam: np.ndarray, *, store: 
         S = P[:, 0, 0] + 1.0
         nu = np.where(obs, y[t] - x[:, 0], 0.0)
         K = P[:, :, 0] / S[:, None]
-        # The first two updates of each point only initialise the diffuse state: not in the likelihood.
-        use = obs & (n_upd >= 2)
+        # The first k updates of each point only initialise the diffuse state: not in the likelihood.
+        use = obs & (n_upd >= k)
         ssq += np.where(use, nu * nu / S, 0.0)
         slog += np.where(use, np.log(S), 0.0)
         cnt += use
@@ -85,7 +108,7 @@ def _filter(y: np.ndarray, m: np.ndarray, dt: float, lam: np.ndarray, *, store: 
         if store:
             xf[t], Pf[t] = x, P
     if store:
-        return ssq, slog, cnt, (xf, Pf, xp, Pp, F)
+        return ssq, slog, cnt, (xf, Pf, xp, Pp)
     return ssq, slog, cnt, None
 
 
@@ -95,15 +118,36 @@ def _neg_loglik(ssq: np.ndarray, slog: np.ndarray, cnt: np.ndarray) -> np.ndarra
     return 0.5 * (n * np.log(np.maximum(r, 1e-300)) + slog + n)
 
 
-def smooth_field(fld: DeflectionField, *, grid: np.ndarray | None = None) -> SmoothingResult:
+def _fit_lambda(y: np.ndarray, m: np.ndarray, F: np.ndarray, Qb: np.ndarray, g: np.ndarray):
+    """Per column: the maximum-likelihood log10(q / r) on grid ``g`` (parabola-refined) and its NLL."""
+    G, B = g.size, y.shape[1]
+    ssq, slog, cnt, _ = _filter(np.tile(y, (1, G)), np.tile(m, (1, G)), F, Qb, np.repeat(10.0**g, B))
+    nll = _neg_loglik(ssq, slog, cnt).reshape(G, B)
+    best = np.argmin(nll, axis=0)
+    j = np.clip(best, 1, G - 2)
+    cols = np.arange(B)
+    f0, f1, f2 = nll[j - 1, cols], nll[j, cols], nll[j + 1, cols]
+    denom = f0 - 2.0 * f1 + f2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.where(denom > 0, 0.5 * (f0 - f2) / denom, 0.0)
+    interior = (best > 0) & (best < G - 1)
+    loglam = np.where(interior, g[j] + np.clip(off, -1.0, 1.0) * (g[1] - g[0]), g[best])
+    return loglam, nll[best, cols]
+
+
+def smooth_field(fld: DeflectionField, *, order: str = "auto", grid: np.ndarray | None = None) -> SmoothingResult:
     """Smooth each point's deflection over time with noise levels estimated from the data.
 
     Parameters
     ----------
     fld : DeflectionField
-        The field; its fps (or the spacing of ``t``) sets the time step.
+        The field; the spacing of ``t`` sets the time step.
+    order : {"auto", "velocity", "acceleration"}
+        State model: constant velocity with white acceleration, constant acceleration with white jerk,
+        or per point the one of higher maximised likelihood (both have the same two parameters).
     grid : array_like, optional
-        Candidate values of ``log10(q / r)`` [s^-3]; default 30 values from -2 to 12.
+        Candidate values of ``log10(q / r)``; default 36 values from -4 to 17 (covering both models'
+        units, s^-3 and s^-5).
 
     Returns
     -------
@@ -112,12 +156,16 @@ def smooth_field(fld: DeflectionField, *, grid: np.ndarray | None = None) -> Smo
     Raises
     ------
     DataError
-        If a point has fewer than 5 valid frames, or the frames are not evenly spaced.
+        If the field has fewer than 5 frames, its frames are not evenly spaced, or no point has 5 valid
+        frames.
 
     Notes
     -----
-    The smoother never fills masked entries: the output's mask is the input's.
+    The smoother never fills masked entries: the output's mask is the input's. Points with fewer than 5
+    valid frames are left as measured.
     """
+    if order not in ("auto", "velocity", "acceleration"):
+        raise DataError(f"`order` must be 'auto', 'velocity' or 'acceleration'; got {order!r}.")
     T, N = fld.s.shape
     if T < 5:
         raise DataError(f"Temporal smoothing needs at least 5 frames; the field has {T}.")
@@ -129,51 +177,52 @@ def smooth_field(fld: DeflectionField, *, grid: np.ndarray | None = None) -> Smo
     scale = float(np.nanstd(fld.s)) if m.any() else 1.0
     scale = scale if scale > 0 else 1.0
     y = np.where(m, fld.s, 0.0) / scale
-    counts = m.sum(axis=0)
-    # Points observed in fewer than 5 frames cannot support a noise estimate; they are left as measured.
-    ok = counts >= 5
+    ok = m.sum(axis=0) >= 5
     if not ok.any():
         raise DataError("No point has 5 or more valid frames; temporal smoothing is not possible.")
-    g = np.arange(-2.0, 12.01, 14.0 / 29.0) if grid is None else np.asarray(grid, dtype=float)
-    G = g.size
-    yy = np.tile(y[:, ok], (1, G))
-    mm = np.tile(m[:, ok], (1, G))
-    lam = np.repeat(10.0**g, ok.sum())
-    ssq, slog, cnt, _ = _filter(yy, mm, dt, lam)
-    nll = _neg_loglik(ssq, slog, cnt).reshape(G, -1)
-    best = np.argmin(nll, axis=0)
-    # Parabolic refinement of log lambda around the grid minimum.
-    j = np.clip(best, 1, G - 2)
-    cols = np.arange(best.size)
-    f0, f1, f2 = nll[j - 1, cols], nll[j, cols], nll[j + 1, cols]
-    denom = f0 - 2.0 * f1 + f2
-    step = g[1] - g[0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        off = np.where(denom > 0, 0.5 * (f0 - f2) / denom, 0.0)
-    loglam = np.where((best > 0) & (best < G - 1), g[j] + np.clip(off, -1.0, 1.0) * step, g[best])
-    lam_ok = 10.0**loglam
-    ssq, slog, cnt, store = _filter(y[:, ok], m[:, ok], dt, lam_ok, store=True)
-    r = ssq / np.maximum(cnt, 1.0)
-    xf, Pf, xp, Pp, F = store
-    # RTS backward pass (covariances scale with r, which does not change the smoothed mean).
-    xs = xf.copy()
-    for t in range(T - 2, -1, -1):
-        Pn = Pp[t + 1]
-        C = Pf[t] @ F.T[None] @ np.linalg.inv(Pn)
-        xs[t] = xf[t] + (C @ (xs[t + 1] - xp[t + 1])[..., None])[..., 0]
+    g = np.linspace(-4.0, 17.0, 36) if grid is None else np.asarray(grid, dtype=float)
+    yo, mo = y[:, ok], m[:, ok]
+    orders = {"velocity": (2,), "acceleration": (3,), "auto": (2, 3)}[order]
+    fits = {k: _fit_lambda(yo, mo, *_model(k, dt), g) for k in orders}
+    if len(orders) == 2:
+        use3 = fits[3][1] < fits[2][1]
+    else:
+        use3 = np.full(yo.shape[1], orders[0] == 3)
+    xs_pos = np.zeros_like(yo)
+    r = np.zeros(yo.shape[1])
+    lam = np.zeros(yo.shape[1])
+    for k in orders:
+        sel = use3 if k == 3 else ~use3
+        if not sel.any():
+            continue
+        F, Qb = _model(k, dt)
+        lam_k = 10.0 ** fits[k][0][sel]
+        ssq, _, cnt, store = _filter(yo[:, sel], mo[:, sel], F, Qb, lam_k, store=True)
+        xf, Pf, xp, Pp = store
+        # RTS backward pass (all covariances scale with r, which does not change the smoothed mean).
+        xs = xf.copy()
+        for t in range(T - 2, -1, -1):
+            C = Pf[t] @ F.T[None] @ np.linalg.inv(Pp[t + 1])
+            xs[t] = xf[t] + (C @ (xs[t + 1] - xp[t + 1])[..., None])[..., 0]
+        xs_pos[:, sel] = xs[:, :, 0]
+        r[sel] = ssq / np.maximum(cnt, 1.0)
+        lam[sel] = lam_k
     s_new = np.array(fld.s, copy=True)
-    s_new[:, ok] = np.where(m[:, ok], xs[:, :, 0] * scale, np.nan)
+    s_new[:, ok] = np.where(mo, xs_pos * scale, np.nan)
     meas = np.full(N, np.nan)
-    acc = np.full(N, np.nan)
+    proc = np.full(N, np.nan)
     meas[ok] = np.sqrt(r) * scale
-    acc[ok] = np.sqrt(r * lam_ok) * scale
+    proc[ok] = np.sqrt(r * lam) * scale
+    models = np.full(N, None, dtype=object)
+    models[ok] = np.where(use3, "acceleration", "velocity")
     meta = dict(fld.meta)
     prov = dict(meta.get("provenance", {}))
     prov["smoothing"] = {
-        "method": "RTS smoother, constant-velocity model, per-point noise by maximum likelihood",
+        "method": "RTS smoother per point; noise levels by maximum likelihood",
+        "model": [None if v is None else str(v) for v in models],
         "measurement_std_m": [None if not np.isfinite(v) else float(v) for v in meas],
-        "accel_std": [None if not np.isfinite(v) else float(v) for v in acc],
+        "process_noise": [None if not np.isfinite(v) else float(v) for v in proc],
     }
     meta["provenance"] = prov
     out = fld.replace(s=s_new, mask=m, meta=meta)
-    return SmoothingResult(field=out, measurement_std=meas, accel_std=acc)
+    return SmoothingResult(field=out, measurement_std=meas, process_std=proc, model=tuple(models.tolist()))

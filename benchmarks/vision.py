@@ -1,0 +1,282 @@
+"""Benchmark: camera to deflection field, this package's extractor against the paper-style pipeline.
+
+Renders a simulated plucked string (``piml_casadi.sim``) with the synthetic camera at 1280 x 720 and
+1920 x 1080 (sensor noise sigma 8, mp4v compression) into a temporary folder, then times and scores, in
+one run and side by side:
+
+* ``decode``: decoding alone (OpenCV, the floor of any pipeline reading the file);
+* ``piml``: :func:`piml_casadi.vision.extract_video` (threaded decoding, strip around the previous
+  curve, soft HSV score, sub-pixel centroids, ends found in the first frames);
+* ``paper``: the paper's public pipeline re-written here: hard HSV threshold, 5 x 5 dilate and erode
+  twice, skeletonisation (scikit-image), and 100 skeleton pixels chosen in the first frame and matched
+  frame to frame by nearest neighbour; every 5th point is a position (20, as in the paper). It gets the
+  same threaded decoder and, to its advantage, the true ends.
+
+Throughput is frames per second including decoding (median over repeats). Error is the RMS distance
+across the chord from the true centreline in pixels: ``field`` treats each output position as fixed (as
+a deflection field does; the paper's points slide along the spring), ``curve`` scores each point at its
+own position along the chord (localisation only). The two cores of the machine are shared with other
+work; the load average is recorded with the results.
+
+Run: ``.venv/bin/python benchmarks/vision.py`` (``--frames 120 --repeats 2`` for a quick run). Writes
+``benchmarks/results/vision.json`` and ``benchmarks/results/vision.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from piml_casadi.sim import StringConfig, simulate_string
+from piml_casadi.vision import (
+    DEFAULT_RED,
+    Chord,
+    ExtractConfig,
+    FrameReader,
+    RenderConfig,
+    extract_video,
+    field_profile,
+    render_video,
+)
+
+RESULTS = Path(__file__).resolve().parent / "results"
+LENGTH = 0.4191
+FPS = 226.0
+SIZES = ((1280, 720), (1920, 1080))
+
+
+def timed(fn, *args, **kwargs):
+    """Call ``fn``; return its result, wall seconds and CPU seconds of this process (all threads)."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def decode_only(path: Path) -> int:
+    """Plain sequential decoding; returns the frame count."""
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
+
+
+def _red_mask(frame: np.ndarray) -> np.ndarray:
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    lo, hi = DEFAULT_RED.lower, DEFAULT_RED.upper
+    a = cv2.inRange(hsv, (lo[0], lo[1], lo[2]), (179, hi[1], hi[2]))
+    b = cv2.inRange(hsv, (0, lo[1], lo[2]), (hi[0], hi[1], hi[2]))
+    return cv2.bitwise_or(a, b)
+
+
+def paper_pipeline(path: Path, n_track: int = 100) -> tuple[np.ndarray, float]:
+    """The paper-style extraction; returns tracked points (T, n_track, 2) and frames per second."""
+    from skimage.morphology import skeletonize
+
+    k5 = np.ones((5, 5), np.uint8)
+    t0 = time.perf_counter()
+    out = []
+    pts = None
+    with FrameReader(path) as reader:
+        for frame in reader:
+            mask = _red_mask(frame)
+            mask = cv2.erode(cv2.dilate(mask, k5, iterations=2), k5, iterations=2)
+            skel = skeletonize(mask > 0)
+            ys, xs = np.nonzero(skel)
+            sk = np.stack([xs, ys], axis=1).astype(float)
+            if pts is None:
+                order = np.argsort(sk[:, 0], kind="stable")
+                pts = sk[order][np.linspace(0, len(sk) - 1, n_track).round().astype(int)]
+            else:
+                _, idx = cKDTree(sk).query(pts)
+                pts = sk[idx]
+            out.append(pts.copy())
+    return np.array(out), len(out) / (time.perf_counter() - t0)
+
+
+def score_paper(points: np.ndarray, fld, geom) -> dict[str, float]:
+    chord = Chord(*geom.ends_px)
+    u, v = chord.to_chord(points[:, ::5])  # every 5th tracked point, as the paper's 20 positions
+    # Field error: position j is where point j started (the paper's convention).
+    z0 = np.clip(u[0], 0.0, chord.length)
+    truth_fixed = field_profile(fld, z0 / geom.px_per_m) * geom.px_per_m
+    inner = (z0 > 0.02 * chord.length) & (z0 < 0.98 * chord.length)
+    field_err = (v - truth_fixed)[:, inner]
+    # Curve error: each point against the true curve at its own position along the chord.
+    T = points.shape[0]
+    zc = np.clip(u, 0.0, chord.length) / geom.px_per_m
+    truth_own = np.stack([field_profile(fld.select_frames(i, i + 1), zc[i])[0] for i in range(T)]) * geom.px_per_m
+    curve_err = (v - truth_own)[:, inner]
+    dup = float(np.mean([len(np.unique(p, axis=0)) < len(p) for p in points]))
+    return {
+        "rms_field_px": float(np.sqrt(np.mean(field_err**2))),
+        "rms_curve_px": float(np.sqrt(np.mean(curve_err**2))),
+        "frames_with_duplicates": dup,
+    }
+
+
+def score_piml(res, fld, geom) -> dict[str, float]:
+    truth = field_profile(fld, res.field.z) * geom.px_per_m
+    err = res.field.s * geom.px_per_m - truth
+    m = res.field.mask.copy()
+    m[:, [0, -1]] = False  # the end positions lie on the chord by construction
+    rms = float(np.sqrt(np.mean(err[m] ** 2)))
+    return {"rms_field_px": rms, "rms_curve_px": rms, "masked_fraction": res.masked_fraction,
+            "max_abs_px": float(np.max(np.abs(err[m])))}
+
+
+def figure(path: Path, video: Path, fld, geom, res, paper_pts: np.ndarray, frame_index: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cap = cv2.VideoCapture(str(video))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, frame_index)
+    ok, frame = cap.read()
+    cap.release()
+    if not ok:
+        return
+    chord = Chord(*geom.ends_px)
+    u = np.linspace(0, chord.length, 800)
+    truth = chord.to_image(u, field_profile(fld, u / geom.px_per_m)[frame_index] * geom.px_per_m)
+    ours = res.points_px[frame_index]
+    theirs = paper_pts[frame_index]
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.6), gridspec_kw={"width_ratios": [1.6, 1]})
+    rgb = frame[:, :, ::-1]
+    for ax, zoom in zip(axes, (False, True)):
+        ax.imshow(rgb, interpolation="nearest")
+        ax.plot(truth[:, 0], truth[:, 1], "-", color="white", lw=0.8, label="truth")
+        ax.plot(ours[:, 0], ours[:, 1], "o", mfc="none", mec="lime", ms=7, mew=1.4, label="piml_casadi (sub-pixel)")
+        ax.plot(theirs[:, 0], theirs[:, 1], "x", color="yellow", ms=4, mew=1.0, label="paper-style (skeleton, NN)")
+        if zoom:
+            s = np.abs(np.nan_to_num(res.field.s[frame_index]))
+            j = int(np.argmax(s[1:-1])) + 1  # the interior position deflected most
+            cx, cy = ours[j]
+            ax.set_xlim(cx - 45, cx + 45)
+            ax.set_ylim(cy + 28, cy - 28)
+            ax.set_title("zoom: one position (pixel grid visible)")
+        else:
+            ax.set_title(f"frame {frame_index}: extracted centreline over the rendered frame")
+            ax.legend(loc="upper center", fontsize=8, framealpha=0.8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
+    ap.add_argument("--repeats", type=int, default=3, help="timing repeats, median reported (default 3)")
+    ap.add_argument("--noise", type=float, default=8.0, help="sensor noise sigma, 8-bit levels (default 8)")
+    args = ap.parse_args()
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    fld = simulate_string(StringConfig(n_points=20, fps=FPS, duration=(args.frames - 1) / FPS, seed=0)).clean
+    load_before = os.getloadavg()
+    rows = []
+    fig_done = False
+    with tempfile.TemporaryDirectory(prefix="piml-vision-bench-") as tmp:
+        for w, h in SIZES:
+            video = Path(tmp) / f"spring_{w}x{h}.mp4"
+            t0 = time.perf_counter()
+            rr = render_video(fld, video, RenderConfig(width=w, height=h, noise_sigma=args.noise, seed=1))
+            render_s = time.perf_counter() - t0
+            cfg = ExtractConfig(length_m=LENGTH)
+            dec, ours, theirs, cpu = [], [], [], {"decode": [], "piml": [], "paper": []}
+            res = paper_pts = None
+            n = rr.n_frames
+            for _ in range(args.repeats):  # interleaved, so that changing load hits all three alike
+                _, wall, c = timed(decode_only, video)
+                dec.append(n / wall)
+                cpu["decode"].append(1e3 * c / n)
+                res, _, c = timed(extract_video, video, cfg)
+                ours.append(res.processing_fps)
+                cpu["piml"].append(1e3 * c / n)
+                (paper_pts, fps_p), _, c = timed(paper_pipeline, video)
+                theirs.append(fps_p)
+                cpu["paper"].append(1e3 * c / n)
+            smooth = extract_video(video, ExtractConfig(length_m=LENGTH, smooth=True))
+            row = {
+                "size": f"{w}x{h}",
+                "frames": rr.n_frames,
+                "render_s": render_s,
+                "decode_fps": statistics.median(dec),
+                "piml_fps": statistics.median(ours),
+                "paper_fps": statistics.median(theirs),
+                "piml_fps_all": ours,
+                "paper_fps_all": theirs,
+                "decode_fps_all": dec,
+                "cpu_ms_per_frame": {k: statistics.median(v) for k, v in cpu.items()},
+                "piml": score_piml(res, fld, rr.geometry),
+                "piml_smoothed": score_piml(smooth, fld, rr.geometry),
+                "paper": score_paper(paper_pts, fld, rr.geometry),
+                "px_per_m": rr.geometry.px_per_m,
+                "diameter_px": rr.geometry.diameter_px,
+            }
+            row["speedup"] = row["piml_fps"] / row["paper_fps"]
+            # What two idle cores would give: decoding on one and the rest of the work on the other, each
+            # at its measured CPU cost (an estimate; the measured figures above are under shared load).
+            cpu_ms = row["cpu_ms_per_frame"]
+            rest = max(cpu_ms["piml"] - cpu_ms["decode"], 1e-9)
+            row["piml_fps_idle_estimate"] = 1e3 / max(cpu_ms["decode"], rest)
+            row["paper_fps_idle_estimate"] = 1e3 / max(cpu_ms["decode"], cpu_ms["paper"] - cpu_ms["decode"])
+            row["error_ratio_field"] = row["piml"]["rms_field_px"] / row["paper"]["rms_field_px"]
+            row["error_ratio_curve"] = row["piml"]["rms_curve_px"] / row["paper"]["rms_curve_px"]
+            rows.append(row)
+            if not fig_done:
+                figure(RESULTS / "vision.png", video, fld, rr.geometry, res, paper_pts, min(40, rr.n_frames - 1))
+                fig_done = True
+    load_after = os.getloadavg()
+    first = rows[0]
+    targets = {
+        "realtime_1280x720 (piml_fps >= 226, measured under the shared load)": first["piml_fps"] >= 226.0,
+        "realtime_1280x720 (idle 2-core estimate >= 226)": first["piml_fps_idle_estimate"] >= 226.0,
+        "speedup_1280x720 (>= 3x paper)": first["speedup"] >= 3.0,
+        "error_1280x720 (<= 1/3 paper, field)": first["error_ratio_field"] <= 1.0 / 3.0,
+        "error_1280x720 (<= 1/3 paper, curve)": first["error_ratio_curve"] <= 1.0 / 3.0,
+    }
+    out = {
+        "benchmark": "vision",
+        "command": "benchmarks/vision.py " + " ".join(f"--{k} {v}" for k, v in vars(args).items()),
+        "machine": {"cpus": os.cpu_count(), "load_avg_before": load_before, "load_avg_after": load_after,
+                    "python": platform.python_version(), "opencv": cv2.__version__},
+        "noise_sigma": args.noise,
+        "rows": rows,
+        "targets_met": targets,
+    }
+    (RESULTS / "vision.json").write_text(json.dumps(out, indent=2))
+    hdr = (f"{'video':>10} {'frames':>6} {'decode':>8} {'piml':>8} {'paper':>8} {'speedup':>7} "
+           f"{'cpu ms/f dec/piml/paper':>24} {'idle est.':>9} | "
+           f"{'piml rms':>8} {'smoothed':>8} {'paper field':>11} {'paper curve':>11} {'err ratio':>9} {'masked':>6}")
+    print(f"frames/s (median of {args.repeats}, decoding included) and RMS error [px] against the truth; "
+          f"noise sigma {args.noise:g}, mp4v; load average {load_before[0]:.1f} -> {load_after[0]:.1f} on "
+          f"{os.cpu_count()} cores")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        c = r["cpu_ms_per_frame"]
+        cpu_txt = f"{c['decode']:.2f}/{c['piml']:.2f}/{c['paper']:.1f}"
+        print(f"{r['size']:>10} {r['frames']:>6} {r['decode_fps']:>8.0f} {r['piml_fps']:>8.0f} {r['paper_fps']:>8.1f} "
+              f"{r['speedup']:>6.1f}x {cpu_txt:>24} {r['piml_fps_idle_estimate']:>9.0f} | {r['piml']['rms_field_px']:>8.3f} {r['piml_smoothed']['rms_field_px']:>8.3f} "
+              f"{r['paper']['rms_field_px']:>11.2f} {r['paper']['rms_curve_px']:>11.2f} "
+              f"{r['error_ratio_curve']:>9.3f} {r['piml']['masked_fraction']:>6.3f}")
+    for k, v in targets.items():
+        print(f"  target {k}: {'met' if v else 'NOT met'}")
+    print(f"wrote {RESULTS / 'vision.json'} and {RESULTS / 'vision.png'}")
+
+
+if __name__ == "__main__":
+    main()
