@@ -195,7 +195,7 @@ def main() -> None:
             rr = render_video(fld, video, RenderConfig(width=w, height=h, noise_sigma=args.noise, seed=1))
             render_s = time.perf_counter() - t0
             cfg = ExtractConfig(length_m=LENGTH)
-            dec, ours, theirs, cpu = [], [], [], {"decode": [], "piml": [], "paper": []}
+            dec, ours, theirs, cpu = [], [], [], {"decode": [], "piml": [], "piml_work": [], "paper": []}
             res = paper_pts = None
             n = rr.n_frames
             for _ in range(args.repeats):  # interleaved, so that changing load hits all three alike
@@ -205,6 +205,7 @@ def main() -> None:
                 res, _, c = timed(extract_video, video, cfg)
                 ours.append(res.processing_fps)
                 cpu["piml"].append(1e3 * c / n)
+                cpu["piml_work"].append(res.cpu_ms_per_frame)
                 (paper_pts, fps_p), _, c = timed(paper_pipeline, video)
                 theirs.append(fps_p)
                 cpu["paper"].append(1e3 * c / n)
@@ -227,11 +228,11 @@ def main() -> None:
                 "diameter_px": rr.geometry.diameter_px,
             }
             row["speedup"] = row["piml_fps"] / row["paper_fps"]
-            # What two idle cores would give: decoding on one and the rest of the work on the other, each
-            # at its measured CPU cost (an estimate; the measured figures above are under shared load).
+            # What two idle cores would give: decoding in its thread on one, the rest of the work (the
+            # calling thread's CPU time) on the other, each at its measured CPU cost per frame. An
+            # estimate: the measured frame rates above are under the shared load.
             cpu_ms = row["cpu_ms_per_frame"]
-            rest = max(cpu_ms["piml"] - cpu_ms["decode"], 1e-9)
-            row["piml_fps_idle_estimate"] = 1e3 / max(cpu_ms["decode"], rest)
+            row["piml_fps_idle_estimate"] = 1e3 / max(cpu_ms["decode"], cpu_ms["piml_work"])
             row["paper_fps_idle_estimate"] = 1e3 / max(cpu_ms["decode"], cpu_ms["paper"] - cpu_ms["decode"])
             row["error_ratio_field"] = row["piml"]["rms_field_px"] / row["paper"]["rms_field_px"]
             row["error_ratio_curve"] = row["piml"]["rms_curve_px"] / row["paper"]["rms_curve_px"]
@@ -259,7 +260,7 @@ def main() -> None:
     }
     (RESULTS / "vision.json").write_text(json.dumps(out, indent=2))
     hdr = (f"{'video':>10} {'frames':>6} {'decode':>8} {'piml':>8} {'paper':>8} {'speedup':>7} "
-           f"{'cpu ms/f dec/piml/paper':>24} {'idle est.':>9} | "
+           f"{'cpu ms/f dec/work/paper':>24} {'idle est.':>9} | "
            f"{'piml rms':>8} {'smoothed':>8} {'paper field':>11} {'paper curve':>11} {'err ratio':>9} {'masked':>6}")
     print(f"frames/s (median of {args.repeats}, decoding included) and RMS error [px] against the truth; "
           f"noise sigma {args.noise:g}, mp4v; load average {load_before[0]:.1f} -> {load_after[0]:.1f} on "
@@ -268,7 +269,7 @@ def main() -> None:
     print("-" * len(hdr))
     for r in rows:
         c = r["cpu_ms_per_frame"]
-        cpu_txt = f"{c['decode']:.2f}/{c['piml']:.2f}/{c['paper']:.1f}"
+        cpu_txt = f"{c['decode']:.2f}/{c['piml_work']:.2f}/{c['paper']:.1f}"
         print(f"{r['size']:>10} {r['frames']:>6} {r['decode_fps']:>8.0f} {r['piml_fps']:>8.0f} {r['paper_fps']:>8.1f} "
               f"{r['speedup']:>6.1f}x {cpu_txt:>24} {r['piml_fps_idle_estimate']:>9.0f} | {r['piml']['rms_field_px']:>8.3f} {r['piml_smoothed']['rms_field_px']:>8.3f} "
               f"{r['paper']['rms_field_px']:>11.2f} {r['paper']['rms_curve_px']:>11.2f} "

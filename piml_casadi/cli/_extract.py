@@ -113,6 +113,7 @@ def run(args: argparse.Namespace) -> CommandResult:
         "masked_fraction": result.masked_fraction,
         "px_per_m": result.px_per_m,
         "processing_fps": result.processing_fps,
+        "cpu_ms_per_frame": result.cpu_ms_per_frame,
         "length_m": result.field.length,
         "ends_px": result.ends_px.tolist(),
         "diameter_px": result.diameter_px,

@@ -147,6 +147,9 @@ class ExtractionResult:
         Image coordinates of the sample points (NaN where masked), for drawing.
     processing_fps : float
         Frames per second of the whole extraction, decoding included.
+    cpu_ms_per_frame : float
+        CPU time per frame of the calling thread, i.e. of all the work except decoding (which runs in
+        its own thread) [ms]: what bounds the throughput when a core is free for the decoder.
     fps : float
         The recording's frame rate.
     smoothing : SmoothingResult or None
@@ -159,6 +162,7 @@ class ExtractionResult:
     diameter_px: float
     points_px: np.ndarray
     processing_fps: float
+    cpu_ms_per_frame: float
     fps: float
     smoothing: SmoothingResult | None = field(default=None, repr=False)
 
@@ -379,6 +383,7 @@ def extract_frames(
         raise ConfigError(f"`config` must be an ExtractConfig; got {type(config).__name__}.")
     _pos_or_none("fps", fps)
     t_start = time.perf_counter()
+    cpu_start = time.thread_time()
     it = iter(frames)
     try:
         first = next(it)
@@ -486,6 +491,7 @@ def extract_frames(
     finally:
         bar.close()
     elapsed = time.perf_counter() - t_start
+    cpu = time.thread_time() - cpu_start
     V = np.array(rows_v)
     OK = np.array(rows_ok)
     if not OK.any():
@@ -531,6 +537,7 @@ def extract_frames(
         diameter_px=float(diameter),
         points_px=pts,
         processing_fps=T / max(elapsed, 1e-9),
+        cpu_ms_per_frame=1e3 * cpu / T,
         fps=float(fps),
         smoothing=smoothing,
     )
