@@ -5,12 +5,15 @@ end 1 to end 2 defines ``u`` (distance along the chord from end 1, pixels) and `
 chord, pixels, positive to the left of the direction end 1 -> end 2 as seen on screen: "up" for a chord
 running left to right).
 
-The measurement samples the image in a strip that follows a prior curve ``v_prior(u)`` (the previous
-frame's centreline), one column per pixel along the chord and ``2K + 1`` rows across it, with
-``cv2.remap``. In each column the centroid across the chord of a soft colour score is the band's
-centre: the coil is a projected helix seen side on, so its band is symmetric about the centreline.
-Per sample position along the chord, a weighted local quadratic fit over the columns within one
-diameter averages out the coil's stripes without the bias a plain average has on a curved band.
+The tracker's measurement (:func:`measure_scanlines`) gathers, with a nearest-pixel ``cv2.remap``, a
+strip of ``2K + 1`` whole pixels along each image column (row, for a chord closer to vertical) around a
+prior curve (the previous frame's centreline). In each column the centroid of a soft colour score is
+the band's centre: the coil is a projected helix seen side on, so its band is symmetric about the
+centreline. The centres are then expressed in chord coordinates, and per sample position along the
+chord a weighted local quadratic fit over the columns within one diameter (:func:`fit_samples`)
+averages out the coil's stripes without the bias a plain average has on a curved band.
+:func:`measure_columns` does the same across the chord itself (bilinear sampling), for locating the
+ends.
 """
 
 from __future__ import annotations
@@ -23,7 +26,17 @@ import numpy as np
 from .._errors import DataError
 from ._segment import ColourRange
 
-__all__ = ["Chord", "ColumnProfile", "measure_columns", "measure_scanlines", "fit_samples", "coarse_mask", "mask_centres", "coarse_curve", "find_ends"]
+__all__ = [
+    "Chord",
+    "ColumnProfile",
+    "measure_columns",
+    "measure_scanlines",
+    "fit_samples",
+    "coarse_mask",
+    "mask_centres",
+    "coarse_curve",
+    "find_ends",
+]
 
 
 @dataclass(frozen=True)
@@ -417,11 +430,12 @@ def find_ends(
 ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """Locate the two ends of the band in one frame with sub-pixel accuracy.
 
-    The rough ends (extremes of the cleaned mask along its principal axis) define a provisional chord,
-    extended a little beyond each end. Along it the band's visible extent per column ramps from zero to
-    its full value at each end; the end lies where it reaches one half (linear interpolation between
-    columns). Across the chord, each end is where a straight line fitted to the column centroids next
-    to it meets it: a string's curvature vanishes at a fixed end. Two rounds.
+    The rough ends (extremes of the cleaned half-resolution mask along its principal axis) define a
+    provisional chord, extended a little beyond each end. Along it, each column's summed redness
+    ``R - (G + B) / 2`` (linear in the pixel colours, so linear in the coverage of a mixed pixel) ramps
+    from the background's level to the band's at each end; the end lies where it is half-way (linear
+    interpolation between columns). Across the chord, each end is where a straight line fitted to the
+    column centroids next to it meets it: a string's curvature vanishes at a fixed end. Two rounds.
 
     Returns
     -------
@@ -482,8 +496,8 @@ def find_ends(
             level = 0.5 * (inside + outside)
             if not inside > outside:
                 return None
-            j = i0 - 2 + int(np.nonzero(r[i0 - 2 : i0 + 3] >= level)[0][0]) if (r[i0 - 2 : i0 + 3] >= level).any() else i0
-            j = max(j, 1)
+            hits = np.nonzero(r[i0 - 2 : i0 + 3] >= level)[0]
+            j = max(1, i0 - 2 + int(hits[0])) if hits.size else i0
             r0, r1 = r[j - 1], r[j]
             frac = float(np.clip((level - r0) / max(r1 - r0, 1e-9), 0.0, 1.0))
             ui = u[order[j - 1]] + (u[order[j]] - u[order[j - 1]]) * frac
