@@ -189,6 +189,27 @@ def test_whole_frames_occluded_are_masked(field):
     assert _rms_px(res, field, geo.px_per_m) <= 0.3
 
 
+def test_spring_hidden_in_the_first_frames(field):
+    """The ends are found in the first good frames; the frames before them come back masked."""
+    cfg = RenderConfig(width=320, height=180, occlude=(0, 9), occluder_span=(0.0, 1.0))
+    geo = scene_geometry(field, cfg)
+    res = extract_frames(list(render_frames(field, cfg)), ExtractConfig(length_m=LENGTH), fps=226.0)
+    assert not res.field.mask[:9].any() and res.field.mask[9:].all()
+    np.testing.assert_allclose(res.ends_px, geo.ends_px, atol=0.5)
+    assert _rms_px(res, field, geo.px_per_m) <= 0.3
+
+
+def test_frame_reader_stops_early(noisy_video):
+    from piml_casadi.vision import FrameReader
+
+    with FrameReader(noisy_video[0], queue_size=2) as reader:
+        for i, frame in enumerate(reader):
+            assert frame.shape == (360, 640, 3)
+            if i == 3:
+                break
+    assert not reader._thread.is_alive()
+
+
 # --------------------------------------------------------------------------- errors write nothing
 
 

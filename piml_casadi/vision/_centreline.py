@@ -225,8 +225,7 @@ def measure_scanlines(
     if blur:
         strip = cv2.GaussianBlur(strip, (1, 3), 0)
     w = colour.score(strip).astype(np.float32)
-    m0 = w.sum(axis=0)
-    m1, m2 = np.stack([kf, kf * kf]) @ w
+    m0, m1, m2 = _moment_rows(kf) @ w
     with np.errstate(invalid="ignore", divide="ignore"):
         c = m1 / m0
         var = m2 / m0 - c * c
@@ -248,6 +247,11 @@ def measure_scanlines(
 
 
 _ALONG_CACHE: dict[tuple[int, int, int, int], np.ndarray] = {}
+
+
+def _moment_rows(kf: np.ndarray) -> np.ndarray:
+    """Rows (1, k, k^2): one matrix product gives a strip's zeroth, first and second moments."""
+    return np.stack([np.ones_like(kf), kf, kf * kf])
 
 
 def _along_map(scan: np.ndarray, half: int) -> np.ndarray:
