@@ -199,6 +199,21 @@ def test_spring_hidden_in_the_first_frames(field):
     assert _rms_px(res, field, geo.px_per_m) <= 0.3
 
 
+@pytest.mark.parametrize("box", [(10, 10, 60, 40), (300, 320, 80, 30), (580, 150, 50, 60), (200, 20, 200, 60)])
+def test_compact_red_objects_are_ignored(field, box):
+    """A red blob elsewhere in the frame (a cup, a sleeve) is not part of an elongated obstacle."""
+    cfg = RenderConfig(width=640, height=360)
+    geo = scene_geometry(field, cfg)
+    frames = []
+    for fr in render_frames(field, cfg):
+        x, y, w, h = box
+        cv2.rectangle(fr, (x, y), (x + w, y + h), (30, 30, 200), -1)
+        frames.append(fr)
+    res = extract_frames(frames, ExtractConfig(length_m=LENGTH), fps=226.0)
+    np.testing.assert_allclose(res.ends_px, geo.ends_px, atol=0.5)
+    assert _rms_px(res, field, geo.px_per_m) <= 0.3 and res.masked_fraction == 0.0
+
+
 def test_frame_reader_stops_early(noisy_video):
     from piml_casadi.vision import FrameReader
 

@@ -376,22 +376,34 @@ def coarse_curve(points: np.ndarray, chord: Chord, u: np.ndarray) -> np.ndarray 
     return np.interp(u, pu[order], pv[order])
 
 
-def largest_components(mask: np.ndarray, *, keep_fraction: float = 0.15, min_area: int = 30) -> np.ndarray:
-    """Binary mask of the connected components at least ``keep_fraction`` of the largest one's area."""
+def largest_components(
+    mask: np.ndarray, *, keep_fraction: float = 0.15, min_area: int = 30, min_elongation: float = 4.0
+) -> np.ndarray:
+    """Binary mask of the elongated connected components at least ``keep_fraction`` of the largest one's area.
+
+    A component is elongated when its bounding box is at least ``min_elongation`` times longer than
+    wide, or it fills less than a quarter of its bounding box (a thin band at an angle). Compact blobs
+    of the colour (a cup, a patch of clothing) are dropped; the obstacle, or its pieces between
+    occluders, are kept.
+    """
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
         return np.zeros_like(mask)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    big = int(areas.max())
-    if big < min_area:
+    w = stats[1:, cv2.CC_STAT_WIDTH].astype(float)
+    h = stats[1:, cv2.CC_STAT_HEIGHT].astype(float)
+    areas = stats[1:, cv2.CC_STAT_AREA].astype(float)
+    elongated = (np.maximum(w, h) >= min_elongation * np.minimum(w, h)) | (areas < 0.25 * w * h)
+    elongated &= areas >= min_area
+    if not elongated.any():
         return np.zeros_like(mask)
+    big = float(areas[elongated].max())
     keep = np.zeros(n, np.uint8)
-    keep[1:][areas >= max(min_area, keep_fraction * big)] = 255
+    keep[1:][elongated & (areas >= keep_fraction * big)] = 255
     return keep[labels]
 
 
 def clean_mask(score: np.ndarray, *, min_area: int = 30) -> np.ndarray:
-    """Hard mask of a score image: threshold at one half, open (3 x 3), keep the large components."""
+    """Hard mask of a score image: threshold at one half, open (3 x 3), keep the large elongated components."""
     mask = np.where(score >= 128, np.uint8(255), np.uint8(0))
     mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     return largest_components(mask, min_area=min_area)
