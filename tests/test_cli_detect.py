@@ -48,7 +48,9 @@ def test_detect_json_in_distribution(stick_npz: Path, capsys: pytest.CaptureFixt
     data = json.loads(out)
     assert set(data) == KEYS
     assert data["ood"] is False and data["first_ood_frame"] is None
-    assert data["delta"] == 0.05 and data["calibration_size"] == 1000
+    from piml_casadi.nominal import load_nominal
+
+    assert data["delta"] == 0.05 and data["calibration_size"] == load_nominal().meta["calibration"]["n_trajectories"]
     assert len(data["windows"]) == 114 - 14  # 0.5 s at 226 fps = 114 frames, windows of 15
     assert data["flags"] == sum(w["flag"] for w in data["windows"])
     assert data["windows"][0]["start_frame"] == 0 and data["windows"][0]["end_frame"] == 14

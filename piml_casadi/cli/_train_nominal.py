@@ -13,7 +13,7 @@ __all__ = ["register"]
 
 # Defaults shown in --help; they are TrainConfig's (tests check that they agree). Kept literal so that
 # building the parser does not import torch.
-HELP_DEFAULTS = {"trajectories": 221, "epochs": 20, "calibration": 1000, "hidden": 64, "layers": 1, "seed": 0}
+HELP_DEFAULTS = {"trajectories": 221, "epochs": 20, "calibration": 5000, "hidden": 64, "layers": 1, "seed": 0}
 
 
 def register(subparsers: Any) -> None:

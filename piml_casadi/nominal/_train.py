@@ -47,7 +47,10 @@ class TrainConfig:
         frames of 100 points, the size of the paper's D0.
     n_validation, n_calibration, n_test : int
         Held-out trajectories for the loss curve, the conformal calibration (>= 1) and the recorded
-        held-out error.
+        held-out error. The false-alarm rate given one calibration set is random, Beta(K + 1 - k, k)
+        distributed around at most delta; with the default K = 5000 its standard deviation at delta = 0.01 is
+        0.0014 (0.003 with K = 1000, where a measured draw gave 0.02), and 5000 streams support a
+        switch_delta down to 2e-4.
     epochs : int
         Passes over all training windows.
     batch_size : int
@@ -65,7 +68,7 @@ class TrainConfig:
 
     n_trajectories: int = 221
     n_validation: int = 20
-    n_calibration: int = 1000
+    n_calibration: int = 5000
     n_test: int = 20
     epochs: int = 20
     batch_size: int = 512
