@@ -245,3 +245,13 @@ def test_shipped_monitor_stick_in_distribution_and_string_ood() -> None:
 def test_monitor_other_run_length_needs_recompute() -> None:
     with pytest.raises(ConfigError, match="recompute"):
         load_monitor(config=MonitorConfig(run_length=7))
+
+
+def test_recomputed_calibration_equals_stored(tiny_dir: Path) -> None:
+    stored = load_monitor(tiny_dir, config=MonitorConfig(delta=0.2, switch_delta=0.2))
+    again = load_monitor(tiny_dir, config=MonitorConfig(delta=0.2, switch_delta=0.2), recompute=True)
+    # same seeds and model; training scored with 1 torch thread, this process may use 2, so float32 sums
+    # can differ in the last bits: rtol 1e-5 covers that and nothing else
+    np.testing.assert_allclose(again.calibration.scores, stored.calibration.scores, rtol=1e-5)
+    np.testing.assert_allclose(again.switch.statistics, stored.switch.statistics, rtol=1e-5)
+    assert again.switch.horizon == stored.switch.horizon

@@ -47,7 +47,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", default=None, metavar="DIR", help="model directory (default: the shipped models/)")
     p.add_argument(
         "--recompute-calibration", action="store_true",
-        help="recompute the calibration scores from the recorded calibration trajectories (about a minute)",
+        help="recompute the calibration scores from the recorded calibration trajectories (minutes)",
     )
     p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores against threshold over time")
     add_json_flag(p)
