@@ -1,8 +1,8 @@
 """Benchmark: camera to deflection field, this package's extractor against the paper-style pipeline.
 
 Renders a simulated plucked string (``piml_casadi.sim``) with the synthetic camera at 1280 x 720 and
-1920 x 1080 (sensor noise sigma 8, mp4v compression) into a temporary folder, then times and scores, in
-one run and side by side:
+1920 x 1080 (sensor noise sigma 8, and at 1280 x 720 also sigma 3; mp4v compression) into a temporary
+folder, then times and scores, in one run and side by side:
 
 * ``decode``: decoding alone (OpenCV, the floor of any pipeline reading the file);
 * ``piml``: :func:`piml_casadi.vision.extract_video` (threaded decoding, strip around the previous
@@ -181,18 +181,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
     ap.add_argument("--repeats", type=int, default=3, help="timing repeats, median reported (default 3)")
-    ap.add_argument("--noise", type=float, default=8.0, help="sensor noise sigma, 8-bit levels (default 8)")
+    ap.add_argument(
+        "--noise", default="8,3",
+        help="sensor noise sigmas, 8-bit levels, comma-separated (default 8,3): all at 1280 x 720, the first "
+             "at 1920 x 1080 too. Strong noise makes the mp4 stream several times larger and its decoding "
+             "slower, so the lower level shows the throughput on a typical recording.",
+    )
     args = ap.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
     fld = simulate_string(StringConfig(n_points=20, fps=FPS, duration=(args.frames - 1) / FPS, seed=0)).clean
     load_before = os.getloadavg()
     rows = []
     fig_done = False
+    noises = [float(v) for v in str(args.noise).split(",")]
+    cases = [(SIZES[0], n) for n in noises] + [(size, noises[0]) for size in SIZES[1:]]
     with tempfile.TemporaryDirectory(prefix="piml-vision-bench-") as tmp:
-        for w, h in SIZES:
-            video = Path(tmp) / f"spring_{w}x{h}.mp4"
+        for (w, h), noise in cases:
+            video = Path(tmp) / f"spring_{w}x{h}_noise{noise:g}.mp4"
             t0 = time.perf_counter()
-            rr = render_video(fld, video, RenderConfig(width=w, height=h, noise_sigma=args.noise, seed=1))
+            rr = render_video(fld, video, RenderConfig(width=w, height=h, noise_sigma=noise, seed=1))
             render_s = time.perf_counter() - t0
             cfg = ExtractConfig(length_m=LENGTH)
             dec, ours, theirs, cpu = [], [], [], {"decode": [], "piml": [], "piml_work": [], "paper": []}
@@ -212,6 +219,8 @@ def main() -> None:
             smooth = extract_video(video, ExtractConfig(length_m=LENGTH, smooth=True))
             row = {
                 "size": f"{w}x{h}",
+                "noise_sigma": noise,
+                "video_bytes_per_frame": video.stat().st_size / rr.n_frames,
                 "frames": rr.n_frames,
                 "render_s": render_s,
                 "decode_fps": statistics.median(dec),
@@ -242,9 +251,13 @@ def main() -> None:
                 fig_done = True
     load_after = os.getloadavg()
     first = rows[0]
+    typical = rows[len(noises) - 1]  # 1280 x 720 at the last (lowest) noise level
     targets = {
         "realtime_1280x720 (piml_fps >= 226, measured under the shared load)": first["piml_fps"] >= 226.0,
         "realtime_1280x720 (idle 2-core estimate >= 226)": first["piml_fps_idle_estimate"] >= 226.0,
+        f"realtime_1280x720 at noise {typical['noise_sigma']:g} (measured >= 226)": typical["piml_fps"] >= 226.0,
+        f"realtime_1280x720 at noise {typical['noise_sigma']:g} (idle estimate >= 226)":
+            typical["piml_fps_idle_estimate"] >= 226.0,
         "speedup_1280x720 (>= 3x paper)": first["speedup"] >= 3.0,
         "error_1280x720 (<= 1/3 paper, field)": first["error_ratio_field"] <= 1.0 / 3.0,
         "error_1280x720 (<= 1/3 paper, curve)": first["error_ratio_curve"] <= 1.0 / 3.0,
@@ -254,23 +267,23 @@ def main() -> None:
         "command": "benchmarks/vision.py " + " ".join(f"--{k} {v}" for k, v in vars(args).items()),
         "machine": {"cpus": os.cpu_count(), "load_avg_before": load_before, "load_avg_after": load_after,
                     "python": platform.python_version(), "opencv": cv2.__version__},
-        "noise_sigma": args.noise,
+        "noise_sigmas": noises,
         "rows": rows,
         "targets_met": targets,
     }
     (RESULTS / "vision.json").write_text(json.dumps(out, indent=2))
-    hdr = (f"{'video':>10} {'frames':>6} {'decode':>8} {'piml':>8} {'paper':>8} {'speedup':>7} "
+    hdr = (f"{'video':>10} {'noise':>5} {'frames':>6} {'decode':>8} {'piml':>8} {'paper':>8} {'speedup':>7} "
            f"{'cpu ms/f dec/work/paper':>24} {'idle est.':>9} | "
            f"{'piml rms':>8} {'smoothed':>8} {'paper field':>11} {'paper curve':>11} {'err ratio':>9} {'masked':>6}")
     print(f"frames/s (median of {args.repeats}, decoding included) and RMS error [px] against the truth; "
-          f"noise sigma {args.noise:g}, mp4v; load average {load_before[0]:.1f} -> {load_after[0]:.1f} on "
+          f"mp4v; load average {load_before[0]:.1f} -> {load_after[0]:.1f} on "
           f"{os.cpu_count()} cores")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         c = r["cpu_ms_per_frame"]
         cpu_txt = f"{c['decode']:.2f}/{c['piml_work']:.2f}/{c['paper']:.1f}"
-        print(f"{r['size']:>10} {r['frames']:>6} {r['decode_fps']:>8.0f} {r['piml_fps']:>8.0f} {r['paper_fps']:>8.1f} "
+        print(f"{r['size']:>10} {r['noise_sigma']:>5g} {r['frames']:>6} {r['decode_fps']:>8.0f} {r['piml_fps']:>8.0f} {r['paper_fps']:>8.1f} "
               f"{r['speedup']:>6.1f}x {cpu_txt:>24} {r['piml_fps_idle_estimate']:>9.0f} | {r['piml']['rms_field_px']:>8.3f} {r['piml_smoothed']['rms_field_px']:>8.3f} "
               f"{r['paper']['rms_field_px']:>11.2f} {r['paper']['rms_curve_px']:>11.2f} "
               f"{r['error_ratio_curve']:>9.3f} {r['piml']['masked_fraction']:>6.3f}")
