@@ -114,6 +114,20 @@ def test_tilted_chord(field, tilt):
     np.testing.assert_allclose(res.ends_px, geo.ends_px, atol=0.5)
 
 
+def test_vertical_chord(field):
+    """Frames turned a quarter clockwise: the chord is vertical and image rows are scanned instead."""
+    cfg = RenderConfig(width=480, height=270)
+    geo = scene_geometry(field, cfg)
+    frames = [cv2.rotate(f, cv2.ROTATE_90_CLOCKWISE) for f in render_frames(field, cfg)]
+    res = extract_frames(frames, ExtractConfig(length_m=LENGTH), fps=226.0)
+    # Rotating (x, y) -> (H - 1 - y, x): the left end goes to the top (end 1) and "up" goes to the
+    # right, which is the positive side of a top-to-bottom chord, so the deflection is unchanged.
+    h = cfg.height
+    ends = np.stack([h - 1 - geo.ends_px[:, 1], geo.ends_px[:, 0]], axis=1)
+    np.testing.assert_allclose(res.ends_px, ends, atol=0.5)
+    assert _rms_px(res, field, geo.px_per_m) <= 0.3
+
+
 def test_given_ends_and_pixel_scale(field):
     cfg = RenderConfig(width=640, height=360)
     geo = scene_geometry(field, cfg)
