@@ -25,6 +25,12 @@ from .sim import (
     simulate_string as simulate_string,
     stick_dataset as stick_dataset,
 )
+from .vision import (
+    ExtractConfig as ExtractConfig,
+    RenderConfig as RenderConfig,
+    extract_video as extract_video,
+    render_video as render_video,
+)
 
 __version__ = "0.1.0"
 
@@ -34,20 +40,24 @@ __all__ = [
     "ConformalMonitor",
     "DataError",
     "DeflectionField",
+    "ExtractConfig",
     "FieldError",
     "FieldFileError",
     "ModelFileError",
     "MonitorConfig",
     "PimlError",
     "RecordingError",
+    "RenderConfig",
     "StickConfig",
     "StringConfig",
     "StringDensity",
     "TrackedPoints",
     "calibrate_band",
+    "extract_video",
     "import_points",
     "nmse",
     "read_points",
+    "render_video",
     "simulate_stick",
     "simulate_string",
     "stick_dataset",
