@@ -105,6 +105,10 @@ class StringPDE:
         ``(R e)_p = c e_p`` or ``(R e)_p = -c d2/dz2 e_p``.
     c : float
         Damping coefficient (>= 0).
+    force : float
+        Uniform body force per unit mass acting on ``p`` (gravity through the input port), so that
+        ``p_t = d/dz e_q - (R e)_p + force``. The supplied power ``dz sum(e_p) force`` then enters the
+        balance: ``dH/dt = -dissipation + supply`` (see :meth:`supply`).
     """
 
     def __init__(
@@ -115,6 +119,7 @@ class StringPDE:
         length: float,
         damping: Damping = "structural",
         c: float = 0.0,
+        force: float = 0.0,
     ) -> None:
         if int(n_points) < 3:
             raise ConfigError(f"`n_points` must be >= 3 (two fixed ends and an interior node); got {n_points}.")
@@ -130,6 +135,9 @@ class StringPDE:
         self.length = float(length)
         self.damping: Damping = damping
         self.c = float(c)
+        if not np.isfinite(force):
+            raise ConfigError(f"`force` must be finite; got {force}.")
+        self.force = float(force)
         self.dz = self.length / (self.n_points - 1)
         self.z = np.linspace(0.0, self.length, self.n_points)
         n = self.n_points
@@ -200,7 +208,7 @@ class StringPDE:
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
         """Right-hand side ``dx/dt = (J - R) e`` for one state or a batch ``x[..., 2N-3]``."""
         e_p, e_q = self.efforts(x)
-        dp = -e_q @ self.G - e_p @ self.R  # -G^T e_q - R e_p (R symmetric), batched on the last axis
+        dp = -e_q @ self.G - e_p @ self.R + self.force  # -G^T e_q - R e_p + f (R symmetric), batched
         dq = e_p @ self.G.T
         return np.concatenate([dp, dq], axis=-1)
 
@@ -216,6 +224,11 @@ class StringPDE:
         """Dissipated power ``dz e_p^T R e_p >= 0``, so that ``dH/dt = -dissipation``."""
         e_p, _ = self.efforts(x)
         return self.dz * np.einsum("...i,ij,...j->...", e_p, self.R, e_p)
+
+    def supply(self, x: np.ndarray) -> np.ndarray:
+        """Power supplied by the body force, ``dz sum_i e_p,i force`` (zero without a force)."""
+        e_p, _ = self.efforts(x)
+        return self.dz * self.force * e_p.sum(axis=-1)
 
     # ------------------------------------------------------------------ integration
     def solve(

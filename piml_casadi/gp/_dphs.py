@@ -1,0 +1,585 @@
+"""GP-dPHS: one Gaussian process on the energy density h(p, q), constrained by the string's dPHS.
+
+Form used: the **discrete operator form** (DESIGN.md section 4). Derivative data come from a
+:class:`FieldGP` on s(t, z): at ``n_slices`` times and ``n_nodes`` evenly spaced positions (the
+paper's augmentation ``N_e >> N_z``) we take the closed-form posterior means
+
+    p = s_t,  q = s_z,  p_t = s_tt,  q_t = s_tz.
+
+At each interior node the dPHS with second-order central differences ``D`` reads
+
+    q_t = D e_p,       p_t = D e_q + c S e_p,
+
+with ``e = grad h(p, q)`` at the nodes and ``S = -I`` (viscous damping, ``(R e)_p = c e_p``) or
+``S = d2/dz2`` (structural damping, ``(R e)_p = -c d2/dz2 e_p``). With ``h ~ GP(0, k_SE)`` the gradients
+at all nodes are jointly Gaussian with the gradient-gradient kernel ``d_x d_x'^T k``, so the data are
+``y = M(c) g + noise`` and ``Cov(y) = M K_gg M^T + Sigma``: the physics-informed kernel
+``(J - R) d_x k d_x'^T (J - R)^T`` in discrete form. Why this form: it needs only second derivatives of
+``k`` (the local form needs fourth), it uses the same operator as the forecasting solver, and ``c``
+enters ``M`` linearly, so it is one more kernel hyperparameter learned by the marginal likelihood.
+``Sigma`` is the field GP's posterior variance of each derived value plus a learned noise per equation.
+
+Hyperparameters (``sigma_f2``, the two length scales, the two noise levels and ``c = exp(log c) >= 0``,
+which keeps the model passive by construction) minimise the negative log marginal likelihood with
+L-BFGS (scipy) with the analytic gradient of the evidence, jitter on the diagonal.
+
+Posterior: ``alpha = C^-1 y``, ``beta = M^T alpha``; the mean density is the closed-form expansion
+``mu_h(x) = sum_i k(x, x_i) (x - x_i)^T Lambda^-1 beta_i`` (:class:`SEGradientExpansion`), its
+variance ``sigma_f2 - k_hy C^-1 k_hy^T`` with ``k_hy = M d_x' k(x, X)``. Pathwise samples
+``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` a random-Fourier-feature prior draw are again
+closed form (:class:`SampleDensity`). ``h`` is identified up to an additive constant.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import zipfile
+from pathlib import Path
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import sparse
+from scipy.linalg import cho_solve
+from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
+
+from .._errors import ConfigError, DataError, ModelFileError
+from .._io import atomic_write_with
+from ..field import DeflectionField
+from ..pde import DAMPING_STRUCTURES, StringPDE
+from ._expansion import RandomFourierFunction, SampleDensity, SEGradientExpansion
+from ._field_gp import FieldGP, FieldGPConfig
+
+__all__ = ["GPdPHS", "GPdPHSConfig", "DerivativeData", "save_model", "load_model"]
+
+DampingChoice = Literal["auto", "viscous", "structural"]
+_NOISE_NAMES = ("log_n_qt", "log_n_pt", "log_n_v")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GPdPHSConfig:
+    """Options of :class:`GPdPHS`.
+
+    Parameters
+    ----------
+    damping : {"auto", "viscous", "structural"}
+        Damping structure; ``"auto"`` fits both and keeps the one with the higher evidence.
+    n_slices : int
+        Number of time instants (evenly spread over the training frames) that supply derivative data.
+    n_opt_slices : int
+        Number of those slices (evenly chosen) on which the hyperparameters are optimised; the posterior
+        then conditions on all ``n_slices``. The derivative data are highly redundant, and the evidence
+        of a dozen slices already pins six hyperparameters, at a fraction of the cost.
+    n_nodes : int
+        Number of evenly spaced positions per time instant (including the ends) for the operator.
+    edge_frames : int
+        Frames skipped at each end of the training window, where the field GP's derivatives are least
+        certain.
+    max_iter : int
+        L-BFGS iterations for the marginal likelihood.
+    n_features : int
+        Random Fourier features per pathwise sample.
+    jitter : float
+        Relative jitter added to the Gram diagonal.
+    field_gp : FieldGPConfig
+        Options of the field GP that supplies the derivative data.
+    """
+
+    damping: DampingChoice = "auto"
+    n_slices: int = 28
+    n_opt_slices: int = 12
+    n_nodes: int = 30
+    edge_frames: int = 3
+    max_iter: int = 200
+    n_features: int = 2000
+    jitter: float = 1e-8
+    field_gp: FieldGPConfig = FieldGPConfig()
+
+    def __post_init__(self) -> None:
+        if self.damping not in ("auto",) + DAMPING_STRUCTURES:
+            raise ConfigError(f"`damping` must be 'auto', 'viscous' or 'structural'; got {self.damping!r}.")
+        if self.n_slices < 2:
+            raise ConfigError(f"`n_slices` must be >= 2; got {self.n_slices}.")
+        if not (2 <= self.n_opt_slices):
+            raise ConfigError(f"`n_opt_slices` must be >= 2; got {self.n_opt_slices}.")
+        if self.n_nodes < 5:
+            raise ConfigError(f"`n_nodes` must be >= 5 (central differences need interior nodes); got {self.n_nodes}.")
+        if self.edge_frames < 0:
+            raise ConfigError(f"`edge_frames` must be >= 0; got {self.edge_frames}.")
+        if self.max_iter < 1:
+            raise ConfigError(f"`max_iter` must be >= 1; got {self.max_iter}.")
+        if self.n_features < 10:
+            raise ConfigError(f"`n_features` must be >= 10; got {self.n_features}.")
+        if not (0 <= self.jitter < 1e-2):
+            raise ConfigError(f"`jitter` must be in [0, 1e-2); got {self.jitter}.")
+
+
+@dataclass(frozen=True, eq=False)
+class DerivativeData:
+    """Derivative data on ``n_slices x n_nodes`` points from a field GP.
+
+    Attributes hold arrays of shape ``(n_slices, n_nodes)``: ``p``, ``q``, ``p_t``, ``q_t`` and the
+    posterior variances ``var_p_t``, ``var_q_t``, ``var_p``; ``t`` (n_slices,) and ``z`` (n_nodes,).
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    p_t: np.ndarray
+    q_t: np.ndarray
+    var_p_t: np.ndarray
+    var_q_t: np.ndarray
+    var_p: np.ndarray
+
+    @classmethod
+    def from_field_gp(cls, gp: FieldGP, t: np.ndarray, z: np.ndarray) -> DerivativeData:
+        p, var_p = gp.predict_grid(t, z, dt=1, return_var=True)
+        q = gp.predict_grid(t, z, dz=1)
+        p_t, var_p_t = gp.predict_grid(t, z, dt=2, return_var=True)
+        q_t, var_q_t = gp.predict_grid(t, z, dt=1, dz=1, return_var=True)
+        return cls(t=t, z=z, p=p, q=q, p_t=p_t, q_t=q_t, var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p)
+
+
+def _grad_gram(X: np.ndarray, sf2: float, lengthscales: np.ndarray, parts: bool = False):
+    """Gradient-gradient SE kernel ``d_x d_x'^T k`` for all point pairs, (2n, 2n), interleaved (e_p, e_q).
+
+    With ``parts`` also returns the pieces the evidence gradient reuses: the (n, 2, n, 2) blocks, the
+    kernel values, differences ``r``, ``lambda r`` and ``lambda = 1 / l^2``.
+    """
+    lam = 1.0 / np.asarray(lengthscales, dtype=float) ** 2
+    r = X[:, None, :] - X[None, :, :]
+    k = sf2 * np.exp(-0.5 * np.einsum("ijd,d->ij", r * r, lam))
+    lr = r * lam
+    n = X.shape[0]
+    B = np.empty((n, 2, n, 2))
+    for cc in range(2):
+        for dd in range(2):
+            B[:, cc, :, dd] = ((lam[cc] if cc == dd else 0.0) - lr[..., cc] * lr[..., dd]) * k
+    K = B.reshape(2 * n, 2 * n)
+    return (K, (B, k, r, lr, lam)) if parts else K
+
+
+def _group_order(s: int, ni: int, n: int) -> np.ndarray:
+    """Row permutation from per-slice blocks ``[q_t; p_t; v]`` to grouped ``[all q_t; all p_t; all v]``."""
+    per = 2 * ni + n
+    base = np.arange(s)[:, None] * per
+    return np.concatenate([(base + np.arange(ni)).ravel(), (base + ni + np.arange(ni)).ravel(),
+                           (base + 2 * ni + np.arange(n)).ravel()])
+
+
+def _operators(n_nodes: int, dz: float, damping: str) -> tuple[np.ndarray, np.ndarray]:
+    """Central difference ``D`` and damping operator ``S`` (rows: interior nodes, columns: all nodes)."""
+    ni = n_nodes - 2
+    D = np.zeros((ni, n_nodes))
+    S = np.zeros((ni, n_nodes))
+    for r in range(ni):
+        j = r + 1
+        D[r, j - 1], D[r, j + 1] = -0.5 / dz, 0.5 / dz
+        if damping == "viscous":
+            S[r, j] = -1.0
+        else:
+            S[r, j - 1], S[r, j], S[r, j + 1] = 1.0 / dz**2, -2.0 / dz**2, 1.0 / dz**2
+    return D, S
+
+
+class GPdPHS:
+    """Gaussian-process distributed port-Hamiltonian model of a string-like obstacle.
+
+    Parameters
+    ----------
+    config : GPdPHSConfig, optional
+        Options; see :class:`GPdPHSConfig`.
+
+    Attributes
+    ----------
+    damping_ : str
+        Selected damping structure.
+    c_ : float
+        Learned damping coefficient (>= 0).
+    evidence_ : dict
+        ``{structure: {"nll": ..., "c": ...}}`` for every structure fitted.
+    sigma_f2_, lengthscales_, noise_var_ :
+        Learned kernel hyperparameters (``lengthscales_ = (l_p, l_q)``, ``noise_var_ = (q_t, p_t)``).
+    mean_ : SEGradientExpansion
+        Posterior-mean energy density (closed form).
+    field_gp_ : FieldGP
+        The field GP that supplied the derivative data.
+    length_ : float
+        Length of the obstacle [m].
+    data_ : DerivativeData
+        The derivative data the model was conditioned on.
+    """
+
+    def __init__(self, config: GPdPHSConfig | None = None) -> None:
+        self.config = config or GPdPHSConfig()
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, field: DeflectionField, *, field_gp: FieldGP | None = None) -> GPdPHS:
+        """Learn the posterior over ``h`` (and ``c``, and the damping structure) from a field.
+
+        Parameters
+        ----------
+        field : DeflectionField
+            Training frames.
+        field_gp : FieldGP, optional
+            An already fitted field GP of ``field`` (saves refitting it).
+
+        Returns
+        -------
+        GPdPHS
+            ``self``.
+        """
+        with threadpool_limits(1):  # BLAS threads oversubscribe badly when the other core is busy
+            return self._fit(field, field_gp)
+
+    def _fit(self, field: DeflectionField, field_gp: FieldGP | None) -> GPdPHS:
+        cfg = self.config
+        if field.n_frames < 2 * cfg.edge_frames + cfg.n_slices // 2 + 2:
+            raise DataError(
+                f"GP-dPHS needs more frames than {field.n_frames} for {cfg.n_slices} slices with "
+                f"{cfg.edge_frames} edge frames; give more training frames or lower `n_slices`."
+            )
+        self.field_gp_ = field_gp if field_gp is not None else FieldGP(cfg.field_gp).fit(field)
+        self.length_ = field.length
+        self.z0_ = float(field.z[0])
+        e = cfg.edge_frames
+        t_sl = np.linspace(field.t[e], field.t[field.n_frames - 1 - e], cfg.n_slices)
+        z_n = np.linspace(field.z[0], field.z[-1], cfg.n_nodes)
+        self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n)
+        structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
+        fits = {s: self._fit_structure(s) for s in structures}
+        self.evidence_ = {s: {"nll": f["nll"], "c": f["c"]} for s, f in fits.items()}
+        best = min(fits, key=lambda s: fits[s]["nll"])
+        self._set_posterior(best, fits[best])
+        return self
+
+    def _design(self, damping: str, slices: np.ndarray) -> dict:
+        """Operator ``M(c) = M0 + c M1`` (sparse), data ``y`` and their field-GP variances.
+
+        Rows, per time slice: ``q_t = D e_p`` and ``p_t = D e_q + c S e_p - g`` at the interior nodes, and
+        the kinematic relation ``e_p = s_t = p`` at every node (unit mass density: the velocity is the
+        effort of the momentum). The last pins the p-dependence of ``h``, which the balance equations
+        alone leave free up to ``h + a p``, and carries the fixed-end condition ``e_p = 0`` at the ends.
+        ``g`` is a constant body force (gravity, entering through the input port), which makes the
+        static sag of a hanging obstacle part of the model rather than an error.
+        """
+        d = self.data_
+        n = d.z.size
+        s = slices.size
+        ni = n - 2
+        dz = float(d.z[1] - d.z[0])
+        D, S = (sparse.csr_matrix(A) for A in _operators(n, dz, damping))
+        ep = sparse.csr_matrix((np.ones(n), (np.arange(n), 2 * np.arange(n))), shape=(n, 2 * n))
+        eq = sparse.csr_matrix((np.ones(n), (np.arange(n), 2 * np.arange(n) + 1)), shape=(n, 2 * n))
+        zero = sparse.csr_matrix((ni, 2 * n))
+        blk0 = sparse.vstack([D @ ep, D @ eq, ep])  # per slice: [q_t; p_t; v] rows
+        blk1 = sparse.vstack([zero, S @ ep, sparse.csr_matrix((n, 2 * n))])
+        eye = sparse.identity(s, format="csr")
+        perm = _group_order(s, ni, n)
+        M0 = sparse.kron(eye, blk0, format="csr")[perm]
+        M1 = sparse.kron(eye, blk1, format="csr")[perm]
+        # Gauge row: zero stress at zero strain and velocity, e_q(0, 0) = 0. h + a q is invisible to the
+        # dynamics (d/dz of a constant stress vanishes), so without it e_q carries an arbitrary offset.
+        n_g = 2 * s * n
+        gauge0 = sparse.csr_matrix(([1.0], ([0], [n_g + 1])), shape=(1, n_g + 2))
+        M0 = sparse.vstack([sparse.hstack([M0, sparse.csr_matrix((M0.shape[0], 2))]), gauge0], format="csr")
+        M1 = sparse.vstack([sparse.hstack([M1, sparse.csr_matrix((M1.shape[0], 2))]),
+                            sparse.csr_matrix((1, n_g + 2))], format="csr")
+        X = np.stack([d.p[slices].ravel(), d.q[slices].ravel()], axis=1)
+        X = np.vstack([X, np.zeros((1, 2))])
+        y = np.concatenate([d.q_t[slices, 1:-1].ravel(), d.p_t[slices, 1:-1].ravel(), d.p[slices].ravel(), [0.0]])
+        var = np.concatenate([d.var_q_t[slices, 1:-1].ravel(), d.var_p_t[slices, 1:-1].ravel(),
+                              d.var_p[slices].ravel(), [0.0]])
+        groups = np.repeat([0, 1, 2, 3], [s * ni, s * ni, s * n, 1])
+        return {"M0": M0, "M1": M1, "X": X, "y": y, "var": var, "groups": groups}
+
+    def _initial(self, des: dict) -> np.ndarray:
+        # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
+        # that the prior gradient std matches the spread of the data; noise a small share of each
+        # equation's spread; no damping and no body force to start.
+        X, y, groups = des["X"], des["y"], des["groups"]
+        sp, sq = X.std(axis=0) + 1e-12
+        lp, lq = 3 * sp, 3 * sq
+        noise = [math.log(1e-3 * np.var(y[groups == g]) + 1e-30) for g in range(3)]
+        return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0])
+
+    def _nll(self, theta: np.ndarray, des: dict, with_grad: bool = True) -> tuple[float, np.ndarray] | dict:
+        """Negative log marginal likelihood and its analytic gradient in ``theta``.
+
+        ``theta = (log sigma_f2, log l_p, log l_q, log c, log n_qt, log n_pt, log n_v, g)``. With
+        ``W = C^-1 - alpha alpha^T`` every kernel derivative is ``0.5 tr(W dC)``, and since
+        ``C = M K M^T + Sigma`` that is a sum over ``G = M^T W M`` times ``dK`` elementwise.
+        """
+        sf2, lp, lq, c = np.exp(theta[:4])
+        noise = np.exp(theta[4:7])
+        g = theta[7]
+        X, groups = des["X"], des["groups"]
+        M = des["M0"] + c * des["M1"]
+        K, (B, k, r, lr, lam) = _grad_gram(X, sf2, np.array([lp, lq]), parts=True)
+        n = X.shape[0]
+        MK = np.asarray((M @ K))
+        C = np.asarray((M @ MK.T).T)
+        C = 0.5 * (C + C.T)
+        C[np.diag_indices_from(C)] += des["var"] + np.append(noise, des["gauge_var"])[groups] + des["jitter"]
+        resid = des["y"] - np.where(groups == 1, -g, 0.0)
+        try:
+            L = np.linalg.cholesky(C)
+        except np.linalg.LinAlgError:
+            return (1e25, np.zeros_like(theta)) if with_grad else {"ok": False}
+        alpha = cho_solve((L, True), resid)
+        nll = 0.5 * resid @ alpha + np.log(np.diag(L)).sum() + 0.5 * resid.size * math.log(2 * math.pi)
+        if not with_grad:
+            return {"ok": True, "nll": float(nll), "C": C, "L": L, "alpha": alpha, "M": M, "K": K}
+        W = cho_solve((L, True), np.eye(C.shape[0])) - np.outer(alpha, alpha)
+        MtW = np.asarray(M.T @ W)
+        G = np.asarray((M.T @ MtW.T).T)  # M^T W M
+        grad = np.zeros_like(theta)
+        grad[0] = 0.5 * np.sum(G * K)
+        G4 = G.reshape(n, 2, n, 2)
+        for e in range(2):
+            re2 = lam[e] * r[..., e] ** 2  # d log k / d log l_e
+            total = 0.0
+            for cc in range(2):
+                for dd in range(2):
+                    dB = B[:, cc, :, dd] * re2
+                    dl = -2.0 * lam[cc] * k if (cc == dd == e) else 0.0
+                    dl = dl + 2.0 * lr[..., cc] * lr[..., dd] * k * ((cc == e) + (dd == e))
+                    total += np.sum(G4[:, cc, :, dd] * (dB + dl))
+            grad[1 + e] = 0.5 * total
+        M1tW = np.asarray(des["M1"].T @ W)
+        grad[3] = c * np.sum(np.asarray((M.T @ M1tW.T).T) * K)  # c tr(W M1 K M^T), both terms
+        diagW = np.diag(W)
+        for gi in range(3):  # group 3 (the gauge) has a fixed noise level
+            grad[4 + gi] = 0.5 * noise[gi] * diagW[groups == gi].sum()
+        grad[7] = alpha[groups == 1].sum()
+        return float(nll), grad
+
+    def _fit_structure(self, damping: str) -> dict:
+        n_s = self.data_.t.size
+        opt_slices = np.unique(np.linspace(0, n_s - 1, min(self.config.n_opt_slices, n_s)).round().astype(int))
+        des = self._design(damping, opt_slices)
+        des["jitter"] = 0.0
+        # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
+        des["gauge_var"] = 1e-6 * float(np.var(self.data_.q)) * float(np.var(des["y"][des["groups"] == 1]) + 1e-30)
+        theta0 = self._initial(des)
+        # Jitter relative to the prior data variance at the start, then held fixed so the gradient is exact.
+        probe = self._nll(theta0, {**des, "jitter": 0.0}, with_grad=False)
+        des["jitter"] = self.config.jitter * float(np.mean(np.diag(probe["C"]))) if probe["ok"] else 1e-8
+        lo = theta0 + np.array([-12, -4, -4, -16, -25, -25, -25, -np.inf])
+        hi = theta0 + np.array([12, 4, 4, 16, 8, 8, 8, np.inf])
+        lo[3], hi[3] = math.log(1e-8), math.log(1e3)
+        res = minimize(self._nll, theta0, args=(des,), jac=True, method="L-BFGS-B",
+                       bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
+        theta = res.x
+        full = self._design(damping, np.arange(n_s))
+        full["jitter"] = des["jitter"]
+        full["gauge_var"] = des["gauge_var"]
+        post = self._nll(theta, full, with_grad=False)
+        if not post["ok"]:
+            raise DataError("GP-dPHS posterior is numerically singular; raise `jitter` or use fewer slices.")
+        return {"nll": float(res.fun), "c": float(np.exp(theta[3])), "theta": theta, "post": post, **full}
+
+    def _set_posterior(self, damping: str, fit: dict) -> None:
+        th = fit["theta"]
+        self.damping_ = damping
+        self.c_ = float(np.exp(th[3]))
+        self.sigma_f2_ = float(np.exp(th[0]))
+        self.lengthscales_ = (float(np.exp(th[1])), float(np.exp(th[2])))
+        self.noise_var_ = tuple(float(v) for v in np.exp(th[4:7]))
+        self.force_ = float(-th[7])
+        self.nll_ = fit["nll"]
+        self.jitter_ = float(fit["jitter"])
+        post = fit["post"]
+        self._M = post["M"].toarray()
+        self._X = fit["X"]
+        self._y = fit["y"] - np.where(fit["groups"] == 1, th[7] * -1.0, 0.0)
+        self._noise_diag = fit["var"] + np.append(self.noise_var_, fit["gauge_var"])[fit["groups"]]
+        self._L = post["L"]
+        beta = (self._M.T @ post["alpha"]).reshape(-1, 2)
+        self.mean_ = SEGradientExpansion(centres=self._X.copy(), weights=beta,
+                                         lengthscales=np.array(self.lengthscales_), sigma_f2=self.sigma_f2_)
+
+    def _solve(self, b: np.ndarray) -> np.ndarray:
+        return cho_solve((self._L, True), b)
+
+    # ------------------------------------------------------------------ posterior
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "mean_"):
+            raise ConfigError("This GPdPHS is not fitted yet; call `fit(field)` first.")
+
+    def h_mean(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Posterior mean of the energy density (up to a constant)."""
+        self._check_fitted()
+        return self.mean_.h(p, q)
+
+    def grad_mean(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient ``(e_p, e_q)`` of the posterior-mean density, in closed form."""
+        self._check_fitted()
+        return self.mean_.grad(p, q)
+
+    def _k_hg(self, x: np.ndarray) -> np.ndarray:
+        """``Cov(h(x_m), g)`` for the stacked gradients g at the data points: (m, 2n)."""
+        inv_l2 = 1.0 / np.asarray(self.lengthscales_) ** 2
+        r = x[:, None, :] - self._X[None, :, :]
+        k = self.sigma_f2_ * np.exp(-0.5 * np.einsum("mnd,d->mn", r * r, inv_l2))
+        return (r * inv_l2 * k[..., None]).reshape(x.shape[0], -1)
+
+    def h_cov(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Posterior covariance matrix of ``h`` at the points ``(p_m, q_m)`` (flattened)."""
+        self._check_fitted()
+        x = np.stack([np.ravel(p), np.ravel(q)], axis=1).astype(float)
+        inv_l2 = 1.0 / np.asarray(self.lengthscales_) ** 2
+        r = x[:, None, :] - x[None, :, :]
+        prior = self.sigma_f2_ * np.exp(-0.5 * np.einsum("abd,d->ab", r * r, inv_l2))
+        from scipy.linalg import solve_triangular
+
+        V = solve_triangular(self._L, self._M @ self._k_hg(x).T, lower=True)
+        return prior - V.T @ V
+
+    def h_var(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Posterior variance of ``h`` at each ``(p, q)`` (broadcast)."""
+        self._check_fitted()
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        x = np.stack([p.ravel(), q.ravel()], axis=1)
+        from scipy.linalg import solve_triangular
+
+        out = np.empty(x.shape[0])
+        for a in range(0, x.shape[0], 512):
+            V = solve_triangular(self._L, self._M @ self._k_hg(x[a : a + 512]).T, lower=True)
+            out[a : a + 512] = self.sigma_f2_ - np.sum(V * V, axis=0)
+        return np.clip(out, 0.0, None).reshape(p.shape)
+
+    def sample(self, n: int, *, seed: int = 0) -> list[SampleDensity]:
+        """``n`` deterministic sample densities by pathwise conditioning (seeded).
+
+        Each sample is ``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` an RFF prior draw and
+        ``eps ~ N(0, Sigma)``; every sample is a closed-form function, and their mean converges to the
+        posterior mean at the Monte Carlo rate ``1 / sqrt(n)``.
+        """
+        self._check_fitted()
+        if n < 1:
+            raise ConfigError(f"`n` must be >= 1; got {n}.")
+        rng = np.random.default_rng(seed)
+        F = self.config.n_features
+        ls = np.asarray(self.lengthscales_)
+        out = []
+        for _ in range(n):
+            prior = RandomFourierFunction(
+                omega=rng.standard_normal((F, 2)) / ls, phase=rng.uniform(0, 2 * np.pi, F),
+                coef=rng.standard_normal(F), amplitude=math.sqrt(2 * self.sigma_f2_ / F),
+            )
+            _, g0 = prior.values_and_grads(self._X)
+            eps = rng.standard_normal(self._y.size) * np.sqrt(self._noise_diag)
+            w = self._M.T @ self._solve(self._y - eps - self._M @ g0.ravel())
+            corr = SEGradientExpansion(centres=self._X.copy(), weights=w.reshape(-1, 2),
+                                       lengthscales=ls.copy(), sigma_f2=self.sigma_f2_)
+            out.append(SampleDensity(prior=prior, correction=corr))
+        return out
+
+    def pde(self, n_points: int, density: object | None = None) -> StringPDE:
+        """The method-of-lines model driven by the posterior mean (or another ``density``)."""
+        self._check_fitted()
+        return StringPDE(density if density is not None else self.mean_, n_points=n_points,
+                         length=self.length_, damping=self.damping_, c=self.c_, force=self.force_)
+
+
+# ---------------------------------------------------------------------- model files
+MODEL_SCHEMA = "piml-casadi/gp-dphs"
+MODEL_VERSION = 1
+
+
+def _triplets(A: sparse.spmatrix) -> np.ndarray:
+    coo = sparse.coo_matrix(A)
+    return np.stack([coo.row.astype(float), coo.col.astype(float), coo.data])
+
+
+def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict | None = None) -> Path:
+    """Write a fitted :class:`GPdPHS` to ``path`` (``.npz`` arrays plus a JSON header; no pickle).
+
+    The file holds what prediction needs: the expansion (centres, weights), the operator ``M`` as
+    sparse triplets, the data and noise, the hyperparameters, damping, ``c`` and body force. The
+    Cholesky factor is rebuilt on load (deterministically), which keeps the file small.
+    """
+    model._check_fitted()
+    meta = {
+        "schema": MODEL_SCHEMA, "version": MODEL_VERSION,
+        "damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
+        "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
+        "noise_var": list(model.noise_var_), "nll": model.nll_, "evidence": model.evidence_,
+        "jitter": model.jitter_,
+        "config": {k: v for k, v in dataclasses.asdict(model.config).items() if k != "field_gp"},
+        "provenance": provenance or {},
+    }
+    arrays = {
+        "centres": model.mean_.centres, "weights": model.mean_.weights,
+        "M": _triplets(sparse.csr_matrix(model._M)), "M_shape": np.array(model._M.shape),
+        "y": model._y, "noise_diag": model._noise_diag, "meta": np.array(json.dumps(meta)),
+    }
+    return atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def load_model(path: str | os.PathLike[str]) -> GPdPHS:
+    """Read a model written by :func:`save_model` (no code is executed).
+
+    Raises
+    ------
+    ModelFileError
+        If the file is missing, damaged, not a GP-dPHS model, or of another version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"Model file `{path}` does not exist.")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        meta = json.loads(str(arrays.pop("meta")))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        raise ModelFileError(f"`{path}` is damaged or not a GP-dPHS model file ({exc}).") from None
+    if not isinstance(meta, dict) or meta.get("schema") != MODEL_SCHEMA:
+        raise ModelFileError(f"`{path}` is not a GP-dPHS model file (schema {meta.get('schema')!r}).")
+    if meta.get("version") != MODEL_VERSION:
+        raise ModelFileError(
+            f"`{path}` is GP-dPHS model version {meta.get('version')!r}; this piml_casadi reads version "
+            f"{MODEL_VERSION}. Refit the model with `piml-casadi fit`."
+        )
+    missing = {"centres", "weights", "M", "M_shape", "y", "noise_diag"} - set(arrays)
+    if missing:
+        raise ModelFileError(f"`{path}` lacks arrays {sorted(missing)}.")
+    try:
+        cfg = GPdPHSConfig(**meta["config"])
+        model = GPdPHS(cfg)
+        model.damping_ = meta["damping"]
+        model.c_ = float(meta["c"])
+        model.force_ = float(meta["force"])
+        model.length_ = float(meta["length"])
+        model.sigma_f2_ = float(meta["sigma_f2"])
+        model.lengthscales_ = tuple(float(v) for v in meta["lengthscales"])
+        model.noise_var_ = tuple(float(v) for v in meta["noise_var"])
+        model.nll_ = float(meta["nll"])
+        model.jitter_ = float(meta["jitter"])
+        model.evidence_ = meta["evidence"]
+        model.provenance_ = meta.get("provenance", {})
+        r, c, v = arrays["M"]
+        model._M = sparse.csr_matrix((v, (r.astype(int), c.astype(int))), shape=tuple(arrays["M_shape"])).toarray()
+        model._X = arrays["centres"]
+        model._y = arrays["y"]
+        model._noise_diag = arrays["noise_diag"]
+    except (KeyError, TypeError, ValueError, ConfigError) as exc:
+        raise ModelFileError(f"`{path}` has an invalid header or arrays ({exc}).") from None
+    with threadpool_limits(1):
+        K = _grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
+        C = model._M @ K @ model._M.T
+        C = 0.5 * (C + C.T)
+        C[np.diag_indices_from(C)] += model._noise_diag + float(meta.get("jitter", 0.0))
+        try:
+            model._L = np.linalg.cholesky(C)
+        except np.linalg.LinAlgError:
+            raise ModelFileError(f"`{path}`: the stored posterior is not positive definite.") from None
+    model.mean_ = SEGradientExpansion(centres=model._X.copy(), weights=arrays["weights"],
+                                      lengthscales=np.asarray(model.lengthscales_), sigma_f2=model.sigma_f2_)
+    return model
