@@ -1,0 +1,443 @@
+"""Forecasters of the obstacle: what each compared planner believes the obstacle will do.
+
+Every forecaster follows one protocol, :class:`Forecaster`: ``forecast(history, times) -> (mean, std)``
+with ``history`` the frames observed so far (a :class:`~piml_casadi.DeflectionField`) and ``times`` the
+horizon times; ``mean`` and ``std`` have shape ``(n_nodes, len(times))`` at the planner's nodes (the shape
+of the exported ``forecast`` function's outputs).
+
+- ``oracle``: the true future (std 0);
+- ``gp-dphs``: the GP-dPHS learned from the observation window, mean and ensemble std, kappa from the
+  conformal calibration of its bands; ``gp-dphs-mean``: the same mean with kappa 0;
+- ``nominal-lstm``: the shipped nominal LSTM (std 0);
+- ``hold-last``: the last observed frame held constant (std 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from piml_casadi import ConfigError, DataError, DeflectionField, calibrate_band
+from piml_casadi.gp import FieldGP, GPdPHS, GPdPHSConfig
+from piml_casadi.nominal import NominalLSTM, NominalLSTMForecaster, load_nominal
+from piml_casadi.pde import StringPDE
+
+from ._scenario import ObstacleTruth
+
+__all__ = [
+    "Forecaster",
+    "OracleForecaster",
+    "HoldLastForecaster",
+    "LSTMForecaster",
+    "GPdPHSForecastConfig",
+    "GPdPHSForecaster",
+    "calibrate_kappa",
+    "rk4_ensemble",
+    "EnsembleGrad",
+]
+
+
+@runtime_checkable
+class Forecaster(Protocol):
+    """Forecast the obstacle's deflection at the planner's nodes."""
+
+    z_nodes: np.ndarray
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, std)`` of shape ``(n_nodes, len(times))`` [m] from the frames in ``history``."""
+        ...  # pragma: no cover - protocol
+
+
+def _at_nodes(z: np.ndarray, s: np.ndarray, z_nodes: np.ndarray) -> np.ndarray:
+    """Frames ``s[..., len(z)]`` resampled at ``z_nodes`` (cubic spline; exact at shared positions)."""
+    if z.size == z_nodes.size and np.allclose(z, z_nodes, rtol=0, atol=1e-12):
+        return np.asarray(s, dtype=float)
+    return CubicSpline(z, s, axis=-1)(z_nodes)
+
+
+def _last_complete_frame(history: DeflectionField) -> np.ndarray:
+    ok = np.nonzero(history.mask.all(axis=1))[0]
+    if ok.size == 0:
+        raise DataError("No complete frame observed yet; the forecaster needs one unmasked frame.")
+    return np.asarray(history.s[ok[-1]], dtype=float)
+
+
+class OracleForecaster:
+    """The true future motion, std 0 (the best any forecaster can do)."""
+
+    name = "oracle"
+
+    def __init__(self, truth: ObstacleTruth, z_nodes: np.ndarray) -> None:
+        self.truth = truth
+        self.z_nodes = np.asarray(z_nodes, dtype=float)
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True deflection at ``times`` (``history`` is not needed)."""
+        mean = self.truth.at(times, self.z_nodes).T
+        return mean, np.zeros_like(mean)
+
+
+class HoldLastForecaster:
+    """The last observed frame held constant, std 0."""
+
+    name = "hold-last"
+
+    def __init__(self, z_nodes: np.ndarray) -> None:
+        self.z_nodes = np.asarray(z_nodes, dtype=float)
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The last complete frame at every time."""
+        s = _at_nodes(history.z, _last_complete_frame(history), self.z_nodes)
+        mean = np.repeat(s[:, None], np.size(times), axis=1)
+        return mean, np.zeros_like(mean)
+
+
+class LSTMForecaster:
+    """The nominal LSTM (10 frames in, 5 out, rolled out), interpolated to the horizon times; std 0.
+
+    Parameters
+    ----------
+    z_nodes : array_like
+        Planner nodes [m].
+    model : NominalLSTM, optional
+        Default: the shipped model.
+    """
+
+    name = "nominal-lstm"
+
+    def __init__(self, z_nodes: np.ndarray, model: NominalLSTM | None = None) -> None:
+        self.z_nodes = np.asarray(z_nodes, dtype=float)
+        self.model = model if model is not None else load_nominal()
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forecast the frames up to the last horizon time, linear in time between frames."""
+        times = np.asarray(times, dtype=float)
+        fps = history.fps or 1.0 / float(np.median(np.diff(history.t)))
+        t_last = float(history.t[-1])
+        n_steps = max(1, int(math.ceil((times.max() - t_last) * fps - 1e-9)))
+        window = history.select_frames(max(0, history.n_frames - self.model.n_history))
+        frames = NominalLSTMForecaster(self.model).fit(window).predict(n_steps)  # (n_steps, N)
+        t_frames = t_last + np.arange(0, n_steps + 1) / fps
+        all_frames = np.vstack([_last_complete_frame(history)[None], frames])
+        s = np.stack([np.interp(times, t_frames, all_frames[:, j]) for j in range(history.n_points)], axis=1)
+        mean = _at_nodes(history.z, s, self.z_nodes).T
+        return mean, np.zeros_like(mean)
+
+
+class EnsembleGrad:
+    """Gradients of several closed-form densities at once: member ``m`` acts on ``p[m], q[m]``.
+
+    Parameters
+    ----------
+    densities : list
+        The posterior-mean :class:`~piml_casadi.gp.SEGradientExpansion` and/or
+        :class:`~piml_casadi.gp.SampleDensity` objects of one model; all expansions must share their
+        centres, length scales and signal variance (they do for one fitted GP-dPHS).
+
+    Notes
+    -----
+    Evaluating all members in one vectorised call replaces ``2 M`` small numpy calls per right-hand side
+    by one: for a 7-member ensemble on 12 nodes it is about ten times faster. The formulas are those of the
+    classes themselves (``grad`` of ``sum_i k(x, c_i) r_i^T L^-1 w_i`` and of the RFF cosine sum), and
+    the test suite checks them against each member's own ``grad``.
+    """
+
+    def __init__(self, densities: list) -> None:
+        exps, priors = [], []
+        for d in densities:
+            if hasattr(d, "correction"):
+                exps.append(d.correction)
+                priors.append(d.prior)
+            else:
+                exps.append(d)
+                priors.append(None)
+        ref = exps[0]
+        for e in exps[1:]:
+            if e.centres.shape != ref.centres.shape or not np.allclose(e.centres, ref.centres) or not np.allclose(
+                e.lengthscales, ref.lengthscales
+            ):
+                raise ConfigError("EnsembleGrad needs densities of one model (shared centres and length scales).")
+        self.n_members = len(densities)
+        self.centres = np.asarray(ref.centres, dtype=float)
+        self.inv_l2 = 1.0 / np.asarray(ref.lengthscales, dtype=float) ** 2
+        self.sigma_f2 = float(ref.sigma_f2)
+        self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) * self.inv_l2  # (M, C, 2)
+        F = max((pr.omega.shape[0] for pr in priors if pr is not None), default=0)
+        self.omega = np.zeros((self.n_members, F, 2))
+        self.phase = np.zeros((self.n_members, F))
+        self.coef = np.zeros((self.n_members, F))  # members without a prior keep zero coefficients
+        for m, pr in enumerate(priors):
+            if pr is not None:
+                f = pr.omega.shape[0]
+                self.omega[m, :f] = pr.omega
+                self.phase[m, :f] = pr.phase
+                self.coef[m, :f] = pr.amplitude * np.asarray(pr.coef, dtype=float)
+
+    def __call__(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        if p.shape[0] != self.n_members:
+            raise DataError(f"EnsembleGrad expects {self.n_members} members on axis 0; got shape {p.shape}.")
+        shape = p.shape
+        M = self.n_members
+        x0 = p.reshape(M, -1, 1)
+        x1 = q.reshape(M, -1, 1)
+        c, il, w = self.centres, self.inv_l2, self.w_scaled
+        r0 = x0 - c[None, None, :, 0]  # (M, P, C)
+        r1 = x1 - c[None, None, :, 1]
+        k = self.sigma_f2 * np.exp(-0.5 * (r0 * r0 * il[0] + r1 * r1 * il[1]))
+        w0, w1 = w[:, None, :, 0], w[:, None, :, 1]
+        krw = k * (r0 * w0 + r1 * w1)
+        g0 = np.sum(k * w0 - il[0] * krw * r0, axis=-1)
+        g1 = np.sum(k * w1 - il[1] * krw * r1, axis=-1)
+        if self.omega.shape[1]:
+            om0, om1 = self.omega[:, None, :, 0], self.omega[:, None, :, 1]
+            sn = np.sin(x0 * om0 + x1 * om1 + self.phase[:, None, :]) * self.coef[:, None, :]
+            g0 = g0 - np.sum(sn * om0, axis=-1)
+            g1 = g1 - np.sum(sn * om1, axis=-1)
+        return g0.reshape(shape), g1.reshape(shape)
+
+
+def rk4_ensemble(pde: StringPDE, x0: np.ndarray, t0: float, times: np.ndarray, max_step: float) -> np.ndarray:
+    """Integrate a batch of states with fixed-step RK4 and return the deflections at ``times``.
+
+    Parameters
+    ----------
+    pde : StringPDE
+        Method-of-lines model whose right-hand side accepts the batch (for an ensemble: a model driven by
+        :class:`EnsembleGrad`, members on axis 0).
+    x0 : ndarray (..., n_state)
+        Initial states at ``t0``.
+    times : ndarray (T,)
+        Output times, each >= ``t0`` and increasing.
+    max_step : float
+        Largest RK4 step [s]; each interval between output times is split evenly.
+
+    Returns
+    -------
+    ndarray (..., T, N)
+        Deflections at the nodes.
+
+    Notes
+    -----
+    Fixed-step RK4 is used instead of the adaptive solver because the same steps then serve a whole batch
+    (ensemble members and calibration origins) at once. Its stability limit on the wave part is
+    ``|lambda| dt < 2.8`` with ``|lambda| <= 2 c / dz``: 12 nodes on the 0.42 m, 4 Hz string give
+    ``2 c / dz = 176 1/s``, so the default 10 ms step (1.76) is inside it; the relative phase error on the
+    4 Hz mode over 0.2 s is about ``(omega dt)^4 omega t / 120 = 1.6e-4`` (the tests compare with the
+    adaptive solver).
+    """
+    times = np.asarray(times, dtype=float)
+    x = np.array(x0, dtype=float)
+    out = np.empty(x.shape[:-1] + (times.size, pde.n_points))
+    t = float(t0)
+    for i, t_next in enumerate(times):
+        span = float(t_next) - t
+        if span > 0:
+            n = max(1, int(math.ceil(span / max_step - 1e-9)))
+            h = span / n
+            for _ in range(n):
+                k1 = pde.rhs(t, x)
+                k2 = pde.rhs(t, x + 0.5 * h * k1)
+                k3 = pde.rhs(t, x + 0.5 * h * k2)
+                k4 = pde.rhs(t, x + h * k3)
+                x = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+            t = float(t_next)
+        out[..., i, :] = pde.deflection(x)
+    return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class GPdPHSForecastConfig:
+    """Options of :class:`GPdPHSForecaster`.
+
+    Parameters
+    ----------
+    model : GPdPHSConfig
+        Options of the GP-dPHS fit (small settings fit in about a second).
+    n_samples : int
+        Pathwise sample Hamiltonians in the ensemble (std).
+    state_window : int
+        Most recent frames the state estimator's field GP conditions on (hyperparameters fixed to the
+        model's field GP).
+    max_step : float
+        RK4 step [s].
+    seed : int
+        Seed of the samples.
+    """
+
+    model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=12, n_opt_slices=6, n_nodes=15,
+                                       max_iter=60, n_features=100)
+    n_samples: int = 4
+    state_window: int = 20
+    max_step: float = 0.01
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, GPdPHSConfig):
+            raise ConfigError(f"`model` must be a GPdPHSConfig; got {type(self.model).__name__}.")
+        if self.n_samples < 2:
+            raise ConfigError(f"`n_samples` must be >= 2 for a standard deviation; got {self.n_samples}.")
+        if self.state_window < 4:
+            raise ConfigError(f"`state_window` must be >= 4 frames; got {self.state_window}.")
+        if not (math.isfinite(self.max_step) and self.max_step > 0):
+            raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
+
+
+class GPdPHSForecaster:
+    """GP-dPHS forecast: posterior-mean model for the mean, sample-Hamiltonian ensemble for the std.
+
+    Parameters
+    ----------
+    z_nodes : array_like
+        Planner nodes [m]; the method-of-lines grid uses them, so they must be evenly spaced from 0 to the
+        obstacle's length.
+    config : GPdPHSForecastConfig, optional
+
+    Attributes
+    ----------
+    model_ : GPdPHS
+        The fitted model (set by :meth:`fit`).
+
+    Notes
+    -----
+    State estimate at each forecast: a field GP with the model's field-GP hyperparameters, conditioned on
+    the last ``state_window`` frames, gives ``s`` and ``s_t`` at the last frame and their posterior
+    variances ``var_s``, ``var_v``. The std at horizon time ``t`` (``tau = t - t_last``) is the predictive
+    std of an observation: the ensemble's spread, the state uncertainty carried forward at first order
+    for an oscillation of the observed dominant angular frequency ``omega_`` (a velocity error ``e_v``
+    displaces it by ``e_v sin(omega tau) / omega``, bounded by its envelope ``min(tau, 1 / omega)``), and
+    the observation noise: ``std^2 = var_ensemble + var_s + var_v min(tau, 1/omega)^2 + noise_var``. The
+    fixed ends have std 0 (floored at 1 um). Its scale is then set by the conformal ``kappa``.
+    """
+
+    name = "gp-dphs"
+
+    def __init__(self, z_nodes: np.ndarray, config: GPdPHSForecastConfig | None = None) -> None:
+        self.z_nodes = np.asarray(z_nodes, dtype=float)
+        self.config = config or GPdPHSForecastConfig()
+
+    def fit(self, train: DeflectionField) -> GPdPHSForecaster:
+        """Learn the GP-dPHS from ``train`` (frames observed before the robot starts); returns self."""
+        n = self.z_nodes.size
+        if not np.allclose(self.z_nodes, np.linspace(0.0, train.length, n), rtol=0, atol=1e-9):
+            raise ConfigError(
+                "The planner's nodes must be evenly spaced from 0 to the obstacle's length "
+                f"({train.length:.4g} m) for the GP-dPHS grid; set `n_nodes` instead of custom positions."
+            )
+        cfg = self.config
+        self.model_ = GPdPHS(cfg.model).fit(train)
+        fg = self.model_.field_gp_
+        self.hyper_ = {"lengthscales": fg.lengthscales_, "sigma_f2": fg.sigma_f2_, "noise_var": fg.noise_var_}
+        self.omega_ = _dominant_omega(train)
+        members = [self.model_.mean_] + list(self.model_.sample(cfg.n_samples, seed=cfg.seed))
+        self.grad_ = EnsembleGrad(members)
+        self.pde_ = self.model_.pde(n, density=self.grad_)
+        return self
+
+    def _state(self, history: DeflectionField) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        if not hasattr(self, "model_"):
+            raise ConfigError("Call fit(train_field) before forecast() on GPdPHSForecaster.")
+        w = history.select_frames(max(0, history.n_frames - self.config.state_window))
+        gp = FieldGP(self.model_.config.field_gp).fit(w, hyperparameters=self.hyper_)
+        t_last = float(w.t[-1])
+        s, var_s = gp.predict_grid([t_last], self.z_nodes, return_var=True)
+        v, var_v = gp.predict_grid([t_last], self.z_nodes, dt=1, return_var=True)
+        x0 = self.pde_.state_from_deflection(s[0], v[0])
+        return t_last, x0, var_s[0], var_v[0]
+
+    def forecast_batch(self, histories: list[DeflectionField], lead_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forecasts from several histories at the same lead times after each one's last frame.
+
+        Returns ``(mean, std)`` of shape ``(len(histories), n_nodes, len(lead_times))``; integrating all
+        histories as one batch is what makes a calibration run cheap.
+        """
+        lead = np.asarray(lead_times, dtype=float)
+        if np.any(lead < 0):
+            raise DataError("Lead times must be >= 0 (after the last observed frame).")
+        states = [self._state(h) for h in histories]
+        M = self.grad_.n_members
+        x0 = np.stack([st[1] for st in states])  # (B, n_state)
+        x0m = np.repeat(x0[None], M, axis=0)  # (M, B, n_state)
+        traj = rk4_ensemble(self.pde_, x0m, 0.0, lead, self.config.max_step)  # (M, B, T, N)
+        mean = np.transpose(traj[0], (0, 2, 1))
+        var_s = np.stack([st[2] for st in states])[:, :, None]
+        var_v = np.stack([st[3] for st in states])[:, :, None]
+        drift = np.minimum(lead, 1.0 / self.omega_)[None, None, :] ** 2
+        var = np.transpose(traj[1:].var(axis=0, ddof=1), (0, 2, 1)) + var_s + var_v * drift + self.hyper_["noise_var"]
+        var[:, [0, -1], :] = 0.0  # the fixed ends do not move
+        return mean, np.sqrt(np.maximum(var, 1e-12))
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, std)`` at the planner's nodes and ``times`` (each after the last observed frame)."""
+        times = np.asarray(times, dtype=float)
+        mean, std = self.forecast_batch([history], times - float(history.t[-1]))
+        return mean[0], std[0]
+
+
+def _dominant_omega(field: DeflectionField) -> float:
+    """Dominant angular frequency of a field's frames [rad/s] (peak of the summed amplitude spectrum)."""
+    s = np.where(field.mask, field.s, 0.0)
+    dt = float(np.median(np.diff(field.t)))
+    spec = np.abs(np.fft.rfft(s - s.mean(axis=0), axis=0)).sum(axis=1)
+    freqs = np.fft.rfftfreq(field.n_frames, dt)
+    if spec.size < 2:
+        raise DataError("The training field is too short to find its oscillation frequency; give more frames.")
+    return float(2.0 * np.pi * max(freqs[1 + int(np.argmax(spec[1:]))], 1e-3))
+
+
+def calibrate_kappa(
+    forecaster: Forecaster,
+    observed: DeflectionField,
+    *,
+    first_origin: int,
+    last_target: int,
+    horizon_s: float,
+    delta: float = 0.05,
+    stride: int = 1,
+) -> tuple[float, int]:
+    """Conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
+
+    Each forecast origin ``i`` (every ``stride``-th frame from ``first_origin``) forecasts the observed
+    frames in ``(t_i, t_i + horizon_s]`` from frames ``<= i``; frames up to ``last_target`` (exclusive) are
+    used. The observed frames are resampled to the forecaster's nodes. Returns ``(kappa, K)``, K the number
+    of origins.
+
+    Raises
+    ------
+    DataError
+        If fewer than 2 origins fit in the window.
+
+    Notes
+    -----
+    The windows of one trajectory overlap, so they are not exchangeable as :func:`calibrate_band` assumes:
+    the guarantee ``P(miss) <= delta`` is then approximate (windows later in the window see a decayed
+    swing, so the calibration is, if anything, biased towards the early, larger motion).
+    """
+    fps = observed.fps or 1.0 / float(np.median(np.diff(observed.t)))
+    n_ahead = int(math.floor(horizon_s * fps + 1e-9))
+    origins = list(range(first_origin, last_target - n_ahead, stride))
+    if len(origins) < 2:
+        raise DataError(
+            f"Only {len(origins)} calibration origins fit between frame {first_origin} and {last_target} with a "
+            f"{horizon_s} s horizon; lengthen the observation window."
+        )
+    obs_nodes = _at_nodes(observed.z, np.nan_to_num(observed.s), forecaster.z_nodes)
+    obs_ok = observed.mask.all(axis=1)
+    histories = [observed.select_frames(0, i + 1) for i in origins]
+    if hasattr(forecaster, "forecast_batch") and np.allclose(np.diff(observed.t), 1.0 / fps, rtol=1e-6):
+        mean, std = forecaster.forecast_batch(histories, np.arange(1, n_ahead + 1) / fps)
+    else:
+        pairs = [forecaster.forecast(h, observed.t[i + 1 : i + 1 + n_ahead]) for h, i in zip(histories, origins)]
+        mean, std = np.array([m for m, _ in pairs]), np.array([sd for _, sd in pairs])
+    O = []
+    for i in origins:
+        tgt = np.arange(i + 1, i + 1 + n_ahead)
+        o = obs_nodes[tgt].T.copy()
+        o[:, ~obs_ok[tgt]] = np.nan
+        O.append(o)
+    band = calibrate_band(np.array(O), mean, std, delta=delta)
+    return float(band.kappa), len(origins)

@@ -1,0 +1,291 @@
+"""Model and MPC templates: the robot's double integrator and the collision-constrained CasADi Opti.
+
+The problem is built once (:meth:`MPCPlanner.__init__`); each control step only sets its parameters (the
+robot's state, the obstacle forecast mean and std at the horizon steps, kappa) and solves with IPOPT,
+warm-started from the previous solution shifted by one step.
+
+Collision constraint at horizon step ``k`` and obstacle node ``j`` (squared distances, smooth):
+
+    |r_k - c_j(t_k)|^2 >= (r + pad + kappa sigma_j(t_k))^2 + (h / 2)^2
+
+``c_j = end0 + z_j chord_dir + mean_j up``. Two paddings make a constraint on sampled points and times
+hold for the continuous motion of a curve:
+
+- spatial, ``(h / 2)^2`` with ``h`` the node spacing: a point at distance ``>= sqrt(R^2 + (h/2)^2)`` from both
+  end points of a straight segment of length ``h`` is at distance ``>= R`` from the whole segment;
+- temporal, ``pad = (v_robot + v_obstacle) dt / 2``: the robot-node distance changes at most at the sum
+  of the speeds, so distances ``>= R + pad`` at two steps ``dt`` apart stay ``>= R`` in between.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from piml_casadi import ConfigError, DataError
+
+from ._scenario import ScenarioConfig
+
+__all__ = ["PlannerConfig", "PlanResult", "MPCPlanner", "double_integrator_step"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlannerConfig:
+    """Options of :class:`MPCPlanner`.
+
+    Parameters
+    ----------
+    horizon : int
+        Number of horizon steps N.
+    dt : float
+        Step length of the horizon and of the control loop [s].
+    n_nodes : int
+        Obstacle nodes in the collision constraints (evenly spaced, ends included).
+    obstacle_speed : float
+        Bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets it
+        from the observation window.
+    w_goal, w_terminal, w_control : float
+        Weights of the squared distance to the goal per step, at the last step, and of the squared
+        acceleration.
+    max_iter : int
+        IPOPT iteration limit per solve.
+    """
+
+    horizon: int = 20
+    dt: float = 0.01
+    n_nodes: int = 12
+    obstacle_speed: float = 1.5
+    w_goal: float = 1.0
+    w_terminal: float = 10.0
+    w_control: float = 1e-4
+    max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ConfigError(f"`horizon` must be an integer >= 1; got {self.horizon!r}.")
+        if isinstance(self.n_nodes, bool) or not isinstance(self.n_nodes, int) or self.n_nodes < 2:
+            raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
+        for name in ("obstacle_speed", "w_goal", "w_terminal", "w_control"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"`{name}` must be a non-negative number; got {v!r}.")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ConfigError(f"`max_iter` must be an integer >= 1; got {self.max_iter!r}.")
+
+
+def double_integrator_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """Exact step of the 3D double integrator ``x = (position, velocity)`` under constant acceleration."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    p, v = x[:3], x[3:]
+    return np.concatenate([p + v * dt + 0.5 * u * dt * dt, v + u * dt])
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """One MPC solve.
+
+    Attributes
+    ----------
+    success : bool
+        Whether IPOPT converged to a feasible point.
+    message : str
+        IPOPT's return status.
+    u0 : numpy.ndarray (3,)
+        Acceleration to apply now (from the plan, the shifted previous plan, or a brake when the solve
+        failed).
+    states : numpy.ndarray (N + 1, 6)
+        Planned states (after a failure: the fallback plan).
+    controls : numpy.ndarray (N, 3)
+        Planned accelerations.
+    solve_ms : float
+        Wall-clock time of the solve call [ms].
+    fallback : str
+        ``"none"``, ``"shifted"`` (previous plan shifted by one step) or ``"brake"``.
+    """
+
+    success: bool
+    message: str
+    u0: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    solve_ms: float
+    fallback: str = "none"
+
+
+class MPCPlanner:
+    """Collision-constrained MPC of a point robot past an obstacle forecast.
+
+    Parameters
+    ----------
+    scenario : ScenarioConfig
+        Geometry, corridor, goal and robot limits.
+    config : PlannerConfig, optional
+        Horizon and weights.
+
+    Notes
+    -----
+    Decision variables: states ``X`` (6, N+1), accelerations ``U`` (3, N). Parameters: the current state,
+    the forecast ``mean`` and ``std`` (n_nodes, N) at the horizon steps ``t_1 .. t_N``, and ``kappa``.
+    IPOPT runs with ``print_level 0``, ``sb yes``; the symbolic problem is expanded to SX once.
+    """
+
+    def __init__(self, scenario: ScenarioConfig, config: PlannerConfig | None = None) -> None:
+        if not isinstance(scenario, ScenarioConfig):
+            raise ConfigError(f"`scenario` must be a ScenarioConfig; got {type(scenario).__name__}.")
+        self.scenario = scenario
+        self.config = config or PlannerConfig()
+        cfg = self.config
+        rob = scenario.robot
+        N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
+        self.z_nodes = np.linspace(0.0, scenario.length, J)
+        h = scenario.length / (J - 1)
+        self.pad = 0.5 * (rob.v_max + cfg.obstacle_speed) * dt
+        opti = ca.Opti()
+        X = opti.variable(6, N + 1)
+        U = opti.variable(3, N)
+        x0 = opti.parameter(6)
+        mean = opti.parameter(J, N)
+        std = opti.parameter(J, N)
+        kappa = opti.parameter()
+        goal = np.array(scenario.goal)
+        opti.subject_to(X[:, 0] == x0)
+        cost = 0
+        for k in range(N):
+            p, v, u = X[:3, k], X[3:, k], U[:, k]
+            opti.subject_to(X[:3, k + 1] == p + v * dt + 0.5 * u * dt * dt)
+            opti.subject_to(X[3:, k + 1] == v + u * dt)
+            cost += cfg.w_goal * ca.sumsqr(X[:3, k + 1] - goal) + cfg.w_control * ca.sumsqr(u)
+        cost += cfg.w_terminal * ca.sumsqr(X[:3, N] - goal) + cfg.w_terminal * 0.01 * ca.sumsqr(X[3:, N])
+        opti.minimize(cost)
+        opti.subject_to(opti.bounded(-rob.a_max, ca.vec(U), rob.a_max))
+        for k in range(1, N + 1):
+            opti.subject_to(ca.sumsqr(X[3:, k]) <= rob.v_max**2)
+        lo, hi = np.array(scenario.box_lower), np.array(scenario.box_upper)
+        for i in range(3):
+            opti.subject_to(opti.bounded(lo[i], X[i, 1:], hi[i]))
+        base = scenario.end0[:, None] + scenario.chord_dir[:, None] * self.z_nodes[None, :]  # (3, J)
+        up = scenario.up
+        for k in range(N):
+            p = X[:3, k + 1]
+            # (3, J) world node positions at step k+1 from the forecast mean
+            cx = ca.DM(base[0]) + up[0] * mean[:, k]
+            cy = ca.DM(base[1]) + up[1] * mean[:, k]
+            cz = ca.DM(base[2]) + up[2] * mean[:, k]
+            d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
+            need = (rob.radius + self.pad + kappa * std[:, k]) ** 2 + (0.5 * h) ** 2
+            opti.subject_to(d2 - need >= 0)
+        opti.solver("ipopt", {"expand": True, "print_time": False},
+                    {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": 1e-6,
+                     "acceptable_tol": 1e-4, "mu_strategy": "adaptive"})
+        self._opti, self._X, self._U = opti, X, U
+        self._x0, self._mean, self._std, self._kappa = x0, mean, std, kappa
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous plan (the next solve starts cold)."""
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._plan_left: np.ndarray | None = None
+
+    def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        N = self.config.horizon
+        if self._prev is None:
+            Xg = np.repeat(x0[:, None], N + 1, axis=1)
+            Xg[3:] = 0.0
+            return Xg, np.zeros((3, N))
+        Xp, Up, _ = self._prev
+        Xg = np.concatenate([Xp[:, 1:], Xp[:, -1:]], axis=1)
+        Xg[:, 0] = x0
+        Ug = np.concatenate([Up[:, 1:], np.zeros((3, 1))], axis=1)
+        return Xg, Ug
+
+    def solve(self, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> PlanResult:
+        """Plan from state ``x0`` against the forecast; fall back when IPOPT fails.
+
+        Parameters
+        ----------
+        x0 : array_like (6,)
+            Robot position and velocity.
+        mean, std : array_like (n_nodes, N)
+            Forecast deflection mean and std [m] of the planner's nodes at the horizon steps.
+        kappa : float
+            Band multiplier (>= 0).
+
+        Returns
+        -------
+        PlanResult
+
+        Raises
+        ------
+        DataError
+            On wrong shapes, non-finite values, negative std or kappa.
+        """
+        cfg = self.config
+        x0 = np.asarray(x0, dtype=float)
+        mean = np.asarray(mean, dtype=float)
+        std = np.asarray(std, dtype=float)
+        shape = (cfg.n_nodes, cfg.horizon)
+        if x0.shape != (6,) or not np.all(np.isfinite(x0)):
+            raise DataError(f"`x0` must be 6 finite numbers (position, velocity); got shape {x0.shape}.")
+        if mean.shape != shape or std.shape != shape:
+            raise DataError(f"`mean` and `std` must have shape (n_nodes, horizon) = {shape}; got {mean.shape}, {std.shape}.")
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std >= 0)):
+            raise DataError("`mean` and `std` must be finite and `std` non-negative.")
+        if not (math.isfinite(kappa) and kappa >= 0):
+            raise DataError(f"`kappa` must be a finite number >= 0; got {kappa}.")
+        opti = self._opti
+        opti.set_value(self._x0, x0)
+        opti.set_value(self._mean, mean)
+        opti.set_value(self._std, std)
+        opti.set_value(self._kappa, float(kappa))
+        Xg, Ug = self._initial_guess(x0)
+        opti.set_initial(self._X, Xg)
+        opti.set_initial(self._U, Ug)
+        if self._prev is not None:
+            opti.set_initial(opti.lam_g, self._prev[2])
+        t0 = time.perf_counter()
+        try:
+            sol = opti.solve()
+            ok = True
+        except RuntimeError:
+            sol = None
+            ok = False
+        solve_ms = 1e3 * (time.perf_counter() - t0)
+        stats = opti.stats()
+        message = str(stats.get("return_status", "unknown"))
+        if ok:
+            Xs = np.asarray(sol.value(self._X)).reshape(6, -1)
+            Us = np.asarray(sol.value(self._U)).reshape(3, -1)
+            lam = np.asarray(sol.value(opti.lam_g)).ravel()
+            self._prev = (Xs, Us, lam)
+            self._plan_left = Us.T.copy()
+            return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
+        return self._fallback(x0, message, solve_ms)
+
+    def _fallback(self, x0: np.ndarray, message: str, solve_ms: float) -> PlanResult:
+        cfg, rob = self.config, self.scenario.robot
+        if self._plan_left is not None and self._plan_left.shape[0] > 1:
+            controls = self._plan_left[1:]
+            kind = "shifted"
+        else:
+            controls = np.zeros((0, 3))
+            kind = "brake"
+        # Pad the rest of the horizon with a brake (decelerate each axis to rest within a_max).
+        out = [c for c in controls]
+        x = x0.copy()
+        states = [x.copy()]
+        for k in range(cfg.horizon):
+            if k >= len(out):
+                out.append(np.clip(-x[3:] / cfg.dt, -rob.a_max, rob.a_max))
+            x = double_integrator_step(x, out[k], cfg.dt)
+            states.append(x.copy())
+        U = np.array(out[: cfg.horizon])
+        self._plan_left = U if kind == "shifted" else None
+        self._prev = None  # the next solve starts cold: the multipliers of a failed solve mislead
+        return PlanResult(False, message, U[0].copy(), np.array(states), U, solve_ms, kind)

@@ -1,0 +1,329 @@
+"""Scenario template: the world geometry, the robot's limits and the obstacle's true motion.
+
+World frame: the string's fixed ends lie on the x axis, symmetric about the origin; ``up`` is +z; the
+obstacle's plane is ``y = 0``. Node ``j`` of the obstacle, at position ``z_j`` along the chord with
+deflection ``s_j``, is at the world point ``end0 + z_j * chord_dir + s_j * up``. The robot flies from a
+start at ``y < 0`` to a goal at ``y > 0`` inside a box-shaped corridor (a window in a wall, or the gap of
+a frame the cable is strung across) so that it cannot fly around the swept region and has to time its
+passage through it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from piml_casadi import ConfigError, DataError, DeflectionField, StringConfig, import_points, simulate_string
+
+__all__ = [
+    "RobotConfig",
+    "ScenarioConfig",
+    "ObstacleTruth",
+    "Episode",
+    "obstacle_world_points",
+    "simulated_episode",
+    "recording_episode",
+    "recording_windows",
+]
+
+_LENGTH = 0.4191
+
+
+def _vec3(name: str, value: object) -> tuple[float, float, float]:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"`{name}` must be three numbers (x, y, z); got {value!r}.") from None
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ConfigError(f"`{name}` must be three finite numbers (x, y, z); got {value!r}.")
+    return (float(arr[0]), float(arr[1]), float(arr[2]))
+
+
+def _positive(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"`{name}` must be a positive number; got {value!r}.")
+    if not (math.isfinite(float(value)) and float(value) > 0):
+        raise ConfigError(f"`{name}` must be a positive number; got {value!r}.")
+    return float(value)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotConfig:
+    """The robot: a ball of radius ``radius`` with 3D double-integrator dynamics.
+
+    Parameters
+    ----------
+    radius : float
+        Robot radius r [m].
+    v_max : float
+        Bound on the speed |v| [m/s].
+    a_max : float
+        Bound on each acceleration component (the control) [m/s^2].
+    """
+
+    radius: float = 0.02
+    v_max: float = 1.5
+    a_max: float = 15.0
+
+    def __post_init__(self) -> None:
+        for name in ("radius", "v_max", "a_max"):
+            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenarioConfig:
+    """World geometry and the task.
+
+    Parameters
+    ----------
+    length : float
+        Distance between the obstacle's fixed ends [m]; the ends are at ``x = -length/2`` and
+        ``x = +length/2`` (``end0``, ``end1``).
+    start, goal : (x, y, z)
+        Robot start and goal [m]; the start must lie at ``y < 0`` and the goal at ``y > 0``, each more than
+        ``robot.radius + clear_of_plane`` from the obstacle's plane ``y = 0``.
+    box_lower, box_upper : (x, y, z)
+        Corridor the robot must stay in [m] (centre position bounds); start and goal must lie inside.
+    clear_of_plane : float
+        Extra distance the start and goal keep from the obstacle's plane [m], so that the goal is not in
+        the swept region at the end of any horizon.
+    goal_tolerance : float
+        The goal counts as reached within this distance [m].
+    robot : RobotConfig
+        Robot radius and limits.
+
+    Raises
+    ------
+    ConfigError
+        If a value is out of range, the start or goal is outside the corridor or in the swept region.
+    """
+
+    length: float = _LENGTH
+    start: tuple[float, float, float] = (0.08, -0.25, 0.0)
+    goal: tuple[float, float, float] = (0.08, 0.25, 0.0)
+    box_lower: tuple[float, float, float] = (0.0, -0.3, -0.06)
+    box_upper: tuple[float, float, float] = (0.16, 0.3, 0.06)
+    clear_of_plane: float = 0.02
+    goal_tolerance: float = 0.02
+    robot: RobotConfig = field(default_factory=RobotConfig)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "length", _positive("length", self.length))
+        for name in ("start", "goal", "box_lower", "box_upper"):
+            object.__setattr__(self, name, _vec3(name, getattr(self, name)))
+        object.__setattr__(self, "clear_of_plane", _positive("clear_of_plane", self.clear_of_plane))
+        object.__setattr__(self, "goal_tolerance", _positive("goal_tolerance", self.goal_tolerance))
+        if not isinstance(self.robot, RobotConfig):
+            raise ConfigError(f"`robot` must be a RobotConfig; got {type(self.robot).__name__}.")
+        lo, hi = np.array(self.box_lower), np.array(self.box_upper)
+        if np.any(hi <= lo):
+            raise ConfigError("`box_upper` must exceed `box_lower` in every coordinate.")
+        margin = self.robot.radius + self.clear_of_plane
+        for name in ("start", "goal"):
+            p = np.array(getattr(self, name))
+            if np.any(p < lo) or np.any(p > hi):
+                raise ConfigError(
+                    f"`{name}` {tuple(p)} is outside the corridor [{tuple(lo)}, {tuple(hi)}]; move it inside "
+                    "or widen `box_lower`/`box_upper`."
+                )
+        if self.start[1] > -margin:
+            raise ConfigError(
+                f"`start` must lie on the near side of the obstacle's plane, y <= -{margin:.3g} m (robot radius + "
+                f"`clear_of_plane`); got y = {self.start[1]}."
+            )
+        if self.goal[1] < margin:
+            raise ConfigError(
+                f"`goal` y = {self.goal[1]} lies in the obstacle's swept region (|y| < {margin:.3g} m = robot radius "
+                "+ `clear_of_plane`): it could be occupied at the end of the horizon. Put it at y >= "
+                f"{margin:.3g} m."
+            )
+
+    @property
+    def end0(self) -> np.ndarray:
+        """World position of the obstacle's first fixed end (z = 0 along the chord)."""
+        return np.array([-0.5 * self.length, 0.0, 0.0])
+
+    @property
+    def chord_dir(self) -> np.ndarray:
+        """Unit vector from ``end0`` to the other end."""
+        return np.array([1.0, 0.0, 0.0])
+
+    @property
+    def up(self) -> np.ndarray:
+        """Unit vector of positive deflection."""
+        return np.array([0.0, 0.0, 1.0])
+
+
+def obstacle_world_points(scenario: ScenarioConfig, z: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """World points ``end0 + z_j chord_dir + s_j up`` of obstacle nodes, shape ``s.shape + (3,)``."""
+    z = np.asarray(z, dtype=float)
+    s = np.asarray(s, dtype=float)
+    return scenario.end0 + z[..., None] * scenario.chord_dir + s[..., None] * scenario.up
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleTruth:
+    """The obstacle's true motion, queried at any time by linear interpolation between its frames.
+
+    Attributes
+    ----------
+    field : DeflectionField
+        Complete (unmasked) frames of the true deflection, times from the episode's clock.
+
+    Notes
+    -----
+    Linear interpolation in time between frames ``dt`` apart errs by at most ``max|s_tt| dt^2 / 8``: for a
+    70 mm, 4 Hz swing (``|s_tt| <= 44 m/s^2``) that is 4e-6 m at the simulator's 1130 fps and 1.1e-4 m at a
+    recording's 226 fps.
+    """
+
+    field: DeflectionField
+
+    def __post_init__(self) -> None:
+        if not bool(self.field.mask.all()):
+            raise DataError("The true obstacle motion must have no masked entries; fill or drop those frames.")
+
+    def at(self, times: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+        """True deflection at ``times`` (clipped to the recorded span), shape ``(len(times), len(z))``."""
+        f = self.field
+        times = np.clip(np.atleast_1d(np.asarray(times, dtype=float)), f.t[0], f.t[-1])
+        i = np.clip(np.searchsorted(f.t, times, side="right") - 1, 0, f.n_frames - 2)
+        w = ((times - f.t[i]) / (f.t[i + 1] - f.t[i]))[:, None]
+        s = (1.0 - w) * f.s[i] + w * f.s[i + 1]
+        if z is None:
+            return s
+        return CubicSpline(f.z, s, axis=1)(np.asarray(z, dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """One episode: what the camera sees and how the obstacle really moves.
+
+    Attributes
+    ----------
+    observed : DeflectionField
+        Every camera frame of the episode (the closed loop reveals them causally).
+    truth : ObstacleTruth
+        The true motion, for the oracle and the collision check.
+    t_start : float
+        Time the robot starts [s]; frames before it are the observation window.
+    t_end : float
+        Last time the truth covers [s].
+    label : str
+        Where the episode comes from.
+    """
+
+    observed: DeflectionField
+    truth: ObstacleTruth
+    t_start: float
+    t_end: float
+    label: str
+
+
+def simulated_episode(
+    seed: int,
+    *,
+    t_obs: float = 0.8,
+    t_run: float = 2.0,
+    horizon_s: float = 0.2,
+    fps: float = 226.0,
+    oversample: int = 5,
+    n_points: int = 21,
+) -> Episode:
+    """An episode with the nonlinear simulated string (a density the model is not told), fresh noise.
+
+    The seed draws the pluck point (0.55 to 0.8 of the length), the amplitude (70 to 100 mm, pulled down),
+    the quartic stiffening (0 to 10 m^2/s^2, against a tension of 11.2: a frequency shift the learned
+    ``h`` has to capture) and the
+    noise (1 mm). The truth is the clean field at ``oversample * fps``; the camera sees every
+    ``oversample``-th frame with noise.
+
+    Raises
+    ------
+    ConfigError
+        On a negative seed or non-positive durations.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
+    for name, value in (("t_obs", t_obs), ("t_run", t_run), ("horizon_s", horizon_s)):
+        _positive(name, value)
+    rng = np.random.default_rng([int(seed), 6])
+    cfg = StringConfig(
+        n_points=n_points,
+        fps=fps * oversample,
+        duration=t_obs + t_run + horizon_s + 0.05,
+        pluck_at=float(rng.uniform(0.55, 0.8)),
+        amplitude=-float(rng.uniform(0.07, 0.10)),
+        stiffening=float(rng.uniform(0.0, 10.0)),
+        noise_std=0.001,
+        seed=int(rng.integers(2**31 - 1)),
+        rtol=1e-8,
+        atol=1e-10,
+    )
+    sim = simulate_string(cfg)
+    observed = sim.field.select_frames(step=oversample)
+    observed = observed.replace(meta=dict(observed.meta, fps=float(fps)))
+    return Episode(observed=observed, truth=ObstacleTruth(sim.clean), t_start=t_obs,
+                   t_end=float(sim.clean.t[-1]), label=f"sim seed {seed}")
+
+
+def _fill_masked(field: DeflectionField) -> DeflectionField:
+    """Fill masked entries by linear interpolation in time per position (ends are fixed at 0)."""
+    s = np.array(field.s, dtype=float)
+    for j in range(field.n_points):
+        ok = field.mask[:, j]
+        if ok.all():
+            continue
+        if not ok.any():
+            raise DataError(f"Position {j} of the recording is masked in every frame; import it with other options.")
+        s[~ok, j] = np.interp(field.t[~ok], field.t[ok], s[ok, j])
+    return field.replace(s=s, mask=np.ones_like(field.mask))
+
+
+def recording_windows(path: str | Path, *, first_frame: int = 102) -> DeflectionField:
+    """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
+
+    Raises
+    ------
+    RecordingError
+        If the file is not a tracked-points recording.
+    """
+    field = import_points(path, frames=(first_frame, None), n_points=21)
+    return _fill_masked(field)
+
+
+def recording_episode(
+    recording: DeflectionField,
+    seed: int,
+    *,
+    t_obs: float = 0.8,
+    t_run: float = 2.0,
+    horizon_s: float = 0.2,
+) -> Episode:
+    """An episode replaying a window of a recording; the seed picks where the window starts.
+
+    The recording is both what the camera sees and the truth (its own tracking noise included).
+
+    Raises
+    ------
+    DataError
+        If the recording is shorter than the observation window plus the run and one horizon.
+    """
+    need = t_obs + t_run + horizon_s
+    if recording.duration < need:
+        raise DataError(
+            f"The recording spans {recording.duration:.2f} s; an episode needs {need:.2f} s (observation window "
+            f"{t_obs} s + run {t_run} s + horizon {horizon_s} s). Use a longer recording or shorten `t_obs`/`t_run`."
+        )
+    rng = np.random.default_rng([int(seed), 7])
+    fps = recording.fps or 1.0 / float(np.median(np.diff(recording.t)))
+    n_need = int(math.ceil(need * fps)) + 2
+    first = int(rng.integers(0, recording.n_frames - n_need + 1))
+    window = recording.select_frames(first, first + n_need)
+    window = window.replace(t=window.t - window.t[0])
+    return Episode(observed=window, truth=ObstacleTruth(window), t_start=t_obs, t_end=float(window.t[-1]),
+                   label=f"{recording.meta.get('source', 'recording')} from frame {int(window.frame_numbers[0])}")
