@@ -26,6 +26,7 @@ _COMMAND_MODULES = (
     "_detect",
     "_render",
     "_extract",
+    "_export",
 )
 
 

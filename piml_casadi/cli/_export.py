@@ -1,0 +1,73 @@
+"""``piml-casadi export MODEL.npz -o DIR``: write the CasADi functions of a fitted GP-dPHS."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from ._common import CommandResult, add_json_flag
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``export`` command."""
+    p = subparsers.add_parser(
+        "export",
+        help="export a fitted GP-dPHS model as CasADi functions (.casadi files, manifest, optional C library)",
+        description=(
+            "Write DIR/NAME.casadi for NAME in hamiltonian, hamiltonian_var, energy, rhs, step, rollout, "
+            "forecast, deflection_at, and DIR/manifest.json (inputs, outputs, shapes, units, grid, model hash, "
+            "graph sizes, measured approximation errors). The files load with casadi.Function.load in a "
+            "process without piml_casadi. With --codegen, also C sources and a shared library built with gcc "
+            "(casadi.external(NAME, 'DIR/libpiml_export.so'))."
+        ),
+    )
+    p.add_argument("model", metavar="MODEL.npz", help="model file written by save_model / `piml-casadi fit`")
+    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output directory (replaced if it exists)")
+    p.add_argument("--horizon", type=int, default=50, help="forecast/rollout steps N (default 50)")
+    p.add_argument("--dt", type=float, default=0.005, help="integrator step [s] (default 0.005)")
+    p.add_argument("--grid", type=int, default=20, help="grid nodes M, fixed ends included (default 20)")
+    p.add_argument("--samples", type=int, default=16, help="sample Hamiltonians in the forecast ensemble (default 16)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the sample draw (default 0)")
+    p.add_argument("--exact-samples", action="store_true",
+                   help="integrate the exact closed-form samples instead of their Chebyshev fits (much slower)")
+    p.add_argument("--parametric", action="store_true",
+                   help="pass the mean's weights as an input `w` of hamiltonian/energy/rhs/step/rollout")
+    p.add_argument("--codegen", action="store_true", help="also generate C and build a shared library with gcc")
+    p.add_argument("--compiler", default="gcc", help="C compiler for --codegen (default gcc)")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> CommandResult:
+    """Load the model, build the functions, write them; return the manifest summary."""
+    from ..export import ExportConfig, export_functions, write_export
+    from ..gp import load_model
+
+    cfg = ExportConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, samples=args.samples, seed=args.seed,
+                       sample_form="exact" if args.exact_samples else "chebyshev", parametric=args.parametric)
+    model = load_model(args.model)
+    exported = export_functions(model, cfg)
+    exported.manifest["model_file"] = {"name": Path(args.model).name,
+                                       "sha256": hashlib.sha256(Path(args.model).read_bytes()).hexdigest()}
+    manifest_path = write_export(exported, args.output, codegen=args.codegen, compiler=args.compiler)
+    manifest = json.loads(manifest_path.read_text())
+    approx = manifest["forecast"]["approximation"]
+    sizes = manifest["graph_sizes"]
+    data = {
+        "directory": str(Path(args.output)), "manifest": str(manifest_path),
+        "files": sorted(manifest["files"].values()) + (
+            [manifest["codegen"]["library"]] if "codegen" in manifest else []),
+        "model_hash": manifest["model_hash"], "grid": cfg.grid, "horizon": cfg.horizon, "dt": cfg.dt,
+        "samples": cfg.samples, "approximation": approx, "graph_sizes": sizes,
+    }
+    err = (f"Chebyshev degree {approx['degree']}, rel. RMS gradient error "
+           f"{max(approx['rel_rms_grad_error_per_sample']):.1e}") if approx["form"] == "chebyshev" else "exact samples"
+    text = (f"wrote {len(manifest['files'])} functions to {args.output} (grid {cfg.grid}, horizon {cfg.horizon} x "
+            f"{cfg.dt} s, {cfg.samples} samples: {err}; rhs calls a {sizes['mean_grad_point (SX, called per point by rhs)']['n_instructions']}"
+            f"-instruction SX gradient per point)" + ("; C library libpiml_export.so" if "codegen" in manifest else ""))
+    return CommandResult(data=data, text=text, files=[str(manifest_path)])

@@ -1,0 +1,566 @@
+"""CasADi functions from a fitted GP-dPHS: energy, dynamics, integrator, rollout, forecast, query.
+
+Layout of the exported graphs (DESIGN.md section 6, issue 8):
+
+- The posterior-mean density is exported **exactly**: ``h`` is one SX expression (a sum over the
+  kernel centres), its gradient comes from CasADi's AD of it, and the grid functions (``energy``,
+  ``rhs``) are small MX graphs that call that SX function once per cell side through ``map`` -- so the
+  graph size is that of one point (a few thousand SX instructions for a few hundred centres), not of
+  the whole grid, and the values equal :class:`~piml_casadi.pde.StringPDE` to rounding.
+- ``step`` is one classical RK4 step (documented choice: explicit, fixed step, fourth order; it does not
+  conserve the energy exactly, its drift with ``c = 0`` is ``O(dt^4)`` per unit time), ``rollout``
+  iterates it with ``mapaccum``.
+- ``forecast`` integrates an ensemble of pathwise sample densities (``model.sample``, seeded at export
+  time, so no sampling happens inside a solver). Each exact sample costs thousands of operations per
+  point (random Fourier features plus the kernel correction); the default **compact form** replaces
+  each by a Chebyshev polynomial fitted to its gradient on the region the data visit, with the degree
+  chosen by a documented rule (the smallest degree whose relative RMS gradient error is below
+  ``ExportConfig.cheb_tol`` for every sample), measured against the exact samples and reported in the
+  manifest. All samples share one SX step function whose coefficients are inputs, mapped over the
+  ensemble.
+- ``deflection_at`` interpolates the forecast arrays at a continuous position with the discrete sine
+  basis of the grid (exact at the nodes, zero at the fixed ends, smooth in ``z``) and linearly in the
+  horizon step.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import solve_triangular
+
+from .._errors import ConfigError
+from .._io import atomic_write_text
+from ..gp import GPdPHS
+from ..pde import StringPDE
+from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_h, fit_chebyshev, fit_nodes, rff_h
+
+__all__ = ["ExportConfig", "ExportedModel", "export_functions", "write_export", "model_hash", "FUNCTION_NAMES",
+           "MANIFEST_SCHEMA", "MANIFEST_VERSION"]
+
+FUNCTION_NAMES = ("hamiltonian", "hamiltonian_var", "energy", "rhs", "step", "rollout", "forecast", "deflection_at")
+MANIFEST_SCHEMA = "piml-casadi/export"
+MANIFEST_VERSION = 1
+SampleForm = Literal["chebyshev", "exact"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExportConfig:
+    """Options of :func:`export_functions`.
+
+    Parameters
+    ----------
+    horizon : int
+        Number N of future steps in ``rollout`` and ``forecast`` (>= 1).
+    dt : float
+        Step [s] of the fixed-step integrator in ``rollout`` and ``forecast`` (``step`` takes its own).
+    grid : int
+        Number M of grid nodes, fixed ends included (>= 3).
+    samples : int
+        Number K of pathwise sample densities in the forecast ensemble (>= 2, so that a std exists).
+    seed : int
+        Seed of the sample draw (the ensemble is fixed at export time).
+    sample_form : {"chebyshev", "exact"}
+        Compact polynomial samples (default; fast, approximation measured) or the exact closed-form
+        samples (slow: for checks).
+    cheb_max_degree : int
+        Highest total degree the Chebyshev rule may pick.
+    cheb_tol : float
+        Target relative RMS gradient error of the Chebyshev samples on the data region.
+    region_margin : float
+        The fit region is the bounding box of the model's data points widened by this fraction of its
+        span on each side.
+    parametric : bool
+        If True, ``hamiltonian``, ``energy``, ``rhs``, ``step`` and ``rollout`` take the mean's expansion
+        weights as an extra input ``w`` (2n x 1) instead of baking them in, for online updates without
+        rebuilding; the fitted values are in the manifest (``parameters.w``).
+    anchor : tuple of float
+        World coordinates [m] of the left fixed end, used by ``deflection_at``.
+    angle : float
+        Direction [rad] of the chord from the left to the right end in world coordinates; deflection is
+        along the chord's left normal ``(-sin a, cos a)``.
+    """
+
+    horizon: int = 50
+    dt: float = 0.005
+    grid: int = 20
+    samples: int = 16
+    seed: int = 0
+    sample_form: SampleForm = "chebyshev"
+    cheb_max_degree: int = 12
+    cheb_tol: float = 1e-6
+    region_margin: float = 0.1
+    parametric: bool = False
+    anchor: tuple[float, float] = (0.0, 0.0)
+    angle: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "grid", "samples", "seed", "cheb_max_degree"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ConfigError(f"`{name}` must be an integer; got {v!r}.")
+            object.__setattr__(self, name, int(v))
+        if self.horizon < 1:
+            raise ConfigError(f"`horizon` must be >= 1 step; got {self.horizon}.")
+        if self.grid < 3:
+            raise ConfigError(f"`grid` must be >= 3 nodes (two fixed ends and an interior node); got {self.grid}.")
+        if self.samples < 2:
+            raise ConfigError(f"`samples` must be >= 2 (an ensemble std needs two members); got {self.samples}.")
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
+        object.__setattr__(self, "dt", float(self.dt))
+        if self.sample_form not in ("chebyshev", "exact"):
+            raise ConfigError(f"`sample_form` must be 'chebyshev' or 'exact'; got {self.sample_form!r}.")
+        if not 2 <= self.cheb_max_degree <= 30:
+            raise ConfigError(f"`cheb_max_degree` must be in [2, 30]; got {self.cheb_max_degree}.")
+        if not (0 < self.cheb_tol < 1):
+            raise ConfigError(f"`cheb_tol` must be in (0, 1); got {self.cheb_tol}.")
+        if not (0 <= self.region_margin <= 10):
+            raise ConfigError(f"`region_margin` must be in [0, 10]; got {self.region_margin}.")
+        anchor = tuple(float(a) for a in self.anchor)
+        if len(anchor) != 2 or not all(map(math.isfinite, anchor)) or not math.isfinite(self.angle):
+            raise ConfigError(f"`anchor` must be two finite numbers and `angle` finite; got {self.anchor}, {self.angle}.")
+        object.__setattr__(self, "anchor", anchor)
+        object.__setattr__(self, "angle", float(self.angle))
+
+
+@dataclass(frozen=True, eq=False)
+class ExportedModel:
+    """The exported CasADi functions and their manifest.
+
+    Attributes
+    ----------
+    functions : dict of str to casadi.Function
+        One function per name in :data:`FUNCTION_NAMES`.
+    manifest : dict
+        JSON-serialisable description: inputs, outputs, shapes, units, grid, model hash, graph sizes,
+        measured approximation errors (what :func:`write_export` writes as ``manifest.json``).
+    samples : list
+        The densities integrated by ``forecast`` (:class:`ChebyshevDensity` or the exact samples), for
+        reference computations.
+    exact_samples : list
+        The exact pathwise samples they stand for.
+    """
+
+    functions: dict[str, ca.Function]
+    manifest: dict[str, Any]
+    samples: list = field(default_factory=list)
+    exact_samples: list = field(default_factory=list)
+
+    def __getitem__(self, name: str) -> ca.Function:
+        return self.functions[name]
+
+
+# ---------------------------------------------------------------------- helpers
+def model_hash(model: GPdPHS) -> str:
+    """SHA-256 of what defines the exported functions: centres, weights, hyperparameters, damping, force."""
+    h = hashlib.sha256()
+    for a in (model.mean_.centres, model.mean_.weights, np.asarray(model.lengthscales_)):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(json.dumps([model.sigma_f2_, model.c_, model.force_, model.length_, model.damping_]).encode())
+    return h.hexdigest()
+
+
+def _graph_size(f: ca.Function) -> dict[str, int]:
+    return {"n_nodes": int(f.n_nodes()), "n_instructions": int(f.n_instructions())}
+
+
+def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """SX functions of the posterior mean at one point: ``(h, e_p, e_q)``, ``(e_p, e_q)`` (AD) and ``h``."""
+    p, q = ca.SX.sym("p"), ca.SX.sym("q")
+    weights = w_sym if w_sym is not None else model.mean_.weights
+    h = expansion_h(p, q, model.mean_.centres, weights, model.mean_.lengthscales, model.mean_.sigma_f2)
+    e_p, e_q = ca.gradient(h, p), ca.gradient(h, q)
+    ins, names = ([p, q], ["p", "q"]) if w_sym is None else ([p, q, w_sym], ["p", "q", "w"])
+    f_h = ca.Function("hamiltonian", ins, [h, e_p, e_q], names, ["h", "e_p", "e_q"])
+    f_g = ca.Function("mean_grad", ins, [e_p, e_q], names, ["e_p", "e_q"])
+    return f_h, f_g, ca.Function("mean_h", ins, [h], names, ["h"])
+
+
+def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
+    """Rows (1, N-1): momentum at the left and right node of each cell, and the cell strain."""
+    p, q = x[: n - 2], x[n - 2 :]
+    zero = ca.MX.zeros(1, 1)
+    p_nodes = ca.vertcat(zero, p, zero)
+    return p_nodes[: n - 1].T, p_nodes[1:].T, q.T
+
+
+def _rhs_from_grad(x: ca.MX, grad_map: ca.Function, pde: StringPDE, extra: list) -> ca.MX:
+    """``(J - R) grad H / dz + force`` with the gradient evaluated by ``grad_map`` on ``2 (N-1)`` points."""
+    n = pde.n_points
+    pl, pr, q = _pairs(x, n)
+    e_p_all, e_q_all = grad_map(ca.horzcat(pl, pr), ca.horzcat(q, q), *extra)
+    hp_l, hp_r = e_p_all[:, : n - 1], e_p_all[:, n - 1 :]
+    hq_l, hq_r = e_q_all[:, : n - 1], e_q_all[:, n - 1 :]
+    e_p = 0.5 * (hp_r[:, : n - 2] + hp_l[:, 1:]).T
+    e_q = 0.5 * (hq_l + hq_r).T
+    G, R = ca.sparsify(ca.DM(pde.G)), ca.sparsify(ca.DM(pde.R))
+    dp = -ca.mtimes(G.T, e_q) - ca.mtimes(R, e_p) + pde.force
+    dq = ca.mtimes(G, e_p)
+    return ca.vertcat(dp, dq)
+
+
+def _deflection(x: ca.MX | ca.SX, n: int, dz: float) -> ca.MX | ca.SX:
+    """Deflection at the N nodes, ``[0, cumsum(q) dz]``, as a lower-triangular product."""
+    S = np.zeros((n, n - 1))
+    S[1:, :] = np.tril(np.ones((n - 1, n - 1))) * dz
+    return ca.mtimes(ca.DM(S), x[n - 2 :, :])
+
+
+def _rk4(f, x, dt):
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _region(model: GPdPHS, margin: float) -> np.ndarray:
+    X = np.asarray(model.mean_.centres, dtype=float)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    span = np.maximum(hi - lo, 1e-6 * np.maximum(1.0, np.abs(hi)))
+    return np.stack([lo - margin * span, hi + margin * span], axis=1)
+
+
+def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple[list[ChebyshevDensity], dict]:
+    """Fit every sample at the smallest degree meeting ``cheb_tol`` for all of them (or the maximum degree)."""
+    rng = np.random.default_rng(12345)  # fixed validation points, independent of the fit nodes
+    P = rng.uniform(box[0, 0], box[0, 1], 1000)
+    Q = rng.uniform(box[1, 0], box[1, 1], 1000)
+    val = [s.grad(P, Q) for s in exact]  # the exact samples are costly: evaluate each point set once
+    cache: dict[int, list] = {}
+    tried = {}
+    for degree in range(2, cfg.cheb_max_degree + 1):
+        nodes = fit_nodes(box, degree)
+        key = nodes[0].size
+        if key not in cache:
+            cache[key] = [s.grad(*nodes) for s in exact]
+        fits = [fit_chebyshev(s, box, degree, grads=g) for s, g in zip(exact, cache[key])]
+        errs = []
+        for f, (gp, gq) in zip(fits, val):
+            ap, aq = f.grad(P, Q)
+            errs.append(float(max(np.sqrt(np.mean((ap - gp) ** 2) / np.mean(gp**2)),
+                                  np.sqrt(np.mean((aq - gq) ** 2) / np.mean(gq**2)))))
+        tried[degree] = max(errs)
+        if max(errs) <= cfg.cheb_tol:
+            break
+    max_abs = []
+    for f, (gp, gq) in zip(fits, val):
+        ap, aq = f.grad(P, Q)
+        max_abs.append([float(np.max(np.abs(ap - gp))), float(np.max(np.abs(aq - gq)))])
+    info = {
+        "form": "chebyshev", "degree": degree, "tolerance": cfg.cheb_tol, "met": bool(tried[degree] <= cfg.cheb_tol),
+        "rule": "smallest total degree d <= cheb_max_degree whose relative RMS gradient error (each component, "
+                "1000 uniform points of the region) is <= tolerance for every sample",
+        "rel_rms_grad_error_by_degree": {str(k): v for k, v in tried.items()},
+        "rel_rms_grad_error_per_sample": errs,
+        "max_abs_grad_error_per_sample": max_abs,
+        "region": {"p": box[0].tolist(), "q": box[1].tolist()},
+    }
+    return fits, info
+
+
+def _sine_basis(n: int, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Interior-node values -> sine-series coefficients (DST-I), and the mode wavenumbers."""
+    j = np.arange(1, n - 1)
+    k = np.arange(1, n - 1)
+    Phi = np.sin(np.pi * np.outer(j, k) / (n - 1))  # node j, mode k
+    return np.linalg.inv(Phi), np.pi * k / length
+
+
+# ---------------------------------------------------------------------- main entry
+def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overrides: Any) -> ExportedModel:
+    """Build every exported CasADi function from a fitted model.
+
+    Parameters
+    ----------
+    model : GPdPHS
+        A fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`).
+    config : ExportConfig, optional
+        Export options; keyword ``overrides`` (``horizon=``, ``dt=``, ``grid=``, ``samples=``, ``seed=``,
+        ...) replace its fields.
+
+    Returns
+    -------
+    ExportedModel
+        ``functions`` (hamiltonian, hamiltonian_var, energy, rhs, step, rollout, forecast,
+        deflection_at), ``manifest``, ``samples`` (forecast densities) and ``exact_samples``.
+
+    Raises
+    ------
+    ConfigError
+        If the model is not fitted or an option is out of range.
+    """
+    if not isinstance(model, GPdPHS) or not hasattr(model, "mean_"):
+        raise ConfigError("`model` must be a fitted GPdPHS (call `fit` or `load_model` first).")
+    cfg = config or ExportConfig()
+    if overrides:
+        try:
+            cfg = ExportConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, **overrides})
+        except TypeError as exc:
+            raise ConfigError(f"Unknown export option ({exc}).") from None
+    M, N, K = cfg.grid, cfg.horizon, cfg.samples
+    pde = model.pde(M)
+    n_state, n_cent = pde.n_state, model.mean_.centres.shape[0]
+    n_pts = 2 * (M - 1)
+    fns: dict[str, ca.Function] = {}
+
+    # --- posterior mean: point functions (SX) ---------------------------------------------------
+    w_sym = ca.SX.sym("w", 2 * n_cent) if cfg.parametric else None
+    f_h, f_g, f_h_only = _point_functions(model, w_sym)
+    fns["hamiltonian"] = f_h
+    w_mx = [ca.MX.sym("w", 2 * n_cent)] if cfg.parametric else []
+    w_names = ["w"] if cfg.parametric else []
+
+    # --- hamiltonian_var: sigma_f2 - |R_qr k_hg(x)|^2 with W = L^-1 M = Q R (exact, triangular R) ----
+    p, q = ca.SX.sym("p"), ca.SX.sym("q")
+    il2 = 1.0 / np.asarray(model.lengthscales_, dtype=float) ** 2
+    X = np.asarray(model._X, dtype=float)
+    rp, rq = p - ca.DM(X[:, 0]), q - ca.DM(X[:, 1])
+    kk = model.sigma_f2_ * ca.exp(-0.5 * (il2[0] * rp * rp + il2[1] * rq * rq))
+    k_hg = ca.vec(ca.horzcat(il2[0] * rp * kk, il2[1] * rq * kk).T)  # (x_i - c)... interleaved p, q per centre
+    f_khg = ca.Function("k_hg", [p, q], [k_hg], ["p", "q"], ["k"])
+    W = solve_triangular(model._L, model._M, lower=True)
+    Rq = np.linalg.qr(W, mode="r")
+    pm, qm = ca.MX.sym("p"), ca.MX.sym("q")
+    v = ca.mtimes(ca.DM(Rq), f_khg(pm, qm))
+    fns["hamiltonian_var"] = ca.Function("hamiltonian_var", [pm, qm], [model.sigma_f2_ - ca.sumsqr(v)],
+                                         ["p", "q"], ["var"])
+
+    # --- grid functions (MX calling the SX point functions through map) -------------------------
+    h_map = f_h_only.map(n_pts)
+    g_map = f_g.map(n_pts)
+    x = ca.MX.sym("x", n_state)
+    pl, pr, qq = _pairs(x, M)
+    hs = h_map(ca.horzcat(pl, pr), ca.horzcat(qq, qq), *w_mx)
+    fns["energy"] = ca.Function("energy", [x, *w_mx], [0.5 * pde.dz * ca.sum2(hs)], ["x", *w_names], ["H"])
+    rhs_expr = _rhs_from_grad(x, g_map, pde, w_mx)
+    f_rhs = ca.Function("rhs", [x, *w_mx], [rhs_expr], ["x", *w_names], ["dxdt"])
+    fns["rhs"] = f_rhs
+    dt = ca.MX.sym("dt")
+    f_step = ca.Function("step", [x, dt, *w_mx], [_rk4(lambda y: f_rhs(y, *w_mx), x, dt)],
+                         ["x", "dt", *w_names], ["x_next"])
+    fns["step"] = f_step
+    # rollout: x0 -> deflections at N future times (mapaccum over a fixed-dt step)
+    step_dt = ca.Function("step_fixed", [x, *w_mx], [f_step(x, cfg.dt, *w_mx)], ["x", *w_names], ["x_next"])
+    acc = step_dt.mapaccum("rollout_acc", N, [0], [0])  # accumulates x; other inputs are given per step
+    traj = acc(x, ca.repmat(w_mx[0], 1, N)) if cfg.parametric else acc(x)
+    S_def = _deflection(traj, M, pde.dz)
+    fns["rollout"] = ca.Function("rollout", [x, *w_mx], [S_def], ["x0", *w_names], ["s"])
+
+    # --- forecast: ensemble of sample densities ---------------------------------------------------
+    exact = model.sample(K, seed=cfg.seed)
+    box = _region(model, cfg.region_margin)
+    if cfg.sample_form == "chebyshev":
+        dens, approx_info = _chebyshev_samples(exact, box, cfg)
+        deg = dens[0].degree
+        n_g = dens[0].grad_coef.shape[1]
+        cp, cq = ca.SX.sym("cp", n_g), ca.SX.sym("cq", n_g)
+        # One flat SX step per member (a few dozen operations per point), coefficients as inputs.
+        xs = ca.SX.sym("x", n_state)
+        rhs_s = ca.Function("rhs_sample", [xs, cp, cq], [_rhs_cheb_sx(xs, pde, box, deg, cp, cq)])
+        step_s = ca.Function("step_sample", [xs, cp, cq], [_rk4(lambda y: rhs_s(y, cp, cq), xs, cfg.dt)],
+                             ["x", "cp", "cq"], ["x_next"])
+        Cp = np.stack([d.grad_coef[0] for d in dens], axis=1)
+        Cq = np.stack([d.grad_coef[1] for d in dens], axis=1)
+        roll_acc = step_s.mapaccum("member_acc", N, [0], [0])
+        x0m, cpm, cqm = ca.MX.sym("x0", n_state), ca.MX.sym("cp", n_g), ca.MX.sym("cq", n_g)
+        member = ca.Function("member", [x0m, cpm, cqm],
+                             [_deflection(roll_acc(x0m, ca.repmat(cpm, 1, N), ca.repmat(cqm, 1, N)), M, pde.dz)])
+        ens = member.map(K)
+        S_all = ens(ca.repmat(x, 1, K), ca.DM(Cp), ca.DM(Cq))  # (M, N K)
+        members = [S_all[:, k * N : (k + 1) * N] for k in range(K)]
+        inner_sizes = {"step_sample": _graph_size(step_s), "rhs_sample": _graph_size(rhs_s)}
+    else:
+        dens, approx_info = exact, {"form": "exact"}
+        members = []
+        inner_sizes = {}
+        for k, s in enumerate(exact):
+            ps, qs = ca.SX.sym("p"), ca.SX.sym("q")
+            hk = rff_h(ps, qs, s.prior.omega, s.prior.phase, s.prior.coef, s.prior.amplitude) + expansion_h(
+                ps, qs, s.correction.centres, s.correction.weights, s.correction.lengthscales, s.correction.sigma_f2)
+            gk = ca.Function(f"sample_grad_{k}", [ps, qs], [ca.gradient(hk, ps), ca.gradient(hk, qs)]).map(n_pts)
+            xk = ca.MX.sym("x", n_state)
+            rk = ca.Function(f"rhs_{k}", [xk], [_rhs_from_grad(xk, gk, pde, [])])
+            sk = ca.Function(f"step_{k}", [xk], [_rk4(rk, xk, cfg.dt)]).mapaccum(f"acc_{k}", N)
+            members.append(_deflection(sk(x), M, pde.dz))
+    mean = sum(members[1:], members[0]) / K
+    var = sum(((mk - mean) ** 2 for mk in members[1:]), (members[0] - mean) ** 2) / K
+    # The left end is fixed (deflection exactly 0): its std is 0, and sqrt is kept away from it so that
+    # Jacobians of the forecast stay finite.
+    std = ca.vertcat(ca.MX.zeros(1, N), ca.sqrt(var[1:, :]))
+    fns["forecast"] = ca.Function("forecast", [x], [mean, std], ["x0"], ["mean", "std"])
+
+    # --- deflection_at: sine interpolation in z, linear in the horizon step ----------------------
+    Dst, kn = _sine_basis(M, pde.length)
+    z, kstep = ca.MX.sym("z"), ca.MX.sym("k")
+    A, B = ca.MX.sym("mean", M, N), ca.MX.sym("std", M, N)
+    hat = ca.fmax(0, 1 - ca.fabs(ca.DM(np.arange(1, N + 1)) - kstep))  # (N, 1) weights of the steps
+    phi = ca.sin(ca.DM(kn) * z)  # (M-2, 1)
+    basis = ca.mtimes(ca.DM(Dst).T, phi)  # weights of the interior nodes at z
+    s_mean = ca.mtimes(basis.T, ca.mtimes(A[1 : M - 1, :], hat))
+    s_std = ca.mtimes(basis.T, ca.mtimes(B[1 : M - 1, :], hat))
+    a = cfg.angle
+    tangent, normal = ca.DM([math.cos(a), math.sin(a)]), ca.DM([-math.sin(a), math.cos(a)])
+    point = ca.DM(list(cfg.anchor)) + z * tangent + s_mean * normal
+    fns["deflection_at"] = ca.Function("deflection_at", [z, kstep, A, B], [s_mean, s_std, point],
+                                       ["z", "k", "mean", "std"], ["s_mean", "s_std", "point"])
+
+    manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
+    return ExportedModel(functions=fns, manifest=manifest, samples=list(dens), exact_samples=exact)
+
+
+def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
+    """Flat SX right-hand side of one ensemble member with a Chebyshev density (coefficients symbolic)."""
+    n = pde.n_points
+    p_nodes = [0.0] + [x[i] for i in range(n - 2)] + [0.0]
+    q = [x[n - 2 + k] for k in range(n - 1)]
+    gl, gr = chebyshev_grid_grads(p_nodes, q, box, degree, cp, cq)
+    e_p = ca.vertcat(*[0.5 * (gr[i][0] + gl[i + 1][0]) for i in range(n - 2)])
+    e_q = ca.vertcat(*[0.5 * (gl[k][1] + gr[k][1]) for k in range(n - 1)])
+    G, R = ca.sparsify(ca.DM(pde.G)), ca.sparsify(ca.DM(pde.R))
+    return ca.vertcat(-ca.mtimes(G.T, e_q) - ca.mtimes(R, e_p) + pde.force, ca.mtimes(G, e_p))
+
+
+def _io_spec(f: ca.Function) -> dict:
+    return {
+        "inputs": [{"name": f.name_in(i), "shape": list(f.size_in(i))} for i in range(f.n_in())],
+        "outputs": [{"name": f.name_out(i), "shape": list(f.size_out(i))} for i in range(f.n_out())],
+    }
+
+
+_UNITS = {
+    "p": "m/s (momentum density per unit mass density = velocity)", "q": "1 (strain ds/dz)",
+    "h": "m^2/s^2 (energy density per unit mass density)", "var": "m^4/s^4", "H": "m^3/s^2",
+    "x": "state (p at the N-2 interior nodes [m/s], then q on the N-1 cells [1])", "dt": "s", "z": "m",
+    "s": "m", "mean": "m", "std": "m", "s_mean": "m", "s_std": "m", "point": "m (world coordinates)",
+    "k": "horizon step (1..N; fractional values interpolate linearly in time)", "w": "model weights",
+}
+
+
+def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) -> dict:
+    sizes = {name: _graph_size(f) for name, f in fns.items()}
+    sizes["mean_grad_point (SX, called per point by rhs)"] = _graph_size(f_g)
+    sizes.update({f"{k} (SX, per ensemble member)": v for k, v in inner_sizes.items()})
+    n_pts = 2 * (pde.n_points - 1)
+    sizes["rhs_sx_instructions_per_call"] = int(f_g.n_instructions()) * n_pts + int(fns["rhs"].n_instructions())
+    functions = {name: _io_spec(f) for name, f in fns.items()}
+    out = {
+        "schema": MANIFEST_SCHEMA, "version": MANIFEST_VERSION,
+        "model_hash": model_hash(model),
+        "model": {"damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
+                  "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
+                  "n_centres": int(model.mean_.centres.shape[0])},
+        "grid": {"n_points": pde.n_points, "length": pde.length, "dz": pde.dz, "z": pde.z.tolist(),
+                 "state_layout": "x = (p at interior nodes 1..N-2, q on cells 0..N-2); s = [0, cumsum(q) dz]"},
+        "horizon": {"steps": cfg.horizon, "dt": cfg.dt, "times": (cfg.dt * np.arange(1, cfg.horizon + 1)).tolist()},
+        "integrator": "classical RK4, fixed step (step: dt given; rollout/forecast: horizon.dt)",
+        "forecast": {"samples": cfg.samples, "seed": cfg.seed, "std": "population std over the ensemble (ddof=0)",
+                     "columns": "column j is time (j+1) dt", "approximation": approx_info},
+        "deflection_at": {"interpolation": "discrete sine series through the interior nodes (zero at the ends) "
+                                           "in z, linear in the horizon step k",
+                          "anchor": list(cfg.anchor), "angle": cfg.angle},
+        "functions": functions, "units": _UNITS, "graph_sizes": sizes,
+        "hamiltonian_var": {"form": "sigma_f2 - |R k_hg(p, q)|^2, R the triangular QR factor of L^-1 M",
+                            "rank": int(rank)},
+        "parametric": cfg.parametric,
+    }
+    if cfg.parametric:
+        out["parameters"] = {"w": np.asarray(model.mean_.weights, float).ravel().tolist()}
+    return out
+
+
+# ---------------------------------------------------------------------- files
+def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *, codegen: bool = False,
+                 compiler: str = "gcc", cflags: tuple[str, ...] = ("-O2",)) -> Path:
+    """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
+
+    The files are written into a temporary directory beside ``directory`` that is renamed into place
+    when complete, so a failed run leaves nothing (an existing ``directory`` is replaced only then).
+    With ``codegen``, C sources of all functions (``DIR/piml_export.c``) and a shared library
+    ``DIR/libpiml_export.so`` built with ``compiler`` are added afterwards; load one function with
+    ``casadi.external(NAME, "DIR/libpiml_export.so")``.
+
+    Raises
+    ------
+    ConfigError
+        If the parent of ``directory`` does not exist or is not writable, ``directory`` is a file, or
+        (with ``codegen``) the compiler is missing or fails -- the ``.casadi`` files and the manifest are
+        then already written.
+    """
+    target = Path(directory)
+    parent = target.parent if str(target.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"Cannot write `{target}`: directory `{parent}` does not exist; create it first.")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"Cannot write `{target}`: directory `{parent}` is not writable.")
+    if target.exists() and not target.is_dir():
+        raise ConfigError(f"Cannot write `{target}`: it is a file; give a directory.")
+    manifest = dict(exported.manifest)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+    try:
+        for name, f in exported.functions.items():
+            f.save(str(tmp / f"{name}.casadi"))
+        manifest["files"] = {name: f"{name}.casadi" for name in exported.functions}
+        atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1))
+        _permissions(tmp)
+        old = None
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=parent))
+            os.replace(target, old / "d")
+        os.replace(tmp, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if codegen:
+        _codegen(exported, target, manifest, compiler, cflags)
+    return target / "manifest.json"
+
+
+def _permissions(directory: Path) -> None:
+    """Give the directory and its files the modes the umask allows (mkdtemp/mkstemp create them private)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(directory, 0o777 & ~umask)
+    for f in directory.iterdir():
+        os.chmod(f, (0o777 if f.suffix == ".so" else 0o666) & ~umask)
+
+
+def _codegen(exported: ExportedModel, target: Path, manifest: dict, compiler: str, cflags: tuple[str, ...]) -> None:
+    cc = shutil.which(compiler)
+    if cc is None:
+        raise ConfigError(f"`--codegen` needs a C compiler, but `{compiler}` was not found on PATH; the .casadi "
+                          f"files and manifest were written to `{target}`. Install gcc or drop --codegen.")
+    with tempfile.TemporaryDirectory(dir=target) as work:
+        cg = ca.CodeGenerator("piml_export.c", {"with_header": True})
+        for f in exported.functions.values():
+            cg.add(f)
+        cg.generate(work + os.sep)
+        lib = Path(work) / "libpiml_export.so"
+        cmd = [cc, "-fPIC", "-shared", *cflags, str(Path(work) / "piml_export.c"), "-o", str(lib), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise ConfigError(f"C compilation failed ({' '.join(cmd)}): {res.stderr.strip()[:500]}; the .casadi "
+                              f"files were written to `{target}`.")
+        for name in ("piml_export.c", "piml_export.h", "libpiml_export.so"):
+            os.replace(Path(work) / name, target / name)
+    _permissions(target)
+    manifest = dict(manifest)
+    manifest["codegen"] = {"source": "piml_export.c", "header": "piml_export.h", "library": "libpiml_export.so",
+                           "compiler": compiler, "flags": list(cflags),
+                           "load": "casadi.external(NAME, 'DIR/libpiml_export.so')"}
+    atomic_write_text(target / "manifest.json", json.dumps(manifest, indent=1))
+    _permissions(target)
