@@ -1,0 +1,74 @@
+"""MPC demo: a point robot planned past a swinging string with forecasts from piml_casadi.
+
+do-mpc-like templates, each usable on its own: the scenario (:class:`ScenarioConfig`, the true motion
+in :class:`Episode`), the model and MPC (:class:`MPCPlanner`, configured by :class:`PlannerConfig` and
+built once), the forecasters (one :class:`Forecaster` protocol), the closed-loop runner
+(:func:`run_episode`, :func:`summarise`) and the plots (:mod:`mpc_demo._plots`). Run
+``python -m mpc_demo --help``.
+"""
+
+from __future__ import annotations
+
+from ._closed_loop import (
+    PLANNERS as PLANNERS,
+    ClosedLoopConfig as ClosedLoopConfig,
+    EpisodeResult as EpisodeResult,
+    PlannerRun as PlannerRun,
+    details as details,
+    run_episode as run_episode,
+    summarise as summarise,
+)
+from ._collision import ClearanceResult as ClearanceResult, path_clearance as path_clearance, segment_distance as segment_distance
+from ._forecasters import (
+    EnsembleGrad as EnsembleGrad,
+    Forecaster as Forecaster,
+    GPdPHSForecastConfig as GPdPHSForecastConfig,
+    GPdPHSForecaster as GPdPHSForecaster,
+    HoldLastForecaster as HoldLastForecaster,
+    LSTMForecaster as LSTMForecaster,
+    OracleForecaster as OracleForecaster,
+    calibrate_kappa as calibrate_kappa,
+)
+from ._planner import MPCPlanner as MPCPlanner, PlannerConfig as PlannerConfig, PlanResult as PlanResult
+from ._scenario import (
+    Episode as Episode,
+    ObstacleTruth as ObstacleTruth,
+    RobotConfig as RobotConfig,
+    ScenarioConfig as ScenarioConfig,
+    obstacle_world_points as obstacle_world_points,
+    recording_episode as recording_episode,
+    recording_windows as recording_windows,
+    simulated_episode as simulated_episode,
+)
+
+__all__ = [
+    "PLANNERS",
+    "ClearanceResult",
+    "ClosedLoopConfig",
+    "EnsembleGrad",
+    "Episode",
+    "EpisodeResult",
+    "Forecaster",
+    "GPdPHSForecastConfig",
+    "GPdPHSForecaster",
+    "HoldLastForecaster",
+    "LSTMForecaster",
+    "MPCPlanner",
+    "ObstacleTruth",
+    "OracleForecaster",
+    "PlanResult",
+    "PlannerConfig",
+    "PlannerRun",
+    "RobotConfig",
+    "ScenarioConfig",
+    "calibrate_kappa",
+    "details",
+    "obstacle_world_points",
+    "path_clearance",
+    "recording_episode",
+    "recording_windows",
+    "run_episode",
+    "segment_distance",
+    "simulated_episode",
+    "summarise",
+]

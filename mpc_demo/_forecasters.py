@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+import torch
 from scipy.interpolate import CubicSpline
 
 from piml_casadi import ConfigError, DataError, DeflectionField, calibrate_band
@@ -120,7 +121,14 @@ class LSTMForecaster:
         t_last = float(history.t[-1])
         n_steps = max(1, int(math.ceil((times.max() - t_last) * fps - 1e-9)))
         window = history.select_frames(max(0, history.n_frames - self.model.n_history))
-        frames = NominalLSTMForecaster(self.model).fit(window).predict(n_steps)  # (n_steps, N)
+        threads = torch.get_num_threads()
+        # One thread: these are tiny batches, and torch's thread pool spin-waits against the numpy work
+        # of the other forecasters on shared cores (measured 45 ms per LSTM call instead of 0.7 ms).
+        torch.set_num_threads(1)
+        try:
+            frames = NominalLSTMForecaster(self.model).fit(window).predict(n_steps)  # (n_steps, N)
+        finally:
+            torch.set_num_threads(threads)
         t_frames = t_last + np.arange(0, n_steps + 1) / fps
         all_frames = np.vstack([_last_complete_frame(history)[None], frames])
         s = np.stack([np.interp(times, t_frames, all_frames[:, j]) for j in range(history.n_points)], axis=1)

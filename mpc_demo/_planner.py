@@ -46,8 +46,8 @@ class PlannerConfig:
     n_nodes : int
         Obstacle nodes in the collision constraints (evenly spaced, ends included).
     obstacle_speed : float
-        Bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets it
-        from the observation window.
+        Initial bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets
+        it from each observation window with :meth:`MPCPlanner.set_obstacle_speed`.
     w_goal, w_terminal, w_control : float
         Weights of the squared distance to the goal per step, at the last step, and of the squared
         acceleration.
@@ -146,8 +146,9 @@ class MPCPlanner:
         N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
         self.z_nodes = np.linspace(0.0, scenario.length, J)
         h = scenario.length / (J - 1)
-        self.pad = 0.5 * (rob.v_max + cfg.obstacle_speed) * dt
         opti = ca.Opti()
+        speed = opti.parameter()  # obstacle speed bound, set per episode without rebuilding
+        self._pad_expr = 0.5 * (rob.v_max + speed) * dt
         X = opti.variable(6, N + 1)
         U = opti.variable(3, N)
         x0 = opti.parameter(6)
@@ -179,14 +180,29 @@ class MPCPlanner:
             cy = ca.DM(base[1]) + up[1] * mean[:, k]
             cz = ca.DM(base[2]) + up[2] * mean[:, k]
             d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
-            need = (rob.radius + self.pad + kappa * std[:, k]) ** 2 + (0.5 * h) ** 2
+            need = (rob.radius + self._pad_expr + kappa * std[:, k]) ** 2 + (0.5 * h) ** 2
             opti.subject_to(d2 - need >= 0)
         opti.solver("ipopt", {"expand": True, "print_time": False},
                     {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": 1e-6,
                      "acceptable_tol": 1e-4, "mu_strategy": "adaptive"})
         self._opti, self._X, self._U = opti, X, U
-        self._x0, self._mean, self._std, self._kappa = x0, mean, std, kappa
+        self._x0, self._mean, self._std, self._kappa, self._speed = x0, mean, std, kappa, speed
+        self.set_obstacle_speed(cfg.obstacle_speed)
         self.reset()
+
+    def set_obstacle_speed(self, speed: float) -> None:
+        """Set the obstacle speed bound [m/s] of the temporal padding (a parameter: no rebuild).
+
+        Raises
+        ------
+        ConfigError
+            If ``speed`` is negative or not finite.
+        """
+        if not (math.isfinite(speed) and speed >= 0):
+            raise ConfigError(f"`speed` must be a finite number >= 0 m/s; got {speed}.")
+        self.obstacle_speed = float(speed)
+        self.pad = 0.5 * (self.scenario.robot.v_max + self.obstacle_speed) * self.config.dt
+        self._opti.set_value(self._speed, self.obstacle_speed)
 
     def reset(self) -> None:
         """Forget the previous plan (the next solve starts cold)."""

@@ -65,9 +65,9 @@ class RobotConfig:
         Bound on each acceleration component (the control) [m/s^2].
     """
 
-    radius: float = 0.02
-    v_max: float = 1.5
-    a_max: float = 15.0
+    radius: float = 0.03
+    v_max: float = 1.0
+    a_max: float = 8.0
 
     def __post_init__(self) -> None:
         for name in ("radius", "v_max", "a_max"):
@@ -105,8 +105,8 @@ class ScenarioConfig:
     length: float = _LENGTH
     start: tuple[float, float, float] = (0.08, -0.25, 0.0)
     goal: tuple[float, float, float] = (0.08, 0.25, 0.0)
-    box_lower: tuple[float, float, float] = (0.0, -0.3, -0.06)
-    box_upper: tuple[float, float, float] = (0.16, 0.3, 0.06)
+    box_lower: tuple[float, float, float] = (0.0, -0.3, -0.04)
+    box_upper: tuple[float, float, float] = (0.16, 0.3, 0.04)
     clear_of_plane: float = 0.02
     goal_tolerance: float = 0.02
     robot: RobotConfig = field(default_factory=RobotConfig)

@@ -1,0 +1,151 @@
+"""``python -m mpc_demo``: closed-loop comparison of the planners, a table, JSON and figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from piml_casadi import ConfigError, PimlError
+from piml_casadi._io import atomic_write_text
+
+from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
+from ._forecasters import GPdPHSForecastConfig
+from ._planner import MPCPlanner, PlannerConfig
+from ._scenario import ScenarioConfig, recording_episode, recording_windows, simulated_episode
+
+__all__ = ["build_parser", "main", "run_demo", "format_table"]
+
+DEFAULT_PLOT_DIR = Path("out") / "demo"
+
+
+def _planner_list(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.replace(",", " ").split() if n.strip())
+    bad = [n for n in names if n not in PLANNERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown planners {bad}; choose from {', '.join(PLANNERS)}")
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m mpc_demo``."""
+    p = argparse.ArgumentParser(
+        prog="python -m mpc_demo",
+        description=(
+            "MPC of a point robot past a swinging string (a drone past a cable). Every planner flies the same "
+            "episodes against the true motion (simulated nonlinear string with fresh noise, or a replayed "
+            "recording); collisions are checked against the truth at 1 ms. Prints a table, writes JSON "
+            '{"episodes", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
+            '"solve_ms_median", "solve_ms_p95", "failed_solves"}}} and figures of the first episode.'
+        ),
+    )
+    p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i (default 0)")
+    p.add_argument("--recording", type=Path, default=None,
+                   help="replay a tracked-points recording (.mat) instead of the simulator; each episode starts at "
+                        "a seeded frame after frame 102")
+    p.add_argument("--planners", type=_planner_list, default=PLANNERS,
+                   help=f"comma-separated planners to compare (default all: {','.join(PLANNERS)})")
+    p.add_argument("--plot", type=Path, default=DEFAULT_PLOT_DIR, metavar="DIR",
+                   help=f"directory for episode.png and the animation (default {DEFAULT_PLOT_DIR}; created)")
+    p.add_argument("--no-plot", action="store_true", help="write no figures")
+    p.add_argument("--output", type=Path, default=None,
+                   help="JSON summary file (default DIR/mpc_demo.json; with --no-plot none unless given)")
+    p.add_argument("--json", action="store_true", help="print the JSON summary instead of the table")
+    p.add_argument("--t-obs", type=float, default=0.8, help="observation window before the robot starts [s] (default 0.8)")
+    p.add_argument("--t-run", type=float, default=2.0, help="longest flight [s] (default 2.0)")
+    p.add_argument("--horizon", type=int, default=20, help="MPC horizon steps (default 20)")
+    p.add_argument("--dt", type=float, default=0.01, help="MPC and control step [s] (default 0.01)")
+    p.add_argument("--nodes", type=int, default=12, help="obstacle nodes in the constraints (default 12)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    return p
+
+
+def format_table(summary: dict, extra: dict | None = None) -> str:
+    """The summary as a fixed-width text table."""
+    head = f"{'planner':14s} {'collisions':>10s} {'min clr [mm]':>12s} {'t goal [s]':>10s} {'reached':>7s} " \
+           f"{'path [m]':>8s} {'solve med [ms]':>14s} {'p95 [ms]':>8s} {'failed':>6s}"
+    lines = [f"{summary['episodes']} episodes", head, "-" * len(head)]
+    for name, m in summary["planners"].items():
+        ttg = "-" if m["time_to_goal_s"] is None else f"{m['time_to_goal_s']:.3f}"
+        ex = (extra or {}).get(name, {})
+        lines.append(
+            f"{name:14s} {m['collisions']:>10d} {1e3 * m['min_clearance_m']:>12.1f} {ttg:>10s} "
+            f"{ex.get('reached', '-'):>7} {ex.get('path_length_m_median', math.nan):>8.3f} "
+            f"{m['solve_ms_median']:>14.1f} {m['solve_ms_p95']:>8.1f} {m['failed_solves']:>6d}"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
+    """Run the episodes described by parsed ``args``; returns (summary, results, table text)."""
+    if args.episodes < 1:
+        raise ConfigError(f"`--episodes` must be >= 1; got {args.episodes}.")
+    if args.seed < 0:
+        raise ConfigError(f"`--seed` must be >= 0; got {args.seed}.")
+    for name in ("t_obs", "t_run", "dt"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"`--{name.replace('_', '-')}` must be a positive number; got {v}.")
+    scenario = ScenarioConfig()
+    pc = PlannerConfig(horizon=args.horizon, dt=args.dt, n_nodes=args.nodes)
+    cfg = ClosedLoopConfig(planners=tuple(args.planners), t_run=args.t_run, planner=pc, forecast=GPdPHSForecastConfig())
+    planner = MPCPlanner(scenario, pc)  # built once for all episodes
+    horizon_s = pc.horizon * pc.dt
+    rec = recording_windows(args.recording) if args.recording is not None else None
+    results = []
+    bar = tqdm(total=args.episodes * len(cfg.planners), desc="episodes x planners", unit="flight",
+               disable=args.no_progress, file=sys.stderr)
+    lstm = None
+    if "nominal-lstm" in cfg.planners:
+        from piml_casadi.nominal import load_nominal
+
+        lstm = load_nominal()
+    try:
+        for i in range(args.episodes):
+            seed = args.seed + i
+            if rec is None:
+                ep = simulated_episode(seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
+            else:
+                ep = recording_episode(rec, seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
+            results.append(run_episode(ep, scenario, cfg, planner=planner, lstm_model=lstm,
+                                       progress=lambda _name: bar.update(1)))
+    finally:
+        bar.close()
+    summary = summarise(results, cfg.planners)
+    return summary, results, format_table(summary, details(results, cfg.planners))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (1 with a one-line message on bad input)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        summary, results, table = run_demo(args)
+        written = []
+        out_json = args.output
+        if not args.no_plot:
+            from ._plots import animate_episode, plot_episode
+
+            args.plot.mkdir(parents=True, exist_ok=True)
+            scenario = ScenarioConfig()
+            written.append(plot_episode(results[0], scenario, args.plot / "episode.png"))
+            written.append(animate_episode(results[0], scenario, args.plot / "episode.gif"))
+            out_json = out_json or args.plot / "mpc_demo.json"
+        if out_json is not None:
+            written.append(atomic_write_text(out_json, json.dumps(summary, indent=2) + "\n"))
+    except PimlError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(table)
+        for path in written:
+            print(f"wrote {path}")
+    return 0

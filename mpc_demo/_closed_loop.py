@@ -1,0 +1,403 @@
+"""Closed-loop runner: every planner flies the same episode against the obstacle's true motion.
+
+Per episode: the frames before ``t_start`` are the observation window. The GP-dPHS is learned from its
+first ``fit_fraction`` and its band multiplier kappa calibrated (conformal, :func:`calibrate_kappa`) on
+forecasts whose targets lie in the rest of the window. The obstacle speed bound of the planner's temporal
+padding comes from the window too. Then, each control step ``dt``, the frames observed so far go to the
+planner's forecaster, the MPC is solved and its first acceleration applied for ``dt`` (exact double
+integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
+
+The obstacle does not react to the robot, so a forecast depends only on the time: it is computed once
+per forecaster and control step and shared by the planners that use the same forecaster
+(``gp-dphs`` and ``gp-dphs-mean``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from piml_casadi import ConfigError, DataError
+
+from ._collision import path_clearance
+from ._forecasters import (
+    GPdPHSForecastConfig,
+    GPdPHSForecaster,
+    HoldLastForecaster,
+    LSTMForecaster,
+    OracleForecaster,
+    calibrate_kappa,
+)
+from ._planner import MPCPlanner, PlannerConfig, double_integrator_step
+from ._scenario import Episode, ScenarioConfig, obstacle_world_points
+
+__all__ = [
+    "PLANNERS",
+    "ClosedLoopConfig",
+    "PlannerRun",
+    "EpisodeResult",
+    "run_episode",
+    "summarise",
+    "observed_speed_bound",
+    "details",
+]
+
+#: Planner names, each fed by its own forecaster.
+PLANNERS = ("oracle", "gp-dphs", "gp-dphs-mean", "nominal-lstm", "hold-last")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosedLoopConfig:
+    """Options of :func:`run_episode`.
+
+    Parameters
+    ----------
+    planners : tuple of str
+        Which of :data:`PLANNERS` to run.
+    t_run : float
+        Longest flight [s]; a robot not at the goal by then has not reached it.
+    fine_dt : float
+        Time step of the collision check [s].
+    fit_fraction : float
+        Fraction of the observation window the GP-dPHS is fitted on; the rest calibrates kappa.
+    delta : float
+        Miscoverage level of the conformal band.
+    calibration_stride : int
+        Frames between calibration forecast origins.
+    speed_factor : float
+        Safety factor on the largest obstacle speed seen in the observation window.
+    planner : PlannerConfig
+        MPC options (horizon, dt, nodes, weights).
+    forecast : GPdPHSForecastConfig
+        GP-dPHS options.
+    """
+
+    planners: tuple[str, ...] = PLANNERS
+    t_run: float = 2.0
+    fine_dt: float = 0.001
+    fit_fraction: float = 0.5
+    delta: float = 0.05
+    calibration_stride: int = 2
+    speed_factor: float = 1.2
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
+
+    def __post_init__(self) -> None:
+        planners = tuple(self.planners)
+        unknown = [p for p in planners if p not in PLANNERS]
+        if unknown or not planners:
+            raise ConfigError(f"Unknown planners {unknown}; choose from {', '.join(PLANNERS)}.")
+        if len(set(planners)) != len(planners):
+            raise ConfigError(f"`planners` lists a planner twice: {planners}.")
+        object.__setattr__(self, "planners", planners)
+        for name in ("t_run", "fine_dt", "speed_factor"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"`{name}` must be a positive number; got {v!r}.")
+        if not (0.1 <= self.fit_fraction <= 0.9):
+            raise ConfigError(f"`fit_fraction` must be in [0.1, 0.9]; got {self.fit_fraction}.")
+        if not (0 < self.delta < 1):
+            raise ConfigError(f"`delta` must be in (0, 1); got {self.delta}.")
+        if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
+            raise ConfigError(f"`calibration_stride` must be an integer >= 1; got {self.calibration_stride!r}.")
+        if self.fine_dt > self.planner.dt:
+            raise ConfigError(f"`fine_dt` ({self.fine_dt}) must not exceed the control step ({self.planner.dt}).")
+
+
+@dataclass(frozen=True, eq=False)
+class PlannerRun:
+    """One planner's flight in one episode.
+
+    Attributes
+    ----------
+    name : str
+    times : ndarray (K + 1,)
+        Control times [s] (episode clock).
+    states : ndarray (K + 1, 6)
+        Robot position and velocity at those times.
+    controls : ndarray (K, 3)
+        Applied accelerations.
+    solve_ms : ndarray (K,)
+        Wall-clock time of each MPC solve [ms].
+    failed : int
+        Solves IPOPT did not finish successfully (the fallback was applied).
+    fallbacks : dict
+        ``{"shifted": n, "brake": n}``.
+    reached : bool
+        Whether the robot reached the goal within ``t_run``.
+    time_to_goal : float
+        Time from the start to the goal [s] (NaN if not reached).
+    path_length : float
+        Length of the flown path [m].
+    min_clearance : float
+        Smallest distance to the true obstacle minus the robot radius [m].
+    collided : bool
+    first_collision_time : float or None
+    kappa : float
+        Band multiplier used.
+    plans : list of ndarray
+        Planned positions (N + 1, 3) per control step.
+    """
+
+    name: str
+    times: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    solve_ms: np.ndarray
+    failed: int
+    fallbacks: dict
+    reached: bool
+    time_to_goal: float
+    path_length: float
+    min_clearance: float
+    collided: bool
+    first_collision_time: float | None
+    kappa: float
+    plans: list
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeResult:
+    """All planners' flights in one episode.
+
+    Attributes
+    ----------
+    episode : Episode
+    runs : dict of str to PlannerRun
+    kappa : float or None
+        Calibrated kappa of ``gp-dphs`` (None if not run).
+    n_calibration : int
+        Calibration forecasts kappa rests on.
+    obstacle_speed : float
+        Speed bound used by the planners' padding [m/s].
+    forecasts : dict
+        ``{forecaster name: {step: (mean, std)}}`` of the forecasts made (for plots).
+    z_nodes : ndarray
+        Planner nodes [m].
+    """
+
+    episode: Episode
+    runs: dict
+    kappa: float | None
+    n_calibration: int
+    obstacle_speed: float
+    forecasts: dict
+    z_nodes: np.ndarray
+
+
+def observed_speed_bound(frames: np.ndarray, fps: float, lag: int = 4) -> float:
+    """Largest speed of any point over ``lag``-frame differences [m/s] (averaging noise over the lag)."""
+    frames = np.asarray(frames, dtype=float)
+    if frames.shape[0] <= lag:
+        raise DataError(f"Need more than {lag} frames to estimate the obstacle's speed; got {frames.shape[0]}.")
+    d = np.abs(frames[lag:] - frames[:-lag]) * fps / lag
+    return float(np.nanmax(d))
+
+
+def _fine_path(times: np.ndarray, states: np.ndarray, controls: np.ndarray, fine_dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact robot positions at fine time steps under piecewise-constant accelerations."""
+    t0, t1 = float(times[0]), float(times[-1])
+    n = max(2, int(math.ceil((t1 - t0) / fine_dt - 1e-9)) + 1)
+    tf = np.linspace(t0, t1, n)
+    k = np.clip(np.searchsorted(times, tf, side="right") - 1, 0, controls.shape[0] - 1)
+    tau = (tf - times[k])[:, None]
+    p = states[k, :3] + states[k, 3:] * tau + 0.5 * controls[k] * tau**2
+    return tf, p
+
+
+def run_episode(
+    episode: Episode,
+    scenario: ScenarioConfig,
+    config: ClosedLoopConfig | None = None,
+    *,
+    planner: MPCPlanner | None = None,
+    lstm_model: object | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> EpisodeResult:
+    """Fly every configured planner through one episode and check the flights against the truth.
+
+    Parameters
+    ----------
+    episode : Episode
+        Observed frames and the true motion.
+    scenario : ScenarioConfig
+        Geometry, corridor, goal and robot.
+    config : ClosedLoopConfig, optional
+    planner : MPCPlanner, optional
+        A planner built for ``scenario`` and ``config.planner`` (reused across episodes: built once).
+    lstm_model : NominalLSTM, optional
+        The nominal model (default: the shipped one, loaded when ``nominal-lstm`` is run).
+    progress : callable, optional
+        Called with the planner name after each flight (for a progress bar).
+
+    Returns
+    -------
+    EpisodeResult
+
+    Raises
+    ------
+    DataError
+        If the episode is too short for the observation window, the run and one horizon, or its
+        observation window too short to fit and calibrate.
+    """
+    with threadpool_limits(1):  # small matrices: BLAS threads only contend on shared cores
+        return _run_episode(episode, scenario, config, planner, lstm_model, progress)
+
+
+def _run_episode(episode, scenario, config, planner, lstm_model, progress) -> EpisodeResult:
+    cfg = config or ClosedLoopConfig()
+    pc = cfg.planner
+    if planner is None:
+        planner = MPCPlanner(scenario, pc)
+    elif planner.config != pc or planner.scenario != scenario:
+        raise ConfigError("`planner` was built for another scenario or planner config; build it from these.")
+    obs = episode.observed
+    fps = obs.fps or 1.0 / float(np.median(np.diff(obs.t)))
+    horizon_s = pc.horizon * pc.dt
+    if episode.t_end < episode.t_start + cfg.t_run + horizon_s - 1e-9:
+        raise DataError(
+            f"The episode's truth ends at {episode.t_end:.3f} s; the robot starts at {episode.t_start:.3f} s and "
+            f"may fly {cfg.t_run} s with a {horizon_s:.3f} s horizon. Use a longer episode or a shorter `t_run`."
+        )
+    n_start = int(np.searchsorted(obs.t, episode.t_start, side="right"))
+    n_fit = int(cfg.fit_fraction * n_start)
+    if n_fit < 20:
+        raise DataError(
+            f"The observation window holds {n_start} frames; fitting needs at least 20 of them "
+            f"({cfg.fit_fraction:.0%}). Lengthen the window (`t_start`)."
+        )
+    z_nodes = planner.z_nodes
+    pre = obs.select_frames(0, n_start)
+    speed = cfg.speed_factor * observed_speed_bound(np.where(pre.mask, pre.s, np.nan), fps)
+    planner.set_obstacle_speed(speed)
+
+    forecasters: dict[str, object] = {}
+    kappas: dict[str, float] = {}
+    kappa_gp, n_cal = None, 0
+    names = cfg.planners
+    if "oracle" in names:
+        forecasters["oracle"] = OracleForecaster(episode.truth, z_nodes)
+        kappas["oracle"] = 0.0
+    if "gp-dphs" in names or "gp-dphs-mean" in names:
+        gp = GPdPHSForecaster(z_nodes, cfg.forecast).fit(obs.select_frames(0, n_fit))
+        forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
+        if "gp-dphs" in names:
+            kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon_s=horizon_s,
+                                              delta=cfg.delta, stride=cfg.calibration_stride)
+            if not math.isfinite(kappa_gp):
+                raise DataError(
+                    f"{n_cal} calibration forecasts are too few for delta = {cfg.delta}; lengthen the observation "
+                    "window or raise `delta`."
+                )
+            kappas["gp-dphs"] = kappa_gp
+        kappas["gp-dphs-mean"] = 0.0
+    if "nominal-lstm" in names:
+        forecasters["nominal-lstm"] = LSTMForecaster(z_nodes, lstm_model)
+        kappas["nominal-lstm"] = 0.0
+    if "hold-last" in names:
+        forecasters["hold-last"] = HoldLastForecaster(z_nodes)
+        kappas["hold-last"] = 0.0
+
+    cache: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
+
+    def forecast(name: str, k: int, t_now: float) -> tuple[np.ndarray, np.ndarray]:
+        fc = forecasters[name]
+        per = cache.setdefault(id(fc), {})
+        if k not in per:
+            n_seen = int(np.searchsorted(obs.t, t_now + 1e-9, side="right"))
+            per[k] = fc.forecast(obs.select_frames(0, n_seen), t_now + pc.dt * np.arange(1, pc.horizon + 1))
+        return per[k]
+
+    goal = np.array(scenario.goal)
+    n_steps = int(round(cfg.t_run / pc.dt))
+    runs = {}
+    for name in names:
+        planner.reset()
+        x = np.concatenate([np.array(scenario.start), np.zeros(3)])
+        times, states, controls, solve_ms, plans = [episode.t_start], [x.copy()], [], [], []
+        failed, fallbacks, reached_at = 0, {"shifted": 0, "brake": 0}, math.nan
+        for k in range(n_steps):
+            t_now = episode.t_start + k * pc.dt
+            mean, std = forecast(name, k, t_now)
+            res = planner.solve(x, mean, std, kappas[name])
+            solve_ms.append(res.solve_ms)
+            if not res.success:
+                failed += 1
+                fallbacks[res.fallback] += 1
+            plans.append(res.states[:, :3])
+            x = double_integrator_step(x, res.u0, pc.dt)
+            controls.append(res.u0)
+            times.append(t_now + pc.dt)
+            states.append(x.copy())
+            if np.linalg.norm(x[:3] - goal) <= scenario.goal_tolerance:
+                reached_at = t_now + pc.dt - episode.t_start
+                break
+        times_a, states_a, controls_a = np.array(times), np.array(states), np.array(controls)
+        tf, pf = _fine_path(times_a, states_a, controls_a, cfg.fine_dt)
+        tz = episode.truth.field.z
+        obstacle = obstacle_world_points(scenario, np.broadcast_to(tz, (tf.size, tz.size)), episode.truth.at(tf))
+        clr = path_clearance(tf, pf, obstacle, scenario.robot.radius)
+        runs[name] = PlannerRun(
+            name=name, times=times_a, states=states_a, controls=controls_a, solve_ms=np.array(solve_ms),
+            failed=failed, fallbacks=fallbacks, reached=bool(math.isfinite(reached_at)), time_to_goal=reached_at,
+            path_length=float(np.linalg.norm(np.diff(pf, axis=0), axis=1).sum()),
+            min_clearance=clr.min_clearance, collided=clr.collided, first_collision_time=clr.first_collision_time,
+            kappa=kappas[name], plans=plans,
+        )
+        if progress is not None:
+            progress(name)
+    named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
+    return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal, obstacle_speed=speed,
+                         forecasts=named_cache, z_nodes=z_nodes)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
+    """The documented JSON summary: ``{"episodes", "planners": {NAME: {...}}}``.
+
+    Per planner: ``collisions`` (episodes with a collision), ``min_clearance_m`` (smallest over all
+    episodes), ``time_to_goal_s`` (median over the episodes that reached the goal; None if none did),
+    ``solve_ms_median`` and ``solve_ms_p95`` (over all solves), ``failed_solves`` (total).
+    """
+    if not results:
+        raise DataError("No episode results to summarise.")
+    names = list(names or results[0].runs)
+    out: dict = {"episodes": len(results), "planners": {}}
+    for name in names:
+        runs = [r.runs[name] for r in results]
+        ms = np.concatenate([r.solve_ms for r in runs])
+        ttg = np.array([r.time_to_goal for r in runs if r.reached])
+        out["planners"][name] = {
+            "collisions": int(sum(r.collided for r in runs)),
+            "min_clearance_m": float(min(r.min_clearance for r in runs)),
+            "time_to_goal_s": _finite_or_none(float(np.median(ttg))) if ttg.size else None,
+            "solve_ms_median": float(np.median(ms)),
+            "solve_ms_p95": float(np.percentile(ms, 95)),
+            "failed_solves": int(sum(r.failed for r in runs)),
+        }
+    return out
+
+
+def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
+    """Further per-planner figures: reached count, median path length, fallbacks, kappa per episode."""
+    names = list(names or results[0].runs)
+    out = {}
+    for name in names:
+        runs = [r.runs[name] for r in results]
+        out[name] = {
+            "reached": int(sum(r.reached for r in runs)),
+            "path_length_m_median": float(np.median([r.path_length for r in runs])),
+            "fallback_shifted": int(sum(r.fallbacks["shifted"] for r in runs)),
+            "fallback_brake": int(sum(r.fallbacks["brake"] for r in runs)),
+            "solves": int(sum(r.solve_ms.size for r in runs)),
+        }
+    out["kappa"] = [r.kappa for r in results]
+    out["n_calibration"] = [r.n_calibration for r in results]
+    return out

@@ -1,0 +1,170 @@
+"""Figures of one episode (separate from the computation): a PNG and an animation.
+
+The PNG has three panels: the robot's y over time (when each planner crosses the obstacle's plane), the
+true deflection under the robot's path with the GP-dPHS band at the step before the crossing, and a front
+view (x-z) of the obstacle snapshots with the band and the robot where it crosses the plane.
+The animation shows the front and side views at the control rate.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib import animation  # noqa: E402
+
+from piml_casadi._io import atomic_path  # noqa: E402
+
+from ._closed_loop import EpisodeResult  # noqa: E402
+from ._scenario import ScenarioConfig  # noqa: E402
+
+__all__ = ["plot_episode", "animate_episode"]
+
+_COLOURS = {"oracle": "k", "gp-dphs": "tab:blue", "gp-dphs-mean": "tab:cyan", "nominal-lstm": "tab:orange",
+            "hold-last": "tab:red"}
+
+
+def _crossing_step(run) -> int:
+    """Index of the control step at which the robot is closest to the obstacle's plane (y = 0)."""
+    return int(np.argmin(np.abs(run.states[:, 1])))
+
+
+def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os.PathLike[str]) -> Path:
+    """Write a PNG of one episode (robot paths, obstacle snapshots with the GP-dPHS band) atomically."""
+    ep = result.episode
+    truth = ep.truth
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    ax_y, ax_t, ax_f = axes
+    for name, run in result.runs.items():
+        c = _COLOURS.get(name, None)
+        label = f"{name}{' (collision)' if run.collided else ''}"
+        ax_y.plot(run.times - ep.t_start, run.states[:, 1], color=c, label=label)
+    r = scenario.robot.radius
+    ax_y.axhspan(-r, r, color="0.85", label="plane +- r")
+    ax_y.set(xlabel="time since start [s]", ylabel="robot y [m]", title="Crossing the obstacle's plane")
+    ax_y.legend(fontsize=8)
+
+    # Deflection under the robot's x over time, and each robot's height while near the plane.
+    ref = result.runs.get("gp-dphs") or next(iter(result.runs.values()))
+    x_r = float(np.median(ref.states[:, 0]))
+    z_r = np.clip(x_r - scenario.end0[0], 0.0, scenario.length)
+    t_fine = np.linspace(ep.t_start, ep.t_start + max(run.times[-1] - ep.t_start for run in result.runs.values()), 400)
+    ax_t.plot(t_fine - ep.t_start, truth.at(t_fine, [z_r])[:, 0], color="0.3", lw=2, label="true deflection at robot x")
+    fc = result.forecasts.get("gp-dphs", {})
+    if fc:
+        k = max(0, _crossing_step(ref) - 1)
+        if k in fc:
+            mean, std = fc[k]
+            j = int(np.argmin(np.abs(result.z_nodes - z_r)))
+            th = ep.t_start + k * (ref.times[1] - ref.times[0]) + (ref.times[1] - ref.times[0]) * np.arange(1, mean.shape[1] + 1)
+            kap = ref.kappa
+            ax_t.fill_between(th - ep.t_start, mean[j] - kap * std[j], mean[j] + kap * std[j], color="tab:blue",
+                              alpha=0.3, label=f"GP-dPHS band (kappa {kap:.2f})")
+            ax_t.plot(th - ep.t_start, mean[j], color="tab:blue", lw=1)
+    for name, run in result.runs.items():
+        near = np.abs(run.states[:, 1]) < r + 0.02
+        ax_t.plot(run.times[near] - ep.t_start, run.states[near, 2], ".", ms=4, color=_COLOURS.get(name), label=f"{name} z near plane")
+    ax_t.set(xlabel="time since start [s]", ylabel="z [m]", title=f"At x = {x_r:.3f} m")
+    ax_t.legend(fontsize=7)
+
+    # Front view at the gp-dphs crossing.
+    k = _crossing_step(ref)
+    t_c = ref.times[k]
+    zt = truth.field.z
+    for dt_snap, alpha in ((-0.04, 0.25), (-0.02, 0.5), (0.0, 1.0)):
+        s = truth.at([t_c + dt_snap])[0]
+        ax_f.plot(scenario.end0[0] + zt, s, color="0.2", alpha=alpha, lw=2 if dt_snap == 0 else 1,
+                  label="true obstacle" if dt_snap == 0 else None)
+    if fc and max(0, k - 1) in fc:
+        mean, std = fc[max(0, k - 1)]
+        xs = scenario.end0[0] + result.z_nodes
+        ax_f.fill_between(xs, mean[:, 0] - ref.kappa * std[:, 0], mean[:, 0] + ref.kappa * std[:, 0], color="tab:blue",
+                          alpha=0.3, label="GP-dPHS mean +- kappa std")
+    for name, run in result.runs.items():
+        kk = _crossing_step(run)
+        ax_f.add_patch(plt.Circle((run.states[kk, 0], run.states[kk, 2]), r, fill=False, color=_COLOURS.get(name)))
+    lo, hi = scenario.box_lower, scenario.box_upper
+    ax_f.add_patch(plt.Rectangle((lo[0], lo[2]), hi[0] - lo[0], hi[2] - lo[2], fill=False, ls="--", color="0.5"))
+    ax_f.set(xlabel="x [m]", ylabel="z [m]", title="Front view at the crossing", aspect="equal")
+    ax_f.legend(fontsize=7, loc="lower left")
+    fig.suptitle(ep.label)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def animate_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os.PathLike[str], *,
+                    every: int = 2, fps: int = 25) -> Path:
+    """Write an animation (gif with pillow, else mp4 with OpenCV) of one episode; returns the path written.
+
+    The suffix of ``path`` is replaced by ``.gif`` or ``.mp4`` according to the writer available.
+    """
+    ep = result.episode
+    runs = result.runs
+    n = max(run.times.size for run in runs.values())
+    dt = next(iter(runs.values())).times[1] - next(iter(runs.values())).times[0]
+    frames = list(range(0, n, every))
+    fig, (ax_f, ax_s) = plt.subplots(1, 2, figsize=(10, 4))
+    zt = ep.truth.field.z
+    r = scenario.robot.radius
+    (line,) = ax_f.plot([], [], color="0.2", lw=2)
+    (side,) = ax_s.plot([], [], color="0.2", lw=4)
+    circles_f, circles_s = {}, {}
+    for name in runs:
+        circles_f[name] = plt.Circle((0, 0), r, fill=False, color=_COLOURS.get(name), label=name)
+        circles_s[name] = plt.Circle((0, 0), r, fill=False, color=_COLOURS.get(name))
+        ax_f.add_patch(circles_f[name])
+        ax_s.add_patch(circles_s[name])
+    lo, hi = scenario.box_lower, scenario.box_upper
+    ax_f.set(xlim=(scenario.end0[0] - 0.02, -scenario.end0[0] + 0.02), ylim=(-0.12, 0.12), aspect="equal",
+             xlabel="x [m]", ylabel="z [m]", title="front view")
+    ax_s.set(xlim=(lo[1], hi[1]), ylim=(-0.12, 0.12), aspect="equal", xlabel="y [m]", ylabel="z [m]",
+             title="side view")
+    ax_f.legend(fontsize=7, loc="lower left")
+    title = fig.suptitle("")
+
+    def draw(i: int):
+        t = ep.t_start + i * dt
+        s = ep.truth.at([t])[0]
+        line.set_data(scenario.end0[0] + zt, s)
+        side.set_data([0.0, 0.0], [s.min(), s.max()])
+        for name, run in runs.items():
+            k = min(i, run.times.size - 1)
+            circles_f[name].center = (run.states[k, 0], run.states[k, 2])
+            circles_s[name].center = (run.states[k, 1], run.states[k, 2])
+        title.set_text(f"{ep.label}   t = {t - ep.t_start:.2f} s")
+        return [line, side, title, *circles_f.values(), *circles_s.values()]
+
+    path = Path(path)
+    try:
+        import PIL  # noqa: F401
+
+        target = path.with_suffix(".gif")
+        anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
+        with atomic_path(target, suffix=".gif") as tmp:
+            anim.save(tmp, writer=animation.PillowWriter(fps=fps))
+    except ImportError:
+        import cv2
+
+        target = path.with_suffix(".mp4")
+        with atomic_path(target, suffix=".mp4") as tmp:
+            writer = None
+            for i in frames:
+                draw(i)
+                fig.canvas.draw()
+                img = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+                if writer is None:
+                    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (img.shape[1], img.shape[0]))
+                writer.write(img[..., ::-1].copy())
+            if writer is not None:
+                writer.release()
+    plt.close(fig)
+    return target
