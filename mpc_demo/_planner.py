@@ -51,6 +51,8 @@ class PlannerConfig:
     w_goal, w_terminal, w_control : float
         Weights of the squared distance to the goal per step, at the last step, and of the squared
         acceleration.
+    w_box : float
+        Weight of the (L1 + L2) penalty on leaving the corridor (a soft constraint) [1/m].
     max_iter : int
         IPOPT iteration limit per solve.
     """
@@ -62,6 +64,7 @@ class PlannerConfig:
     w_goal: float = 1.0
     w_terminal: float = 10.0
     w_control: float = 1e-4
+    w_box: float = 1e3
     max_iter: int = 100
 
     def __post_init__(self) -> None:
@@ -71,7 +74,7 @@ class PlannerConfig:
             raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
-        for name in ("obstacle_speed", "w_goal", "w_terminal", "w_control"):
+        for name in ("obstacle_speed", "w_goal", "w_terminal", "w_control", "w_box"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"`{name}` must be a non-negative number; got {v!r}.")
@@ -131,7 +134,8 @@ class MPCPlanner:
 
     Notes
     -----
-    Decision variables: states ``X`` (6, N+1), accelerations ``U`` (3, N). Parameters: the current state,
+    Decision variables: states ``X`` (6, N+1), accelerations ``U`` (3, N), corridor slacks ``E`` (N,).
+    Speed ``|v| <= v_max`` and acceleration ``|u_i| <= a_max`` are hard constraints. Parameters: the current state,
     the forecast ``mean`` and ``std`` (n_nodes, N) at the horizon steps ``t_1 .. t_N``, and ``kappa``.
     IPOPT runs with ``print_level 0``, ``sb yes``; the symbolic problem is expanded to SX once.
     """
@@ -164,13 +168,19 @@ class MPCPlanner:
             opti.subject_to(X[3:, k + 1] == v + u * dt)
             cost += cfg.w_goal * ca.sumsqr(X[:3, k + 1] - goal) + cfg.w_control * ca.sumsqr(u)
         cost += cfg.w_terminal * ca.sumsqr(X[:3, N] - goal) + cfg.w_terminal * 0.01 * ca.sumsqr(X[3:, N])
-        opti.minimize(cost)
         opti.subject_to(opti.bounded(-rob.a_max, ca.vec(U), rob.a_max))
         for k in range(1, N + 1):
             opti.subject_to(ca.sumsqr(X[3:, k]) <= rob.v_max**2)
+        # The corridor is a soft constraint (slack E >= 0, exact L1 penalty): leaving it is not a collision,
+        # and a hard box made every later solve infeasible once a fallback had braked the robot outside it.
+        E = opti.variable(1, N)
+        opti.subject_to(ca.vec(E) >= 0)
         lo, hi = np.array(scenario.box_lower), np.array(scenario.box_upper)
         for i in range(3):
-            opti.subject_to(opti.bounded(lo[i], X[i, 1:], hi[i]))
+            opti.subject_to(X[i, 1:] >= lo[i] - E)
+            opti.subject_to(X[i, 1:] <= hi[i] + E)
+        cost += cfg.w_box * (ca.sum2(E) + ca.sumsqr(E))
+        opti.minimize(cost)
         base = scenario.end0[:, None] + scenario.chord_dir[:, None] * self.z_nodes[None, :]  # (3, J)
         up = scenario.up
         for k in range(N):

@@ -1,0 +1,370 @@
+"""Tests of the MPC demo: collision check, planner, forecasters, closed loop, CLI, bad input."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from contextlib import redirect_stdout
+
+import numpy as np
+import pytest
+
+from mpc_demo import (
+    ClosedLoopConfig,
+    EnsembleGrad,
+    Episode,
+    GPdPHSForecastConfig,
+    GPdPHSForecaster,
+    HoldLastForecaster,
+    MPCPlanner,
+    ObstacleTruth,
+    PlannerConfig,
+    RobotConfig,
+    ScenarioConfig,
+    path_clearance,
+    recording_episode,
+    recording_windows,
+    run_episode,
+    segment_distance,
+    simulated_episode,
+)
+from mpc_demo._cli import main
+from mpc_demo._forecasters import rk4_ensemble
+from mpc_demo._planner import double_integrator_step
+from piml_casadi import ConfigError, DataError, DeflectionField
+from piml_casadi.gp import GPdPHSConfig
+
+R = 0.03  # robot radius used in the hand-made cases
+
+
+# ----------------------------------------------------------------------------- collision check
+def _brute_distance(p0, p1, q0, q1, n=4001):
+    """Minimum over points of the first segment (sampled) of the exact point-to-segment distance."""
+    a = p0 + np.linspace(0.0, 1.0, n)[:, None] * (p1 - p0)
+    d = q1 - q0
+    dd = float(d @ d)
+    t = np.clip((a - q0) @ d / dd, 0.0, 1.0) if dd > 0 else np.zeros(n)
+    return float(np.min(np.linalg.norm(a - (q0 + t[:, None] * d), axis=1)))
+
+
+def test_segment_distance_known_answers():
+    o = np.zeros(3)
+    ex, ey, ez = np.eye(3)
+    # crossing segments (skew by 0.5 in z): distance 0.5
+    assert segment_distance(-ex, ex, -ey + 0.5 * ez, ey + 0.5 * ez) == pytest.approx(0.5, abs=1e-15)
+    # parallel, overlapping: distance 2
+    assert segment_distance(o, ex, 2 * ey, 2 * ey + ex) == pytest.approx(2.0, abs=1e-15)
+    # collinear, separated end to end: gap 1
+    assert segment_distance(o, ex, 2 * ex, 3 * ex) == pytest.approx(1.0, abs=1e-15)
+    # degenerate segments (points) on either side
+    assert segment_distance(o, o, ey - ex, ey + ex) == pytest.approx(1.0, abs=1e-15)
+    assert segment_distance(ey - ex, ey + ex, o, o) == pytest.approx(1.0, abs=1e-15)
+    assert segment_distance(o, o, 3 * ez, 3 * ez) == pytest.approx(3.0, abs=1e-15)
+
+
+def test_segment_distance_matches_brute_force_on_random_segments():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        p = rng.normal(size=(4, 3))
+        if rng.random() < 0.15:
+            p[1] = p[0]
+        if rng.random() < 0.15:
+            p[3] = p[2]
+        d = segment_distance(*p)
+        bf = _brute_distance(*p)
+        # The brute force samples the first segment at spacing |p1 - p0| / 4000 and is exact along the
+        # second, so it exceeds the exact distance by at most half a spacing and never falls below it.
+        assert d <= bf + 1e-12
+        assert bf - d <= 0.5 * np.linalg.norm(p[1] - p[0]) / 4000 + 1e-12
+
+
+def _static_polyline(n_times: int, z_height: float = 0.0) -> np.ndarray:
+    """A straight obstacle along x at height ``z_height``, the same at every time: (T, 5, 3)."""
+    x = np.linspace(-0.2, 0.2, 5)
+    line = np.stack([x, np.zeros(5), np.full(5, z_height)], axis=1)
+    return np.broadcast_to(line, (n_times, 5, 3)).copy()
+
+
+@pytest.mark.parametrize(
+    ("height", "collided"),
+    [(0.0, True), (R - 1e-6, True), (R + 1e-6, False), (0.2, False)],
+    ids=["hit", "graze-inside", "graze-outside", "miss"],
+)
+def test_path_clearance_hit_graze_miss(height, collided):
+    t = np.linspace(0.0, 1.0, 51)
+    robot = np.stack([np.full(51, 0.05), np.linspace(-0.3, 0.3, 51), np.full(51, height)], axis=1)
+    res = path_clearance(t, robot, _static_polyline(51), R)
+    assert res.collided is collided
+    # The path crosses the line's vertical plane at a sampled time, so the exact minimum is |height| - R.
+    assert res.min_clearance == pytest.approx(abs(height) - R, abs=1e-12)
+    assert (res.first_collision_time is not None) is collided
+
+
+def test_path_clearance_catches_a_crossing_between_samples():
+    # Two samples only, one on each side of the obstacle: a point-wise check would miss it.
+    t = np.array([0.0, 0.01])
+    robot = np.array([[0.0, -0.5, 0.0], [0.0, 0.5, 0.0]])
+    res = path_clearance(t, robot, _static_polyline(2), R)
+    assert res.collided and res.min_clearance == pytest.approx(-R, abs=1e-12)
+
+
+def test_path_clearance_moving_obstacle():
+    # Robot hovers at z = 0.05; the obstacle rises from 0 to 0.1 through it.
+    t = np.linspace(0.0, 1.0, 101)
+    robot = np.tile([0.0, 0.0, 0.05], (101, 1))
+    obs = np.stack([_static_polyline(1, h)[0] for h in np.linspace(0.0, 0.1, 101)])
+    res = path_clearance(t, robot, obs, R)
+    assert res.collided
+    assert res.first_collision_time == pytest.approx(0.2, abs=0.011)  # |0.05 - h| < 0.03 from h = 0.02
+
+
+def test_path_clearance_bad_shapes():
+    with pytest.raises(DataError, match="robot"):
+        path_clearance(np.arange(3.0), np.zeros((2, 3)), _static_polyline(3), R)
+    with pytest.raises(DataError, match="obstacle"):
+        path_clearance(np.arange(3.0), np.zeros((3, 3)), np.zeros((3, 1, 3)), R)
+
+
+# ----------------------------------------------------------------------------- scenario and planner
+def test_scenario_rejects_bad_geometry():
+    with pytest.raises(ConfigError, match="swept region"):
+        ScenarioConfig(goal=(0.08, 0.02, 0.0))
+    with pytest.raises(ConfigError, match="near side"):
+        ScenarioConfig(start=(0.08, 0.01, 0.0))
+    with pytest.raises(ConfigError, match="outside the corridor"):
+        ScenarioConfig(goal=(0.5, 0.25, 0.0))
+    with pytest.raises(ConfigError, match="v_max"):
+        RobotConfig(v_max=0.0)
+    with pytest.raises(ConfigError, match="a_max"):
+        RobotConfig(a_max=-1.0)
+    with pytest.raises(ConfigError, match="horizon"):
+        PlannerConfig(horizon=0)
+
+
+def _fly(planner: MPCPlanner, scenario: ScenarioConfig, mean_fn, n_steps: int = 120):
+    """Closed loop of the bare planner against a given forecast; returns (states, results)."""
+    cfg = planner.config
+    x = np.concatenate([np.array(scenario.start), np.zeros(3)])
+    states, results = [x], []
+    for k in range(n_steps):
+        t = (k + 1 + np.arange(cfg.horizon)) * cfg.dt
+        mean = mean_fn(t)
+        res = planner.solve(x, mean, np.zeros_like(mean), 0.0)
+        results.append(res)
+        x = double_integrator_step(x, res.u0, cfg.dt)
+        states.append(x)
+        if np.linalg.norm(x[:3] - np.array(scenario.goal)) <= scenario.goal_tolerance:
+            break
+    return np.array(states), results
+
+
+def test_planner_reaches_goal_without_obstacle():
+    sc = ScenarioConfig()
+    planner = MPCPlanner(sc, PlannerConfig(horizon=15, n_nodes=6))
+    planner.set_obstacle_speed(0.0)
+    # The string pulled 1 m up and held there: far outside the corridor, so no constraint is active.
+    states, results = _fly(planner, sc, lambda t: np.ones((6, t.size)))
+    assert np.linalg.norm(states[-1, :3] - np.array(sc.goal)) <= sc.goal_tolerance
+    assert all(r.success for r in results)
+    speeds = np.linalg.norm(states[:, 3:], axis=1)
+    assert speeds.max() <= sc.robot.v_max * (1 + 1e-6)  # IPOPT's constraint tolerance is 1e-6 relative
+    # Straight line: the 0.5 m trip takes at least 0.5 / v_max plus the time to accelerate.
+    assert len(results) * planner.config.dt >= 0.5 / sc.robot.v_max
+
+
+def test_planner_keeps_clearance_from_static_obstacle():
+    sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=15, n_nodes=12))
+    planner.set_obstacle_speed(0.0)
+    z = planner.z_nodes
+    shape = 0.01 * np.sin(np.pi * z / sc.length)
+    states, results = _fly(planner, sc, lambda t: np.repeat(shape[:, None], t.size, axis=1))
+    assert np.linalg.norm(states[-1, :3] - np.array(sc.goal)) <= sc.goal_tolerance
+    # Check the flown path against the true (dense) curve at 1 ms.
+    dt = planner.config.dt
+    tf, pf = [], []
+    for k in range(len(results)):
+        for tau in np.linspace(0.0, dt, 10, endpoint=False):
+            x = states[k]
+            pf.append(x[:3] + x[3:] * tau + 0.5 * results[k].u0 * tau**2)
+    pf.append(states[len(results), :3])
+    tf = np.arange(len(pf)) * dt / 10
+    zz = np.linspace(0.0, sc.length, 200)
+    curve = np.stack([sc.end0[0] + zz, np.zeros_like(zz), 0.01 * np.sin(np.pi * zz / sc.length)], axis=1)
+    res = path_clearance(tf, np.array(pf), np.broadcast_to(curve, (tf.size, 200, 3)), sc.robot.radius)
+    assert not res.collided and res.min_clearance >= 0.0
+
+
+def test_planner_reports_infeasible_and_falls_back():
+    sc = ScenarioConfig()
+    planner = MPCPlanner(sc, PlannerConfig(horizon=10, n_nodes=6, max_iter=30))
+    x = np.concatenate([np.array(sc.start), np.zeros(3)])
+    ok = planner.solve(x, np.ones((6, 10)), np.zeros((6, 10)), 0.0)
+    assert ok.success and ok.fallback == "none"
+    # A band wider than the corridor around the whole string: no feasible point anywhere.
+    bad = planner.solve(x, np.zeros((6, 10)), np.ones((6, 10)), 1.0)
+    assert not bad.success and bad.fallback == "shifted"
+    np.testing.assert_allclose(bad.u0, ok.controls[1])
+    planner.reset()
+    brake = planner.solve(x + np.r_[0, 0, 0, 0.3, 0, 0], np.zeros((6, 10)), np.ones((6, 10)), 1.0)
+    assert not brake.success and brake.fallback == "brake"
+    assert brake.u0[0] < 0  # decelerating the x velocity
+    assert np.all(np.abs(brake.controls) <= sc.robot.a_max + 1e-12)
+
+
+def test_planner_rejects_bad_forecast_shapes():
+    sc = ScenarioConfig()
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=4))
+    x = np.zeros(6)
+    with pytest.raises(DataError, match="shape"):
+        planner.solve(x, np.zeros((5, 4)), np.zeros((5, 4)), 0.0)
+    with pytest.raises(DataError, match="non-negative"):
+        planner.solve(x, np.zeros((4, 5)), -np.ones((4, 5)), 0.0)
+    with pytest.raises(DataError, match="kappa"):
+        planner.solve(x, np.zeros((4, 5)), np.zeros((4, 5)), math.inf)
+
+
+# ----------------------------------------------------------------------------- forecasters
+TINY_GP = GPdPHSForecastConfig(
+    model=GPdPHSConfig(damping="structural", n_slices=8, n_opt_slices=4, n_nodes=10, max_iter=30, n_features=50),
+    n_samples=3,
+)
+
+
+@pytest.fixture(scope="module")
+def sim_episode():
+    return simulated_episode(3, t_obs=0.6, t_run=0.5, horizon_s=0.1)
+
+
+@pytest.fixture(scope="module")
+def gp_forecaster(sim_episode):
+    z = np.linspace(0.0, sim_episode.observed.length, 8)
+    return GPdPHSForecaster(z, TINY_GP).fit(sim_episode.observed.select_frames(0, 68))
+
+
+def test_ensemble_grad_matches_each_member(gp_forecaster):
+    model = gp_forecaster.model_
+    members = [model.mean_] + list(model.sample(3, seed=TINY_GP.seed))
+    rng = np.random.default_rng(1)
+    p = rng.normal(scale=0.3, size=(len(members), 2, 7))
+    q = rng.normal(scale=0.3, size=(len(members), 2, 7))
+    gp, gq = gp_forecaster.grad_(p, q)
+    for m, d in enumerate(members):
+        ep, eq = d.grad(p[m], q[m])
+        # Same closed form, summed in another order: agreement to rounding relative to the gradient scale.
+        scale = max(np.abs(ep).max(), np.abs(eq).max())
+        np.testing.assert_allclose(gp[m], ep, rtol=0, atol=1e-10 * scale)
+        np.testing.assert_allclose(gq[m], eq, rtol=0, atol=1e-10 * scale)
+
+
+def test_rk4_matches_adaptive_solver(gp_forecaster, sim_episode):
+    pde = gp_forecaster.model_.pde(8)
+    s0 = sim_episode.truth.at([0.5], gp_forecaster.z_nodes)[0]
+    x0 = pde.state_from_deflection(s0)
+    times = 0.01 * np.arange(1, 21)
+    ref = pde.solve(x0, np.r_[0.0, times], rtol=1e-10, atol=1e-12).s[1:]
+    got = rk4_ensemble(pde, x0, 0.0, times, 0.01)
+    # RK4 at 10 ms on a 4 Hz string: phase error ~ (omega dt)^4 omega t / 120 ~ 2e-4 relative over 0.2 s,
+    # plus the faster, smaller modes; 1 % of the peak deflection bounds both with margin.
+    np.testing.assert_allclose(got, ref, rtol=0, atol=0.01 * np.abs(ref).max())
+
+
+def test_gp_forecast_shapes_and_band(gp_forecaster, sim_episode):
+    hist = sim_episode.observed.select_frames(0, 120)
+    times = hist.t[-1] + 0.01 * np.arange(1, 11)
+    mean, std = gp_forecaster.forecast(hist, times)
+    assert mean.shape == std.shape == (8, 10)
+    assert np.all(std > 0) and np.all(std[1:-1] >= np.sqrt(gp_forecaster.hyper_["noise_var"]) * (1 - 1e-12))
+    truth = sim_episode.truth.at(times, gp_forecaster.z_nodes).T
+    # Learned from 0.3 s of noisy frames with tiny settings: the forecast must still beat holding the last
+    # frame, the trivial forecast, over the next 0.1 s.
+    hold = HoldLastForecaster(gp_forecaster.z_nodes).forecast(hist, times)[0]
+    assert np.sqrt(np.mean((mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
+
+
+# ----------------------------------------------------------------------------- closed loop
+def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
+    sc = ScenarioConfig(start=(0.08, -0.12, 0.0), goal=(0.08, 0.12, 0.0))  # a 0.3 s trip: short test
+    cfg = ClosedLoopConfig(planners=("gp-dphs", "gp-dphs-mean", "hold-last"), t_run=0.5,
+                           planner=PlannerConfig(horizon=10, n_nodes=12), forecast=TINY_GP)
+    res = run_episode(sim_episode, sc, cfg)
+    assert res.kappa is not None and 0 < res.kappa < math.inf and res.n_calibration >= 19
+    gp = res.runs["gp-dphs"]
+    assert gp.kappa == res.kappa and res.runs["gp-dphs-mean"].kappa == 0.0
+    # With the calibrated band the seeded episode is flown without touching the true string (the tiny
+    # model's wide band may make it wait instead of crossing within the 0.5 s).
+    assert not gp.collided and gp.min_clearance >= 0
+    assert gp.states[-1, 1] > gp.states[0, 1] + 0.05  # it made progress towards the goal
+    assert gp.failed == sum(gp.fallbacks.values())
+    assert gp.solve_ms.size == gp.controls.shape[0] == gp.times.size - 1
+    # One forecast per control step, shared by the two GP-dPHS planners.
+    assert len(res.forecasts["gp-dphs"]) == max(gp.solve_ms.size, res.runs["gp-dphs-mean"].solve_ms.size)
+    assert res.forecasts["gp-dphs"] is res.forecasts["gp-dphs-mean"]
+
+
+def test_closed_loop_on_static_obstacle_keeps_clearance():
+    t = np.arange(0.0, 1.3, 1 / 226)
+    z = np.linspace(0.0, 0.4191, 11)
+    s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
+    field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
+    ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
+    sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+    cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8, planner=PlannerConfig(horizon=10, n_nodes=8))
+    res = run_episode(ep, sc, cfg)
+    assert res.obstacle_speed == 0.0
+    for run in res.runs.values():
+        assert run.reached and not run.collided and run.min_clearance >= 0.0 and run.failed == 0
+
+
+def test_episode_too_short_is_reported():
+    t = np.arange(0.0, 0.5, 1 / 226)
+    z = np.linspace(0.0, 0.4191, 5)
+    field = DeflectionField(t=t, z=z, s=np.zeros((t.size, 5)), meta={"fps": 226.0})
+    with pytest.raises(DataError, match="spans"):
+        recording_episode(field, 0, t_obs=0.3, t_run=0.5)
+    ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="short")
+    with pytest.raises(DataError, match="ends at"):
+        run_episode(ep, ScenarioConfig(), ClosedLoopConfig(planners=("hold-last",), t_run=0.5))
+
+
+def test_closed_loop_config_rejects_unknown_planner():
+    with pytest.raises(ConfigError, match="Unknown planners"):
+        ClosedLoopConfig(planners=("oracle", "magic"))
+
+
+def test_recording_episode_replays_shared_data(shared_data_dir):
+    rec = recording_windows(shared_data_dir / "rightdown.mat")
+    ep = recording_episode(rec, 0, t_obs=0.4, t_run=0.3, horizon_s=0.1)
+    assert bool(ep.truth.field.mask.all())
+    assert ep.observed.n_frames >= int(0.8 * 226)
+    res = run_episode(ep, ScenarioConfig(), ClosedLoopConfig(planners=("oracle",), t_run=0.3,
+                                                             planner=PlannerConfig(horizon=10, n_nodes=8)))
+    assert res.runs["oracle"].solve_ms.size >= 1
+
+
+# ----------------------------------------------------------------------------- command line
+def test_cli_json_has_documented_keys(tmp_path):
+    out = io.StringIO()
+    argv = ["--episodes", "1", "--planners", "oracle,hold-last", "--t-obs", "0.4", "--t-run", "0.3", "--horizon",
+            "8", "--nodes", "6", "--no-plot", "--json", "--no-progress", "--output", str(tmp_path / "s.json")]
+    with redirect_stdout(out):
+        code = main(argv)
+    assert code == 0
+    data = json.loads(out.getvalue())
+    assert set(data) == {"episodes", "planners"} and data["episodes"] == 1
+    assert set(data["planners"]) == {"oracle", "hold-last"}
+    keys = {"collisions", "min_clearance_m", "time_to_goal_s", "solve_ms_median", "solve_ms_p95", "failed_solves"}
+    for m in data["planners"].values():
+        assert set(m) == keys
+    assert json.loads((tmp_path / "s.json").read_text()) == data
+
+
+def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
+    code = main(["--recording", str(tmp_path / "missing.mat"), "--no-plot", "--no-progress"])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:")
+    assert main(["--episodes", "0", "--no-plot", "--no-progress"]) == 1
+    with pytest.raises(SystemExit):
+        main(["--planners", "magic"])
