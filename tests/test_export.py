@@ -445,27 +445,32 @@ def test_do_mpc_client_runs_the_exported_rhs(model, codegen_dir):
     dmodel.set_variable(var_type="_u", var_name="u", shape=(1, 1))  # do-mpc needs an input; unused
     dmodel.set_rhs("x", rhs(x))
     dmodel.setup()
-    dt = 1e-3
+    dt = 2e-3
     sim = do_mpc.simulator.Simulator(dmodel)
-    sim.set_param(t_step=dt, integration_tool="cvodes", abstol=1e-12, reltol=1e-12)
+    # Adams with functional iteration: the string is not stiff at this grid, and it spares CVODES the
+    # dense Jacobian of the mapped rhs at every step (10 times faster).
+    sim.set_param(t_step=dt, integration_tool="cvodes", abstol=1e-10, reltol=1e-10,
+                  integration_opts={"linear_multistep_method": "adams", "nonlinear_solver_iteration": "functional"})
     sim.setup()
     x0 = _x0(model.pde(GRID), amplitude=0.03)
     sim.x0 = x0
     xs, xr = x0.copy(), x0.copy()
     worst = 0.0
-    for _ in range(200):
+    for _ in range(100):
         xs = np.asarray(sim.make_step(np.zeros((1, 1)))).ravel()
         xr = _np(step(xr, dt)).ravel()
         worst = max(worst, np.abs(xs - xr).max())
-    # Reference: RK4's own error over these 200 steps, from one step of dt vs two of dt/2 (Richardson):
-    # the do-mpc (CVODES, 1e-12) trajectory must agree with RK4 to within a few times that.
+    # Reference: RK4's own error over these 100 steps, from one step of dt vs two of dt/2 (Richardson):
+    # the do-mpc trajectory must agree with RK4 to within a few times that, plus CVODES' own error
+    # (tolerance 1e-10 per step, accumulated over a few hundred internal steps: < 1e-8 relative).
     xh = x0.copy()
     xf = x0.copy()
-    for _ in range(200):
+    for _ in range(100):
         xf = _np(step(xf, dt)).ravel()
         xh = _np(step(_np(step(xh, dt / 2)).ravel(), dt / 2)).ravel()
     rk4_err = np.abs(xf - xh).max() * 16 / 15
-    assert worst <= 10 * rk4_err + 1e-9 * np.abs(xr).max(), (worst, rk4_err)
+    assert worst <= 10 * rk4_err + 1e-8 * np.abs(xr).max(), (worst, rk4_err)
+    assert worst < 1e-4 * np.abs(xr).max()  # and both are close in absolute terms
 
 
 # ---------------------------------------------------------------------- bad input and CLI

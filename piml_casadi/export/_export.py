@@ -44,7 +44,7 @@ from .._errors import ConfigError
 from .._io import atomic_write_text
 from ..gp import GPdPHS
 from ..pde import StringPDE
-from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_h, fit_chebyshev, fit_nodes, rff_h
+from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
 
 __all__ = ["ExportConfig", "ExportedModel", "export_functions", "write_export", "model_hash", "FUNCTION_NAMES",
            "MANIFEST_SCHEMA", "MANIFEST_VERSION"]
@@ -177,14 +177,20 @@ def _graph_size(f: ca.Function) -> dict[str, int]:
 
 
 def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """SX functions of the posterior mean at one point: ``(h, e_p, e_q)``, ``(e_p, e_q)`` (AD) and ``h``."""
+    """SX functions of the posterior mean at one point.
+
+    ``hamiltonian`` gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (as the issue
+    asks); ``mean_grad`` is the closed-form gradient (:func:`expansion_grad`, half the instructions of
+    the AD graph), which ``rhs`` calls at every grid point; ``mean_h`` is ``h`` alone for ``energy``.
+    """
     p, q = ca.SX.sym("p"), ca.SX.sym("q")
-    weights = w_sym if w_sym is not None else model.mean_.weights
-    h = expansion_h(p, q, model.mean_.centres, weights, model.mean_.lengthscales, model.mean_.sigma_f2)
-    e_p, e_q = ca.gradient(h, p), ca.gradient(h, q)
+    e = model.mean_
+    weights = w_sym if w_sym is not None else e.weights
+    h = expansion_h(p, q, e.centres, weights, e.lengthscales, e.sigma_f2)
     ins, names = ([p, q], ["p", "q"]) if w_sym is None else ([p, q, w_sym], ["p", "q", "w"])
-    f_h = ca.Function("hamiltonian", ins, [h, e_p, e_q], names, ["h", "e_p", "e_q"])
-    f_g = ca.Function("mean_grad", ins, [e_p, e_q], names, ["e_p", "e_q"])
+    f_h = ca.Function("hamiltonian", ins, [h, ca.gradient(h, p), ca.gradient(h, q)], names, ["h", "e_p", "e_q"])
+    g_p, g_q = expansion_grad(p, q, e.centres, weights, e.lengthscales, e.sigma_f2)
+    f_g = ca.Function("mean_grad", ins, [g_p, g_q], names, ["e_p", "e_q"])
     return f_h, f_g, ca.Function("mean_h", ins, [h], names, ["h"])
 
 
@@ -239,14 +245,11 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple
     P = rng.uniform(box[0, 0], box[0, 1], 1000)
     Q = rng.uniform(box[1, 0], box[1, 1], 1000)
     val = [s.grad(P, Q) for s in exact]  # the exact samples are costly: evaluate each point set once
-    cache: dict[int, list] = {}
+    n_fit = max(3 * (cfg.cheb_max_degree + 1), 24)  # one node set, enough for every degree tried
+    at_nodes = [s.grad(*fit_nodes(box, cfg.cheb_max_degree, n_fit)) for s in exact]
     tried = {}
     for degree in range(2, cfg.cheb_max_degree + 1):
-        nodes = fit_nodes(box, degree)
-        key = nodes[0].size
-        if key not in cache:
-            cache[key] = [s.grad(*nodes) for s in exact]
-        fits = [fit_chebyshev(s, box, degree, grads=g) for s, g in zip(exact, cache[key])]
+        fits = [fit_chebyshev(s, box, degree, n_fit=n_fit, grads=g) for s, g in zip(exact, at_nodes)]
         errs = []
         for f, (gp, gq) in zip(fits, val):
             ap, aq = f.grad(P, Q)

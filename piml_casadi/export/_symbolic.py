@@ -25,7 +25,7 @@ from numpy.polynomial import chebyshev as npcheb
 
 from .._errors import ConfigError
 
-__all__ = ["expansion_h", "rff_h", "ChebyshevDensity", "fit_chebyshev", "fit_nodes",
+__all__ = ["expansion_h", "expansion_grad", "rff_h", "ChebyshevDensity", "fit_chebyshev", "fit_nodes",
            "chebyshev_grid_grads", "total_degree_terms"]
 
 
@@ -51,6 +51,30 @@ def expansion_h(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray | c
     rq = q - ca.DM(centres[:, 1])
     k = sigma_f2 * ca.exp(-0.5 * (inv_l2[0] * rp * rp + inv_l2[1] * rq * rq))
     return ca.dot(k, inv_l2[0] * rp * wp + inv_l2[1] * rq * wq)
+
+
+def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray | ca.SX,
+                   lengthscales: np.ndarray, sigma_f2: float) -> tuple[ca.SX, ca.SX]:
+    """Closed-form SX gradient ``(dh/dp, dh/dq)`` of :func:`expansion_h`, about 19 operations per centre.
+
+    In length-scale units ``u = p / l_p``, ``v = q / l_q`` the expansion is
+    ``sigma_f2 sum_i k_i (r_u w~_p + r_v w~_q)`` with ``k_i = exp(-(r_u^2 + r_v^2) / 2)`` and
+    ``w~ = w / l``, so ``dh/du = sigma_f2 sum_i k_i (w~_p - r_u rw_i)``, ``rw_i = r_u w~_p + r_v w~_q``;
+    half the graph of CasADi's reverse-mode AD of the same sum (which the tests compare it with).
+    """
+    lp, lq = (float(v) for v in np.asarray(lengthscales, dtype=float))
+    c = np.asarray(centres, dtype=float)
+    if isinstance(weights, (ca.SX, ca.MX)):
+        wp, wq = weights[0::2] / lp, weights[1::2] / lq
+    else:
+        w = np.asarray(weights, dtype=float)
+        wp, wq = ca.DM(w[:, 0] / lp), ca.DM(w[:, 1] / lq)
+    ru = p / lp - ca.DM(c[:, 0] / lp)
+    rv = q / lq - ca.DM(c[:, 1] / lq)
+    k = ca.exp(-0.5 * (ru * ru + rv * rv))
+    krw = k * (ru * wp + rv * wq)
+    return ((sigma_f2 / lp) * (ca.dot(k, wp) - ca.dot(krw, ru)),
+            (sigma_f2 / lq) * (ca.dot(k, wq) - ca.dot(krw, rv)))
 
 
 def rff_h(p: ca.SX, q: ca.SX, omega: np.ndarray, phase: np.ndarray, coef: np.ndarray, amplitude: float) -> ca.SX:
@@ -138,21 +162,22 @@ def _fit_nodes(box: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return u, v, (u * (p1 - p0) + (p0 + p1)) / 2, (v * (q1 - q0) + (q0 + q1)) / 2
 
 
-def fit_nodes(box: np.ndarray, degree: int) -> tuple[np.ndarray, np.ndarray]:
-    """Physical fit points ``(p, q)`` that :func:`fit_chebyshev` uses for ``degree`` (to precompute gradients)."""
-    return _fit_nodes(np.asarray(box, dtype=float), _n_fit(degree))[2:]
+def fit_nodes(box: np.ndarray, degree: int, n_fit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Physical fit points ``(p, q)`` that :func:`fit_chebyshev` uses (to precompute gradients once)."""
+    return _fit_nodes(np.asarray(box, dtype=float), n_fit or _n_fit(degree))[2:]
 
 
 def _n_fit(degree: int) -> int:
     return max(3 * (degree + 1), 24)
 
 
-def fit_chebyshev(density: _Density, box: np.ndarray, degree: int, *,
+def fit_chebyshev(density: _Density, box: np.ndarray, degree: int, *, n_fit: int | None = None,
                   grads: tuple[np.ndarray, np.ndarray] | None = None) -> ChebyshevDensity:
     """Least-squares fit of a Chebyshev polynomial ``h`` whose gradient matches ``density.grad`` on ``box``.
 
-    The fit points are the ``n x n`` Chebyshev-Gauss-Lobatto nodes of the box (``n = max(3 (d + 1), 24)``
-    per axis, three times the degree, so that the least-squares problem is well determined); each
+    The fit points are the ``n x n`` Chebyshev-Gauss-Lobatto nodes of the box (default
+    ``n = max(3 (d + 1), 24)`` per axis, three times the degree, so that the least-squares problem is
+    well determined); each
     gradient component is weighted by the inverse of its RMS so that neither dominates. The constant
     ``C_00`` is unobservable from gradients and is set to match ``density.h`` at the box centre if the
     density has an ``h``, else zero. ``grads`` may hold the density's gradient at :func:`fit_nodes`
@@ -161,7 +186,10 @@ def fit_chebyshev(density: _Density, box: np.ndarray, degree: int, *,
     if degree < 1:
         raise ConfigError(f"Chebyshev `degree` must be >= 1; got {degree}.")
     box = np.asarray(box, dtype=float)
-    u, v, p, q = _fit_nodes(box, _n_fit(degree))
+    n = n_fit or _n_fit(degree)
+    if n < degree + 1:
+        raise ConfigError(f"`n_fit` must be >= degree + 1 = {degree + 1}; got {n}.")
+    u, v, p, q = _fit_nodes(box, n)
     (p0, p1), (q0, q1) = box
     sp, sq = 2.0 / (p1 - p0), 2.0 / (q1 - q0)  # du/dp, dv/dq
     gp, gq = (np.asarray(a, float).ravel() for a in (grads if grads is not None else density.grad(p, q)))

@@ -1,0 +1,216 @@
+"""Speed of the CasADi export: forecast as SX/MX function, as generated C, and the package's own forecast.
+
+Run: ``.venv/bin/python benchmarks/export_speed.py`` (a few minutes: one model fit, one C build).
+
+Model: GP-dPHS fitted on the real recording ``rightdown`` (frames 102-300, first 80%, default
+``GPdPHSConfig``) when the shared data are present, else on a simulated string with the same config.
+Forecast: 50 steps of 0.005 s (0.25 s), 20-point grid, 16 pathwise samples, from the state at the last
+training frame. Timed side by side in one run, median over ``--repeats``:
+
+- ``forecast`` evaluated by CasADi's virtual machine (the MX/SX function as exported);
+- ``forecast`` as generated C (``write_export(codegen=True)``, gcc -O2, loaded with ``casadi.external``);
+- the package's own forecast: the same 16 exact sample densities, each integrated with
+  ``StringPDE.solve`` (scipy DOP853, rtol 1e-8), mean and std at the grid nodes;
+- the same ensemble with a numpy fixed-step RK4 over ``StringPDE.rhs`` (batched over samples is not
+  possible with per-sample densities, so a loop), the exact reference of the exported scheme;
+- the time CasADi takes to build the Jacobian of ``rollout`` (``jacobian`` + ``Function``) and to
+  evaluate it once.
+
+Targets (issue 8): C forecast >= 20x faster than the package's forecast and < 5 ms; ``rhs`` graph below
+20000 SX instructions. Writes ``benchmarks/results/export_speed.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from piml_casadi._io import atomic_write_text
+from piml_casadi.export import export_functions, write_export
+from piml_casadi.gp import GPdPHS, GPdPHSConfig
+from piml_casadi.recordings import import_points
+from piml_casadi.sim import StringConfig, simulate_string
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
+GRID, HORIZON, DT, SAMPLES = 20, 50, 0.005, 16
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def _training_fields(which: str) -> list:
+    """(field, label) pairs: the real recording (if present) and/or a simulated string."""
+    out = []
+    rec = SHARED / "data" / "pnp-piml" / "rightdown.mat"
+    if which in ("both", "real"):
+        if rec.is_file():
+            train, _ = import_points(rec, frames=(102, 301)).split(0.8)
+            out.append((train, "rightdown frames 102-300, first 80%"))
+        else:
+            print(f"shared recording {rec} not found: skipping the real-data model")
+    if which in ("both", "sim") or not out:
+        sim = simulate_string(StringConfig(n_points=20, duration=160 / 226, noise_std=0.001, seed=1))
+        out.append((sim.field, "simulated string (160 frames at 226 fps)"))
+    return out
+
+
+def _package_forecast(model, samples, x0, method: str):
+    times = DT * np.arange(HORIZON + 1)
+    S = []
+    for d in samples:
+        pde = model.pde(GRID, density=d)
+        if method == "scipy":
+            S.append(pde.solve(x0, times).s[1:].T)
+        else:
+            x, out = x0.copy(), []
+            for _ in range(HORIZON):
+                k1 = pde.rhs(0, x)
+                k2 = pde.rhs(0, x + 0.5 * DT * k1)
+                k3 = pde.rhs(0, x + 0.5 * DT * k2)
+                k4 = pde.rhs(0, x + DT * k3)
+                x = x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                out.append(pde.deflection(x))
+            S.append(np.array(out).T)
+    S = np.stack(S)
+    return S.mean(axis=0), S.std(axis=0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=20, help="timed repeats of the fast variants (default 20)")
+    parser.add_argument("--slow-repeats", type=int, default=3, help="repeats of the scipy/numpy forecasts")
+    parser.add_argument("--source", choices=("both", "real", "sim"), default="both",
+                        help="model(s) to time: fitted on the real recording, on a simulated string, or both")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results", help="output folder")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    with threadpool_limits(1):
+        for field, source in _training_fields(args.source):
+            runs.append(_run(field, source, args))
+            _print(runs[-1])
+    path = atomic_write_text(args.out / "export_speed.json", json.dumps({"runs": runs}, indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+def _run(field, source: str, args) -> dict:
+    t = time.perf_counter()
+    model = GPdPHS(GPdPHSConfig()).fit(field)
+    t_fit = time.perf_counter() - t
+    pde = model.pde(GRID)
+    valid = np.flatnonzero(field.mask.all(axis=1))
+    j = int(valid[-1])  # the last fully observed frame (and the one before it, for the velocity)
+    last = field.s[j]
+    v = (field.s[j] - field.s[j - 1]) / (field.t[j] - field.t[j - 1])
+    s_grid = np.interp(pde.z, field.z, last)
+    v_grid = np.interp(pde.z, field.z, v)
+    x0 = pde.state_from_deflection(s_grid, v_grid)
+
+    t = time.perf_counter()
+    ex = export_functions(model, horizon=HORIZON, dt=DT, grid=GRID, samples=SAMPLES, seed=0)
+    t_export = time.perf_counter() - t
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        write_export(ex, Path(tmp) / "exp", codegen=True)
+        t_codegen = time.perf_counter() - t
+        lib = str(Path(tmp) / "exp" / "libpiml_export.so")
+        f_c = ca.external("forecast", lib)
+        rhs_c = ca.external("rhs", lib)
+        f_sx = ex["forecast"]
+        mean_c, std_c = (np.array(a) for a in f_c(x0))
+        mean_sx, std_sx = (np.array(a) for a in f_sx(x0))
+        times = {
+            "forecast_casadi_vm": _median_time(lambda: f_sx(x0), max(3, args.repeats // 4)),
+            "forecast_c": _median_time(lambda: f_c(x0), args.repeats),
+            "forecast_package_scipy": _median_time(
+                lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats),
+            "forecast_numpy_rk4": _median_time(
+                lambda: _package_forecast(model, ex.exact_samples, x0, "rk4"), args.slow_repeats),
+            "rhs_casadi_vm": _median_time(lambda: ex["rhs"](x0), args.repeats),
+            "rhs_c": _median_time(lambda: rhs_c(x0), args.repeats),
+            "rhs_numpy": _median_time(lambda: pde.rhs(0, x0), args.repeats),
+        }
+    ref_mean, ref_std = _package_forecast(model, ex.exact_samples, x0, "scipy")
+    x = ca.MX.sym("x", pde.n_state)
+    t = time.perf_counter()
+    jac = ca.Function("jac_rollout", [x], [ca.jacobian(ex["rollout"](x), x)])
+    t_jac_build = time.perf_counter() - t
+    t = time.perf_counter()
+    jac(x0)
+    t_jac_eval = time.perf_counter() - t
+
+    sizes = ex.manifest["graph_sizes"]
+    approx = ex.manifest["forecast"]["approximation"]
+    scale = float(np.abs(ref_mean).max())
+    result = {
+    "source": source, "grid": GRID, "horizon_steps": HORIZON, "dt": DT, "samples": SAMPLES,
+    "n_centres": int(model.mean_.centres.shape[0]), "damping": model.damping_, "c": model.c_,
+    "fit_s": t_fit, "export_build_s": t_export, "write_and_compile_s": t_codegen,
+    "median_s": times,
+    "speedup_c_vs_package_scipy": times["forecast_package_scipy"] / times["forecast_c"],
+    "speedup_c_vs_numpy_rk4": times["forecast_numpy_rk4"] / times["forecast_c"],
+    "jacobian_rollout_build_s": t_jac_build, "jacobian_rollout_first_eval_s": t_jac_eval,
+    "graph_sizes": sizes,
+    "chebyshev": {k: approx[k] for k in ("degree", "tolerance", "met", "rel_rms_grad_error_per_sample")},
+    "c_vs_casadi_vm_max_abs_diff": float(max(np.abs(mean_c - mean_sx).max(), np.abs(std_c - std_sx).max())),
+    "forecast_vs_package_max_abs_diff_rel": {
+        "mean": float(np.abs(mean_c - ref_mean).max()) / scale,
+        "std": float(np.abs(std_c - ref_std).max()) / scale,
+    },
+    "targets": {
+        "c_forecast_under_5ms": times["forecast_c"] < 5e-3,
+        "c_forecast_20x_faster_than_package": times["forecast_package_scipy"] / times["forecast_c"] >= 20,
+        "rhs_point_graph_under_20000_sx_instructions":
+            sizes["mean_grad_point (SX, called per point by rhs)"]["n_instructions"] < 20000,
+    },
+    "repeats": {"fast": args.repeats, "slow": args.slow_repeats},
+    "load_average": list(os.getloadavg()),
+    }
+    return result
+
+
+def _print(r: dict) -> None:
+    ms = {k: 1e3 * v for k, v in r["median_s"].items()}
+    sizes, approx = r["graph_sizes"], r["chebyshev"]
+    print(f"\nmodel: {r['source']}; {r['n_centres']} centres, {r['damping']} damping, c = {r['c']:.4g}")
+    print(f"forecast: {HORIZON} steps x {DT} s, grid {GRID}, {SAMPLES} samples (Chebyshev degree "
+          f"{approx['degree']}, rel. RMS grad error <= {max(approx['rel_rms_grad_error_per_sample']):.1e})")
+    print(f"{'variant':52s} {'median [ms]':>12s}")
+    rows = [("forecast, generated C", "forecast_c"), ("forecast, CasADi virtual machine", "forecast_casadi_vm"),
+            ("forecast, package (StringPDE.solve, scipy DOP853)", "forecast_package_scipy"),
+            ("forecast, numpy fixed-step RK4 (exact samples)", "forecast_numpy_rk4"),
+            ("rhs, generated C", "rhs_c"), ("rhs, CasADi virtual machine", "rhs_casadi_vm"), ("rhs, numpy", "rhs_numpy")]
+    for label, key in rows:
+        print(f"{label:52s} {ms[key]:12.3f}")
+    print(f"speed-up C vs package forecast: {r['speedup_c_vs_package_scipy']:.0f}x "
+          f"(vs numpy RK4: {r['speedup_c_vs_numpy_rk4']:.0f}x)")
+    print(f"Jacobian of rollout: build {r['jacobian_rollout_build_s']:.2f} s, first evaluation "
+          f"{r['jacobian_rollout_first_eval_s']:.3f} s")
+    print(f"rhs: MX graph {sizes['rhs']['n_instructions']} instructions calling a "
+          f"{sizes['mean_grad_point (SX, called per point by rhs)']['n_instructions']}-instruction SX gradient "
+          f"{2 * (GRID - 1)} times; ensemble member step (SX) "
+          f"{sizes['step_sample (SX, per ensemble member)']['n_instructions']} instructions")
+    d = r["forecast_vs_package_max_abs_diff_rel"]
+    print(f"C forecast vs package forecast: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)")
+    print(f"export build {r['export_build_s']:.1f} s, write + compile {r['write_and_compile_s']:.1f} s")
+    print(f"targets: {r['targets']}")
+
+
+if __name__ == "__main__":
+    main()
