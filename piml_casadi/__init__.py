@@ -15,6 +15,7 @@ from ._errors import (
     RecordingError as RecordingError,
 )
 from .conformal import ConformalMonitor as ConformalMonitor, MonitorConfig as MonitorConfig, calibrate_band as calibrate_band
+from .export import ExportConfig as ExportConfig, export_functions as export_functions, write_export as write_export
 from .field import DeflectionField as DeflectionField, nmse as nmse
 from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
 from .sim import (
@@ -40,6 +41,7 @@ __all__ = [
     "ConformalMonitor",
     "DataError",
     "DeflectionField",
+    "ExportConfig",
     "ExtractConfig",
     "FieldError",
     "FieldFileError",
@@ -53,6 +55,7 @@ __all__ = [
     "StringDensity",
     "TrackedPoints",
     "calibrate_band",
+    "export_functions",
     "extract_video",
     "import_points",
     "nmse",
@@ -61,4 +64,5 @@ __all__ = [
     "simulate_stick",
     "simulate_string",
     "stick_dataset",
+    "write_export",
 ]
