@@ -283,11 +283,11 @@ def _run_episode(episode, scenario, config, planner, lstm_model, progress) -> Ep
         forecasters["oracle"] = OracleForecaster(episode.truth, z_nodes)
         kappas["oracle"] = 0.0
     if "gp-dphs" in names or "gp-dphs-mean" in names:
-        gp = GPdPHSForecaster(z_nodes, cfg.forecast).fit(obs.select_frames(0, n_fit))
+        gp = GPdPHSForecaster(z_nodes, cfg.forecast, horizon=pc.horizon, dt=pc.dt).fit(obs.select_frames(0, n_fit))
         forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
         if "gp-dphs" in names:
-            kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon_s=horizon_s,
-                                              delta=cfg.delta, stride=cfg.calibration_stride)
+            kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
+                                              dt=pc.dt, delta=cfg.delta, stride=cfg.calibration_stride)
             if not math.isfinite(kappa_gp):
                 raise DataError(
                     f"{n_cal} calibration forecasts are too few for delta = {cfg.delta}; lengthen the observation "

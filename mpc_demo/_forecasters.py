@@ -25,6 +25,7 @@ from scipy.interpolate import CubicSpline
 from piml_casadi import ConfigError, DataError, DeflectionField, calibrate_band
 from piml_casadi.gp import FieldGP, GPdPHS, GPdPHSConfig
 from piml_casadi.nominal import NominalLSTM, NominalLSTMForecaster, load_nominal
+from piml_casadi.export import ExportConfig, export_functions
 from piml_casadi.pde import StringPDE
 
 from ._scenario import ObstacleTruth
@@ -272,9 +273,13 @@ class GPdPHSForecastConfig:
         Most recent frames the state estimator's field GP conditions on (hyperparameters fixed to the
         model's field GP).
     max_step : float
-        RK4 step [s].
+        RK4 step [s] of the numpy back end.
     seed : int
         Seed of the samples.
+    backend : {"export", "numpy"}
+        ``"export"``: the ``forecast`` CasADi function of :func:`piml_casadi.export.export_functions`
+        (ensemble of compact sample densities, a few ms per call) whenever the forecast times are the
+        export's grid ``t0 + dt * (1 .. horizon)``; ``"numpy"``: the batched RK4 of this module.
     """
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=12, n_opt_slices=6, n_nodes=15,
@@ -283,6 +288,7 @@ class GPdPHSForecastConfig:
     state_window: int = 20
     max_step: float = 0.01
     seed: int = 0
+    backend: str = "export"
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
@@ -293,6 +299,8 @@ class GPdPHSForecastConfig:
             raise ConfigError(f"`state_window` must be >= 4 frames; got {self.state_window}.")
         if not (math.isfinite(self.max_step) and self.max_step > 0):
             raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
+        if self.backend not in ("export", "numpy"):
+            raise ConfigError(f"`backend` must be 'export' or 'numpy'; got {self.backend!r}.")
 
 
 class GPdPHSForecaster:
@@ -324,9 +332,13 @@ class GPdPHSForecaster:
 
     name = "gp-dphs"
 
-    def __init__(self, z_nodes: np.ndarray, config: GPdPHSForecastConfig | None = None) -> None:
+    def __init__(self, z_nodes: np.ndarray, config: GPdPHSForecastConfig | None = None, *,
+                 horizon: int | None = None, dt: float | None = None) -> None:
         self.z_nodes = np.asarray(z_nodes, dtype=float)
         self.config = config or GPdPHSForecastConfig()
+        if (horizon is None) != (dt is None):
+            raise ConfigError("Give both `horizon` and `dt` (the exported forecast's grid) or neither.")
+        self.horizon, self.dt = horizon, dt
 
     def fit(self, train: DeflectionField) -> GPdPHSForecaster:
         """Learn the GP-dPHS from ``train`` (frames observed before the robot starts); returns self."""
@@ -344,14 +356,19 @@ class GPdPHSForecaster:
         members = [self.model_.mean_] + list(self.model_.sample(cfg.n_samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = self.model_.pde(n, density=self.grad_)
+        self.export_ = None
+        if cfg.backend == "export" and self.horizon is not None:
+            ex = export_functions(self.model_, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n,
+                                                            samples=max(2, cfg.n_samples), seed=cfg.seed))
+            self.export_ = ex["forecast"]
         return self
 
-    def _state(self, history: DeflectionField) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def _state(self, history: DeflectionField, at: float | None = None) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         if not hasattr(self, "model_"):
             raise ConfigError("Call fit(train_field) before forecast() on GPdPHSForecaster.")
         w = history.select_frames(max(0, history.n_frames - self.config.state_window))
         gp = FieldGP(self.model_.config.field_gp).fit(w, hyperparameters=self.hyper_)
-        t_last = float(w.t[-1])
+        t_last = float(w.t[-1]) if at is None else float(at)
         s, var_s = gp.predict_grid([t_last], self.z_nodes, return_var=True)
         v, var_v = gp.predict_grid([t_last], self.z_nodes, dt=1, return_var=True)
         x0 = self.pde_.state_from_deflection(s[0], v[0])
@@ -379,10 +396,29 @@ class GPdPHSForecaster:
         var[:, [0, -1], :] = 0.0  # the fixed ends do not move
         return mean, np.sqrt(np.maximum(var, 1e-12))
 
+    def _variance_terms(self, var_s: np.ndarray, var_v: np.ndarray, lead: np.ndarray) -> np.ndarray:
+        drift = np.minimum(lead, 1.0 / self.omega_)[None, :] ** 2
+        return var_s[:, None] + var_v[:, None] * drift + self.hyper_["noise_var"]
+
     def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(mean, std)`` at the planner's nodes and ``times`` (each after the last observed frame)."""
+        """``(mean, std)`` at the planner's nodes and ``times`` (each after the last observed frame).
+
+        With the export back end and ``times = t0 + dt * (1 .. horizon)`` the state is estimated at
+        ``t0`` (at most one frame after the last one: a short extrapolation of the field GP) and the
+        exported ``forecast`` function gives the ensemble mean and spread.
+        """
         times = np.asarray(times, dtype=float)
-        mean, std = self.forecast_batch([history], times - float(history.t[-1]))
+        t_last = float(history.t[-1])
+        if self.export_ is not None and times.size == self.horizon:
+            t0 = float(times[0]) - self.dt
+            if t0 >= t_last - 1e-12 and np.allclose(times, t0 + self.dt * np.arange(1, self.horizon + 1), rtol=0,
+                                                    atol=1e-9):
+                _, x0, var_s, var_v = self._state(history, at=t0)
+                mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(x0))
+                var = std_ens**2 + self._variance_terms(var_s, var_v, times - t0)
+                var[[0, -1], :] = 0.0  # the fixed ends do not move
+                return mean, np.sqrt(np.maximum(var, 1e-12))
+        mean, std = self.forecast_batch([history], times - t_last)
         return mean[0], std[0]
 
 
@@ -403,16 +439,17 @@ def calibrate_kappa(
     *,
     first_origin: int,
     last_target: int,
-    horizon_s: float,
+    horizon: int,
+    dt: float,
     delta: float = 0.05,
     stride: int = 1,
 ) -> tuple[float, int]:
     """Conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
 
-    Each forecast origin ``i`` (every ``stride``-th frame from ``first_origin``) forecasts the observed
-    frames in ``(t_i, t_i + horizon_s]`` from frames ``<= i``; frames up to ``last_target`` (exclusive) are
-    used. The observed frames are resampled to the forecaster's nodes. Returns ``(kappa, K)``, K the number
-    of origins.
+    Each forecast origin ``i`` (every ``stride``-th frame from ``first_origin``) forecasts, from frames
+    ``<= i``, the planner's horizon times ``t_i + dt * (1 .. horizon)``; the targets are the observed
+    frames (up to ``last_target``, exclusive) linearly interpolated to those times and resampled to the
+    forecaster's nodes. Returns ``(kappa, K)``, K the number of origins.
 
     Raises
     ------
@@ -422,30 +459,26 @@ def calibrate_kappa(
     Notes
     -----
     The windows of one trajectory overlap, so they are not exchangeable as :func:`calibrate_band` assumes:
-    the guarantee ``P(miss) <= delta`` is then approximate (windows later in the window see a decayed
-    swing, so the calibration is, if anything, biased towards the early, larger motion).
+    the guarantee ``P(miss) <= delta`` is then approximate. Interpolating the targets between frames
+    (4.4 ms apart) errs by at most ``|s_tt| dt^2 / 8 = 1e-4 m`` on a 70 mm, 4 Hz swing, a tenth of the
+    observation noise; it also averages two noisy frames, so the noise part of the band is conservative.
     """
-    fps = observed.fps or 1.0 / float(np.median(np.diff(observed.t)))
-    n_ahead = int(math.floor(horizon_s * fps + 1e-9))
-    origins = list(range(first_origin, last_target - n_ahead, stride))
+    span = horizon * dt
+    t_stop = observed.t[last_target - 1]
+    origins = [i for i in range(first_origin, last_target, stride) if observed.t[i] + span <= t_stop + 1e-12]
     if len(origins) < 2:
         raise DataError(
             f"Only {len(origins)} calibration origins fit between frame {first_origin} and {last_target} with a "
-            f"{horizon_s} s horizon; lengthen the observation window."
+            f"{span:.3f} s horizon; lengthen the observation window."
         )
     obs_nodes = _at_nodes(observed.z, np.nan_to_num(observed.s), forecaster.z_nodes)
-    obs_ok = observed.mask.all(axis=1)
-    histories = [observed.select_frames(0, i + 1) for i in origins]
-    if hasattr(forecaster, "forecast_batch") and np.allclose(np.diff(observed.t), 1.0 / fps, rtol=1e-6):
-        mean, std = forecaster.forecast_batch(histories, np.arange(1, n_ahead + 1) / fps)
-    else:
-        pairs = [forecaster.forecast(h, observed.t[i + 1 : i + 1 + n_ahead]) for h, i in zip(histories, origins)]
-        mean, std = np.array([m for m, _ in pairs]), np.array([sd for _, sd in pairs])
-    O = []
+    obs_nodes[~observed.mask.all(axis=1)] = np.nan
+    O, M, S = [], [], []
     for i in origins:
-        tgt = np.arange(i + 1, i + 1 + n_ahead)
-        o = obs_nodes[tgt].T.copy()
-        o[:, ~obs_ok[tgt]] = np.nan
-        O.append(o)
-    band = calibrate_band(np.array(O), mean, std, delta=delta)
+        times = observed.t[i] + dt * np.arange(1, horizon + 1)
+        mean, std = forecaster.forecast(observed.select_frames(0, i + 1), times)
+        O.append(np.stack([np.interp(times, observed.t, obs_nodes[:, j]) for j in range(obs_nodes.shape[1])]))
+        M.append(mean)
+        S.append(std)
+    band = calibrate_band(np.array(O), np.array(M), np.array(S), delta=delta)
     return float(band.kappa), len(origins)

@@ -65,7 +65,7 @@ class PlannerConfig:
     w_terminal: float = 10.0
     w_control: float = 1e-4
     w_box: float = 1e3
-    max_iter: int = 100
+    max_iter: int = 50
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:

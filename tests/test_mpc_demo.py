@@ -283,6 +283,26 @@ def test_gp_forecast_shapes_and_band(gp_forecaster, sim_episode):
     assert np.sqrt(np.mean((mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
 
 
+def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
+    fc = GPdPHSForecaster(gp_forecaster.z_nodes, TINY_GP, horizon=10, dt=0.01)
+    fc.fit(sim_episode.observed.select_frames(0, 68))
+    assert fc.export_ is not None
+    hist = sim_episode.observed.select_frames(0, 120)
+    t0 = hist.t[-1] + 0.002  # between frames: the state is extrapolated to t0 by the field GP
+    times = t0 + 0.01 * np.arange(1, 11)
+    mean, std = fc.forecast(hist, times)
+    assert mean.shape == std.shape == (8, 10)
+    assert np.all(std[1:-1] > 0) and np.all(std[[0, -1]] <= 1e-6)
+    truth = sim_episode.truth.at(times, fc.z_nodes).T
+    hold = HoldLastForecaster(fc.z_nodes).forecast(hist, times)[0]
+    assert np.sqrt(np.mean((mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
+    # Off the export's time grid the numpy ensemble answers; both integrate the same model, so they agree
+    # to within the compact samples' approximation and the ensembles' different members: a few mm at most
+    # on a ~40 mm swing (5 mm bound).
+    mean_np, _ = fc.forecast(hist, times[:5])
+    np.testing.assert_allclose(mean_np, mean[:, :5], rtol=0, atol=5e-3)
+
+
 # ----------------------------------------------------------------------------- closed loop
 def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     sc = ScenarioConfig(start=(0.08, -0.12, 0.0), goal=(0.08, 0.12, 0.0))  # a 0.3 s trip: short test
