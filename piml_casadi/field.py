@@ -279,10 +279,18 @@ class DeflectionField:
         return self.replace(z=zn, s=s_new, mask=np.isfinite(s_new))
 
     # ------------------------------------------------------------------ file format
-    def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the field to ``path`` (``.npz``) atomically and return the path."""
+    def save(self, path: str | os.PathLike[str], *, extra_arrays: Mapping[str, np.ndarray] | None = None) -> Path:
+        """Write the field to ``path`` (``.npz``) atomically and return the path.
+
+        ``extra_arrays`` are stored beside the field's own (a forecast's ``std``, for example); readers
+        of the field ignore them.
+        """
         meta = dict(self.meta, schema_version=SCHEMA_VERSION)
         arrays = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": np.array(json.dumps(meta))}
+        clash = set(extra_arrays or {}) & set(arrays)
+        if clash:
+            raise FieldError(f"`extra_arrays` may not replace the field's own arrays {sorted(clash)}.")
+        arrays.update(extra_arrays or {})
         return atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
 
     @classmethod

@@ -27,6 +27,7 @@ _COMMAND_MODULES = (
     "_render",
     "_extract",
     "_export",
+    "_evaluate",
 )
 
 

@@ -8,9 +8,16 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from .._errors import ConfigError
+from pathlib import Path
 
-__all__ = ["CommandResult", "emit", "add_json_flag", "parse_frames", "parse_int_list", "to_jsonable"]
+import numpy as np
+
+from .._errors import ConfigError
+from ..field import DeflectionField
+
+__all__ = [
+    "CommandResult", "emit", "add_json_flag", "load_input", "parse_frames", "parse_int_list", "to_jsonable",
+]
 
 
 @dataclass(frozen=True)
@@ -82,3 +89,43 @@ def parse_int_list(spec: str, name: str, n: int | None = None) -> list[int]:
     if n is not None and len(vals) != n:
         raise ConfigError(f"`{name}` needs {n} comma-separated integers; got {spec!r}.")
     return vals
+
+
+def load_input(
+    path: str, frames: tuple[int | None, int | None], n_points: int, *, mask_repeated: bool = False
+) -> DeflectionField:
+    """Read a ``.npz`` field or import a ``.mat`` recording, restricted to the frame range ``[A, B)``.
+
+    ``mask_repeated`` masks recording frames that repeat the previous one exactly (the shared
+    recordings hold about 40 % such copies, which carry no new observation).
+
+    Raises
+    ------
+    ConfigError
+        On an unknown file type or a frame range that selects nothing.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".mat":
+        from ..recordings import import_points
+
+        return import_points(p, frames=frames if frames != (None, None) else None, n_points=n_points,
+                             mask_repeated=mask_repeated)
+    if suffix != ".npz":
+        raise ConfigError(f"`{path}`: give a deflection field (.npz) or a tracked-points recording (.mat).")
+    field = DeflectionField.load(p)
+    a, b = frames
+    if a is None and b is None:
+        return field
+    nums = field.frame_numbers
+    sel = np.ones(nums.size, dtype=bool)
+    if a is not None:
+        sel &= nums >= a
+    if b is not None:
+        sel &= nums < b
+    idx = np.flatnonzero(sel)
+    if idx.size == 0:
+        raise ConfigError(
+            f"`--frames` {a}:{b} selects no frame of `{path}` (its frames are {int(nums[0])}..{int(nums[-1])})."
+        )
+    return field.select_frames(int(idx[0]), int(idx[-1]) + 1)

@@ -13,9 +13,9 @@ from .._errors import ConfigError, DataError
 from .._io import atomic_path, check_writable
 from ..conformal import MonitorConfig, MonitorResult
 from ..field import DeflectionField
-from ._common import CommandResult, add_json_flag, parse_frames
+from ._common import CommandResult, add_json_flag, load_input, parse_frames
 
-__all__ = ["register", "load_input", "plot_monitor"]
+__all__ = ["register", "plot_monitor"]
 
 
 def register(subparsers: Any) -> None:
@@ -52,40 +52,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores against threshold over time")
     add_json_flag(p)
     p.set_defaults(func=run)
-
-
-def load_input(path: str, frames: tuple[int | None, int | None], n_points: int) -> DeflectionField:
-    """Read a ``.npz`` field or import a ``.mat`` recording, restricted to the frame range ``[A, B)``.
-
-    Raises
-    ------
-    ConfigError
-        On an unknown file type or a frame range that selects nothing.
-    """
-    p = Path(path)
-    suffix = p.suffix.lower()
-    if suffix == ".mat":
-        from ..recordings import import_points
-
-        return import_points(p, frames=frames if frames != (None, None) else None, n_points=n_points)
-    if suffix != ".npz":
-        raise ConfigError(f"`{path}`: give a deflection field (.npz) or a tracked-points recording (.mat).")
-    field = DeflectionField.load(p)
-    a, b = frames
-    if a is None and b is None:
-        return field
-    nums = field.frame_numbers
-    sel = np.ones(nums.size, dtype=bool)
-    if a is not None:
-        sel &= nums >= a
-    if b is not None:
-        sel &= nums < b
-    idx = np.flatnonzero(sel)
-    if idx.size == 0:
-        raise ConfigError(
-            f"`--frames` {a}:{b} selects no frame of `{path}` (its frames are {int(nums[0])}..{int(nums[-1])})."
-        )
-    return field.select_frames(int(idx[0]), int(idx[-1]) + 1)
 
 
 def plot_monitor(result: MonitorResult, path: str | Path, *, title: str = "") -> Path:

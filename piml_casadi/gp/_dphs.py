@@ -76,6 +76,10 @@ class GPdPHSConfig:
         of a dozen slices already pins six hyperparameters, at a fraction of the cost.
     n_nodes : int
         Number of evenly spaced positions per time instant (including the ends) for the operator.
+    end_margin : float
+        Fraction of the length left out of the derivative data at each end (0 uses the whole span). The
+        operator rows are local, so they hold on any sub-interval; leaving the ends out helps when the
+        observed ends are not the true clamps (tracked ends at the image border, say).
     edge_frames : int
         Frames skipped at each end of the training window, where the field GP's derivatives are least
         certain.
@@ -90,12 +94,13 @@ class GPdPHSConfig:
     """
 
     damping: DampingChoice = "auto"
-    n_slices: int = 28
-    n_opt_slices: int = 12
+    n_slices: int = 20
+    n_opt_slices: int = 10
     n_nodes: int = 30
     edge_frames: int = 3
+    end_margin: float = 0.0
     max_iter: int = 200
-    n_features: int = 2000
+    n_features: int = 500
     jitter: float = 1e-8
     field_gp: FieldGPConfig = FieldGPConfig()
 
@@ -108,6 +113,8 @@ class GPdPHSConfig:
             raise ConfigError(f"`n_opt_slices` must be >= 2; got {self.n_opt_slices}.")
         if self.n_nodes < 5:
             raise ConfigError(f"`n_nodes` must be >= 5 (central differences need interior nodes); got {self.n_nodes}.")
+        if not (0.0 <= self.end_margin < 0.5):
+            raise ConfigError(f"`end_margin` must be in [0, 0.5); got {self.end_margin}.")
         if self.edge_frames < 0:
             raise ConfigError(f"`edge_frames` must be >= 0; got {self.edge_frames}.")
         if self.max_iter < 1:
@@ -249,7 +256,8 @@ class GPdPHS:
         self.z0_ = float(field.z[0])
         e = cfg.edge_frames
         t_sl = np.linspace(field.t[e], field.t[field.n_frames - 1 - e], cfg.n_slices)
-        z_n = np.linspace(field.z[0], field.z[-1], cfg.n_nodes)
+        margin = cfg.end_margin * field.length
+        z_n = np.linspace(field.z[0] + margin, field.z[-1] - margin, cfg.n_nodes)
         self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         fits = {s: self._fit_structure(s) for s in structures}

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from .._errors import ConfigError, DataError
 from ..field import DeflectionField
@@ -92,26 +93,34 @@ class FieldGP:
         FieldGP
             ``self``.
         """
+        with threadpool_limits(1):  # see GPdPHS.fit: BLAS threads oversubscribe on busy cores
+            return self._fit(field, hyperparameters)
+
+    def _fit(self, field: DeflectionField, hyperparameters: dict | None) -> FieldGP:
         if field.n_frames < 2:
             raise DataError("The field GP needs at least 2 frames.")
         n_valid = int(field.mask.sum())
         if n_valid < 4:
             raise DataError("The field GP needs at least 4 valid observations; every frame is masked.")
         self.t0_ = float(field.t[0])
-        t = field.t - self.t0_
+        # Frames that are wholly masked (dropped or repeated frames) are simply left out: the remaining
+        # frames still form a grid t x z, so the Kronecker path stays exact.
+        rows = field.mask.any(axis=1)
+        mask = field.mask[rows]
+        t = field.t[rows] - self.t0_
         z = field.z.copy()
-        self.complete_ = bool(field.mask.all())
+        self.complete_ = bool(mask.all())
         if not self.complete_ and n_valid > self.config.max_dense:
             raise DataError(
-                f"{n_valid} valid observations with masked entries exceed `max_dense` = "
+                f"{n_valid} valid observations with partly masked frames exceed `max_dense` = "
                 f"{self.config.max_dense}; select fewer frames or resample to fewer points."
             )
         self._t, self._z = t, z
-        y = field.s
-        var_y = float(np.var(y[field.mask]))
+        y = np.where(mask, field.s[rows], 0.0)
+        var_y = float(np.var(y[mask]))
         if var_y <= 0:
             raise DataError("The field has zero variance; nothing to learn.")
-        self._y, self._mask = y, field.mask
+        self._y, self._mask = y, mask
         if hyperparameters is None:
             theta0 = self._initial_theta(field, var_y)
             lo = np.log([1e-4 * max(field.duration, 1e-3), 1e-3 * field.length, 1e-6 * var_y,
@@ -251,3 +260,38 @@ class FieldGP:
         v = np.linalg.solve(self._L, Kx.T)
         var = prior - np.sum(v * v, axis=0)
         return mean.reshape(shape), np.clip(var, 0.0, None).reshape(shape)
+
+    def joint_posterior(self, t: float, z: np.ndarray, orders: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """Joint posterior mean and covariance of several derivatives of s at one time and positions ``z``.
+
+        Returns the stacked mean (len(orders) * m,) and covariance, ordered order-major.
+        """
+        self._check_fitted()
+        z = np.asarray(z, dtype=float)
+        ts = np.array([float(t) - self.t0_])
+        lt, lz = self.lengthscales_
+        kts = [self.sigma_f2_ * se_factor(ts, self._t, lt, a, 0) for a, _ in orders]  # (1, n_t)
+        kzs = [se_factor(z, self._z, lz, b, 0) for _, b in orders]  # (m, n_z)
+        means, blocks = [], []
+        if self.complete_:
+            Us = [(self._Qt.T @ kt.T)[:, 0] for kt in kts]
+            Vs = [self._Qz.T @ kz.T for kz in kzs]
+            means = [(kt @ self._alpha @ kz.T)[0] for kt, kz in zip(kts, kzs)]
+        else:
+            ti, zi = np.nonzero(self._mask)
+            Kxs = [kt[0, ti][None, :] * kz[:, zi] for kt, kz in zip(kts, kzs)]
+            Ls = [np.linalg.solve(self._L, Kx.T) for Kx in Kxs]
+            means = [Kx @ self._alpha_v for Kx in Kxs]
+        for i, (a1, b1) in enumerate(orders):
+            row = []
+            for j, (a2, b2) in enumerate(orders):
+                prior = self.sigma_f2_ * se_factor(ts, ts, lt, a1, a2)[0, 0] * se_factor(z, z, lz, b1, b2)
+                if self.complete_:
+                    w = (Us[i] * Us[j]) @ self._W  # (n_z,)
+                    red = Vs[i].T @ (w[:, None] * Vs[j])
+                else:
+                    red = Ls[i].T @ Ls[j]
+                row.append(prior - red)
+            blocks.append(row)
+        cov = np.block(blocks)
+        return np.concatenate(means), 0.5 * (cov + cov.T)

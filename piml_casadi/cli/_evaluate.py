@@ -1,0 +1,141 @@
+"""``piml-casadi evaluate``, ``fit`` and ``predict``: GP-dPHS and its baselines on a recording or field."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from .._errors import ConfigError
+from .._io import check_writable
+from ..evaluate import DEFAULT_METHODS, METHODS, evaluate
+from ..field import DeflectionField
+from ..forecast import ForecastConfig, forecast_model
+from ..gp import GPdPHS, GPdPHSConfig, load_model, save_model
+from ._common import CommandResult, add_json_flag, load_input, parse_frames
+
+__all__ = ["register"]
+
+
+def _add_input(p: argparse.ArgumentParser, *, default_frames: str | None) -> None:
+    p.add_argument("--frames", metavar="A:B", default=default_frames,
+                   help="half-open frame range in the input's own numbering" +
+                   (f" (default: {default_frames})" if default_frames else " (default: all)"))
+    p.add_argument("--points", type=int, default=20, metavar="N",
+                   help="points along the obstacle: imported from a .mat, or resampled from a field (default: 20)")
+    p.add_argument("--keep-repeated", action="store_true",
+                   help="keep recording frames that repeat the previous frame exactly (default: mask them, they "
+                        "carry no new observation)")
+
+
+def _read(args: argparse.Namespace) -> DeflectionField:
+    if args.points < 3:
+        raise ConfigError(f"`--points` must be >= 3; got {args.points}.")
+    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=not args.keep_repeated)
+    if field.n_points != args.points:
+        field = field.resample_z(args.points)
+    return field
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``evaluate``, ``fit`` and ``predict``."""
+    p = sub.add_parser(
+        "evaluate", help="fit GP-dPHS and baselines on the training frames and score their forecasts",
+        description=("Fit each method on the first --train-frac of the frames, forecast the rest causally "
+                     "and report test NMSE (against the raw observations), 2-sigma coverage, fit and forecast "
+                     f"times. Methods: {', '.join(METHODS)}."),
+    )
+    p.add_argument("input", metavar="REC.mat|FIELD.npz")
+    _add_input(p, default_frames=None)
+    p.add_argument("--train-frac", type=float, default=0.8, help="training fraction in (0, 1) (default: 0.8)")
+    p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                   help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")
+    p.add_argument("--samples", type=int, default=16, help="GP-dPHS ensemble size (default: 16)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plot", metavar="OUT.png", help="write a figure of the forecasts and their errors")
+    add_json_flag(p)
+    p.set_defaults(func=run_evaluate)
+
+    p = sub.add_parser("fit", help="fit a GP-dPHS model to a field or recording and write it (.npz)")
+    p.add_argument("input", metavar="FIELD.npz|REC.mat")
+    p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
+    _add_input(p, default_frames=None)
+    p.add_argument("--damping", choices=("auto", "viscous", "structural"), default="auto")
+    add_json_flag(p)
+    p.set_defaults(func=run_fit)
+
+    p = sub.add_parser("predict", help="forecast a field with a fitted GP-dPHS model")
+    p.add_argument("model", metavar="MODEL.npz")
+    p.add_argument("--from", dest="history", required=True, metavar="FIELD.npz",
+                   help="observed frames; the forecast starts after its last frame")
+    p.add_argument("--horizon", type=float, required=True, metavar="SECONDS")
+    p.add_argument("-o", "--output", required=True, metavar="FORECAST.npz",
+                   help="a deflection field holding the mean, plus an array `std`")
+    p.add_argument("--samples", type=int, default=16)
+    p.add_argument("--fps", type=float, default=None, help="forecast frame rate (default: the history's)")
+    p.add_argument("--seed", type=int, default=0)
+    add_json_flag(p)
+    p.set_defaults(func=run_predict)
+
+
+def run_evaluate(args: argparse.Namespace) -> CommandResult:
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise ConfigError(f"`--methods` must be a comma-separated subset of {','.join(METHODS)}; got {args.methods!r}.")
+    if not (0.0 < args.train_frac < 1.0):
+        raise ConfigError(f"`--train-frac` must be in (0, 1); got {args.train_frac}.")
+    if args.plot:
+        check_writable(args.plot)
+    field = _read(args)
+    result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed,
+                      forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
+                      progress=lambda name: print(f"evaluate: {name} ...", file=sys.stderr, flush=True))
+    data = result.to_json()
+    files = []
+    if args.plot:
+        from ..plots import plot_evaluation
+
+        files.append(str(plot_evaluation(result, args.plot)))
+        data["plot"] = files[0]
+    lines = [f"{data['frames']} frames x {data['points']} points: {data['train_frames']} train, "
+             f"{data['test_frames']} test", f"{'method':<15}{'NMSE':>9}{'cov 2sd':>9}{'fit s':>8}{'fc s':>8}  details"]
+    for name, r in data["methods"].items():
+        cov = "-" if r["coverage_2sigma"] is None else f"{r['coverage_2sigma']:.3f}"
+        det = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()
+                        if k in ("damping", "c", "tension"))
+        lines.append(f"{name:<15}{r['nmse']:>9.4f}{cov:>9}{r['fit_s']:>8.1f}{r['forecast_s']:>8.1f}  {det}")
+    return CommandResult(data=data, text="\n".join(lines), files=files)
+
+
+def run_fit(args: argparse.Namespace) -> CommandResult:
+    out = check_writable(args.output)
+    field = _read(args)
+    model = GPdPHS(GPdPHSConfig(damping=args.damping)).fit(field)
+    save_model(model, out, provenance={"source": str(args.input), "frames": field.frame_numbers.tolist(),
+                                       "points": field.n_points, "meta": field.meta})
+    data = {"output": str(out), "frames": field.n_frames, "points": field.n_points, "damping": model.damping_,
+            "c": model.c_, "force": model.force_, "evidence": model.evidence_,
+            "lengthscales": list(model.lengthscales_), "sigma_f2": model.sigma_f2_}
+    return CommandResult(data=data, text=f"wrote {out}: damping {model.damping_}, c = {model.c_:.4g}", files=[str(out)])
+
+
+def run_predict(args: argparse.Namespace) -> CommandResult:
+    if not (args.horizon > 0):
+        raise ConfigError(f"`--horizon` must be a positive number of seconds; got {args.horizon}.")
+    out = check_writable(args.output)
+    model = load_model(args.model)
+    history = DeflectionField.load(args.history)
+    fps = args.fps or history.fps
+    if not fps:
+        raise ConfigError("The history has no fps; give `--fps`.")
+    n = max(1, int(round(args.horizon * fps)))
+    times = history.t[-1] + np.arange(1, n + 1) / fps
+    fc = forecast_model(model, history, times, config=ForecastConfig(n_samples=args.samples, seed=args.seed))
+    fc.save(out, meta={"fps": fps, "source": f"predict:{args.model}",
+                       "provenance": {"history": str(args.history), "samples": args.samples}})
+    data = {"output": str(out), "frames": int(times.size), "points": int(fc.z.size), "horizon_s": float(n / fps),
+            "max_std_m": float(np.max(fc.std))}
+    return CommandResult(data=data, text=f"wrote {out}: {n} frames, max std {1e3 * data['max_std_m']:.2f} mm",
+                         files=[str(out)])
