@@ -46,7 +46,7 @@ from mpc_demo import (  # noqa: E402
 from mpc_demo._cli import format_table  # noqa: E402
 from mpc_demo._plots import plot_episode  # noqa: E402
 from piml_casadi._io import atomic_path, atomic_write_text  # noqa: E402
-from piml_casadi.nominal import load_nominal  # noqa: E402
+from piml_casadi.nominal import load_monitor, load_nominal  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RECORDINGS = ("rightdown.mat", "leftdown.mat")
@@ -73,10 +73,10 @@ def _targets(summary: dict) -> dict:
     return out
 
 
-def _run(source: str, episodes: list, scenario, cfg, planner, lstm, bar) -> list:
+def _run(source: str, episodes: list, scenario, cfg, planner, lstm, monitor, bar) -> list:
     results = []
     for ep in episodes:
-        results.append(run_episode(ep(), scenario, cfg, planner=planner, lstm_model=lstm,
+        results.append(run_episode(ep(), scenario, cfg, planner=planner, lstm_model=lstm, monitor=monitor,
                                    progress=lambda _n: bar.update(1)))
     return results
 
@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = ClosedLoopConfig(planners=planners, planner=PlannerConfig(horizon=20))
     planner = MPCPlanner(scenario, cfg.planner)
     lstm = load_nominal() if "nominal-lstm" in planners else None
+    monitor = load_monitor()
     horizon_s = cfg.planner.horizon * cfg.planner.dt
 
     sources: dict[str, list] = {
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     first = None
     for source, eps in sources.items():
-        results = _run(source, eps, scenario, cfg, planner, lstm, bar)
+        results = _run(source, eps, scenario, cfg, planner, lstm, monitor, bar)
         if first is None:
             first = results[0]
         summary = summarise(results, planners)

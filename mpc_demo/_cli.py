@@ -101,11 +101,10 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     results = []
     bar = tqdm(total=args.episodes * len(cfg.planners), desc="episodes x planners", unit="flight",
                disable=args.no_progress, file=sys.stderr)
-    lstm = None
-    if "nominal-lstm" in cfg.planners:
-        from piml_casadi.nominal import load_nominal
+    from piml_casadi.nominal import load_monitor, load_nominal
 
-        lstm = load_nominal()
+    lstm = load_nominal() if "nominal-lstm" in cfg.planners else None
+    monitor = load_monitor()
     try:
         for i in range(args.episodes):
             seed = args.seed + i
@@ -113,12 +112,19 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
                 ep = simulated_episode(seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
             else:
                 ep = recording_episode(rec, seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
-            results.append(run_episode(ep, scenario, cfg, planner=planner, lstm_model=lstm,
+            results.append(run_episode(ep, scenario, cfg, planner=planner, lstm_model=lstm, monitor=monitor,
                                        progress=lambda _name: bar.update(1)))
     finally:
         bar.close()
     summary = summarise(results, cfg.planners)
-    return summary, results, format_table(summary, details(results, cfg.planners))
+    extra = details(results, cfg.planners)
+    n_ood = sum(bool(r.ood) for r in results)
+    kappas = ", ".join(f"{k:.2f}" for k in extra["kappa"] if k is not None)
+    text = format_table(summary, extra) + (
+        f"\nnominal monitor declared OOD (physics branch) in {n_ood} of {len(results)} observation windows"
+        + (f"; GP-dPHS kappa per episode: {kappas}" if kappas else "")
+    )
+    return summary, results, text
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -178,6 +178,10 @@ class EpisodeResult:
         ``{forecaster name: {step: (mean, std)}}`` of the forecasts made (for plots).
     z_nodes : ndarray
         Planner nodes [m].
+    ood : bool or None
+        The plug-and-play decision on the observation window: whether the nominal LSTM's conformal
+        monitor declared the obstacle out of distribution (so the physics branch, GP-dPHS, is the one
+        the product would use); None when no monitor was given.
     """
 
     episode: Episode
@@ -187,6 +191,7 @@ class EpisodeResult:
     obstacle_speed: float
     forecasts: dict
     z_nodes: np.ndarray
+    ood: bool | None = None
 
 
 def observed_speed_bound(frames: np.ndarray, fps: float, lag: int = 4) -> float:
@@ -216,6 +221,7 @@ def run_episode(
     *,
     planner: MPCPlanner | None = None,
     lstm_model: object | None = None,
+    monitor: object | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> EpisodeResult:
     """Fly every configured planner through one episode and check the flights against the truth.
@@ -231,6 +237,9 @@ def run_episode(
         A planner built for ``scenario`` and ``config.planner`` (reused across episodes: built once).
     lstm_model : NominalLSTM, optional
         The nominal model (default: the shipped one, loaded when ``nominal-lstm`` is run).
+    monitor : ConformalMonitor, optional
+        The nominal model's conformal monitor (:func:`piml_casadi.nominal.load_monitor`); if given, its
+        decision on the observation window is recorded as ``EpisodeResult.ood``.
     progress : callable, optional
         Called with the planner name after each flight (for a progress bar).
 
@@ -245,10 +254,10 @@ def run_episode(
         observation window too short to fit and calibrate.
     """
     with threadpool_limits(1):  # small matrices: BLAS threads only contend on shared cores
-        return _run_episode(episode, scenario, config, planner, lstm_model, progress)
+        return _run_episode(episode, scenario, config, planner, lstm_model, monitor, progress)
 
 
-def _run_episode(episode, scenario, config, planner, lstm_model, progress) -> EpisodeResult:
+def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progress) -> EpisodeResult:
     cfg = config or ClosedLoopConfig()
     pc = cfg.planner
     if planner is None:
@@ -275,6 +284,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, progress) -> Ep
     speed = cfg.speed_factor * observed_speed_bound(np.where(pre.mask, pre.s, np.nan), fps)
     planner.set_obstacle_speed(speed)
 
+    ood = None if monitor is None else bool(monitor.run(pre).declared_ood)
     forecasters: dict[str, object] = {}
     kappas: dict[str, float] = {}
     kappa_gp, n_cal = None, 0
@@ -352,7 +362,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, progress) -> Ep
             progress(name)
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
     return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal, obstacle_speed=speed,
-                         forecasts=named_cache, z_nodes=z_nodes)
+                         forecasts=named_cache, z_nodes=z_nodes, ood=ood)
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -386,7 +396,8 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
 
 
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
-    """Further per-planner figures: reached count, median path length, fallbacks, kappa per episode."""
+    """Further figures: per planner reached count, median path length, fallbacks; per episode kappa, the
+    number of calibration forecasts and the monitor's OOD decision."""
     names = list(names or results[0].runs)
     out = {}
     for name in names:
@@ -399,5 +410,6 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "solves": int(sum(r.solve_ms.size for r in runs)),
         }
     out["kappa"] = [r.kappa for r in results]
+    out["ood_declared"] = [r.ood for r in results]
     out["n_calibration"] = [r.n_calibration for r in results]
     return out
