@@ -180,8 +180,12 @@ class HankelDMDForecaster:
         self.dt_ = float(np.median(np.diff(train.t)))
         self.t_last_ = float(train.t[-1])
         self.n_train_ = train.n_frames
+        # Points that never move (the fixed ends) carry no dynamics and make the snapshot matrix
+        # singular; they are held at their training mean.
+        self.moving_ = S.std(axis=0) > 1e-12 * max(1.0, float(np.abs(S).max()))
+        self.static_ = S.mean(axis=0)
         self.dmd_ = HankelDMD(svd_rank=self.svd_rank, d=self.delays, exact=True)
-        self.dmd_.fit(S.T)
+        self.dmd_.fit(S[:, self.moving_].T)
         return self
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
@@ -191,5 +195,7 @@ class HankelDMDForecaster:
         times = np.asarray(times, dtype=float)
         steps = np.rint((times - self.t_last_) / self.dt_).astype(int) + self.n_train_ - 1
         self.dmd_.dmd_time["tend"] = int(steps.max())
-        rec = np.real(self.dmd_.reconstructed_data).T  # (frames, points)
-        return Forecast(t=times, z=history.z.copy(), mean=rec[steps], std=None, method="dmd")
+        rec = np.real(self.dmd_.reconstructed_data).T  # (frames, moving points)
+        mean = np.repeat(self.static_[None], times.size, axis=0)
+        mean[:, self.moving_] = rec[steps]
+        return Forecast(t=times, z=history.z.copy(), mean=mean, std=None, method="dmd")

@@ -51,8 +51,9 @@ def plot_evaluation(result, path: str | os.PathLike[str], *, n_points: int = 3) 
     axes[0].legend(fontsize=7, ncol=3, loc="upper left")
     ax = axes[-1]
     for c, (name, r) in zip(colors, result.methods.items()):
-        err = np.where(test.mask, (r.forecast.mean - test.s) ** 2, np.nan)
-        ax.plot(test.t, np.nanmean(err, axis=1) / var, color=c, label=f"{name} (NMSE {r.nmse:.4f})")
+        rows = test.mask.any(axis=1)  # frames with at least one valid observation (repeated frames are masked)
+        err = np.where(test.mask, (r.forecast.mean - test.s) ** 2, 0.0)[rows].sum(axis=1) / test.mask[rows].sum(axis=1)
+        ax.plot(test.t[rows], err / var, color=c, label=f"{name} (NMSE {r.nmse:.4f})")
     ax.set_yscale("log")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("squared error / var")

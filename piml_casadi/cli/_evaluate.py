@@ -52,6 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--samples", type=int, default=16, help="GP-dPHS ensemble size (default: 16)")
+    p.add_argument("--slices", type=int, default=GPdPHSConfig().n_slices,
+                   help="GP-dPHS derivative-data time slices (default: %(default)s; fewer is faster and coarser)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", metavar="OUT.png", help="write a figure of the forecasts and their errors")
     add_json_flag(p)
@@ -88,8 +90,13 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
         raise ConfigError(f"`--train-frac` must be in (0, 1); got {args.train_frac}.")
     if args.plot:
         check_writable(args.plot)
+    if args.slices < 4:
+        raise ConfigError(f"`--slices` must be >= 4; got {args.slices}.")
+    if args.samples < 2:
+        raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
     field = _read(args)
-    result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed,
+    gp_cfg = GPdPHSConfig(n_slices=args.slices, n_opt_slices=max(2, min(args.slices, GPdPHSConfig().n_opt_slices)))
+    result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed, gp_config=gp_cfg,
                       forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
                       progress=lambda name: print(f"evaluate: {name} ...", file=sys.stderr, flush=True))
     data = result.to_json()
@@ -124,6 +131,8 @@ def run_fit(args: argparse.Namespace) -> CommandResult:
 def run_predict(args: argparse.Namespace) -> CommandResult:
     if not (args.horizon > 0):
         raise ConfigError(f"`--horizon` must be a positive number of seconds; got {args.horizon}.")
+    if args.samples < 2:
+        raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
     out = check_writable(args.output)
     model = load_model(args.model)
     history = DeflectionField.load(args.history)

@@ -1,0 +1,91 @@
+"""Forecast accuracy of GP-dPHS against its baselines on the paper's protocol (DESIGN.md section 8).
+
+Run: ``.venv/bin/python benchmarks/forecast_accuracy.py`` (a few minutes on 2 cores).
+
+Cases: both shared recordings (frames 102 to 300, 20 points, frames that repeat the previous one masked)
+and a simulated nonlinear string (199 frames at 226 fps, 20 points, 2 mm noise, seed 0). Each method is
+fitted on the first 80 % of the frames and forecasts the remaining 20 % causally; NMSE is against the raw
+observations, coverage is the fraction of test observations inside the 2-sigma predictive band.
+
+Writes ``benchmarks/results/forecast_accuracy.json`` and one PNG per case, and prints a table with the
+issue's targets (GP-dPHS NMSE <= 0.02 and below every baseline, coverage in [0.90, 0.99], fit plus
+forecast under 60 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from piml_casadi._io import atomic_write_text
+from piml_casadi.evaluate import evaluate
+from piml_casadi.forecast import ForecastConfig
+from piml_casadi.plots import plot_evaluation
+from piml_casadi.recordings import import_points
+from piml_casadi.sim import StringConfig, simulate_string
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
+METHODS = ("gp-dphs", "gp-dphs-mean", "linear-wave", "vanilla-gp", "dmd")
+BASELINES = ("linear-wave", "vanilla-gp", "dmd")
+
+
+def cases() -> dict:
+    out = {}
+    data = SHARED / "data" / "pnp-piml"
+    for name in ("rightdown", "leftdown"):
+        path = data / f"{name}.mat"
+        if path.is_file():
+            out[name] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True)
+        else:
+            print(f"skipping {name}: {path} not found (set PIML_SHARED_DIR)", file=sys.stderr)
+    out["sim-string"] = simulate_string(StringConfig(n_points=20, duration=199 / 226, noise_std=0.002, seed=0)).field
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    args = ap.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    report = {"protocol": "frames 102:301, 20 points, train 0.8, repeated frames masked; NMSE vs raw observations",
+              "cases": {}}
+    rows = []
+    for name, field in cases().items():
+        res = evaluate(field, train_frac=0.8, methods=METHODS, seed=args.seed,
+                       forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
+                       progress=lambda m, name=name: print(f"{name}: {m} ...", file=sys.stderr, flush=True))
+        js = res.to_json()
+        g = js["methods"]["gp-dphs"]
+        js["targets"] = {
+            "gp_dphs_nmse_le_0.02": g["nmse"] <= 0.02,
+            "gp_dphs_beats_baselines": all(g["nmse"] < js["methods"][b]["nmse"] for b in BASELINES),
+            "coverage_in_0.90_0.99": g["coverage_2sigma"] is not None and 0.90 <= g["coverage_2sigma"] <= 0.99,
+            "fit_plus_forecast_lt_60s": g["fit_s"] + g["forecast_s"] < 60,
+        }
+        png = plot_evaluation(res, args.out / f"forecast_accuracy_{name}.png")
+        js["plot"] = str(png.relative_to(ROOT)) if png.is_relative_to(ROOT) else str(png)
+        report["cases"][name] = js
+        for m, r in js["methods"].items():
+            rows.append((name, m, r))
+    print(f"\n{'case':<12}{'method':<14}{'NMSE':>8}{'cov2sd':>8}{'fit s':>7}{'fc s':>7}  details")
+    for name, m, r in rows:
+        cov = "-" if r["coverage_2sigma"] is None else f"{r['coverage_2sigma']:.3f}"
+        det = ", ".join(f"{k}={r[k]:.4g}" if isinstance(r[k], float) else f"{k}={r[k]}"
+                        for k in ("damping", "c", "tension") if k in r)
+        print(f"{name:<12}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
+    for name, js in report["cases"].items():
+        print(f"{name}: targets {js['targets']}")
+    path = args.out / "forecast_accuracy.json"
+    atomic_write_text(path, json.dumps(report, indent=2, default=float))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
