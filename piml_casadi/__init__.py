@@ -16,7 +16,18 @@ from ._errors import (
 )
 from .conformal import ConformalMonitor as ConformalMonitor, MonitorConfig as MonitorConfig, calibrate_band as calibrate_band
 from .export import ExportConfig as ExportConfig, export_functions as export_functions, write_export as write_export
+from .evaluate import EvaluationResult as EvaluationResult, evaluate as evaluate
 from .field import DeflectionField as DeflectionField, nmse as nmse
+from .forecast import Forecast as Forecast, ForecastConfig as ForecastConfig, forecast_model as forecast_model
+from .gp import (
+    FieldGP as FieldGP,
+    FieldGPConfig as FieldGPConfig,
+    GPdPHS as GPdPHS,
+    GPdPHSConfig as GPdPHSConfig,
+    load_model as load_model,
+    save_model as save_model,
+)
+from .pde import StringPDE as StringPDE
 from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
 from .sim import (
     StickConfig as StickConfig,
@@ -37,32 +48,44 @@ __version__ = "0.1.0"
 
 __all__ = [
     "__version__",
+    "calibrate_band",
     "ConfigError",
     "ConformalMonitor",
     "DataError",
     "DeflectionField",
+    "evaluate",
+    "EvaluationResult",
+    "export_functions",
     "ExportConfig",
+    "extract_video",
     "ExtractConfig",
     "FieldError",
     "FieldFileError",
+    "FieldGP",
+    "FieldGPConfig",
+    "Forecast",
+    "forecast_model",
+    "ForecastConfig",
+    "GPdPHS",
+    "GPdPHSConfig",
+    "import_points",
+    "load_model",
     "ModelFileError",
     "MonitorConfig",
-    "PimlError",
-    "RecordingError",
-    "RenderConfig",
-    "StickConfig",
-    "StringConfig",
-    "StringDensity",
-    "TrackedPoints",
-    "calibrate_band",
-    "export_functions",
-    "extract_video",
-    "import_points",
     "nmse",
+    "PimlError",
     "read_points",
+    "RecordingError",
     "render_video",
+    "RenderConfig",
+    "save_model",
     "simulate_stick",
     "simulate_string",
     "stick_dataset",
+    "StickConfig",
+    "StringConfig",
+    "StringDensity",
+    "StringPDE",
+    "TrackedPoints",
     "write_export",
 ]
