@@ -28,6 +28,7 @@ _COMMAND_MODULES = (
     "_extract",
     "_export",
     "_evaluate",
+    "_run_pnp",
 )
 
 

@@ -1,0 +1,155 @@
+"""``piml-casadi run-pnp REC.mat|FIELD.npz``: the plug-and-play pipeline (nominal LSTM, conformal switch, GP-dPHS)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._errors import ConfigError
+from .._io import atomic_path, check_writable
+from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
+from ._common import CommandResult, add_json_flag, load_input, parse_frames
+
+__all__ = ["register", "plot_pnp", "result_json"]
+
+_COLOURS = {"nominal": "tab:blue", "physics": "tab:green", "none": "tab:gray"}
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``run-pnp`` command."""
+    p = subparsers.add_parser(
+        "run-pnp",
+        help="stream a recording through the nominal LSTM, its conformal monitor and, after OOD, GP-dPHS",
+        description=(
+            "Stream the frames one at a time: the conformal monitor scores every window of the nominal LSTM "
+            "(as in `detect`); while it says in distribution, forecasts of the next HORIZON frames come from "
+            "the LSTM. When it declares OOD, GP-dPHS is fitted once on the newest FIT_FRAMES frames and every "
+            "later forecast (mean and std, state re-estimated causally) comes from the physics model. A "
+            "forecast is made at every EVERY-th frame whose HORIZON following frames were observed, and "
+            "scored against them (NMSE per branch)."
+        ),
+    )
+    p.add_argument("input", metavar="REC.mat|FIELD.npz", help="tracked-points recording (.mat) or deflection field (.npz)")
+    p.add_argument("--frames", default=None, metavar="A:B", help="half-open frame range in the input's own numbering")
+    p.add_argument("--delta", type=float, default=0.05, help="per-window miscoverage level in (0, 1) (default 0.05)")
+    p.add_argument("--switch-delta", type=float, default=0.01, help="bound on the false-switch probability (default 0.01)")
+    p.add_argument("--run-length", type=int, default=3, help="consecutive flagged windows to declare OOD (default 3)")
+    p.add_argument("--every", type=int, default=5, help="forecast at every K-th frame (default 5)")
+    p.add_argument("--horizon", type=int, default=5, help="frames per forecast (default 5)")
+    p.add_argument("--fit-frames", type=int, default=100, help="newest frames GP-dPHS is fitted on (default 100)")
+    p.add_argument("--min-fit-frames", type=int, default=20, help="fewest frames to fit on (default 20)")
+    p.add_argument("--samples", type=int, default=8, help="sample Hamiltonians per physics forecast (default 8)")
+    p.add_argument("--points", type=int, default=20, help="points to import from a .mat recording (default 20)")
+    p.add_argument(
+        "--mask-repeated", action="store_true",
+        help="mask .mat frames that repeat the previous one (the LSTM cannot score windows holding them)",
+    )
+    p.add_argument("--model", default=None, metavar="DIR", help="nominal model directory (default: the shipped models/)")
+    p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores and forecast errors over time")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def plot_pnp(result: PnPResult, path: str | Path, *, title: str = "") -> Path:
+    """Plot window scores against the threshold, and each forecast's NMSE coloured by branch; write PNG atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    sc = np.asarray(result.scores, dtype=float)
+    ax0.semilogy(result.window_end_frames, sc, ".-", lw=0.8, ms=3, label="window score")
+    if math.isfinite(result.threshold):
+        ax0.axhline(result.threshold, color="tab:orange", ls="--", label=f"threshold (delta = {result.delta:g})")
+    if math.isfinite(result.decision_level) and result.decision_level > result.threshold:
+        ax0.axhline(result.decision_level, color="tab:red", ls=":", label="switch level")
+    for ax in (ax0, ax1):
+        if result.switch_frame is not None:
+            ax.axvline(result.switch_frame, color="tab:red", lw=1, label="OOD declared" if ax is ax0 else None)
+        if result.fit_frame is not None:
+            ax.axvline(result.fit_frame, color="tab:green", lw=1, ls="--", label="GP-dPHS fitted" if ax is ax0 else None)
+    ax0.set_ylabel("score (span-normalised RMS)")
+    ax0.legend(loc="best", fontsize=8)
+    for b in BRANCHES:
+        sel = result.branches == b
+        if sel.any():
+            ax1.semilogy(result.origin_frames[sel], result.errors[sel], "o", ms=4, color=_COLOURS[b], label=b)
+    ax1.set_xlabel("frame")
+    ax1.set_ylabel("forecast NMSE (next frames)")
+    ax1.legend(loc="best", fontsize=8)
+    ax0.set_title(title or "plug-and-play pipeline")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
+def result_json(result: PnPResult) -> dict[str, Any]:
+    """The ``--json`` object."""
+    return {
+        "switch_frame": result.switch_frame,
+        "fit_frame": result.fit_frame,
+        "fit_range": None if result.fit_range is None else list(result.fit_range),
+        "fit_message": result.fit_message,
+        "branches": result.branch_counts(),
+        "nmse": dict(result.branch_nmse),
+        "delta": result.delta,
+        "threshold": result.threshold,
+        "decision_level": result.decision_level,
+        "calibration_size": result.calibration_size,
+        "windows": int(result.scores.size),
+        "flags": int(np.sum(result.flags)),
+        "forecasts": [
+            {"origin_frame": int(o), "branch": str(b), "nmse": None if not math.isfinite(e) else float(e)}
+            for o, b, e in zip(result.origin_frames, result.branches, result.errors)
+        ],
+    }
+
+
+def run(args: argparse.Namespace) -> CommandResult:
+    """Run ``run-pnp``."""
+    from ..forecast import ForecastConfig
+
+    if args.points < 3:
+        raise ConfigError(f"`--points` must be at least 3; got {args.points}.")
+    if args.samples < 2:
+        raise ConfigError(f"`--samples` must be at least 2 (for a standard deviation); got {args.samples}.")
+    if args.plot is not None:
+        if Path(args.plot).suffix.lower() != ".png":
+            raise ConfigError(f"`--plot` must name a .png file; got {args.plot!r}.")
+        check_writable(args.plot)
+    cfg = PnPConfig(
+        delta=args.delta, switch_delta=args.switch_delta, run_length=args.run_length, fit_frames=args.fit_frames,
+        min_fit_frames=args.min_fit_frames, horizon=args.horizon, every=args.every,
+        forecast=ForecastConfig(n_samples=args.samples), model_dir=args.model, progress=True,
+    )
+    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=args.mask_repeated)
+    result = PlugAndPlay(cfg).run(field)
+    files: list[str] = []
+    if args.plot is not None:
+        files.append(str(plot_pnp(result, args.plot, title=f"run-pnp: {Path(args.input).name}")))
+    data = result_json(result)
+    counts = data["branches"]
+    nm = ", ".join(f"{b} {v:.4g}" for b, v in result.branch_nmse.items()) or "none"
+    lines = [
+        f"{Path(args.input).name}: {field.n_frames} frames ({int(field.frame_numbers[0])}.."
+        f"{int(field.frame_numbers[-1])}), {data['windows']} windows, {data['flags']} flagged "
+        f"(threshold {result.threshold:.4g} at delta {result.delta:g}, K = {result.calibration_size})",
+        (
+            f"OOD declared at frame {result.switch_frame}; GP-dPHS fitted on frames "
+            f"{result.fit_range[0]}..{result.fit_range[1]} at frame {result.fit_frame}"
+            if result.fit_range is not None
+            else (f"OOD declared at frame {result.switch_frame}; no physics model ({result.fit_message or 'too few frames'})"
+                  if result.switched else "no OOD declared: nominal forecasts throughout")
+        ),
+        f"forecasts: {counts['nominal']} nominal, {counts['physics']} physics, {counts['none']} none; NMSE: {nm}",
+    ]
+    if files:
+        lines.append(f"wrote {files[0]}")
+    return CommandResult(data=data, text="\n".join(lines), files=files)
