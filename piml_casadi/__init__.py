@@ -28,6 +28,7 @@ from .gp import (
     save_model as save_model,
 )
 from .pde import StringPDE as StringPDE
+from .pnp import PlugAndPlay as PlugAndPlay, PnPConfig as PnPConfig, PnPResult as PnPResult, run_pnp as run_pnp
 from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
 from .sim import (
     StickConfig as StickConfig,
@@ -74,9 +75,13 @@ __all__ = [
     "MonitorConfig",
     "nmse",
     "PimlError",
+    "PlugAndPlay",
+    "PnPConfig",
+    "PnPResult",
     "read_points",
     "RecordingError",
     "render_video",
+    "run_pnp",
     "RenderConfig",
     "save_model",
     "simulate_stick",
