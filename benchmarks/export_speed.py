@@ -44,8 +44,9 @@ SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 GRID, HORIZON, DT, SAMPLES = 20, 50, 0.005, 16
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up
+def _median_time(fn, repeats: int, warm_up: bool = True) -> float:
+    if warm_up:
+        fn()
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -139,9 +140,9 @@ def _run(field, source: str, args) -> dict:
             "forecast_casadi_vm": _median_time(lambda: f_sx(x0), max(3, args.repeats // 4)),
             "forecast_c": _median_time(lambda: f_c(x0), args.repeats),
             "forecast_package_scipy": _median_time(
-                lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats),
+                lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats, False),
             "forecast_numpy_rk4": _median_time(
-                lambda: _package_forecast(model, ex.exact_samples, x0, "rk4"), args.slow_repeats),
+                lambda: _package_forecast(model, ex.exact_samples, x0, "rk4"), args.slow_repeats, False),
             "rhs_casadi_vm": _median_time(lambda: ex["rhs"](x0), args.repeats),
             "rhs_c": _median_time(lambda: rhs_c(x0), args.repeats),
             "rhs_numpy": _median_time(lambda: pde.rhs(0, x0), args.repeats),

@@ -16,7 +16,8 @@ Layout of the exported graphs (DESIGN.md section 6, issue 8):
   each by a Chebyshev polynomial fitted to its gradient on the region the data visit, with the degree
   chosen by a documented rule (the smallest degree whose relative RMS gradient error is below
   ``ExportConfig.cheb_tol`` for every sample), measured against the exact samples and reported in the
-  manifest. All samples share one SX step function whose coefficients are inputs, mapped over the
+  manifest. Outside that region a member's gradient is held at its value on the region's boundary
+  (a polynomial would explode there); the forecast is only as good as the data coverage anyway. All samples share one SX step function whose coefficients are inputs, mapped over the
   ensemble.
 - ``deflection_at`` interpolates the forecast arrays at a continuous position with the discrete sine
   basis of the grid (exact at the nodes, zero at the fixed ends, smooth in ``z``) and linearly in the
@@ -270,6 +271,7 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple
         "rel_rms_grad_error_per_sample": errs,
         "max_abs_grad_error_per_sample": max_abs,
         "region": {"p": box[0].tolist(), "q": box[1].tolist()},
+        "outside_region": "gradient held at its value on the nearest boundary point (bounded, not energy-consistent)",
     }
     return fits, info
 

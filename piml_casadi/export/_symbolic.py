@@ -122,8 +122,13 @@ class ChebyshevDensity:
         return npcheb.chebval2d(u, v, _square(self.coef, self.degree))
 
     def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(dh/dp, dh/dq)`` at each ``(p, q)``."""
-        u, v = self._uv(p, q)
+        """``(dh/dp, dh/dq)`` at each ``(p, q)``; outside the box, the value at the nearest box point.
+
+        A degree-``d`` polynomial explodes outside its fit region (an ensemble member that leaves it
+        would diverge); holding the gradient at the box boundary keeps every member bounded. Inside
+        the box this is the exact gradient of :meth:`h`; outside it is not a gradient field any more.
+        """
+        u, v = (np.clip(a, -1.0, 1.0) for a in self._uv(p, q))
         d = self.degree - 1
         return (npcheb.chebval2d(u, v, _square(self.grad_coef[0], d)),
                 npcheb.chebval2d(u, v, _square(self.grad_coef[1], d)))
@@ -218,7 +223,8 @@ def chebyshev_grid_grads(p_nodes: list, q_cells: list, box: np.ndarray, degree: 
     Returns ``(left, right)``: for each cell ``k`` the pairs ``(e_p, e_q)`` at ``(p_k, q_k)`` and at
     ``(p_{k+1}, q_k)``. The work is factorised: ``T_a(u)`` once per node, ``A_a(v) = sum_b C_ab T_b(v)``
     once per cell (shared by its two nodes), then ``sum_a T_a(u) A_a(v)`` per pair -- about half the
-    operations of evaluating each pair on its own.
+    operations of evaluating each pair on its own. Coordinates are clamped to the box, as in
+    :meth:`ChebyshevDensity.grad`.
     """
     (p0, p1), (q0, q1) = np.asarray(box, dtype=float)
     d = degree - 1
@@ -230,10 +236,13 @@ def chebyshev_grid_grads(p_nodes: list, q_cells: list, box: np.ndarray, degree: 
             T.append(2 * x * T[-1] - T[-2])
         return T[: d + 1]
 
-    Tu = [cheb((2 * p - (p0 + p1)) / (p1 - p0)) for p in p_nodes]
+    def clamp(x):
+        return ca.fmin(ca.fmax(x, -1.0), 1.0)
+
+    Tu = [cheb(clamp((2 * p - (p0 + p1)) / (p1 - p0))) for p in p_nodes]
     left, right = [], []
     for k, q in enumerate(q_cells):
-        Tv = cheb((2 * q - (q0 + q1)) / (q1 - q0))
+        Tv = cheb(clamp((2 * q - (q0 + q1)) / (q1 - q0)))
         Ap = [0.0] * (d + 1)
         Aq = [0.0] * (d + 1)
         for j, (a, b) in enumerate(terms):
