@@ -556,3 +556,21 @@ def test_cli_help(capsys):
         main(["export", "--help"])
     assert exc.value.code == 0
     assert "--codegen" in capsys.readouterr().out
+
+
+def test_members_leaving_the_fit_region_stay_bounded_and_match_reference(model, exported):
+    """Outside the Chebyshev region a member's gradient is held at the boundary (SX and numpy alike)."""
+    d = exported.samples[0]
+    (p0, p1), (q0, q1) = d.box
+    inside = d.grad(np.array([p1]), np.array([q1]))
+    outside = d.grad(np.array([p1 + 5.0]), np.array([q1 + 3.0]))
+    assert_allclose(np.ravel(outside), np.ravel(inside), rtol=0, atol=0)
+    x0 = _x0(model.pde(GRID), amplitude=0.3)  # strains well beyond the region the data visit
+    _, q = model.pde(GRID).split_state(x0)
+    assert np.abs(q).max() > q1
+    mean, std = (_np(a) for a in exported["forecast"](x0))
+    ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON)
+    assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
+    scale = np.abs(ref_mean).max()
+    assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
+    assert_allclose(std, ref_std, rtol=0, atol=1e-9 * scale)
