@@ -121,8 +121,9 @@ class PlannerRun:
         Robot position and velocity at those times.
     controls : ndarray (K, 3)
         Applied accelerations.
-    solve_ms : ndarray (K,)
-        Wall-clock time of each MPC solve [ms].
+    solve_ms : ndarray (<= K,)
+        Wall-clock time of each MPC solve [ms] (a step with a non-finite forecast is not solved: it
+        flies the fallback and counts as failed).
     failed : int
         Solves IPOPT did not finish successfully (the fallback was applied).
     fallbacks : dict
@@ -333,8 +334,11 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
             mean, std = forecast(name, k, t_now)
-            res = planner.solve(x, mean, std, kappas[name])
-            solve_ms.append(res.solve_ms)
+            if np.all(np.isfinite(mean)) and np.all(np.isfinite(std)):
+                res = planner.solve(x, mean, std, kappas[name])
+                solve_ms.append(res.solve_ms)
+            else:  # a diverged forecast: no solve, the fallback plan is flown and the step counts as failed
+                res = planner.fallback(x, "forecast not finite")
             if not res.success:
                 failed += 1
                 fallbacks[res.fallback] += 1
@@ -382,14 +386,14 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     out: dict = {"episodes": len(results), "planners": {}}
     for name in names:
         runs = [r.runs[name] for r in results]
-        ms = np.concatenate([r.solve_ms for r in runs])
+        ms = np.concatenate([r.solve_ms for r in runs] + [np.array([np.nan])])
         ttg = np.array([r.time_to_goal for r in runs if r.reached])
         out["planners"][name] = {
             "collisions": int(sum(r.collided for r in runs)),
             "min_clearance_m": float(min(r.min_clearance for r in runs)),
             "time_to_goal_s": _finite_or_none(float(np.median(ttg))) if ttg.size else None,
-            "solve_ms_median": float(np.median(ms)),
-            "solve_ms_p95": float(np.percentile(ms, 95)),
+            "solve_ms_median": float(np.nanmedian(ms)),
+            "solve_ms_p95": float(np.nanpercentile(ms, 95)),
             "failed_solves": int(sum(r.failed for r in runs)),
         }
     return out

@@ -415,9 +415,12 @@ class GPdPHSForecaster:
                                                     atol=1e-9):
                 _, x0, var_s, var_v = self._state(history, at=t0)
                 mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(x0))
-                var = std_ens**2 + self._variance_terms(var_s, var_v, times - t0)
-                var[[0, -1], :] = 0.0  # the fixed ends do not move
-                return mean, np.sqrt(np.maximum(var, 1e-12))
+                if np.all(np.isfinite(mean)) and np.all(np.isfinite(std_ens)):
+                    var = std_ens**2 + self._variance_terms(var_s, var_v, times - t0)
+                    var[[0, -1], :] = 0.0  # the fixed ends do not move
+                    return mean, np.sqrt(np.maximum(var, 1e-12))
+                # A compact sample left its fitted region and diverged: use the exact ensemble instead.
+                self.n_export_fallbacks_ = getattr(self, "n_export_fallbacks_", 0) + 1
         mean, std = self.forecast_batch([history], times - t_last)
         return mean[0], std[0]
 
@@ -477,8 +480,12 @@ def calibrate_kappa(
     for i in origins:
         times = observed.t[i] + dt * np.arange(1, horizon + 1)
         mean, std = forecaster.forecast(observed.select_frames(0, i + 1), times)
+        if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+            continue  # a diverged forecast cannot be scored; it lowers K (reported)
         O.append(np.stack([np.interp(times, observed.t, obs_nodes[:, j]) for j in range(obs_nodes.shape[1])]))
         M.append(mean)
         S.append(std)
+    if len(O) < 2:
+        raise DataError(f"Only {len(O)} of {len(origins)} calibration forecasts are finite; the model diverges.")
     band = calibrate_band(np.array(O), np.array(M), np.array(S), delta=delta)
-    return float(band.kappa), len(origins)
+    return float(band.kappa), len(O)

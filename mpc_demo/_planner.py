@@ -298,6 +298,10 @@ class MPCPlanner:
             return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
         return self._fallback(x0, message, solve_ms)
 
+    def fallback(self, x0: np.ndarray, message: str) -> PlanResult:
+        """The fallback plan without solving (for example when no usable forecast exists): a failed result."""
+        return self._fallback(np.asarray(x0, dtype=float), message, 0.0)
+
     def _fallback(self, x0: np.ndarray, message: str, solve_ms: float) -> PlanResult:
         cfg, rob = self.config, self.scenario.robot
         if self._plan_left is not None and self._plan_left.shape[0] > 1:
