@@ -211,6 +211,9 @@ def test_planner_reports_infeasible_and_falls_back():
     assert not brake.success and brake.fallback == "brake"
     assert brake.u0[0] < 0  # decelerating the x velocity
     assert np.all(np.abs(brake.controls) <= sc.robot.a_max + 1e-12)
+    # Without a usable forecast the closed loop asks for the fallback directly: reported as a failure.
+    none = planner.fallback(x, "forecast not finite")
+    assert not none.success and none.message == "forecast not finite" and none.fallback in ("shifted", "brake")
 
 
 def test_planner_rejects_bad_forecast_shapes():
