@@ -35,7 +35,7 @@ from threadpoolctl import threadpool_limits
 
 from piml_casadi._io import atomic_write_text
 from piml_casadi.export import export_functions, write_export
-from piml_casadi.gp import GPdPHS, GPdPHSConfig
+from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig
 from piml_casadi.recordings import import_points
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -115,13 +115,14 @@ def _run(field, source: str, args) -> dict:
     model = GPdPHS(GPdPHSConfig()).fit(field)
     t_fit = time.perf_counter() - t
     pde = model.pde(GRID)
-    valid = np.flatnonzero(field.mask.all(axis=1))
-    j = int(valid[-1])  # the last fully observed frame (and the one before it, for the velocity)
-    last = field.s[j]
-    v = (field.s[j] - field.s[j - 1]) / (field.t[j] - field.t[j - 1])
-    s_grid = np.interp(pde.z, field.z, last)
-    v_grid = np.interp(pde.z, field.z, v)
-    x0 = pde.state_from_deflection(s_grid, v_grid)
+    # Initial state: the field GP's smooth posterior (p = s_t at the nodes, q = s_z on the cells) at
+    # the last training slice -- raw frame differences put tracking noise into q and p, which sends
+    # every sample far outside the region the data visit.
+    t_last = float(model.data_.t[-1])
+    z_cells = 0.5 * (pde.z[1:] + pde.z[:-1])
+    p0 = DerivativeData.from_field_gp(model.field_gp_, np.array([t_last]), pde.z).p[0]
+    q0 = DerivativeData.from_field_gp(model.field_gp_, np.array([t_last]), z_cells).q[0]
+    x0 = np.concatenate([p0[1:-1], q0 - q0.mean()])
 
     t = time.perf_counter()
     ex = export_functions(model, horizon=HORIZON, dt=DT, grid=GRID, samples=SAMPLES, seed=0)
@@ -207,8 +208,12 @@ def _print(r: dict) -> None:
           f"{sizes['mean_grad_point (SX, called per point by rhs)']['n_instructions']}-instruction SX gradient "
           f"{2 * (GRID - 1)} times; ensemble member step (SX) "
           f"{sizes['step_sample (SX, per ensemble member)']['n_instructions']} instructions")
-    d = r["forecast_vs_package_max_abs_diff_rel"]
-    print(f"C forecast vs package forecast: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)")
+    for label, key in (("C forecast vs package (scipy, exact samples)", "forecast_vs_package_max_abs_diff_rel"),
+                       ("  of which Chebyshev vs exact samples (same RK4)", "chebyshev_vs_exact_samples_same_rk4_max_abs_diff_rel"),
+                       ("  of which RK4 vs scipy (exact samples)", "rk4_vs_scipy_exact_samples_max_abs_diff_rel")):
+        d = r[key]
+        print(f"{label}: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)")
+    print(f"forecast max |mean| {r['forecast_max_abs_mean_m']:.4f} m, max std {r['forecast_max_std_m']:.4f} m")
     print(f"export build {r['export_build_s']:.1f} s, write + compile {r['write_and_compile_s']:.1f} s")
     print(f"targets: {r['targets']}")
 
