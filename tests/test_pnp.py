@@ -273,3 +273,23 @@ def test_cli_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert "--json" in out and "--plot" in out and "--every" in out
+
+
+def test_monitor_must_be_a_monitor() -> None:
+    with pytest.raises(ConfigError, match="ConformalMonitor"):
+        PlugAndPlay(TINY, monitor="shipped")  # type: ignore[arg-type]
+
+
+def test_real_recording_switches_early(pp: PlugAndPlay, shared_data_dir: Path) -> None:
+    """On the paper's window of a real spring recording the switch comes within 20 frames (issue 4)."""
+    from piml_casadi import import_points
+
+    fld = import_points(shared_data_dir / "rightdown.mat", frames=(102, 201), n_points=20)
+    cfg = PnPConfig(
+        fit_frames=60, min_fit_frames=40, every=15, gp=TINY.gp, forecast=TINY.forecast
+    )
+    res = PlugAndPlay(cfg, monitor=pp.monitor).run(fld)
+    assert res.switch_frame is not None and res.switch_frame <= 102 + 20
+    assert res.fit_range == (102, 102 + 39)  # waited for min_fit_frames
+    assert res.branch_counts()["physics"] >= 2 and np.isfinite(res.branch_nmse["physics"])
+    _check_bookkeeping(res, fld, cfg)
