@@ -149,6 +149,7 @@ def _run(field, source: str, args) -> dict:
             "rhs_numpy": _median_time(lambda: pde.rhs(0, x0), args.repeats),
         }
     ref_mean, ref_std = _package_forecast(model, ex.exact_samples, x0, "scipy")
+    rk_mean, rk_std = _package_forecast(model, ex.exact_samples, x0, "rk4")
     x = ca.MX.sym("x", pde.n_state)
     t = time.perf_counter()
     jac = ca.Function("jac_rollout", [x], [ca.jacobian(ex["rollout"](x), x)])
@@ -175,6 +176,16 @@ def _run(field, source: str, args) -> dict:
         "mean": float(np.abs(mean_c - ref_mean).max()) / scale,
         "std": float(np.abs(std_c - ref_std).max()) / scale,
     },
+    "chebyshev_vs_exact_samples_same_rk4_max_abs_diff_rel": {
+        "mean": float(np.abs(mean_c - rk_mean).max()) / scale,
+        "std": float(np.abs(std_c - rk_std).max()) / scale,
+    },
+    "rk4_vs_scipy_exact_samples_max_abs_diff_rel": {
+        "mean": float(np.abs(rk_mean - ref_mean).max()) / scale,
+        "std": float(np.abs(rk_std - ref_std).max()) / scale,
+    },
+    "forecast_max_abs_mean_m": scale, "forecast_max_std_m": float(ref_std.max()),
+    "x0_max_abs_q": float(np.abs(q0).max()),
     "targets": {
         "c_forecast_under_5ms": times["forecast_c"] < 5e-3,
         "c_forecast_20x_faster_than_package": times["forecast_package_scipy"] / times["forecast_c"] >= 20,
