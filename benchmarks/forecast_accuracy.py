@@ -3,7 +3,9 @@
 Run: ``.venv/bin/python benchmarks/forecast_accuracy.py`` (a few minutes on 2 cores).
 
 Cases: both shared recordings (frames 102 to 300, 20 points, frames that repeat the previous one masked)
-and a simulated nonlinear string (199 frames at 226 fps, 20 points, 2 mm noise, seed 0). Each method is
+and a simulated nonlinear string (199 frames at 226 fps, 20 points, 2 mm noise, seed 0). Two more cases
+import the recordings with ``ends="fit"`` (clamps where the fitted fundamental vanishes, outside the
+image) and run the point-forecast methods only (``FIT_ENDS_METHODS``). Each method is
 fitted on the first 80 % of the frames and forecasts the remaining 20 % causally; NMSE is against the raw
 observations, coverage is the fraction of test observations inside the 2-sigma predictive band.
 
@@ -31,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 METHODS = ("gp-dphs", "gp-dphs-mean", "linear-wave", "vanilla-gp", "dmd")
 BASELINES = ("linear-wave", "vanilla-gp", "dmd")
+FIT_ENDS_METHODS = ("gp-dphs-mean", "linear-wave", "dmd")
 
 
 def cases() -> dict:
@@ -40,6 +43,8 @@ def cases() -> dict:
         path = data / f"{name}.mat"
         if path.is_file():
             out[name] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True)
+            out[f"{name}-fit-ends"] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True,
+                                                     ends="fit")
         else:
             print(f"skipping {name}: {path} not found (set PIML_SHARED_DIR)", file=sys.stderr)
     out["sim-string"] = simulate_string(StringConfig(n_points=20, duration=199 / 226, noise_std=0.002, seed=0)).field
@@ -57,12 +62,13 @@ def main(argv: list[str] | None = None) -> int:
               "cases": {}}
     rows = []
     for name, field in cases().items():
-        res = evaluate(field, train_frac=0.8, methods=METHODS, seed=args.seed,
+        methods = FIT_ENDS_METHODS if name.endswith("-fit-ends") else METHODS
+        res = evaluate(field, train_frac=0.8, methods=methods, seed=args.seed,
                        forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
                        progress=lambda m, name=name: print(f"{name}: {m} ...", file=sys.stderr, flush=True))
         js = res.to_json()
-        g = js["methods"]["gp-dphs"]
-        js["targets"] = {
+        g = js["methods"].get("gp-dphs")
+        js["targets"] = None if g is None else {
             "gp_dphs_nmse_le_0.02": g["nmse"] <= 0.02,
             "gp_dphs_beats_baselines": all(g["nmse"] < js["methods"][b]["nmse"] for b in BASELINES),
             "coverage_in_0.90_0.99": g["coverage_2sigma"] is not None and 0.90 <= g["coverage_2sigma"] <= 0.99,
@@ -80,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
                         for k in ("damping", "c", "tension") if k in r)
         print(f"{name:<12}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
     for name, js in report["cases"].items():
-        print(f"{name}: targets {js['targets']}")
+        if js["targets"] is not None:
+            print(f"{name}: targets {js['targets']}")
     path = args.out / "forecast_accuracy.json"
     atomic_write_text(path, json.dumps(report, indent=2, default=float))
     print(f"wrote {path}")

@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 import scipy.io
 from scipy.interpolate import PchipInterpolator
+from scipy.optimize import least_squares
 
 from ._errors import ConfigError, RecordingError
 from .field import DeflectionField
@@ -39,7 +40,7 @@ DEFAULT_FPS = 226.0
 #: Length of the spring between its fixed ends [m] (41.91 cm).
 DEFAULT_LENGTH_M = 0.4191
 
-EndsMode = Literal["recording", "frame"]
+EndsMode = Literal["recording", "frame", "fit"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,8 +157,8 @@ def _check_options(n_points: int, fps: float, length_m: float, min_points: int, 
         raise ConfigError(f"`min_points` must be >= 2; got {min_points!r}.")
     if not (0 < max_gap <= 1):
         raise ConfigError(f"`max_gap` must be a fraction of the length in (0, 1]; got {max_gap!r}.")
-    if ends not in ("recording", "frame"):
-        raise ConfigError(f"`ends` must be 'recording' or 'frame'; got {ends!r}.")
+    if ends not in ("recording", "frame", "fit"):
+        raise ConfigError(f"`ends` must be 'recording', 'frame' or 'fit'; got {ends!r}.")
 
 
 def _frame_range(frames: tuple[int | None, int | None] | None, n_frames: int) -> tuple[int, int]:
@@ -191,6 +192,49 @@ def _recording_ends(rec: TrackedPoints, min_points: int) -> tuple[np.ndarray, np
             f"`{rec.source}`: no frame has {min_points} or more distinct points; cannot locate the ends."
         )
     return np.median(np.asarray(firsts), axis=0), np.median(np.asarray(lasts), axis=0)
+
+
+def _fitted_clamps(
+    rec: TrackedPoints, a: np.ndarray, b: np.ndarray, frames: range, min_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clamp positions on the chord line through ``a`` and ``b``, fitted to the motion's first mode.
+
+    The tracked end points need not be the clamps (a spring clamped outside the image ends at the image
+    border). Over the given frames the deflection ``v(u)`` along the chord is sampled inside the visible
+    span; its first principal spatial mode is fitted by ``A sin(pi (u - u_a) / (u_b - u_a))``, the
+    fundamental of a string fixed at ``u_a`` and ``u_b``, which are returned as image points.
+    """
+    chord = b - a
+    length_px = float(np.hypot(*chord))
+    e = chord / length_px
+    up = np.array([e[1], -e[0]])
+    grid = np.linspace(0.05, 0.95, 60) * length_px
+    rows = []
+    for k in frames:
+        p = rec.usable(int(k))
+        if p.shape[0] < min_points:
+            continue
+        u, v = (p - a) @ e, (p - a) @ up
+        u, idx = np.unique(u, return_index=True)
+        if u.size >= min_points:
+            rows.append(np.interp(grid, u, v[idx]))
+    if len(rows) < 3:
+        raise RecordingError(f"`{rec.source}`: too few usable frames to fit the clamp positions.")
+    V = np.asarray(rows)
+    mode = np.linalg.svd(V - V.mean(axis=0), full_matrices=False)[2][0]
+    mode = mode * np.sign(mode[np.argmax(np.abs(mode))])
+
+    def resid(th: np.ndarray) -> np.ndarray:
+        return th[2] * np.sin(np.pi * (grid - th[0]) / (th[1] - th[0])) - mode
+
+    th = least_squares(resid, [0.0, length_px, float(np.abs(mode).max())]).x
+    u_a, u_b = float(th[0]), float(th[1])
+    if not (u_a < grid[0] and u_b > grid[-1]):
+        raise RecordingError(
+            f"`{rec.source}`: the fitted clamps ({u_a:.0f}, {u_b:.0f} px along the chord) do not enclose the "
+            "tracked points; use `ends='recording'`."
+        )
+    return a + u_a * e, a + u_b * e
 
 
 def _resample_frame(
@@ -259,11 +303,15 @@ def import_points(
         Frame rate [1/s]; frame k is at time ``t = k / fps`` (the recording's own clock).
     length_m : float, default 0.4191
         Length between the fixed ends [m]; sets the pixel scale ``px_per_m = |B - A| / length_m``.
-    ends : {"recording", "frame"}, default "recording"
+    ends : {"recording", "frame", "fit"}, default "recording"
         Where the fixed ends are. ``"recording"``: one pair for the whole recording, the median over all
         its frames of each frame's first and last de-duplicated point (robust to the tracker's end points,
         which wander by 10 to 30 px and jump by up to 80 px when the spring leaves the image edge).
         ``"frame"``: each frame's own extreme points (the chord then tilts with the motion).
+        ``"fit"``: the clamps on the line through the recording's ends, placed where the fundamental mode
+        fitted to the selected frames' motion vanishes (for an obstacle clamped outside the image); the
+        positions between a clamp and the first tracked point are masked, and ``length_m`` is the
+        clamp-to-clamp length.
     min_points : int, default 5
         A frame with fewer distinct usable points is masked entirely.
     max_gap : float, default 0.25
@@ -297,10 +345,12 @@ def import_points(
     _check_options(n_points, float(fps), float(length_m), int(min_points), float(max_gap), ends)
     rec = read_points(path)
     first, stop = _frame_range(frames, rec.n_frames)
-    if ends == "recording":
+    if ends in ("recording", "fit"):
         a_rec, b_rec = _recording_ends(rec, int(min_points))
         if not np.hypot(*(b_rec - a_rec)) > 0:
             raise RecordingError(f"`{rec.source}`: the two ends coincide; the chord has zero length.")
+        if ends == "fit":
+            a_rec, b_rec = _fitted_clamps(rec, a_rec, b_rec, range(first, stop), int(min_points))
         px_per_m = float(np.hypot(*(b_rec - a_rec))) / float(length_m)
     repeated = rec.repeated_frames()
     repeated_in = repeated[(repeated >= first) & (repeated < stop)]
@@ -341,7 +391,7 @@ def import_points(
         "mask_repeated": bool(mask_repeated),
         "repeated_frames": repeated_in.tolist(),
     }
-    if ends == "recording":
+    if ends in ("recording", "fit"):
         provenance["ends_px"] = [a_rec.tolist(), b_rec.tolist()]
         provenance["px_per_m"] = px_per_m
     else:

@@ -386,3 +386,28 @@ def test_import_matches_the_paper_window(shared_data_dir):
     # What is left is the tracker's pixel noise that a 20-node centreline does not follow: measured 4.5 px
     # (1.0 mm); 8 px bounds it.
     assert rms_px < 8.0
+
+
+def test_fitted_clamps_outside_the_tracked_span(tmp_path):
+    # The spring is clamped at A_PX and B_PX but only u in [8 %, 90 %] of the chord is tracked (the image
+    # border): the recording's ends are the extremes of the tracked part, while `ends="fit"` puts the
+    # clamps where the fitted fundamental mode vanishes.
+    u = np.linspace(0.08, 0.90, 100) * CHORD_PX
+    path = tmp_path / "clamped_outside.mat"
+    write_rec(path, [frame_points(a, u=u) for a in amps(30)])
+    f = import_points(path, n_points=40, fps=100.0, length_m=LENGTH_M, ends="fit")
+    a_fit, b_fit = np.asarray(f.meta["provenance"]["ends_px"])
+    # A noise-free half sine sampled on 60 chord positions: the sine fit is exact up to interpolation of
+    # the samples (PCHIP/linear, ~1e-3 of the amplitude), i.e. a fraction of a pixel on a 1880 px chord.
+    assert_allclose(a_fit, A_PX, atol=1.0)
+    assert_allclose(b_fit, B_PX, atol=1.0)
+    assert f.meta["provenance"]["px_per_m"] == pytest.approx(PX_PER_M, rel=1e-3)
+    z_frac = f.z / LENGTH_M
+    inside = (z_frac >= 0.08 + 1e-3) & (z_frac <= 0.90 - 1e-3)
+    assert f.mask[:, inside].all()
+    assert not f.mask[:, 1:-1][:, ~inside[1:-1]].any()  # untracked positions are masked, not invented
+    truth = np.outer(amps(30), np.sin(np.pi * z_frac)) / PX_PER_M
+    assert_allclose(f.s[:, inside], truth[:, inside], atol=1.0 / PX_PER_M)
+    # with the recording's ends the same data have zero deflection at the tracked extremes instead
+    g = import_points(path, n_points=40, fps=100.0, length_m=LENGTH_M)
+    assert g.meta["provenance"]["px_per_m"] < 0.85 * PX_PER_M

@@ -38,8 +38,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fps", type=float, default=DEFAULT_FPS, help=f"frame rate [1/s] (default: {DEFAULT_FPS:g})")
     p.add_argument("--length-m", type=float, default=DEFAULT_LENGTH_M,
                    help=f"length between the fixed ends [m] (default: {DEFAULT_LENGTH_M:g})")
-    p.add_argument("--ends", choices=("recording", "frame"), default="recording",
-                   help="fixed ends from the whole recording (median, default) or each frame's own extremes")
+    p.add_argument("--ends", choices=("recording", "frame", "fit"), default="recording",
+                   help="fixed ends from the whole recording (median, default), each frame's own extremes, or "
+                        "fitted clamps where the fundamental mode vanishes (obstacle clamped outside the image)")
     p.add_argument("--mask-repeated", action="store_true",
                    help="mask frames that repeat the previous frame's points exactly")
     add_json_flag(p)

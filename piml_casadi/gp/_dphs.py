@@ -257,7 +257,8 @@ class GPdPHS:
         e = cfg.edge_frames
         t_sl = np.linspace(field.t[e], field.t[field.n_frames - 1 - e], cfg.n_slices)
         margin = cfg.end_margin * field.length
-        z_n = np.linspace(field.z[0] + margin, field.z[-1] - margin, cfg.n_nodes)
+        seen = field.z[field.mask.any(axis=0)]  # derivative data only where the field GP interpolates
+        z_n = np.linspace(max(field.z[0] + margin, seen[0]), min(field.z[-1] - margin, seen[-1]), cfg.n_nodes)
         self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         fits = {s: self._fit_structure(s) for s in structures}

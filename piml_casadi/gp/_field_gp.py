@@ -103,12 +103,13 @@ class FieldGP:
         if n_valid < 4:
             raise DataError("The field GP needs at least 4 valid observations; every frame is masked.")
         self.t0_ = float(field.t[0])
-        # Frames that are wholly masked (dropped or repeated frames) are simply left out: the remaining
-        # frames still form a grid t x z, so the Kronecker path stays exact.
+        # Frames that are wholly masked (dropped or repeated frames) and positions never observed are
+        # simply left out: the rest still forms a grid t x z, so the Kronecker path stays exact.
         rows = field.mask.any(axis=1)
-        mask = field.mask[rows]
+        cols = field.mask.any(axis=0)  # positions never observed (beyond the tracked span) likewise
+        mask = field.mask[rows][:, cols]
         t = field.t[rows] - self.t0_
-        z = field.z.copy()
+        z = field.z[cols]
         self.complete_ = bool(mask.all())
         if not self.complete_ and n_valid > self.config.max_dense:
             raise DataError(
@@ -116,7 +117,7 @@ class FieldGP:
                 f"{self.config.max_dense}; select fewer frames or resample to fewer points."
             )
         self._t, self._z = t, z
-        y = np.where(mask, field.s[rows], 0.0)
+        y = np.where(mask, field.s[rows][:, cols], 0.0)
         var_y = float(np.var(y[mask]))
         if var_y <= 0:
             raise DataError("The field has zero variance; nothing to learn.")
