@@ -80,6 +80,9 @@ class PnPConfig:
         The newest frames GP-dPHS is fitted on when OOD is declared.
     min_fit_frames : int
         Fewest frames to fit on; if OOD is declared earlier, the fit waits until this many were observed.
+        The default, 60, is about one period of the recorded spring's 4 Hz fundamental at 226 fps: on
+        ``rightdown`` (from frame 102, OOD declared at 118) a fit on 20 frames forecast with NMSE 1.5,
+        one on 60 frames with 0.11.
     horizon : int
         Frames forecast from each origin (default 5, the nominal LSTM's horizon).
     every : int
@@ -103,7 +106,7 @@ class PnPConfig:
     switch_delta: float = 0.01
     run_length: int = 3
     fit_frames: int = 100
-    min_fit_frames: int = 20
+    min_fit_frames: int = 60
     horizon: int = 5
     every: int = 5
     gp: GPdPHSConfig = GPdPHSConfig()
@@ -260,13 +263,19 @@ class PlugAndPlay:
             return None  # the LSTM needs n_history complete frames
         return np.asarray(self.monitor.predictor.forecast(fld.select_frames(i + 1 - h, i + 1), self.config.horizon))
 
-    def run(self, fld: DeflectionField) -> PnPResult:
+    def run(self, fld: DeflectionField, *, physics_field: DeflectionField | None = None) -> PnPResult:
         """Stream every frame of ``fld`` through the pipeline (see the module docstring).
 
         Parameters
         ----------
         fld : DeflectionField
-            The observed frames, in time order (not modified).
+            The observed frames, in time order (not modified); the monitor and the LSTM read them.
+        physics_field : DeflectionField, optional
+            The same frames and points with unreliable entries masked (for example a recording imported
+            with ``mask_repeated=True``): the GP-dPHS fit, its state estimates and the scoring of every
+            forecast use it. The LSTM needs complete frames, so it keeps reading ``fld``. On the shared
+            recordings, where about 40 % of the frames repeat the previous one, fitting on the
+            unmasked frames gave physics NMSE of 2 to 9 on ``leftdown`` against 0.01 to 0.04 masked.
 
         Returns
         -------
@@ -275,10 +284,24 @@ class PlugAndPlay:
         Raises
         ------
         DataError
-            If ``fld`` is not a field, has fewer than 3 points or fewer frames than one monitor window.
+            If ``fld`` is not a field, has fewer than 3 points or fewer frames than one monitor window, or
+            ``physics_field`` has other times or positions.
         """
         cfg = self.config
         fld = self._check_field(fld)
+        if physics_field is None:
+            phys = fld
+        elif not isinstance(physics_field, DeflectionField):
+            raise DataError(f"`physics_field` must be a DeflectionField; got {type(physics_field).__name__}.")
+        elif (physics_field.s.shape != fld.s.shape or not np.array_equal(physics_field.t, fld.t)
+              or not np.array_equal(physics_field.z, fld.z)
+              or not np.array_equal(physics_field.frame_numbers, fld.frame_numbers)):
+            raise DataError(
+                "`physics_field` must hold the same frames (times, frame numbers) and points as the field; "
+                "import both from one recording and frame range."
+            )
+        else:
+            phys = physics_field
         mon = self.monitor
         nums = fld.frame_numbers
         prepared = mon.prepare(fld)
@@ -309,7 +332,7 @@ class PlugAndPlay:
             if switch_i is not None and fit_i is None and not fit_message and i + 1 >= cfg.min_fit_frames:
                 a = max(0, i + 1 - cfg.fit_frames)
                 try:
-                    model = GPdPHS(cfg.gp).fit(fld.select_frames(a, i + 1))
+                    model = GPdPHS(cfg.gp).fit(phys.select_frames(a, i + 1))
                     fit_i, fit_range = i, (int(nums[a]), int(nums[i]))
                 except PimlError as exc:  # keep forecasting with the nominal branch and say why
                     fit_message = f"GP-dPHS fit on frames {int(nums[a])}..{int(nums[i])} failed: {exc}"
@@ -317,7 +340,7 @@ class PlugAndPlay:
                 continue
             mean, std, branch = nan_block, nan_block, "none"
             if model is not None:
-                hist = fld.select_frames(max(0, i + 1 - cfg.forecast.state_window), i + 1)
+                hist = phys.select_frames(max(0, i + 1 - cfg.forecast.state_window), i + 1)
                 try:
                     fc = forecast_model(model, hist, fld.t[i + 1 : i + 1 + hz], config=cfg.forecast)
                     mean, branch = fc.mean, "physics"
@@ -338,8 +361,8 @@ class PlugAndPlay:
         shape = (f, hz, fld.n_points)
         mean = np.stack(means) if f else np.empty(shape)
         std = np.stack(stds) if f else np.empty(shape)
-        obs = np.stack([fld.s[o + 1 : o + 1 + hz] for o in origins]) if f else np.empty(shape)
-        valid_all = fld.s[np.isfinite(fld.s)]
+        obs = np.stack([phys.s[o + 1 : o + 1 + hz] for o in origins]) if f else np.empty(shape)
+        valid_all = phys.s[np.isfinite(phys.s)]
         var_all = float(np.var(valid_all)) if valid_all.size else math.nan
         branch_arr = np.array(branches_list, dtype="<U8")
         err2 = (mean - obs) ** 2

@@ -48,8 +48,11 @@ def _stick(seed: int, duration: float = 0.6) -> DeflectionField:
     return simulate_stick(n_points=20, duration=duration, seed=seed)
 
 
-def _check_bookkeeping(res: PnPResult, fld: DeflectionField, cfg: PnPConfig) -> None:
+def _check_bookkeeping(
+    res: PnPResult, fld: DeflectionField, cfg: PnPConfig, scored: DeflectionField | None = None
+) -> None:
     """Branch order, origin spacing, observed slices and per-forecast errors all consistent with the field."""
+    scored = fld if scored is None else scored
     nums = list(fld.frame_numbers)
     idx = np.array([nums.index(o) for o in res.origin_frames])
     assert np.all(np.diff(idx) == cfg.every)
@@ -57,14 +60,14 @@ def _check_bookkeeping(res: PnPResult, fld: DeflectionField, cfg: PnPConfig) -> 
     assert np.all(idx + cfg.horizon < fld.n_frames)  # every forecast has its observed frames
     assert set(res.branches) <= set(BRANCHES)
     for j, i in enumerate(idx):
-        np.testing.assert_array_equal(res.observed[j], fld.s[i + 1 : i + 1 + cfg.horizon])
+        np.testing.assert_array_equal(res.observed[j], scored.s[i + 1 : i + 1 + cfg.horizon])
         if res.fit_frame is not None and res.origin_frames[j] >= res.fit_frame:
             assert res.branches[j] == "physics"
         else:
             assert res.branches[j] == "nominal"  # before the switch, and while the fit waits for frames
             assert np.all(np.isnan(res.std[j]))  # the LSTM gives no std
-    var = np.var(fld.s[fld.mask])
-    expect = np.mean((res.mean - res.observed) ** 2, axis=(1, 2)) / var
+    var = np.var(scored.s[scored.mask])
+    expect = np.nanmean((res.mean - res.observed) ** 2, axis=(1, 2)) / var
     np.testing.assert_allclose(res.errors, expect, rtol=1e-12)  # same arithmetic, rounding only
     counts = res.branch_counts()
     assert sum(counts.values()) == res.origin_frames.size
@@ -285,11 +288,20 @@ def test_real_recording_switches_early(pp: PlugAndPlay, shared_data_dir: Path) -
     from piml_casadi import import_points
 
     fld = import_points(shared_data_dir / "rightdown.mat", frames=(102, 201), n_points=20)
-    cfg = PnPConfig(
-        fit_frames=60, min_fit_frames=40, every=15, gp=TINY.gp, forecast=TINY.forecast
-    )
-    res = PlugAndPlay(cfg, monitor=pp.monitor).run(fld)
+    masked = import_points(shared_data_dir / "rightdown.mat", frames=(102, 201), n_points=20, mask_repeated=True)
+    assert (~masked.mask).any()  # the recording repeats frames
+    cfg = PnPConfig(fit_frames=60, min_fit_frames=40, every=15, gp=TINY.gp, forecast=TINY.forecast)
+    res = PlugAndPlay(cfg, monitor=pp.monitor).run(fld, physics_field=masked)
     assert res.switch_frame is not None and res.switch_frame <= 102 + 20
     assert res.fit_range == (102, 102 + 39)  # waited for min_fit_frames
     assert res.branch_counts()["physics"] >= 2 and np.isfinite(res.branch_nmse["physics"])
-    _check_bookkeeping(res, fld, cfg)
+    _check_bookkeeping(res, fld, cfg, scored=masked)
+    assert res.model is not None and res.model.length_ == pytest.approx(fld.length)
+
+
+def test_physics_field_must_match(pp: PlugAndPlay) -> None:
+    fld = _stick(3, duration=0.3)
+    with pytest.raises(DataError, match="same frames"):
+        pp.run(fld, physics_field=fld.select_frames(1, None))
+    with pytest.raises(DataError, match="physics_field"):
+        pp.run(fld, physics_field=fld.s)  # type: ignore[arg-type]

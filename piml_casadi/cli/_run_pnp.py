@@ -41,12 +41,13 @@ def register(subparsers: Any) -> None:
     p.add_argument("--every", type=int, default=5, help="forecast at every K-th frame (default 5)")
     p.add_argument("--horizon", type=int, default=5, help="frames per forecast (default 5)")
     p.add_argument("--fit-frames", type=int, default=100, help="newest frames GP-dPHS is fitted on (default 100)")
-    p.add_argument("--min-fit-frames", type=int, default=20, help="fewest frames to fit on (default 20)")
+    p.add_argument("--min-fit-frames", type=int, default=60, help="fewest frames to fit on (default 60)")
     p.add_argument("--samples", type=int, default=8, help="sample Hamiltonians per physics forecast (default 8)")
     p.add_argument("--points", type=int, default=20, help="points to import from a .mat recording (default 20)")
     p.add_argument(
-        "--mask-repeated", action="store_true",
-        help="mask .mat frames that repeat the previous one (the LSTM cannot score windows holding them)",
+        "--keep-repeated", action="store_true",
+        help=(".mat input: let GP-dPHS see frames that repeat the previous one (default: masked for the physics "
+              "branch and the scoring; the LSTM always reads complete frames)"),
     )
     p.add_argument("--model", default=None, metavar="DIR", help="nominal model directory (default: the shipped models/)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores and forecast errors over time")
@@ -129,8 +130,12 @@ def run(args: argparse.Namespace) -> CommandResult:
         min_fit_frames=args.min_fit_frames, horizon=args.horizon, every=args.every,
         forecast=ForecastConfig(n_samples=args.samples), model_dir=args.model, progress=True,
     )
-    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=args.mask_repeated)
-    result = PlugAndPlay(cfg).run(field)
+    frames = parse_frames(args.frames)
+    field = load_input(args.input, frames, args.points)
+    physics = None
+    if Path(args.input).suffix.lower() == ".mat" and not args.keep_repeated:
+        physics = load_input(args.input, frames, args.points, mask_repeated=True)
+    result = PlugAndPlay(cfg).run(field, physics_field=physics)
     files: list[str] = []
     if args.plot is not None:
         files.append(str(plot_pnp(result, args.plot, title=f"run-pnp: {Path(args.input).name}")))
