@@ -163,10 +163,11 @@ class PnPResult:
         Forecast mean [m] and std [m] at the field's points (std NaN for nominal forecasts; both NaN
         for ``"none"``).
     observed : numpy.ndarray, shape (F, horizon, N)
-        The observed frames each forecast is scored against (NaN where masked).
+        The observed frames each forecast is scored against (NaN where masked; from ``physics_field``
+        when one is given).
     errors : numpy.ndarray, shape (F,)
-        NMSE of each forecast: its mean squared error over valid entries divided by the variance of the
-        whole field's valid observations (one normaliser, so that errors are comparable over time).
+        NMSE of each forecast: its mean squared error over valid entries divided by the variance of all
+        valid observations of the scored field (one normaliser, so that errors are comparable over time).
     branch_nmse : dict
         Per branch with forecasts: ``mean((forecast - observed)^2) / var(observed)`` pooled over that
         branch's forecasts (DESIGN.md section 8).
