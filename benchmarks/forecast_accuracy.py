@@ -79,12 +79,12 @@ def main(argv: list[str] | None = None) -> int:
         report["cases"][name] = js
         for m, r in js["methods"].items():
             rows.append((name, m, r))
-    print(f"\n{'case':<12}{'method':<14}{'NMSE':>8}{'cov2sd':>8}{'fit s':>7}{'fc s':>7}  details")
+    print(f"\n{'case':<20}{'method':<14}{'NMSE':>8}{'cov2sd':>8}{'fit s':>7}{'fc s':>7}  details")
     for name, m, r in rows:
         cov = "-" if r["coverage_2sigma"] is None else f"{r['coverage_2sigma']:.3f}"
         det = ", ".join(f"{k}={r[k]:.4g}" if isinstance(r[k], float) else f"{k}={r[k]}"
                         for k in ("damping", "c", "tension") if k in r)
-        print(f"{name:<12}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
+        print(f"{name:<20}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
     for name, js in report["cases"].items():
         if js["targets"] is not None:
             print(f"{name}: targets {js['targets']}")
