@@ -19,6 +19,7 @@ import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 
 from piml_casadi._io import atomic_path  # noqa: E402
+from piml_casadi.plots import save_figure  # noqa: E402
 
 from ._closed_loop import EpisodeResult  # noqa: E402
 from ._scenario import ScenarioConfig  # noqa: E402
@@ -95,9 +96,7 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
     fig.suptitle(ep.label)
     fig.tight_layout()
     path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path
 
 

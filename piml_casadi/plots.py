@@ -13,12 +13,12 @@ from .field import DeflectionField
 __all__ = ["plot_evaluation", "save_figure"]
 
 
-def save_figure(fig, path: str | os.PathLike[str]) -> Path:  # noqa: ANN001 - matplotlib Figure
-    """Save ``fig`` as PNG atomically and close it."""
+def save_figure(fig, path: str | os.PathLike[str], *, dpi: int = 120) -> Path:  # noqa: ANN001 - a Figure
+    """Save ``fig`` as PNG atomically (temporary file, then rename) and close it."""
     import matplotlib.pyplot as plt
 
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
     return Path(path)
 

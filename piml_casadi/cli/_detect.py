@@ -10,9 +10,10 @@ from typing import Any
 import numpy as np
 
 from .._errors import ConfigError, DataError
-from .._io import atomic_path, check_writable
+from .._io import check_writable
 from ..conformal import MonitorConfig, MonitorResult
 from ..field import DeflectionField
+from ..plots import save_figure
 from ._common import CommandResult, add_json_flag, load_input, parse_frames
 
 __all__ = ["register", "plot_monitor"]
@@ -80,9 +81,7 @@ def plot_monitor(result: MonitorResult, path: str | Path, *, title: str = "") ->
     ax.set_title(title or "conformal OOD monitor")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return Path(path)
 
 

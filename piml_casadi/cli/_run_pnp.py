@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 
 from .._errors import ConfigError
-from .._io import atomic_path, check_writable
+from .._io import check_writable
 from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
+from ..plots import save_figure
 from ._common import CommandResult, add_json_flag, load_input, parse_frames
 
 __all__ = ["register", "plot_pnp", "result_json"]
@@ -85,9 +86,7 @@ def plot_pnp(result: PnPResult, path: str | Path, *, title: str = "") -> Path:
     ax1.legend(loc="best", fontsize=8)
     ax0.set_title(title or "plug-and-play pipeline")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return Path(path)
 
 
