@@ -16,7 +16,26 @@ from typing import IO
 
 from ._errors import ConfigError
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_with", "check_writable"]
+__all__ = [
+    "atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_with", "check_parent", "check_writable",
+]
+
+
+def check_parent(path: str | os.PathLike[str]) -> Path:
+    """Return ``path`` as a Path after checking that the directory it would be created in exists and is writable.
+
+    Raises
+    ------
+    ConfigError
+        If the parent directory does not exist or is not writable.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ConfigError(f"Cannot write `{path}`: directory `{parent}` does not exist; create it first.")
+    if not os.access(parent, os.W_OK):
+        raise ConfigError(f"Cannot write `{path}`: directory `{parent}` is not writable.")
+    return path
 
 
 def check_writable(path: str | os.PathLike[str]) -> Path:
@@ -27,12 +46,7 @@ def check_writable(path: str | os.PathLike[str]) -> Path:
     ConfigError
         If the parent directory does not exist, is not a directory, or is not writable.
     """
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ConfigError(f"Cannot write `{path}`: directory `{parent}` does not exist; create it first.")
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"Cannot write `{path}`: directory `{parent}` is not writable.")
+    path = check_parent(path)
     if path.is_dir():
         raise ConfigError(f"Cannot write `{path}`: it is a directory; give a file name.")
     return path

@@ -42,7 +42,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from .._errors import ConfigError
-from .._io import atomic_write_text
+from .._io import atomic_write_text, check_parent
 from ..gp import GPdPHS
 from ..pde import StringPDE
 from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
@@ -504,12 +504,8 @@ def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *, 
         (with ``codegen``) the compiler is missing or fails -- the ``.casadi`` files and the manifest are
         then already written.
     """
-    target = Path(directory)
+    target = check_parent(directory)
     parent = target.parent if str(target.parent) else Path(".")
-    if not parent.is_dir():
-        raise ConfigError(f"Cannot write `{target}`: directory `{parent}` does not exist; create it first.")
-    if not os.access(parent, os.W_OK):
-        raise ConfigError(f"Cannot write `{target}`: directory `{parent}` is not writable.")
     if target.exists() and not target.is_dir():
         raise ConfigError(f"Cannot write `{target}`: it is a file; give a directory.")
     manifest = dict(exported.manifest)
