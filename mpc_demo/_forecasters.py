@@ -175,6 +175,7 @@ class EnsembleGrad:
         self.inv_l2 = 1.0 / np.asarray(ref.lengthscales, dtype=float) ** 2
         self.sigma_f2 = float(ref.sigma_f2)
         self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) * self.inv_l2  # (M, C, 2)
+        self.quadratic = np.stack([np.asarray(e.quadratic, dtype=float) for e in exps])  # (M, 2) prior means
         F = max((pr.omega.shape[0] for pr in priors if pr is not None), default=0)
         self.omega = np.zeros((self.n_members, F, 2))
         self.phase = np.zeros((self.n_members, F))
@@ -202,6 +203,8 @@ class EnsembleGrad:
         krw = k * (r0 * w0 + r1 * w1)
         g0 = np.sum(k * w0 - il[0] * krw * r0, axis=-1)
         g1 = np.sum(k * w1 - il[1] * krw * r1, axis=-1)
+        g0 = g0 + self.quadratic[:, None, 0] * x0[..., 0]
+        g1 = g1 + self.quadratic[:, None, 1] * x1[..., 0]
         if self.omega.shape[1]:
             om0, om1 = self.omega[:, None, :, 0], self.omega[:, None, :, 1]
             sn = np.sin(x0 * om0 + x1 * om1 + self.phase[:, None, :]) * self.coef[:, None, :]

@@ -91,6 +91,7 @@ def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig
         t1 = time.perf_counter()
         fc = forecast_model(model, train, test.t, config=fc_config, mean_only=mean_only)
         extra = {"damping": model.damping_, "c": model.c_, "force": model.force_,
+                 "prior_tension": model.prior_tension_,
                  "evidence": model.evidence_}
         return fc, t1 - t0, time.perf_counter() - t1, extra
 

@@ -117,11 +117,11 @@ def test_predict_rejects_a_model_of_another_version(field_path, tmp_path, capsys
     with np.load(model) as d:
         arrays = {k: d[k] for k in d.files}
     meta = json.loads(str(arrays["meta"]))
-    meta["version"] = 2
+    meta["version"] = 99
     arrays["meta"] = np.array(json.dumps(meta))
-    np.savez(tmp_path / "v2.npz", **arrays)
+    np.savez(tmp_path / "v99.npz", **arrays)
     capsys.readouterr()
     out = tmp_path / "fc.npz"
-    code, _, err = _run(["predict", str(tmp_path / "v2.npz"), "--from", str(field_path), "--horizon", "0.05",
+    code, _, err = _run(["predict", str(tmp_path / "v99.npz"), "--from", str(field_path), "--horizon", "0.05",
                          "-o", str(out)], capsys)
-    assert code == 1 and "version 2" in err and not out.exists()
+    assert code == 1 and "version 99" in err and not out.exists()

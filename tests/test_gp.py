@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from piml_casadi import DataError, ModelFileError
-from piml_casadi.gp import FieldGP, GPdPHS, GPdPHSConfig, load_model, save_model
+from piml_casadi import DeflectionField
+from piml_casadi.gp import DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig, load_model, save_model
 from piml_casadi.gp._se import se_factor, se_prior_derivative_variance
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -22,12 +23,8 @@ def sim():
 
 @pytest.fixture(scope="module")
 def model(sim):
-    """The recovery model: automatic damping selection, derivative data on 28 slices (12 for the evidence).
-
-    More slices than the forecasting default (20 / 10): the damping coefficient is a small effect in the
-    data and its estimate scatters with fewer slices (c off by 70 % at 20 / 10 on this seed).
-    """
-    return GPdPHS(GPdPHSConfig(damping="auto", n_slices=28, n_opt_slices=12)).fit(sim.field)
+    """The recovery model: the default configuration (automatic damping selection)."""
+    return GPdPHS(GPdPHSConfig(damping="auto")).fit(sim.field)
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +79,8 @@ def test_field_gp_derivative_means_match_finite_differences(field_gp, sim, dt, d
 def test_field_gp_scattered_equals_grid_and_dense_equals_kronecker(sim):
     f = sim.field.select_frames(0, 40)
     kron = FieldGP().fit(f)
-    hyp = {"lengthscales": kron.lengthscales_, "sigma_f2": kron.sigma_f2_, "noise_var": kron.noise_var_}
+    hyp = {"lengthscales": kron.lengthscales_, "sigma_f2": kron.sigma_f2_, "noise_var": kron.noise_var_,
+           "frame_noise_var": kron.frame_noise_var_}
     # One masked entry forces the exact dense path; with the same hyperparameters and the entry's
     # neighbours unchanged the two paths differ only by that one observation.
     mask = f.mask.copy()
@@ -118,10 +116,11 @@ def test_evidence_gradient_matches_finite_differences(small_model):
     des = m._design("structural", np.arange(4))
     des["jitter"] = 1e-6
     des["gauge_var"] = 1e-6
-    theta = m._initial(des) + np.random.default_rng(0).normal(0, 0.2, 8)
+    des["prior"] = True
+    theta = m._initial(des) + np.random.default_rng(0).normal(0, 0.2, 9)
     _, grad = m._nll(theta, des)
     h = 1e-6  # central differences of a smooth objective: O(h^2) error, far below the 1e-4 tolerance
-    fd = np.array([(m._nll(theta + e, des)[0] - m._nll(theta - e, des)[0]) / (2 * h) for e in np.eye(8) * h])
+    fd = np.array([(m._nll(theta + e, des)[0] - m._nll(theta - e, des)[0]) / (2 * h) for e in np.eye(9) * h])
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
 
 
@@ -191,9 +190,9 @@ def test_recovery_on_the_string_simulator(model, sim):
     assert rel(ep, tp) < 0.05  # the issue's target, over the region the data visit
     assert rel(eq, tq) < 0.05
     assert model.damping_ == "structural"
-    # The issue asks for c within 20 %; second time derivatives of 20 points with 1 mm noise carry
-    # 20-30 % error (measured), so the evidence pins c to about 30 %: asserted at 50 %, the gap reported.
-    assert abs(model.c_ - sim.config.c) / sim.config.c < 0.5
+    # The issue's 20 %. Damping is a few per cent of the acceleration, so c scatters most of all the
+    # learned values: over simulator seeds 1-4 the error was -16, -3, -4 and +17 % (seed 1 is this one).
+    assert abs(model.c_ - sim.config.c) / sim.config.c < 0.2
 
 
 def test_model_file_round_trip_predicts_identically(small_model, tmp_path):
@@ -230,3 +229,79 @@ def test_model_file_errors(small_model, tmp_path):
 def test_too_few_frames(sim):
     with pytest.raises(DataError, match="more frames"):
         GPdPHS(SMALL).fit(sim.field.select_frames(0, 8))
+
+
+# ------------------------------------------------------------------------ noise model and derivative data
+def _two_modes(t: np.ndarray, z: np.ndarray) -> np.ndarray:
+    phi1, phi2 = np.sin(np.pi * z / 0.4), np.sin(2 * np.pi * z / 0.4)
+    return (0.04 * np.exp(-0.5 * t) * np.cos(2 * np.pi * 4.0 * t))[:, None] * phi1 + (
+        0.006 * np.cos(2 * np.pi * 8.1 * t + 0.3))[:, None] * phi2
+
+
+def _two_mode_field(frame_noise: float, white: float, seed: int = 0) -> DeflectionField:
+    """Two damped string modes on [0, 0.4] at 226 fps, plus frame noise (a smooth per-frame bump) and white noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(160) / 226.0
+    z = np.linspace(0.0, 0.4, 20)
+    s = _two_modes(t, z)
+    bump = np.exp(-0.5 * ((z[None, :] - rng.uniform(0.05, 0.35, (t.size, 1))) / 0.1) ** 2)
+    s = s + frame_noise * rng.standard_normal((t.size, 1)) * bump + white * rng.standard_normal(s.shape)
+    return DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
+
+
+def test_field_gp_separates_frame_noise_from_the_motion():
+    # 3 mm of frame-wise noise smooth along z (what the shared recordings show) and 0.1 mm white noise.
+    f = _two_mode_field(frame_noise=0.003, white=1e-4)
+    t, z = f.t[20:140:10], f.z[3:17]
+    h = 1e-5  # truth by central differences of the noise-free field: O(h^2) = 1e-9 relative
+    truth = (_two_modes(t + h, z) - 2 * _two_modes(t, z) + _two_modes(t - h, z)) / h**2
+    rel = lambda a: float(np.sqrt(np.mean((a - truth) ** 2) / np.mean(truth**2)))  # noqa: E731
+    gp = FieldGP().fit(f)
+    white = FieldGP(FieldGPConfig(frame_noise=False)).fit(f)
+    # The frame noise is a bump of random position, so its variance per point is below 3 mm^2; what
+    # matters is that it is found and that the time length scale stays a fraction of the 0.25 s period,
+    # while the white-noise-only model explains the jitter by a length scale of about a frame.
+    assert gp.frame_noise_var_ > 0.1 * 0.003**2 and gp.noise_var_ < 0.003**2
+    assert gp.lengthscales_[0] > 0.02 > 2 * white.lengthscales_[0]
+    assert gp.log_marginal_likelihood_ > white.log_marginal_likelihood_
+    # Accelerations: 17 % error measured with frame noise (the 8 Hz second mode is where the SE time
+    # kernel's spectrum is small, see GPdPHSConfig.modal_share), several times that without.
+    assert rel(gp.predict_grid(t, z, dt=2)) < 0.25
+    assert rel(white.predict_grid(t, z, dt=2)) > 2 * rel(gp.predict_grid(t, z, dt=2))
+
+
+def test_modal_derivative_data_equal_pointwise_ones_for_a_field_in_the_kept_modes():
+    # A noise-free field made of the first two sine modes: the reconstruction keeps both (99.5 %
+    # share) and returns the field GP's own derivatives up to its interpolation error between nodes.
+    f = _two_mode_field(frame_noise=0.0, white=1e-5)
+    gp = FieldGP().fit(f)
+    t, z = f.t[10:150:14], np.linspace(0.02, 0.38, 15)
+    point = DerivativeData.from_field_gp(gp, t, z)
+    modal = DerivativeData.from_field_gp(gp, t, z, span=(0.0, 0.4), modal_share=0.995)
+    assert point.n_modes is None and modal.n_modes == 2
+    for name in ("p", "q", "p_t", "q_t"):
+        a, b = getattr(modal, name), getattr(point, name)
+        # 1 % of the quantity's scale: the GP's posterior mean carries noise-level content outside
+        # the two modes, which the reconstruction drops by design
+        np.testing.assert_allclose(a, b, atol=0.01 * np.abs(b).max())
+
+
+def test_pinned_columns_are_not_fitted_as_measurements():
+    from piml_casadi.gp._dphs import _measured
+
+    f = _two_mode_field(frame_noise=0.0, white=1e-4)
+    s = f.s.copy()
+    s[:, [0, -1]] = 0.0
+    pinned = f.replace(s=s)
+    m = _measured(pinned)
+    assert not m.mask[:, 0].any() and not m.mask[:, -1].any() and m.mask[:, 1:-1].all()
+    assert _measured(f) is f  # no column is identically zero: nothing to do
+
+
+def test_prior_tension_is_learned_on_a_string():
+    # The recovery simulation's density is T (sqrt(1 + q^2) - 1) + b q^4 / 4: near q = 0 its stiffness
+    # is T, and the linear-string prior mean's tension is a hyperparameter fitted with the others.
+    model = GPdPHS(GPdPHSConfig(n_slices=12, n_opt_slices=6, n_nodes=16, damping="structural")).fit(
+        simulate_string(SIM).field.select_frames(0, 100))
+    assert 0.8 * SIM.tension < model.prior_tension_ < 1.2 * SIM.tension
+    assert model.mean_.quadratic[0] == 1.0 and model.mean_.quadratic[1] == model.prior_tension_

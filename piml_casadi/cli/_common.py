@@ -92,12 +92,14 @@ def parse_int_list(spec: str, name: str, n: int | None = None) -> list[int]:
 
 
 def load_input(
-    path: str, frames: tuple[int | None, int | None], n_points: int, *, mask_repeated: bool = False
+    path: str, frames: tuple[int | None, int | None], n_points: int, *, mask_repeated: bool = False,
+    ends: str = "recording",
 ) -> DeflectionField:
     """Read a ``.npz`` field or import a ``.mat`` recording, restricted to the frame range ``[A, B)``.
 
     ``mask_repeated`` masks recording frames that repeat the previous one exactly (the shared
-    recordings hold about 40 % such copies, which carry no new observation).
+    recordings hold about 40 % such copies, which carry no new observation); ``ends`` is passed to
+    :func:`~piml_casadi.recordings.import_points` for a ``.mat``.
 
     Raises
     ------
@@ -110,7 +112,7 @@ def load_input(
         from ..recordings import import_points
 
         return import_points(p, frames=frames if frames != (None, None) else None, n_points=n_points,
-                             mask_repeated=mask_repeated)
+                             mask_repeated=mask_repeated, ends=ends)
     if suffix != ".npz":
         raise ConfigError(f"`{path}`: give a deflection field (.npz) or a tracked-points recording (.mat).")
     field = DeflectionField.load(p)

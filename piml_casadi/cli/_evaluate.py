@@ -27,12 +27,17 @@ def _add_input(p: argparse.ArgumentParser, *, default_frames: str | None) -> Non
     p.add_argument("--keep-repeated", action="store_true",
                    help="keep recording frames that repeat the previous frame exactly (default: mask them, they "
                         "carry no new observation)")
+    p.add_argument("--ends", choices=("fit", "recording", "frame"), default="fit",
+                   help="fixed ends of a .mat recording (see import-points; default: fit, the clamps where the "
+                        "fitted fundamental vanishes: the physics models hold the field's end positions fixed, "
+                        "and the tracked ends of a recording cut off at the image border move)")
 
 
 def _read(args: argparse.Namespace) -> DeflectionField:
     if args.points < 3:
         raise ConfigError(f"`--points` must be >= 3; got {args.points}.")
-    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=not args.keep_repeated)
+    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=not args.keep_repeated,
+                       ends=args.ends)
     if field.n_points != args.points:
         field = field.resample_z(args.points)
     return field

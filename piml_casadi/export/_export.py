@@ -167,7 +167,7 @@ class ExportedModel:
 def model_hash(model: GPdPHS) -> str:
     """SHA-256 of what defines the exported functions: centres, weights, hyperparameters, damping, force."""
     h = hashlib.sha256()
-    for a in (model.mean_.centres, model.mean_.weights, np.asarray(model.lengthscales_)):
+    for a in (model.mean_.centres, model.mean_.weights, np.asarray(model.lengthscales_), model.mean_.quadratic):
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
     h.update(json.dumps([model.sigma_f2_, model.c_, model.force_, model.length_, model.damping_]).encode())
     return h.hexdigest()
@@ -187,10 +187,10 @@ def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, c
     p, q = ca.SX.sym("p"), ca.SX.sym("q")
     e = model.mean_
     weights = w_sym if w_sym is not None else e.weights
-    h = expansion_h(p, q, e.centres, weights, e.lengthscales, e.sigma_f2)
+    h = expansion_h(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
     ins, names = ([p, q], ["p", "q"]) if w_sym is None else ([p, q, w_sym], ["p", "q", "w"])
     f_h = ca.Function("hamiltonian", ins, [h, ca.gradient(h, p), ca.gradient(h, q)], names, ["h", "e_p", "e_q"])
-    g_p, g_q = expansion_grad(p, q, e.centres, weights, e.lengthscales, e.sigma_f2)
+    g_p, g_q = expansion_grad(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
     f_g = ca.Function("mean_grad", ins, [g_p, g_q], names, ["e_p", "e_q"])
     return f_h, f_g, ca.Function("mean_h", ins, [h], names, ["h"])
 
@@ -394,7 +394,8 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
         for k, s in enumerate(exact):
             ps, qs = ca.SX.sym("p"), ca.SX.sym("q")
             hk = rff_h(ps, qs, s.prior.omega, s.prior.phase, s.prior.coef, s.prior.amplitude) + expansion_h(
-                ps, qs, s.correction.centres, s.correction.weights, s.correction.lengthscales, s.correction.sigma_f2)
+                ps, qs, s.correction.centres, s.correction.weights, s.correction.lengthscales, s.correction.sigma_f2,
+                s.correction.quadratic)
             gk = ca.Function(f"sample_grad_{k}", [ps, qs], [ca.gradient(hk, ps), ca.gradient(hk, qs)]).map(n_pts)
             xk = ca.MX.sym("x", n_state)
             rk = ca.Function(f"rhs_{k}", [xk], [_rhs_from_grad(xk, gk, pde, [])])

@@ -34,11 +34,12 @@ class _Density(Protocol):
 
 
 def expansion_h(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray | ca.SX,
-                lengthscales: np.ndarray, sigma_f2: float) -> ca.SX:
-    """SX expression of ``h(p, q) = sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i``.
+                lengthscales: np.ndarray, sigma_f2: float, quadratic: np.ndarray | None = None) -> ca.SX:
+    """SX expression of ``h(p, q) = (a_p p^2 + a_q q^2) / 2 + sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i``.
 
     ``weights`` is an ``(n, 2)`` array (baked into the graph) or an SX column of length ``2 n`` holding
     the rows of that array one after the other (``w_1p, w_1q, w_2p, ...``, numpy's C order).
+    ``quadratic`` holds the prior-mean curvatures ``(a_p, a_q)`` (none: zero mean).
     """
     inv_l2 = 1.0 / np.asarray(lengthscales, dtype=float) ** 2
     centres = np.asarray(centres, dtype=float)
@@ -50,11 +51,17 @@ def expansion_h(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray | c
     rp = p - ca.DM(centres[:, 0])
     rq = q - ca.DM(centres[:, 1])
     k = sigma_f2 * ca.exp(-0.5 * (inv_l2[0] * rp * rp + inv_l2[1] * rq * rq))
-    return ca.dot(k, inv_l2[0] * rp * wp + inv_l2[1] * rq * wq)
+    a_p, a_q = _curvatures(quadratic)
+    return ca.dot(k, inv_l2[0] * rp * wp + inv_l2[1] * rq * wq) + 0.5 * (a_p * p * p + a_q * q * q)
+
+
+def _curvatures(quadratic: np.ndarray | None) -> tuple[float, float]:
+    return (0.0, 0.0) if quadratic is None else tuple(float(v) for v in np.asarray(quadratic, dtype=float))
 
 
 def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray | ca.SX,
-                   lengthscales: np.ndarray, sigma_f2: float) -> tuple[ca.SX, ca.SX]:
+                   lengthscales: np.ndarray, sigma_f2: float,
+                   quadratic: np.ndarray | None = None) -> tuple[ca.SX, ca.SX]:
     """Closed-form SX gradient ``(dh/dp, dh/dq)`` of :func:`expansion_h`, about 19 operations per centre.
 
     In length-scale units ``u = p / l_p``, ``v = q / l_q`` the expansion is
@@ -73,8 +80,9 @@ def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray 
     rv = q / lq - ca.DM(c[:, 1] / lq)
     k = ca.exp(-0.5 * (ru * ru + rv * rv))
     krw = k * (ru * wp + rv * wq)
-    return ((sigma_f2 / lp) * (ca.dot(k, wp) - ca.dot(krw, ru)),
-            (sigma_f2 / lq) * (ca.dot(k, wq) - ca.dot(krw, rv)))
+    a_p, a_q = _curvatures(quadratic)
+    return ((sigma_f2 / lp) * (ca.dot(k, wp) - ca.dot(krw, ru)) + a_p * p,
+            (sigma_f2 / lq) * (ca.dot(k, wq) - ca.dot(krw, rv)) + a_q * q)
 
 
 def rff_h(p: ca.SX, q: ca.SX, omega: np.ndarray, phase: np.ndarray, coef: np.ndarray, amplitude: float) -> ca.SX:

@@ -57,6 +57,7 @@ from ._field_gp import FieldGP, FieldGPConfig
 __all__ = ["GPdPHS", "GPdPHSConfig", "DerivativeData", "save_model", "load_model"]
 
 DampingChoice = Literal["auto", "viscous", "structural"]
+PriorMean = Literal["linear-string", "zero"]
 _NOISE_NAMES = ("log_n_qt", "log_n_pt", "log_n_v")
 
 
@@ -80,6 +81,14 @@ class GPdPHSConfig:
         Fraction of the length left out of the derivative data at each end (0 uses the whole span). The
         operator rows are local, so they hold on any sub-interval; leaving the ends out helps when the
         observed ends are not the true clamps (tracked ends at the image border, say).
+    modal_share : float
+        Share of the field's variance kept in the derivative data: they are taken from the field GP's
+        posterior reconstructed in the fewest sine modes of the fixed-end span carrying this share
+        (1.0 keeps the pointwise posterior). Why: the SE time kernel shrinks the accelerations of the
+        weak higher modes much more than their curvatures (their frequencies lie where its spectrum
+        is small), and that mismatch biases the learned stiffness low, by 10-20 % on the shared
+        recordings. The modes left out carry well under 1 % of the motion there (the first two carry
+        99.8 to 99.9 %), and the learned density, being local, applies to every mode of the forecast.
     edge_frames : int
         Frames skipped at each end of the training window, where the field GP's derivatives are least
         certain.
@@ -89,19 +98,28 @@ class GPdPHSConfig:
         Random Fourier features per pathwise sample.
     jitter : float
         Relative jitter added to the Gram diagonal.
+    prior_mean : {"linear-string", "zero"}
+        Prior mean of ``h``. ``"linear-string"``: ``p^2 / 2 + T q^2 / 2`` with the tension ``T > 0`` a
+        hyperparameter learned by the marginal likelihood with the others, so the GP models the
+        departure from a linear string and, away from the data, the density falls back to the linear
+        string instead of to zero stress (an SE GP reverts to its mean outside the visited region, and
+        a forecast or a clamped end regularly visits strains the training data did not). ``"zero"``: the
+        plain zero-mean GP.
     field_gp : FieldGPConfig
         Options of the field GP that supplies the derivative data.
     """
 
     damping: DampingChoice = "auto"
-    n_slices: int = 20
-    n_opt_slices: int = 10
+    n_slices: int = 30
+    n_opt_slices: int = 15
     n_nodes: int = 30
     edge_frames: int = 3
     end_margin: float = 0.0
+    modal_share: float = 0.995
     max_iter: int = 200
     n_features: int = 500
     jitter: float = 1e-8
+    prior_mean: PriorMean = "linear-string"
     field_gp: FieldGPConfig = FieldGPConfig()
 
     def __post_init__(self) -> None:
@@ -113,6 +131,8 @@ class GPdPHSConfig:
             raise ConfigError(f"`n_opt_slices` must be >= 2; got {self.n_opt_slices}.")
         if self.n_nodes < 5:
             raise ConfigError(f"`n_nodes` must be >= 5 (central differences need interior nodes); got {self.n_nodes}.")
+        if not (0.0 < self.modal_share <= 1.0):
+            raise ConfigError(f"`modal_share` must be in (0, 1]; got {self.modal_share}.")
         if not (0.0 <= self.end_margin < 0.5):
             raise ConfigError(f"`end_margin` must be in [0, 0.5); got {self.end_margin}.")
         if self.edge_frames < 0:
@@ -121,6 +141,8 @@ class GPdPHSConfig:
             raise ConfigError(f"`max_iter` must be >= 1; got {self.max_iter}.")
         if self.n_features < 10:
             raise ConfigError(f"`n_features` must be >= 10; got {self.n_features}.")
+        if self.prior_mean not in ("linear-string", "zero"):
+            raise ConfigError(f"`prior_mean` must be 'linear-string' or 'zero'; got {self.prior_mean!r}.")
         if not (0 <= self.jitter < 1e-2):
             raise ConfigError(f"`jitter` must be in [0, 1e-2); got {self.jitter}.")
 
@@ -143,13 +165,36 @@ class DerivativeData:
     var_q_t: np.ndarray
     var_p: np.ndarray
 
+    n_modes: int | None = None
+
     @classmethod
-    def from_field_gp(cls, gp: FieldGP, t: np.ndarray, z: np.ndarray) -> DerivativeData:
+    def from_field_gp(cls, gp: FieldGP, t: np.ndarray, z: np.ndarray, *, span: tuple[float, float] | None = None,
+                      modal_share: float = 1.0) -> DerivativeData:
+        """Derivative data at the times ``t`` and positions ``z``.
+
+        With ``modal_share < 1`` the means are those of the field GP's posterior reconstructed in the
+        fewest sine modes ``sin(n pi (z - a) / (b - a))`` of the fixed-end ``span = (a, b)`` that carry
+        ``modal_share`` of its variance at the times ``t`` (see :class:`GPdPHSConfig`); the variances
+        stay the field GP's own.
+        """
         p, var_p = gp.predict_grid(t, z, dt=1, return_var=True)
-        q = gp.predict_grid(t, z, dz=1)
         p_t, var_p_t = gp.predict_grid(t, z, dt=2, return_var=True)
         q_t, var_q_t = gp.predict_grid(t, z, dt=1, dz=1, return_var=True)
-        return cls(t=t, z=z, p=p, q=q, p_t=p_t, q_t=q_t, var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p)
+        if modal_share >= 1.0 or span is None:
+            q = gp.predict_grid(t, z, dz=1)
+            return cls(t=t, z=z, p=p, q=q, p_t=p_t, q_t=q_t, var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p)
+        a, b = span
+        z_fit = np.linspace(z[0], z[-1], 4 * z.size)  # where the field GP interpolates
+        k = np.arange(1, z.size // 2 + 1) * np.pi / (b - a)
+        pinv = np.linalg.pinv(np.sin(np.outer(z_fit - a, k)))
+        coef = {o: gp.predict_grid(t, z_fit, dt=o) @ pinv.T for o in (0, 1, 2)}  # (slices, modes)
+        share = np.cumsum(np.sum(coef[0] ** 2, axis=0)) / np.sum(coef[0] ** 2)
+        n = int(np.searchsorted(share, modal_share) + 1)
+        phi = np.sin(np.outer(z - a, k[:n]))
+        dphi = np.cos(np.outer(z - a, k[:n])) * k[:n]
+        c0, c1, c2 = (coef[o][:, :n] for o in (0, 1, 2))
+        return cls(t=t, z=z, p=c1 @ phi.T, q=c0 @ dphi.T, p_t=c2 @ phi.T, q_t=c1 @ dphi.T,
+                   var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p, n_modes=n)
 
 
 def _grad_gram(X: np.ndarray, sf2: float, lengthscales: np.ndarray, parts: bool = False):
@@ -192,6 +237,21 @@ def _operators(n_nodes: int, dz: float, damping: str) -> tuple[np.ndarray, np.nd
         else:
             S[r, j - 1], S[r, j], S[r, j + 1] = 1.0 / dz**2, -2.0 / dz**2, 1.0 / dz**2
     return D, S
+
+
+def _measured(field: DeflectionField) -> DeflectionField:
+    """The field with the columns that are identically zero masked out.
+
+    Such columns are fixed ends put in by construction (the deflection is measured from the chord
+    through them, or ``import_points(..., ends="fit")`` places the clamps beyond the tracked span): a
+    boundary condition, not a measurement. Fitted as observations they contradict the frame noise
+    (which they would show as exactly zero at the ends) and bias the strain next to the ends, which the
+    forecast is most sensitive to: on the shared recordings the learned tension drops by half.
+    """
+    pinned = np.all(np.where(field.mask, field.s == 0.0, True), axis=0) & field.mask.any(axis=0)
+    if not pinned.any() or pinned.all():
+        return field
+    return field.replace(mask=field.mask & ~pinned[None, :])
 
 
 class GPdPHS:
@@ -251,15 +311,17 @@ class GPdPHS:
                 f"GP-dPHS needs more frames than {field.n_frames} for {cfg.n_slices} slices with "
                 f"{cfg.edge_frames} edge frames; give more training frames or lower `n_slices`."
             )
-        self.field_gp_ = field_gp if field_gp is not None else FieldGP(cfg.field_gp).fit(field)
+        measured = _measured(field)
+        self.field_gp_ = field_gp if field_gp is not None else FieldGP(cfg.field_gp).fit(measured)
         self.length_ = field.length
         self.z0_ = float(field.z[0])
         e = cfg.edge_frames
         t_sl = np.linspace(field.t[e], field.t[field.n_frames - 1 - e], cfg.n_slices)
         margin = cfg.end_margin * field.length
-        seen = field.z[field.mask.any(axis=0)]  # derivative data only where the field GP interpolates
+        seen = field.z[measured.mask.any(axis=0)]  # derivative data only where the field GP interpolates
         z_n = np.linspace(max(field.z[0] + margin, seen[0]), min(field.z[-1] - margin, seen[-1]), cfg.n_nodes)
-        self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n)
+        self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n, span=(field.z[0], field.z[-1]),
+                                                  modal_share=cfg.modal_share)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         fits = {s: self._fit_structure(s) for s in structures}
         self.evidence_ = {s: {"nll": f["nll"], "c": f["c"]} for s, f in fits.items()}
@@ -305,7 +367,11 @@ class GPdPHS:
         var = np.concatenate([d.var_q_t[slices, 1:-1].ravel(), d.var_p_t[slices, 1:-1].ravel(),
                               d.var_p[slices].ravel(), [0.0]])
         groups = np.repeat([0, 1, 2, 3], [s * ni, s * ni, s * n, 1])
-        return {"M0": M0, "M1": M1, "X": X, "y": y, "var": var, "groups": groups}
+        # Prior-mean gradients at the data points, interleaved like g: (p, 0) and (0, q), so that the
+        # mean gradient is mp + T mq.
+        mp = np.stack([X[:, 0], np.zeros(len(X))], axis=1).ravel()
+        mq = np.stack([np.zeros(len(X)), X[:, 1]], axis=1).ravel()
+        return {"M0": M0, "M1": M1, "X": X, "y": y, "var": var, "groups": groups, "mp": mp, "mq": mq}
 
     def _initial(self, des: dict) -> np.ndarray:
         # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
@@ -315,18 +381,25 @@ class GPdPHS:
         sp, sq = X.std(axis=0) + 1e-12
         lp, lq = 3 * sp, 3 * sq
         noise = [math.log(1e-3 * np.var(y[groups == g]) + 1e-30) for g in range(3)]
-        return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0])
+        # Tension to start: least squares of the momentum balance p_t = T D q + const (zero damping).
+        Dq = np.asarray(des["M0"] @ des["mq"])[groups == 1]
+        pt = y[groups == 1] - y[groups == 1].mean()
+        t0 = float(pt @ (Dq - Dq.mean()) / max(float((Dq - Dq.mean()) @ (Dq - Dq.mean())), 1e-30))
+        log_t = math.log(t0) if t0 > 0 else 0.0
+        return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0, log_t])
 
     def _nll(self, theta: np.ndarray, des: dict, with_grad: bool = True) -> tuple[float, np.ndarray] | dict:
         """Negative log marginal likelihood and its analytic gradient in ``theta``.
 
-        ``theta = (log sigma_f2, log l_p, log l_q, log c, log n_qt, log n_pt, log n_v, g)``. With
+        ``theta = (log sigma_f2, log l_p, log l_q, log c, log n_qt, log n_pt, log n_v, g, log T)``; ``T``
+        (the prior-mean tension) is used only with ``des["prior"]``. With
         ``W = C^-1 - alpha alpha^T`` every kernel derivative is ``0.5 tr(W dC)``, and since
         ``C = M K M^T + Sigma`` that is a sum over ``G = M^T W M`` times ``dK`` elementwise.
         """
         sf2, lp, lq, c = np.exp(theta[:4])
         noise = np.exp(theta[4:7])
         g = theta[7]
+        tension = math.exp(theta[8]) if des["prior"] else 0.0
         X, groups = des["X"], des["groups"]
         M = des["M0"] + c * des["M1"]
         K, (B, k, r, lr, lam) = _grad_gram(X, sf2, np.array([lp, lq]), parts=True)
@@ -335,7 +408,8 @@ class GPdPHS:
         C = np.asarray((M @ MK.T).T)
         C = 0.5 * (C + C.T)
         C[np.diag_indices_from(C)] += des["var"] + np.append(noise, des["gauge_var"])[groups] + des["jitter"]
-        resid = des["y"] - np.where(groups == 1, -g, 0.0)
+        m_grad = des["mp"] + tension * des["mq"] if des["prior"] else np.zeros(2 * n)
+        resid = des["y"] - np.where(groups == 1, -g, 0.0) - M @ m_grad
         try:
             L = np.linalg.cholesky(C)
         except np.linalg.LinAlgError:
@@ -343,7 +417,8 @@ class GPdPHS:
         alpha = cho_solve((L, True), resid)
         nll = 0.5 * resid @ alpha + np.log(np.diag(L)).sum() + 0.5 * resid.size * math.log(2 * math.pi)
         if not with_grad:
-            return {"ok": True, "nll": float(nll), "C": C, "L": L, "alpha": alpha, "M": M, "K": K}
+            return {"ok": True, "nll": float(nll), "C": C, "L": L, "alpha": alpha, "M": M, "K": K,
+                    "resid": resid, "tension": tension}
         W = cho_solve((L, True), np.eye(C.shape[0])) - np.outer(alpha, alpha)
         MtW = np.asarray(M.T @ W)
         G = np.asarray((M.T @ MtW.T).T)  # M^T W M
@@ -366,6 +441,9 @@ class GPdPHS:
         for gi in range(3):  # group 3 (the gauge) has a fixed noise level
             grad[4 + gi] = 0.5 * noise[gi] * diagW[groups == gi].sum()
         grad[7] = alpha[groups == 1].sum()
+        if des["prior"]:  # the mean enters the residual: d nll = alpha^T d resid
+            grad[3] -= c * alpha @ (des["M1"] @ m_grad)
+            grad[8] = -tension * alpha @ (M @ des["mq"])
         return float(nll), grad
 
     def _fit_structure(self, damping: str) -> dict:
@@ -373,14 +451,17 @@ class GPdPHS:
         opt_slices = np.unique(np.linspace(0, n_s - 1, min(self.config.n_opt_slices, n_s)).round().astype(int))
         des = self._design(damping, opt_slices)
         des["jitter"] = 0.0
+        des["prior"] = self.config.prior_mean == "linear-string"
         # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
         des["gauge_var"] = 1e-6 * float(np.var(self.data_.q)) * float(np.var(des["y"][des["groups"] == 1]) + 1e-30)
         theta0 = self._initial(des)
         # Jitter relative to the prior data variance at the start, then held fixed so the gradient is exact.
         probe = self._nll(theta0, {**des, "jitter": 0.0}, with_grad=False)
         des["jitter"] = self.config.jitter * float(np.mean(np.diag(probe["C"]))) if probe["ok"] else 1e-8
-        lo = theta0 + np.array([-12, -4, -4, -16, -25, -25, -25, -np.inf])
-        hi = theta0 + np.array([12, 4, 4, 16, 8, 8, 8, np.inf])
+        lo = theta0 + np.array([-12, -4, -4, -16, -25, -25, -25, -np.inf, -6])
+        hi = theta0 + np.array([12, 4, 4, 16, 8, 8, 8, np.inf, 6])
+        if not des["prior"]:
+            lo[8] = hi[8] = theta0[8]
         lo[3], hi[3] = math.log(1e-8), math.log(1e3)
         res = minimize(self._nll, theta0, args=(des,), jac=True, method="L-BFGS-B",
                        bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
@@ -388,6 +469,7 @@ class GPdPHS:
         full = self._design(damping, np.arange(n_s))
         full["jitter"] = des["jitter"]
         full["gauge_var"] = des["gauge_var"]
+        full["prior"] = des["prior"]
         post = self._nll(theta, full, with_grad=False)
         if not post["ok"]:
             raise DataError("GP-dPHS posterior is numerically singular; raise `jitter` or use fewer slices.")
@@ -401,17 +483,23 @@ class GPdPHS:
         self.lengthscales_ = (float(np.exp(th[1])), float(np.exp(th[2])))
         self.noise_var_ = tuple(float(v) for v in np.exp(th[4:7]))
         self.force_ = float(-th[7])
+        post = fit["post"]
+        self.prior_tension_ = float(post["tension"])
         self.nll_ = fit["nll"]
         self.jitter_ = float(fit["jitter"])
-        post = fit["post"]
         self._M = post["M"].toarray()
         self._X = fit["X"]
-        self._y = fit["y"] - np.where(fit["groups"] == 1, th[7] * -1.0, 0.0)
+        self._y = post["resid"]  # data minus body force and prior mean: what the GP residual explains
         self._noise_diag = fit["var"] + np.append(self.noise_var_, fit["gauge_var"])[fit["groups"]]
         self._L = post["L"]
         beta = (self._M.T @ post["alpha"]).reshape(-1, 2)
         self.mean_ = SEGradientExpansion(centres=self._X.copy(), weights=beta,
-                                         lengthscales=np.array(self.lengthscales_), sigma_f2=self.sigma_f2_)
+                                         lengthscales=np.array(self.lengthscales_), sigma_f2=self.sigma_f2_,
+                                         quadratic=self._quadratic())
+
+    def _quadratic(self) -> np.ndarray:
+        """Curvatures ``(a_p, a_q)`` of the prior mean (zero for the zero-mean GP)."""
+        return np.array([1.0, self.prior_tension_]) if self.prior_tension_ > 0 else np.zeros(2)
 
     def _solve(self, b: np.ndarray) -> np.ndarray:
         return cho_solve((self._L, True), b)
@@ -486,7 +574,7 @@ class GPdPHS:
             eps = rng.standard_normal(self._y.size) * np.sqrt(self._noise_diag)
             w = self._M.T @ self._solve(self._y - eps - self._M @ g0.ravel())
             corr = SEGradientExpansion(centres=self._X.copy(), weights=w.reshape(-1, 2),
-                                       lengthscales=ls.copy(), sigma_f2=self.sigma_f2_)
+                                       lengthscales=ls.copy(), sigma_f2=self.sigma_f2_, quadratic=self._quadratic())
             out.append(SampleDensity(prior=prior, correction=corr))
         return out
 
@@ -499,7 +587,7 @@ class GPdPHS:
 
 # ---------------------------------------------------------------------- model files
 MODEL_SCHEMA = "piml-casadi/gp-dphs"
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: quadratic prior mean (prior_tension)
 
 
 def _triplets(A: sparse.spmatrix) -> np.ndarray:
@@ -518,6 +606,7 @@ def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict 
     meta = {
         "schema": MODEL_SCHEMA, "version": MODEL_VERSION,
         "damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
+        "prior_tension": model.prior_tension_,
         "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
         "noise_var": list(model.noise_var_), "nll": model.nll_, "evidence": model.evidence_,
         "jitter": model.jitter_,
@@ -565,6 +654,7 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
         model.damping_ = meta["damping"]
         model.c_ = float(meta["c"])
         model.force_ = float(meta["force"])
+        model.prior_tension_ = float(meta["prior_tension"])
         model.length_ = float(meta["length"])
         model.sigma_f2_ = float(meta["sigma_f2"])
         model.lengthscales_ = tuple(float(v) for v in meta["lengthscales"])
@@ -590,5 +680,6 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
         except np.linalg.LinAlgError:
             raise ModelFileError(f"`{path}`: the stored posterior is not positive definite.") from None
     model.mean_ = SEGradientExpansion(centres=model._X.copy(), weights=arrays["weights"],
-                                      lengthscales=np.asarray(model.lengthscales_), sigma_f2=model.sigma_f2_)
+                                      lengthscales=np.asarray(model.lengthscales_), sigma_f2=model.sigma_f2_,
+                                      quadratic=model._quadratic())
     return model

@@ -16,6 +16,7 @@ and gradient data, the posterior mean of ``h`` is the *gradient-kernel expansion
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,10 @@ def _as_points(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, tuple[int, ...
 
 @dataclass(frozen=True, eq=False)
 class SEGradientExpansion:
-    """``h(x) = sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i`` with an SE kernel on ``x = (p, q)``.
+    """``h(x) = (a_p p^2 + a_q q^2) / 2 + sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i``, SE kernel on ``x = (p, q)``.
+
+    The quadratic part is the GP's prior mean (a linear string, ``a_p = 1`` for unit mass density and
+    ``a_q`` the learned tension); it is zero for a zero-mean GP.
 
     Attributes
     ----------
@@ -42,12 +46,15 @@ class SEGradientExpansion:
         SE length scales ``(l_p, l_q)``; ``Lambda = diag(l^2)``.
     sigma_f2 : float
         SE signal variance.
+    quadratic : ndarray (2,)
+        Curvatures ``(a_p, a_q)`` of the quadratic prior mean.
     """
 
     centres: np.ndarray
     weights: np.ndarray
     lengthscales: np.ndarray
     sigma_f2: float
+    quadratic: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2))
 
     def _terms(self, x: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
         inv_l2 = 1.0 / np.asarray(self.lengthscales, dtype=float) ** 2
@@ -62,7 +69,8 @@ class SEGradientExpansion:
             val[a : a + chunk] = np.einsum("mn,mn->m", k, rw)
             # d/dx [k r^T L^-1 w] = k (L^-1 w - L^-1 r (r^T L^-1 w))
             grad[a : a + chunk] = np.einsum("mn,nd->md", k, w_scaled) - inv_l2 * np.einsum("mn,mnd->md", k * rw, r)
-        return val, grad
+        quad = np.asarray(self.quadratic, dtype=float)
+        return val + 0.5 * (x * x) @ quad, grad + x * quad
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Energy density at each ``(p, q)`` (broadcast), up to the unobservable constant."""

@@ -1,12 +1,22 @@
 """A Gaussian process on the deflection field s(t, z) with closed-form derivative posteriors.
 
-ARD squared-exponential kernel ``k = sigma_f2 exp(-dt^2 / 2 l_t^2 - dz^2 / 2 l_z^2)`` plus white noise,
-hyperparameters by maximising the marginal likelihood (L-BFGS in log space). The posterior mean and
-variance of any mixed derivative ``d^a/dt^a d^b/dz^b s`` come from the derivative kernels
-(:mod:`._se`), never from finite differences of a gridded prediction.
+ARD squared-exponential kernel ``k = sigma_f2 exp(-dt^2 / 2 l_t^2 - dz^2 / 2 l_z^2)`` plus two noise
+terms, hyperparameters by maximising the marginal likelihood (L-BFGS in log space):
 
-When the field is complete (no masked entry) the Gram matrix is a Kronecker product
-``K_t (x) K_z`` and everything runs on the eigendecompositions of the two small factors: a 160 x 20
+- white noise ``sigma_n2`` per observation (tracking noise of single points);
+- *frame noise* ``sigma_w2 delta(t, t') exp(-dz^2 / 2 l_z^2)``: an error shared by all points of one frame
+  and smooth along the obstacle, white in time. Camera shake, a whole-curve tracking offset and frame
+  timing jitter (an error ``s_t(t, z) dt_k`` in frame ``k``) all look like this. Without it the only way
+  for the GP to explain a frame-to-frame jitter of the whole curve is a time length scale of about one
+  frame, which makes every time derivative noise; on the shared recordings that optimum wins.
+
+The frame noise only enters the covariance of the observations; the posterior of ``s`` and its
+derivatives is that of the smooth signal. The posterior mean and variance of any mixed derivative
+``d^a/dt^a d^b/dz^b s`` come from the derivative kernels (:mod:`._se`), never from finite differences
+of a gridded prediction.
+
+When the field is complete (no masked entry) the Gram matrix is ``(K_t + sigma_w2 I) (x) K_z`` plus
+white noise, and everything runs on the eigendecompositions of the two small factors: a 160 x 20
 recording costs two eigendecompositions of 160 x 160 and 20 x 20 instead of a Cholesky of 3200 x 3200.
 With masked entries the exact dense path (Cholesky on the valid entries) is used.
 """
@@ -39,11 +49,14 @@ class FieldGPConfig:
         thinned in time, since an exact Cholesky of more costs seconds per likelihood evaluation.
     min_noise_ratio : float
         Lower bound of the noise variance relative to the data variance (keeps the problem well posed).
+    frame_noise : bool
+        Learn the frame noise (see the module notes); False fits white noise only.
     """
 
     max_iter: int = 200
     max_dense: int = 2500
     min_noise_ratio: float = 1e-6
+    frame_noise: bool = True
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -70,6 +83,8 @@ class FieldGP:
         Signal variance [m^2].
     noise_var_ : float
         Observation noise variance [m^2].
+    frame_noise_var_ : float
+        Variance of the frame noise [m^2] (see the module notes).
     log_marginal_likelihood_ : float
         Log evidence at the optimum.
     """
@@ -86,7 +101,8 @@ class FieldGP:
         field : DeflectionField
             Observations.
         hyperparameters : dict, optional
-            ``{"lengthscales": (l_t, l_z), "sigma_f2": ..., "noise_var": ...}`` to skip the optimisation.
+            ``{"lengthscales": (l_t, l_z), "sigma_f2": ..., "noise_var": ..., "frame_noise_var": ...}``
+            to skip the optimisation (``frame_noise_var`` may be left out: no frame noise).
 
         Returns
         -------
@@ -125,14 +141,17 @@ class FieldGP:
         if hyperparameters is None:
             theta0 = self._initial_theta(field, var_y)
             lo = np.log([1e-4 * max(field.duration, 1e-3), 1e-3 * field.length, 1e-6 * var_y,
-                         self.config.min_noise_ratio * var_y])
-            hi = np.log([10 * max(field.duration, 1e-3), 10 * field.length, 1e3 * var_y, var_y])
+                         self.config.min_noise_ratio * var_y, self.config.min_noise_ratio * var_y])
+            hi = np.log([10 * max(field.duration, 1e-3), 10 * field.length, 1e3 * var_y, var_y, var_y])
+            if not self.config.frame_noise:
+                lo[4] = hi[4] = theta0[4] = np.log(1e-300)
             res = minimize(self._nll, np.clip(theta0, lo, hi), method="L-BFGS-B",
                            bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
             theta = res.x
         else:
             lt, lz = hyperparameters["lengthscales"]
-            theta = np.log([lt, lz, hyperparameters["sigma_f2"], hyperparameters["noise_var"]])
+            theta = np.log([lt, lz, hyperparameters["sigma_f2"], hyperparameters["noise_var"],
+                            max(float(hyperparameters.get("frame_noise_var", 0.0)), 1e-300)])
         self._condition(theta)
         self.log_marginal_likelihood_ = -float(self._nll(theta))
         return self
@@ -146,21 +165,26 @@ class FieldGP:
         freqs = np.fft.rfftfreq(field.n_frames, dt)
         f_dom = freqs[1 + int(np.argmax(spec[1:]))] if spec.size > 1 else 1.0 / max(field.duration, dt)
         lt = 1.0 / (6.0 * max(f_dom, 1e-6))
-        return np.log([lt, field.length / 4, var_y, 1e-2 * var_y])
+        return np.log([lt, field.length / 4, var_y, 1e-2 * var_y, 1e-2 * var_y])
 
-    def _factors(self, theta: np.ndarray) -> tuple[float, float, float, float]:
-        lt, lz, sf2, sn2 = np.exp(theta)
-        return float(lt), float(lz), float(sf2), float(sn2)
+    def _factors(self, theta: np.ndarray) -> tuple[float, float, float, float, float]:
+        lt, lz, sf2, sn2, sw2 = np.exp(theta)
+        return float(lt), float(lz), float(sf2), float(sn2), float(sw2)
+
+    def _kron_spectrum(self, lt: float, lz: float, sf2: float, sn2: float, sw2: float):
+        """Eigenvectors of both factors and the eigenvalues ``D`` of the Gram matrix (complete grid)."""
+        lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
+        lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
+        D = (np.clip(lam_t, 0, None) + sw2)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
+        return Qt, Qz, D
 
     def _nll(self, theta: np.ndarray) -> float:
-        lt, lz, sf2, sn2 = self._factors(theta)
+        hyp = self._factors(theta)
         if self.complete_:
-            lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
-            lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
-            D = np.clip(lam_t, 0, None)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
+            Qt, Qz, D = self._kron_spectrum(*hyp)
             Yt = Qt.T @ self._y @ Qz
             return float(0.5 * np.sum(Yt**2 / D) + 0.5 * np.sum(np.log(D)) + 0.5 * D.size * np.log(2 * np.pi))
-        K, yv = self._dense_gram(lt, lz, sf2, sn2)
+        K, yv = self._dense_gram(*hyp)
         try:
             L = np.linalg.cholesky(K)
         except np.linalg.LinAlgError:
@@ -172,25 +196,26 @@ class FieldGP:
         ti, zi = np.nonzero(self._mask)
         return self._t[ti], self._z[zi], self._y[ti, zi]
 
-    def _dense_gram(self, lt: float, lz: float, sf2: float, sn2: float) -> tuple[np.ndarray, np.ndarray]:
+    def _dense_gram(self, lt: float, lz: float, sf2: float, sn2: float, sw2: float) -> tuple[np.ndarray, np.ndarray]:
         tv, zv, yv = self._valid_points()
-        K = sf2 * se_factor(tv, tv, lt) * se_factor(zv, zv, lz)
+        same_frame = tv[:, None] == tv[None, :]
+        K = (sf2 * se_factor(tv, tv, lt) + sw2 * same_frame) * se_factor(zv, zv, lz)
         K[np.diag_indices_from(K)] += sn2
         return K, yv
 
     def _condition(self, theta: np.ndarray) -> None:
-        lt, lz, sf2, sn2 = self._factors(theta)
+        hyp = self._factors(theta)
+        lt, lz, sf2, sn2, sw2 = hyp
         self.lengthscales_ = (lt, lz)
         self.sigma_f2_ = sf2
         self.noise_var_ = sn2
+        self.frame_noise_var_ = sw2
         if self.complete_:
-            lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
-            lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
-            D = np.clip(lam_t, 0, None)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
+            Qt, Qz, D = self._kron_spectrum(*hyp)
             self._Qt, self._Qz, self._W = Qt, Qz, 1.0 / D
             self._alpha = Qt @ ((Qt.T @ self._y @ Qz) * self._W) @ Qz.T  # (nt, nz)
         else:
-            K, yv = self._dense_gram(lt, lz, sf2, sn2)
+            K, yv = self._dense_gram(*hyp)
             self._L = np.linalg.cholesky(K)
             self._alpha_v = np.linalg.solve(self._L.T, np.linalg.solve(self._L, yv))
 
