@@ -135,11 +135,11 @@ def _run(field, source: str, args) -> dict:
         f_c = ca.external("forecast", lib)
         rhs_c = ca.external("rhs", lib)
         f_sx = ex["forecast"]
-        mean_c, std_c = (np.array(a) for a in f_c(x0))
-        mean_sx, std_sx = (np.array(a) for a in f_sx(x0))
+        mean_c, std_c = (np.array(a) for a in f_c(x0, 0))
+        mean_sx, std_sx = (np.array(a) for a in f_sx(x0, 0))
         times = {
-            "forecast_casadi_vm": _median_time(lambda: f_sx(x0), max(3, args.repeats // 4)),
-            "forecast_c": _median_time(lambda: f_c(x0), args.repeats),
+            "forecast_casadi_vm": _median_time(lambda: f_sx(x0, 0), max(3, args.repeats // 4)),
+            "forecast_c": _median_time(lambda: f_c(x0, 0), args.repeats),
             "forecast_package_scipy": _median_time(
                 lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats, False),
             "forecast_numpy_rk4": _median_time(

@@ -3,11 +3,13 @@
 Run: ``.venv/bin/python benchmarks/forecast_accuracy.py`` (a few minutes on 2 cores).
 
 Cases: both shared recordings (frames 102 to 300, 20 points, frames that repeat the previous one masked)
-and a simulated nonlinear string (199 frames at 226 fps, 20 points, 2 mm noise, seed 0). Two more cases
-import the recordings with ``ends="fit"`` (clamps where the fitted fundamental vanishes, outside the
-image) and run the point-forecast methods only (``FIT_ENDS_METHODS``). Each method is
-fitted on the first 80 % of the frames and forecasts the remaining 20 % causally; NMSE is against the raw
-observations, coverage is the fraction of test observations inside the 2-sigma predictive band.
+imported as ``piml-casadi evaluate`` does, with ``ends="fit"`` (the clamps where the fitted fundamental
+vanishes: the spring is clamped 70 to 160 px outside the image, and the tracked ends at the border move
+with it), and a simulated nonlinear string (199 frames at 226 fps, 20 points, 2 mm noise, seed 0). Two
+more cases import the recordings with the tracked ends as the fixed ends (``ends="recording"``, which
+makes every fixed-end model wrong near the ends) for comparison. Each method is fitted on the first 80 %
+of the frames and forecasts the remaining 20 % causally; NMSE is against the raw observations, coverage
+is the fraction of test observations inside the 2-sigma predictive band.
 
 Writes ``benchmarks/results/forecast_accuracy.json`` and one PNG per case, and prints a table with the
 issue's targets (GP-dPHS NMSE <= 0.02 and below every baseline, coverage in [0.90, 0.99], fit plus
@@ -33,7 +35,6 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 METHODS = ("gp-dphs", "gp-dphs-mean", "linear-wave", "vanilla-gp", "dmd")
 BASELINES = ("linear-wave", "vanilla-gp", "dmd")
-FIT_ENDS_METHODS = ("gp-dphs-mean", "linear-wave", "dmd")
 
 
 def cases() -> dict:
@@ -42,9 +43,9 @@ def cases() -> dict:
     for name in ("rightdown", "leftdown"):
         path = data / f"{name}.mat"
         if path.is_file():
-            out[name] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True)
-            out[f"{name}-fit-ends"] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True,
-                                                     ends="fit")
+            out[name] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True, ends="fit")
+            out[f"{name}-recording-ends"] = import_points(path, frames=(102, 301), n_points=20,
+                                                          mask_repeated=True, ends="recording")
         else:
             print(f"skipping {name}: {path} not found (set PIML_SHARED_DIR)", file=sys.stderr)
     out["sim-string"] = simulate_string(StringConfig(n_points=20, duration=199 / 226, noise_std=0.002, seed=0)).field
@@ -58,12 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"protocol": "frames 102:301, 20 points, train 0.8, repeated frames masked; NMSE vs raw observations",
+    report = {"protocol": "frames 102:301, 20 points, train 0.8, repeated frames masked, ends fit (and recording, "
+                          "for comparison); NMSE vs raw observations",
               "cases": {}}
     rows = []
     for name, field in cases().items():
-        methods = FIT_ENDS_METHODS if name.endswith("-fit-ends") else METHODS
-        res = evaluate(field, train_frac=0.8, methods=methods, seed=args.seed,
+        res = evaluate(field, train_frac=0.8, methods=METHODS, seed=args.seed,
                        forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
                        progress=lambda m, name=name: print(f"{name}: {m} ...", file=sys.stderr, flush=True))
         js = res.to_json()
@@ -79,12 +80,12 @@ def main(argv: list[str] | None = None) -> int:
         report["cases"][name] = js
         for m, r in js["methods"].items():
             rows.append((name, m, r))
-    print(f"\n{'case':<20}{'method':<14}{'NMSE':>8}{'cov2sd':>8}{'fit s':>7}{'fc s':>7}  details")
+    print(f"\n{'case':<26}{'method':<14}{'NMSE':>8}{'cov2sd':>8}{'fit s':>7}{'fc s':>7}  details")
     for name, m, r in rows:
         cov = "-" if r["coverage_2sigma"] is None else f"{r['coverage_2sigma']:.3f}"
         det = ", ".join(f"{k}={r[k]:.4g}" if isinstance(r[k], float) else f"{k}={r[k]}"
                         for k in ("damping", "c", "tension") if k in r)
-        print(f"{name:<20}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
+        print(f"{name:<26}{m:<14}{r['nmse']:>8.4f}{cov:>8}{r['fit_s']:>7.1f}{r['forecast_s']:>7.1f}  {det}")
     for name, js in report["cases"].items():
         if js["targets"] is not None:
             print(f"{name}: targets {js['targets']}")

@@ -354,7 +354,8 @@ class GPdPHSForecaster:
         cfg = self.config
         self.model_ = GPdPHS(cfg.model).fit(train)
         fg = self.model_.field_gp_
-        self.hyper_ = {"lengthscales": fg.lengthscales_, "sigma_f2": fg.sigma_f2_, "noise_var": fg.noise_var_}
+        self.hyper_ = {"lengthscales": fg.lengthscales_, "sigma_f2": fg.sigma_f2_, "noise_var": fg.noise_var_,
+                       "frame_noise_var": fg.frame_noise_var_}
         self.omega_ = _dominant_omega(train)
         members = [self.model_.mean_] + list(self.model_.sample(cfg.n_samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
@@ -417,7 +418,7 @@ class GPdPHSForecaster:
             if t0 >= t_last - 1e-12 and np.allclose(times, t0 + self.dt * np.arange(1, self.horizon + 1), rtol=0,
                                                     atol=1e-9):
                 _, x0, var_s, var_v = self._state(history, at=t0)
-                mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(x0))
+                mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(x0, 0))
                 if np.all(np.isfinite(mean)) and np.all(np.isfinite(std_ens)):
                     var = std_ens**2 + self._variance_terms(var_s, var_v, times - t0)
                     var[[0, -1], :] = 0.0  # the fixed ends do not move

@@ -84,16 +84,20 @@ def coverage(forecast: Forecast, observed: DeflectionField, k: float = 2.0) -> f
     return float(np.mean(np.abs(observed.s[m] - forecast.mean[m]) <= k * sd[m]))
 
 
-def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig) -> Callable:
+def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig, cache: dict) -> Callable:
+    # gp-dphs and gp-dphs-mean forecast with one fitted model (fitted once, its fit time reported by both)
     def run(train: DeflectionField, test: DeflectionField) -> tuple[Forecast, float, float, dict]:
-        t0 = time.perf_counter()
-        model = GPdPHS(gp_config).fit(train)
+        if "model" not in cache:
+            t0 = time.perf_counter()
+            cache["model"] = GPdPHS(gp_config).fit(train)
+            cache["fit_s"] = time.perf_counter() - t0
+        model = cache["model"]
         t1 = time.perf_counter()
         fc = forecast_model(model, train, test.t, config=fc_config, mean_only=mean_only)
         extra = {"damping": model.damping_, "c": model.c_, "force": model.force_,
                  "prior_tension": model.prior_tension_,
                  "evidence": model.evidence_}
-        return fc, t1 - t0, time.perf_counter() - t1, extra
+        return fc, cache["fit_s"], time.perf_counter() - t1, extra
 
     return run
 
@@ -171,9 +175,10 @@ def evaluate(
     fc_cfg = forecast_config or ForecastConfig(seed=seed)
     lw_cfg = ForecastConfig(grid=fc_cfg.grid, state_window=fc_cfg.state_window, estimator=fc_cfg.estimator,
                             mhe_modes=fc_cfg.mhe_modes, seed=seed)
+    shared: dict = {}
     runners: dict[str, Callable] = {
-        "gp-dphs": _gp_dphs(False, gp_cfg, fc_cfg),
-        "gp-dphs-mean": _gp_dphs(True, gp_cfg, fc_cfg),
+        "gp-dphs": _gp_dphs(False, gp_cfg, fc_cfg, shared),
+        "gp-dphs-mean": _gp_dphs(True, gp_cfg, fc_cfg, shared),
         "linear-wave": _fitted(lambda: LinearWave(grid=fc_cfg.grid, config=lw_cfg),
                                lambda m: {"damping": m.damping_, "c": m.c_, "tension": m.tension_,
                                           "force": m.force_}),

@@ -92,8 +92,10 @@ def _np_rollout(pde, x0, dt, n):
     return np.array(out).T
 
 
-def _np_forecast(model, densities, x0, dt, n):
-    S = np.stack([_np_rollout(model.pde(GRID, density=d), x0, dt, n) for d in densities])
+def _np_forecast(model, densities, x0, dt, n, starts=None):
+    """Mean and std over the members; ``starts`` (n_state, K) gives each member its own initial state."""
+    x0s = [x0] * len(densities) if starts is None else list(starts.T)
+    S = np.stack([_np_rollout(model.pde(GRID, density=d), x, dt, n) for d, x in zip(densities, x0s)])
     return S.mean(axis=0), S.std(axis=0)
 
 
@@ -244,7 +246,7 @@ def test_parametric_weights_are_an_input(model):
 # ---------------------------------------------------------------------- forecast
 def test_forecast_equals_rk4_ensemble_of_its_densities(model, exported):
     x0 = _x0(model.pde(GRID))
-    mean, std = (_np(a) for a in exported["forecast"](x0))
+    mean, std = (_np(a) for a in exported["forecast"](x0, 0))
     assert mean.shape == std.shape == (GRID, HORIZON)
     ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON)
     scale = np.abs(ref_mean).max()
@@ -253,13 +255,28 @@ def test_forecast_equals_rk4_ensemble_of_its_densities(model, exported):
     assert np.all(std[0] == 0) and np.all(std[1:-1] > 0)
 
 
+def test_forecast_with_initial_state_uncertainty(model, exported):
+    # Member k starts from x0 + x0_chol xi_k with the draws fixed at export time.
+    x0 = _x0(model.pde(GRID))
+    chol = np.tril(np.random.default_rng(3).uniform(0, 2e-3, (x0.size, x0.size)))
+    mean, std = (_np(a) for a in exported["forecast"](x0, chol))
+    starts = x0[:, None] + chol @ exported.state_draws
+    ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON, starts=starts)
+    scale = np.abs(ref_mean).max()
+    assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
+    assert_allclose(std, ref_std, rtol=0, atol=1e-9 * scale)
+    # the state spread adds to the model spread
+    _, std0 = (_np(a) for a in exported["forecast"](x0, 0))
+    assert np.mean(std[1:-1]) > np.mean(std0[1:-1])
+
+
 def test_forecast_close_to_the_exact_samples(model, exported):
     """The Chebyshev samples against the exact pathwise samples they replace (the approximation)."""
     info = exported.manifest["forecast"]["approximation"]
     assert info["form"] == "chebyshev" and info["met"]
     assert max(info["rel_rms_grad_error_per_sample"]) <= 1e-6
     x0 = _x0(model.pde(GRID))
-    mean, std = (_np(a) for a in exported["forecast"](x0))
+    mean, std = (_np(a) for a in exported["forecast"](x0, 0))
     ref_mean, ref_std = _np_forecast(model, exported.exact_samples, x0, DT, HORIZON)
     # A relative gradient error of 1e-6 changes the dynamics by ~1e-6 relative; over 10 steps (well under
     # a period) the deflections differ by ~1e-6 of their size. 1e-4 leaves margin for the error maximum
@@ -272,7 +289,7 @@ def test_forecast_close_to_the_exact_samples(model, exported):
 def test_exact_sample_forecast_matches_reference(model):
     ex = export_functions(model, horizon=3, grid=GRID, samples=2, seed=1, sample_form="exact")
     x0 = _x0(model.pde(GRID), seed=2)
-    mean, std = (_np(a) for a in ex["forecast"](x0))
+    mean, std = (_np(a) for a in ex["forecast"](x0, 0))
     ref_mean, ref_std = _np_forecast(model, model.sample(2, seed=1), x0, DT, 3)
     scale = np.abs(ref_mean).max()
     assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
@@ -299,7 +316,7 @@ def test_chebyshev_fit_is_exact_for_polynomials():
 # ---------------------------------------------------------------------- deflection_at
 def test_deflection_at_interpolates_and_is_differentiable(model, exported):
     pde = model.pde(GRID)
-    mean, std = (_np(a) for a in exported["forecast"](_x0(pde)))
+    mean, std = (_np(a) for a in exported["forecast"](_x0(pde), 0))
     f = exported["deflection_at"]
     for j in (0, 5, GRID - 1):
         for k in (1, 4, HORIZON):
@@ -328,7 +345,7 @@ def test_deflection_at_world_coordinates(model):
 
 def test_opti_with_deflection_at_constraint_solves_with_ipopt(model, exported):
     pde = model.pde(GRID)
-    mean, std = (_np(a) for a in exported["forecast"](_x0(pde, amplitude=0.04)))
+    mean, std = (_np(a) for a in exported["forecast"](_x0(pde, amplitude=0.04), 0))
     f = exported["deflection_at"]
     opti = ca.Opti()
     z, y = opti.variable(), opti.variable()
@@ -357,7 +374,8 @@ def test_write_export_files_and_manifest(model, exported, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted([f"{n}.casadi" for n in FUNCTION_NAMES] + ["manifest.json"])
     assert man["model_hash"] == model_hash(model)
     fc = man["functions"]["forecast"]
-    assert fc["inputs"] == [{"name": "x0", "shape": [2 * GRID - 3, 1]}]
+    assert fc["inputs"] == [{"name": "x0", "shape": [2 * GRID - 3, 1]},
+                            {"name": "x0_chol", "shape": [2 * GRID - 3, 2 * GRID - 3]}]
     assert fc["outputs"] == [{"name": "mean", "shape": [GRID, HORIZON]}, {"name": "std", "shape": [GRID, HORIZON]}]
     assert man["graph_sizes"]["rhs"]["n_instructions"] > 0
     # the per-point SX graph rhs calls is far below the 20000-instruction budget
@@ -384,7 +402,7 @@ _CLIENT = textwrap.dedent('''
     data = dict(np.load(inp))
     res = {}
     for name, args in (("hamiltonian", ["p", "q"]), ("hamiltonian_var", ["p", "q"]), ("energy", ["x"]),
-                       ("rhs", ["x"]), ("step", ["x", "dt"]), ("rollout", ["x"]), ("forecast", ["x"]),
+                       ("rhs", ["x"]), ("step", ["x", "dt"]), ("rollout", ["x"]), ("forecast", ["x", "S"]),
                        ("deflection_at", ["z", "k", "A", "B"])):
         f = casadi.Function.load(d + "/" + name + ".casadi")
         vals = f(*[data[a] for a in args])
@@ -405,8 +423,9 @@ def test_round_trip_in_a_process_without_the_package_and_generated_c(model, expo
     pde = model.pde(GRID)
     x = _x0(pde)
     A = np.random.default_rng(8).uniform(-0.01, 0.01, (GRID, HORIZON))
+    S = np.tril(np.random.default_rng(9).uniform(0, 1e-3, (x.size, x.size)))  # x0_chol, a small covariance
     data = {"p": np.array(0.3), "q": np.array(-0.1), "x": x, "dt": np.array(0.002), "z": np.array(0.1),
-            "k": np.array(2.0), "A": A, "B": np.abs(A)}
+            "k": np.array(2.0), "A": A, "B": np.abs(A), "S": S}
     np.savez(tmp_path / "in.npz", **data)
     script = tmp_path / "client.py"
     script.write_text(_CLIENT)
@@ -416,7 +435,7 @@ def test_round_trip_in_a_process_without_the_package_and_generated_c(model, expo
     assert res.returncode == 0, res.stderr
     got = dict(np.load(tmp_path / "out.npz"))
     args = {"hamiltonian": ["p", "q"], "hamiltonian_var": ["p", "q"], "energy": ["x"], "rhs": ["x"],
-            "step": ["x", "dt"], "rollout": ["x"], "forecast": ["x"], "deflection_at": ["z", "k", "A", "B"]}
+            "step": ["x", "dt"], "rollout": ["x"], "forecast": ["x", "S"], "deflection_at": ["z", "k", "A", "B"]}
     for name, a in args.items():
         vals = exported[name](*[data[v] for v in a])
         vals = vals if isinstance(vals, tuple) else (vals,)
@@ -568,7 +587,7 @@ def test_members_leaving_the_fit_region_stay_bounded_and_match_reference(model, 
     x0 = _x0(model.pde(GRID), amplitude=0.3)  # strains well beyond the region the data visit
     _, q = model.pde(GRID).split_state(x0)
     assert np.abs(q).max() > q1
-    mean, std = (_np(a) for a in exported["forecast"](x0))
+    mean, std = (_np(a) for a in exported["forecast"](x0, 0))
     ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON)
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
     scale = np.abs(ref_mean).max()

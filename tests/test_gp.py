@@ -191,7 +191,7 @@ def test_recovery_on_the_string_simulator(model, sim):
     assert rel(eq, tq) < 0.05
     assert model.damping_ == "structural"
     # The 20 %. Damping is a few per cent of the acceleration, so c scatters most of all the
-    # learned values: over simulator seeds 1-4 the error was -16, -3, -4 and +17 % (seed 1 is this one).
+    # learned values: over simulator seeds 1-4 the error was -16, -5, -4 and +17 % (seed 1 is this one).
     assert abs(model.c_ - sim.config.c) / sim.config.c < 0.2
 
 

@@ -152,12 +152,16 @@ class ExportedModel:
         reference computations.
     exact_samples : list
         The exact pathwise samples they stand for.
+    state_draws : ndarray (n_state, K)
+        Fixed standard-normal draws ``xi_k``: member ``k`` of ``forecast`` starts from
+        ``x0 + x0_chol xi_k``.
     """
 
     functions: dict[str, ca.Function]
     manifest: dict[str, Any]
     samples: list = field(default_factory=list)
     exact_samples: list = field(default_factory=list)
+    state_draws: np.ndarray | None = None
 
     def __getitem__(self, name: str) -> ca.Function:
         return self.functions[name]
@@ -365,6 +369,11 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     fns["rollout"] = ca.Function("rollout", [x, *w_mx], [S_def], ["x0", *w_names], ["s"])
 
     # --- forecast: ensemble of sample densities ---------------------------------------------------
+    # Initial-state uncertainty: member k starts from x0 + x0_chol xi_k with draws fixed at export time
+    # (seeded), so nothing is sampled inside a solver; x0_chol = 0 (the default input) gives a known x0.
+    xi = np.random.default_rng([cfg.seed, 1]).standard_normal((n_state, K))
+    x0_chol = ca.MX.sym("x0_chol", n_state, n_state)
+    starts = ca.repmat(x, 1, K) + ca.mtimes(x0_chol, ca.DM(xi))  # (n_state, K)
     exact = model.sample(K, seed=cfg.seed)
     box = _region(model, cfg.region_margin)
     if cfg.sample_form == "chebyshev":
@@ -384,7 +393,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
         member = ca.Function("member", [x0m, cpm, cqm],
                              [_deflection(roll_acc(x0m, ca.repmat(cpm, 1, N), ca.repmat(cqm, 1, N)), M, pde.dz)])
         ens = member.map(K)
-        S_all = ens(ca.repmat(x, 1, K), ca.DM(Cp), ca.DM(Cq))  # (M, N K)
+        S_all = ens(starts, ca.DM(Cp), ca.DM(Cq))  # (M, N K)
         members = [S_all[:, k * N : (k + 1) * N] for k in range(K)]
         inner_sizes = {"step_sample": _graph_size(step_s), "rhs_sample": _graph_size(rhs_s)}
     else:
@@ -400,13 +409,13 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
             xk = ca.MX.sym("x", n_state)
             rk = ca.Function(f"rhs_{k}", [xk], [_rhs_from_grad(xk, gk, pde, [])])
             sk = ca.Function(f"step_{k}", [xk], [_rk4(rk, xk, cfg.dt)]).mapaccum(f"acc_{k}", N)
-            members.append(_deflection(sk(x), M, pde.dz))
+            members.append(_deflection(sk(starts[:, k]), M, pde.dz))
     mean = sum(members[1:], members[0]) / K
     var = sum(((mk - mean) ** 2 for mk in members[1:]), (members[0] - mean) ** 2) / K
     # The left end is fixed (deflection exactly 0): its std is 0, and sqrt is kept away from it so that
     # Jacobians of the forecast stay finite.
     std = ca.vertcat(ca.MX.zeros(1, N), ca.sqrt(var[1:, :]))
-    fns["forecast"] = ca.Function("forecast", [x], [mean, std], ["x0"], ["mean", "std"])
+    fns["forecast"] = ca.Function("forecast", [x, x0_chol], [mean, std], ["x0", "x0_chol"], ["mean", "std"])
 
     # --- deflection_at: sine interpolation in z, linear in the horizon step ----------------------
     Dst, kn = _sine_basis(M, pde.length)
@@ -424,7 +433,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
                                        ["z", "k", "mean", "std"], ["s_mean", "s_std", "point"])
 
     manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
-    return ExportedModel(functions=fns, manifest=manifest, samples=list(dens), exact_samples=exact)
+    return ExportedModel(functions=fns, manifest=manifest, samples=list(dens), exact_samples=exact, state_draws=xi)
 
 
 def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
@@ -452,6 +461,7 @@ _UNITS = {
     "x": "state (p at the N-2 interior nodes [m/s], then q on the N-1 cells [1])", "dt": "s", "z": "m",
     "s": "m", "mean": "m", "std": "m", "s_mean": "m", "s_std": "m", "point": "m (world coordinates)",
     "k": "horizon step (1..N; fractional values interpolate linearly in time)", "w": "model weights",
+    "x0_chol": "lower Cholesky factor of the covariance of x0 (units of x; zero: x0 known)",
 }
 
 

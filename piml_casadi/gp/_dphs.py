@@ -112,7 +112,7 @@ class GPdPHSConfig:
     damping: DampingChoice = "auto"
     n_slices: int = 30
     n_opt_slices: int = 15
-    n_nodes: int = 30
+    n_nodes: int = 20
     edge_frames: int = 3
     end_margin: float = 0.0
     modal_share: float = 0.995
