@@ -61,8 +61,8 @@ def _training_fields(which: str) -> list:
     rec = SHARED / "data" / "pnp-piml" / "rightdown.mat"
     if which in ("both", "real"):
         if rec.is_file():
-            train, _ = import_points(rec, frames=(102, 301)).split(0.8)
-            out.append((train, "rightdown frames 102-300, first 80%"))
+            train, _ = import_points(rec, frames=(102, 301), mask_repeated=True, ends="fit").split(0.8)
+            out.append((train, "rightdown frames 102-300 (fitted clamps), first 80%"))
         else:
             print(f"shared recording {rec} not found: skipping the real-data model")
     if which in ("both", "sim") or not out:
@@ -224,7 +224,7 @@ def _print(r: dict) -> None:
                        ("  of which RK4 vs scipy (exact samples)", "rk4_vs_scipy_exact_samples_max_abs_diff_rel")):
         d = r[key]
         print(f"{label}: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)")
-    print(f"forecast max |mean| {r['forecast_max_abs_mean_m']:.4f} m, max std {r['forecast_max_std_m']:.4f} m")
+    print(f"forecast max |mean| {r['forecast_max_abs_mean_m']:.4f} m, max std {r['forecast_max_std_m']:.2e} m (model spread only: x0_chol = 0)")
     print(f"export build {r['export_build_s']:.1f} s, write + compile {r['write_and_compile_s']:.1f} s")
     print(f"targets: {r['targets']}")
 
