@@ -272,27 +272,37 @@ def simulated_episode(
 
 
 def _fill_masked(field: DeflectionField) -> DeflectionField:
-    """Fill masked entries by linear interpolation in time per position (ends are fixed at 0)."""
+    """Fill masked entries: in time per position, and in z where a position is never seen.
+
+    Positions seen in some frames are interpolated linearly in time. Positions never seen (between a
+    fitted clamp outside the image and the first tracked point) are interpolated linearly in z in each
+    frame between their nearest seen neighbours (a clamp holds 0): the taut spring's shape there.
+    """
     s = np.array(field.s, dtype=float)
-    for j in range(field.n_points):
+    seen = field.mask.any(axis=0)
+    if seen.sum() < 2:
+        raise DataError("Fewer than two positions of the recording are ever observed; import it with other options.")
+    for j in np.flatnonzero(seen):
         ok = field.mask[:, j]
-        if ok.all():
-            continue
-        if not ok.any():
-            raise DataError(f"Position {j} of the recording is masked in every frame; import it with other options.")
-        s[~ok, j] = np.interp(field.t[~ok], field.t[ok], s[ok, j])
+        if not ok.all():
+            s[~ok, j] = np.interp(field.t[~ok], field.t[ok], s[ok, j])
+    for i in range(field.n_frames):
+        s[i, ~seen] = np.interp(field.z[~seen], field.z[seen], s[i, seen])
     return field.replace(s=s, mask=np.ones_like(field.mask))
 
 
 def recording_windows(path: str | Path, *, first_frame: int = 102) -> DeflectionField:
     """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
 
+    The fixed ends are the fitted clamps (``import_points(..., ends="fit")``), as ``piml-casadi evaluate``
+    uses: the tracked ends at the image border move with the spring.
+
     Raises
     ------
     RecordingError
         If the file is not a tracked-points recording.
     """
-    field = import_points(path, frames=(first_frame, None), n_points=21)
+    field = import_points(path, frames=(first_frame, None), n_points=21, ends="fit")
     return _fill_masked(field)
 
 
