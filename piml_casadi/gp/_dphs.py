@@ -4,7 +4,10 @@ Form used: the **discrete operator form** (DESIGN.md section 4). Derivative data
 :class:`FieldGP` on s(t, z): at ``n_slices`` times and ``n_nodes`` evenly spaced positions (the
 paper's augmentation ``N_e >> N_z``) we take the closed-form posterior means
 
-    p = s_t,  q = s_z,  p_t = s_tt,  q_t = s_tz.
+    p = s_t,  q = s_z,  p_t = s_tt,  q_t = s_tz,
+
+reconstructed in the leading sine modes of the fixed-end span (``GPdPHSConfig.modal_share``).
+The GP on ``h`` has the prior mean of a linear string, ``p^2 / 2 + T q^2 / 2``, with ``T`` learned.
 
 At each interior node the dPHS with second-order central differences ``D`` reads
 
@@ -19,9 +22,10 @@ at all nodes are jointly Gaussian with the gradient-gradient kernel ``d_x d_x'^T
 enters ``M`` linearly, so it is one more kernel hyperparameter learned by the marginal likelihood.
 ``Sigma`` is the field GP's posterior variance of each derived value plus a learned noise per equation.
 
-Hyperparameters (``sigma_f2``, the two length scales, the two noise levels and ``c = exp(log c) >= 0``,
-which keeps the model passive by construction) minimise the negative log marginal likelihood with
-L-BFGS (scipy) with the analytic gradient of the evidence, jitter on the diagonal.
+Hyperparameters (``sigma_f2``, the two length scales, the noise levels, ``T``, the body force and
+``c = exp(log c) >= 0``, which keeps the model passive by construction) minimise the negative log
+marginal likelihood with L-BFGS (scipy) with the analytic gradient of the evidence, jitter on the
+diagonal.
 
 Posterior: ``alpha = C^-1 y``, ``beta = M^T alpha``; the mean density is the closed-form expansion
 ``mu_h(x) = sum_i k(x, x_i) (x - x_i)^T Lambda^-1 beta_i`` (:class:`SEGradientExpansion`), its
