@@ -33,7 +33,7 @@ from ._forecasters import (
     calibrate_kappa,
 )
 from ._planner import MPCPlanner, PlannerConfig, double_integrator_step
-from ._scenario import Episode, ScenarioConfig, obstacle_world_points
+from ._scenario import Episode, ScenarioConfig, denoised, obstacle_world_points
 
 __all__ = [
     "PLANNERS",
@@ -298,7 +298,8 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
         if "gp-dphs" in names:
             kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
-                                              dt=pc.dt, delta=cfg.delta, stride=cfg.calibration_stride)
+                                              dt=pc.dt, delta=cfg.delta, stride=cfg.calibration_stride,
+                                              targets=denoised(pre))
             if not math.isfinite(kappa_gp):
                 raise DataError(
                     f"{n_cal} calibration forecasts are too few for delta = {cfg.delta}; lengthen the observation "

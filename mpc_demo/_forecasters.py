@@ -329,7 +329,8 @@ class GPdPHSForecaster:
     std of an observation: the ensemble's spread, the state uncertainty carried forward at first order
     for an oscillation of the observed dominant angular frequency ``omega_`` (a velocity error ``e_v``
     displaces it by ``e_v sin(omega tau) / omega``, bounded by its envelope ``min(tau, 1 / omega)``), and
-    the observation noise: ``std^2 = var_ensemble + var_s + var_v min(tau, 1/omega)^2 + noise_var``. The
+    no observation noise (the band is for the motion, which is what the flight must clear):
+    ``std^2 = var_ensemble + var_s + var_v min(tau, 1/omega)^2``. The
     fixed ends have std 0 (floored at 1 um). Its scale is then set by the conformal ``kappa``.
     """
 
@@ -396,13 +397,13 @@ class GPdPHSForecaster:
         var_s = np.stack([st[2] for st in states])[:, :, None]
         var_v = np.stack([st[3] for st in states])[:, :, None]
         drift = np.minimum(lead, 1.0 / self.omega_)[None, None, :] ** 2
-        var = np.transpose(traj[1:].var(axis=0, ddof=1), (0, 2, 1)) + var_s + var_v * drift + self.hyper_["noise_var"]
+        var = np.transpose(traj[1:].var(axis=0, ddof=1), (0, 2, 1)) + var_s + var_v * drift
         var[:, [0, -1], :] = 0.0  # the fixed ends do not move
         return mean, np.sqrt(np.maximum(var, 1e-12))
 
     def _variance_terms(self, var_s: np.ndarray, var_v: np.ndarray, lead: np.ndarray) -> np.ndarray:
         drift = np.minimum(lead, 1.0 / self.omega_)[None, :] ** 2
-        return var_s[:, None] + var_v[:, None] * drift + self.hyper_["noise_var"]
+        return var_s[:, None] + var_v[:, None] * drift
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(mean, std)`` at the planner's nodes and ``times`` (each after the last observed frame).
@@ -450,12 +451,14 @@ def calibrate_kappa(
     dt: float,
     delta: float = 0.05,
     stride: int = 1,
+    targets: DeflectionField | None = None,
 ) -> tuple[float, int]:
     """Conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
 
     Each forecast origin ``i`` (every ``stride``-th frame from ``first_origin``) forecasts, from frames
-    ``<= i``, the planner's horizon times ``t_i + dt * (1 .. horizon)``; the targets are the observed
-    frames (up to ``last_target``, exclusive) linearly interpolated to those times and resampled to the
+    ``<= i``, the planner's horizon times ``t_i + dt * (1 .. horizon)``; the targets are ``targets``
+    (default: the observed frames; the closed loop passes them denoised, see :func:`denoised`) up to
+    frame ``last_target`` (exclusive), linearly interpolated to those times and resampled to the
     forecaster's nodes. Returns ``(kappa, K)``, K the number of origins.
 
     Raises
@@ -478,15 +481,18 @@ def calibrate_kappa(
             f"Only {len(origins)} calibration origins fit between frame {first_origin} and {last_target} with a "
             f"{span:.3f} s horizon; lengthen the observation window."
         )
-    obs_nodes = _at_nodes(observed.z, np.nan_to_num(observed.s), forecaster.z_nodes)
-    obs_nodes[~observed.mask.all(axis=1)] = np.nan
+    tgt = observed if targets is None else targets
+    if tgt.n_frames != observed.n_frames or not np.allclose(tgt.t, observed.t):
+        raise DataError("`targets` must have the frames (times) of `observed`.")
+    obs_nodes = _at_nodes(tgt.z, np.nan_to_num(tgt.s), forecaster.z_nodes)
+    obs_nodes[~tgt.mask.all(axis=1)] = np.nan
     O, M, S = [], [], []
     for i in origins:
         times = observed.t[i] + dt * np.arange(1, horizon + 1)
         mean, std = forecaster.forecast(observed.select_frames(0, i + 1), times)
         if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
             continue  # a diverged forecast cannot be scored; it lowers K (reported)
-        O.append(np.stack([np.interp(times, observed.t, obs_nodes[:, j]) for j in range(obs_nodes.shape[1])]))
+        O.append(np.stack([np.interp(times, tgt.t, obs_nodes[:, j]) for j in range(obs_nodes.shape[1])]))
         M.append(mean)
         S.append(std)
     if len(O) < 2:

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from piml_casadi import ConfigError, DataError, DeflectionField, StringConfig, import_points, simulate_string
+from piml_casadi.gp import FieldGP
 
 __all__ = [
     "RobotConfig",
@@ -28,6 +29,7 @@ __all__ = [
     "simulated_episode",
     "recording_episode",
     "recording_windows",
+    "denoised",
 ]
 
 _LENGTH = 0.4191
@@ -291,6 +293,20 @@ def _fill_masked(field: DeflectionField) -> DeflectionField:
     return field.replace(s=s, mask=np.ones_like(field.mask))
 
 
+def denoised(field: DeflectionField) -> DeflectionField:
+    """The field GP's posterior mean of a field at its own frames and positions: the motion without noise.
+
+    A recording's tracked points carry about 3 mm of noise shared by each frame (the field GP's frame
+    noise; camera or tracker, not the spring), which no forecast can or should predict. Columns that are
+    identically zero (fixed ends) are held at zero and not fitted.
+    """
+    pinned = np.all(np.where(field.mask, field.s == 0.0, True), axis=0)
+    fit_on = field.replace(mask=field.mask & ~pinned[None, :]) if pinned.any() and not pinned.all() else field
+    s = FieldGP().fit(fit_on).predict_grid(field.t, field.z)
+    s[:, pinned] = 0.0
+    return field.replace(s=s, mask=np.ones_like(field.mask))
+
+
 def recording_windows(path: str | Path, *, first_frame: int = 102) -> DeflectionField:
     """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
 
@@ -316,7 +332,8 @@ def recording_episode(
 ) -> Episode:
     """An episode replaying a window of a recording; the seed picks where the window starts.
 
-    The recording is both what the camera sees and the truth (its own tracking noise included).
+    The camera sees the recording as it is; the truth the flight is checked against is the recording
+    without its noise (:func:`denoised`, the field GP's posterior mean over the window).
 
     Raises
     ------
@@ -335,5 +352,5 @@ def recording_episode(
     first = int(rng.integers(0, recording.n_frames - n_need + 1))
     window = recording.select_frames(first, first + n_need)
     window = window.replace(t=window.t - window.t[0])
-    return Episode(observed=window, truth=ObstacleTruth(window), t_start=t_obs, t_end=float(window.t[-1]),
+    return Episode(observed=window, truth=ObstacleTruth(denoised(window)), t_start=t_obs, t_end=float(window.t[-1]),
                    label=f"{recording.meta.get('source', 'recording')} from frame {int(window.frame_numbers[0])}")
