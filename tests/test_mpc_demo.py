@@ -391,3 +391,30 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     assert main(["--episodes", "0", "--no-plot", "--no-progress"]) == 1
     with pytest.raises(SystemExit):
         main(["--planners", "magic"])
+
+
+def test_denoised_truth_is_closer_to_the_motion_than_the_observations():
+    from mpc_demo._scenario import denoised
+    from piml_casadi import StringConfig, simulate_string
+
+    sim = simulate_string(StringConfig(n_points=21, duration=0.5, noise_std=0.003, seed=4))
+    clean = sim.clean.s
+    d = denoised(sim.field)
+    assert d.mask.all() and np.all(d.s[:, [0, -1]] == 0.0)  # the fixed ends stay exactly fixed
+    err = lambda s: float(np.sqrt(np.mean((s - clean) ** 2)))  # noqa: E731
+    # 3 mm of white noise: the field GP's mean removes most of it (measured 0.7 mm left)
+    assert err(d.s) < 0.5 * err(sim.field.s)
+
+
+def test_calibrate_kappa_scores_against_the_given_targets(sim_episode, gp_forecaster):
+    from mpc_demo import calibrate_kappa
+
+    obs = sim_episode.observed.select_frames(0, 130)
+    kw = dict(first_origin=70, last_target=130, horizon=5, dt=0.01, delta=0.2, stride=10)
+    k_obs, n = calibrate_kappa(gp_forecaster, obs, **kw)
+    # targets moved by 5 cm: every forecast misses by about that, far beyond its few-mm std
+    shifted = obs.replace(s=np.where(obs.mask, obs.s + 0.05, np.nan))
+    k_shift, n2 = calibrate_kappa(gp_forecaster, obs, targets=shifted, **kw)
+    assert n == n2 >= 2 and k_shift > 5 * k_obs
+    with pytest.raises(DataError, match="frames"):
+        calibrate_kappa(gp_forecaster, obs, targets=obs.select_frames(0, 100), **kw)
