@@ -180,6 +180,19 @@ class DeflectionField:
             return np.asarray(frames, dtype=int)
         return np.arange(self.n_frames)
 
+    @property
+    def pinned(self) -> np.ndarray:
+        """Positions whose every valid value is exactly 0 (bool, (N,)): fixed ends put in by construction.
+
+        The deflection is measured from the chord through the ends, or ``import_points(..., ends="fit")``
+        places the clamps beyond the tracked span: such a column is a boundary condition, not a
+        measurement, and a model of the noise should not be fitted to it. Never-observed positions and
+        a field that is zero everywhere give False.
+        """
+        seen = self.mask.any(axis=0)
+        pinned = np.all(np.where(self.mask, self.s == 0.0, True), axis=0) & seen
+        return pinned if not pinned[seen].all() else np.zeros_like(pinned)
+
     def __repr__(self) -> str:
         return (
             f"DeflectionField(frames={self.n_frames}, points={self.n_points}, fps={self.fps}, "

@@ -433,3 +433,11 @@ def test_nmse_mask_restricts_the_entries():
 def test_nmse_errors(forecast, observed, mask, match):
     with pytest.raises(DataError, match=match):
         nmse(forecast, observed, mask)
+
+
+def test_pinned_columns():
+    s = np.array([[0.0, 0.1, 0.0, np.nan], [0.0, -0.2, 0.0, np.nan]])
+    f = DeflectionField(t=[0.0, 0.1], z=[0.0, 0.1, 0.2, 0.3], s=s)
+    np.testing.assert_array_equal(f.pinned, [True, False, True, False])  # never-observed is not pinned
+    zero = DeflectionField(t=[0.0, 0.1], z=[0.0, 0.1], s=np.zeros((2, 2)))
+    assert not zero.pinned.any()  # all zero: nothing to tell a boundary from the data

@@ -244,18 +244,14 @@ def _operators(n_nodes: int, dz: float, damping: str) -> tuple[np.ndarray, np.nd
 
 
 def _measured(field: DeflectionField) -> DeflectionField:
-    """The field with the columns that are identically zero masked out.
+    """The field with its pinned columns (:attr:`DeflectionField.pinned`) masked out.
 
-    Such columns are fixed ends put in by construction (the deflection is measured from the chord
-    through them, or ``import_points(..., ends="fit")`` places the clamps beyond the tracked span): a
-    boundary condition, not a measurement. Fitted as observations they contradict the frame noise
-    (which they would show as exactly zero at the ends) and bias the strain next to the ends, which the
-    forecast is most sensitive to: on the shared recordings the learned tension drops by half.
+    Fitted as observations they contradict the frame noise (which they would show as exactly zero at
+    the ends) and bias the strain next to the ends, which the forecast is most sensitive to: on the
+    shared recordings the learned tension drops by half.
     """
-    pinned = np.all(np.where(field.mask, field.s == 0.0, True), axis=0) & field.mask.any(axis=0)
-    if not pinned.any() or pinned.all():
-        return field
-    return field.replace(mask=field.mask & ~pinned[None, :])
+    pinned = field.pinned
+    return field.replace(mask=field.mask & ~pinned[None, :]) if pinned.any() else field
 
 
 class GPdPHS:
