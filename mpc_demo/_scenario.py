@@ -300,10 +300,8 @@ def denoised(field: DeflectionField) -> DeflectionField:
     noise; camera or tracker, not the spring), which no forecast can or should predict. Columns that are
     identically zero (fixed ends) are held at zero and not fitted.
     """
-    pinned = field.pinned
-    fit_on = field.replace(mask=field.mask & ~pinned[None, :]) if pinned.any() else field
-    s = FieldGP().fit(fit_on).predict_grid(field.t, field.z)
-    s[:, pinned] = 0.0
+    s = FieldGP().fit(field.without_pinned()).predict_grid(field.t, field.z)
+    s[:, field.pinned] = 0.0
     return field.replace(s=s, mask=np.ones_like(field.mask))
 
 

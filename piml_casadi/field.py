@@ -193,6 +193,14 @@ class DeflectionField:
         pinned = np.all(np.where(self.mask, self.s == 0.0, True), axis=0) & seen
         return pinned if not pinned[seen].all() else np.zeros_like(pinned)
 
+    def without_pinned(self) -> DeflectionField:
+        """This field with its :attr:`pinned` positions masked (itself if there are none).
+
+        What a noise model is fitted to: GP-dPHS's field GP and the MPC demo's denoised truth.
+        """
+        pinned = self.pinned
+        return self.replace(mask=self.mask & ~pinned[None, :]) if pinned.any() else self
+
     def __repr__(self) -> str:
         return (
             f"DeflectionField(frames={self.n_frames}, points={self.n_points}, fps={self.fps}, "

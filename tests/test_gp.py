@@ -287,15 +287,13 @@ def test_modal_derivative_data_equal_pointwise_ones_for_a_field_in_the_kept_mode
 
 
 def test_pinned_columns_are_not_fitted_as_measurements():
-    from piml_casadi.gp._dphs import _measured
-
     f = _two_mode_field(frame_noise=0.0, white=1e-4)
     s = f.s.copy()
     s[:, [0, -1]] = 0.0
     pinned = f.replace(s=s)
-    m = _measured(pinned)
+    m = pinned.without_pinned()
     assert not m.mask[:, 0].any() and not m.mask[:, -1].any() and m.mask[:, 1:-1].all()
-    assert _measured(f) is f  # no column is identically zero: nothing to do
+    assert f.without_pinned() is f  # no column is identically zero: nothing to do
 
 
 def test_prior_tension_is_learned_on_a_string():

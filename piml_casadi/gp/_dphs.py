@@ -243,17 +243,6 @@ def _operators(n_nodes: int, dz: float, damping: str) -> tuple[np.ndarray, np.nd
     return D, S
 
 
-def _measured(field: DeflectionField) -> DeflectionField:
-    """The field with its pinned columns (:attr:`DeflectionField.pinned`) masked out.
-
-    Fitted as observations they contradict the frame noise (which they would show as exactly zero at
-    the ends) and bias the strain next to the ends, which the forecast is most sensitive to: on the
-    shared recordings the learned tension drops by half.
-    """
-    pinned = field.pinned
-    return field.replace(mask=field.mask & ~pinned[None, :]) if pinned.any() else field
-
-
 class GPdPHS:
     """Gaussian-process distributed port-Hamiltonian model of a string-like obstacle.
 
@@ -311,7 +300,10 @@ class GPdPHS:
                 f"GP-dPHS needs more frames than {field.n_frames} for {cfg.n_slices} slices with "
                 f"{cfg.edge_frames} edge frames; give more training frames or lower `n_slices`."
             )
-        measured = _measured(field)
+        # Pinned columns (fixed ends by construction) are a boundary condition, not measurements: fitted,
+        # they contradict the frame noise (exactly zero there) and bias the strain next to the ends, which
+        # the forecast is most sensitive to (on the shared recordings the learned tension dropped by half).
+        measured = field.without_pinned()
         self.field_gp_ = field_gp if field_gp is not None else FieldGP(cfg.field_gp).fit(measured)
         self.length_ = field.length
         self.z0_ = float(field.z[0])
