@@ -28,7 +28,7 @@ from .gp import FieldGP, FieldGPConfig, GPdPHS
 from .pde import StringPDE
 
 __all__ = [
-    "Forecast", "ForecastConfig", "StateEstimate", "estimate_state", "estimate_state_mhe", "forecast_density",
+    "Forecast", "ForecastConfig", "MovingHorizonEstimator", "StateEstimate", "estimate_state", "estimate_state_mhe", "forecast_density",
     "forecast_model",
 ]
 
@@ -96,7 +96,7 @@ class StateEstimate:
     Attributes
     ----------
     t : float
-        Time of the estimate [s] (the last frame of the history).
+        Time of the estimate [s] (the last frame of the history, unless asked for later).
     z : ndarray (M,)
         Positions of the estimate [m].
     s, v : ndarray (M,)
@@ -105,6 +105,10 @@ class StateEstimate:
         Joint posterior covariance of ``(s, v)``.
     noise_var : float
         Observation noise variance the estimator learned [m^2].
+    state_cov : ndarray (n_state, n_state) or None
+        Covariance of the model's state (from :class:`MovingHorizonEstimator`).
+    x : ndarray (n_state,) or None
+        The model's state (from :class:`MovingHorizonEstimator`).
     """
 
     t: float
@@ -113,6 +117,8 @@ class StateEstimate:
     v: np.ndarray
     cov: np.ndarray
     noise_var: float
+    state_cov: np.ndarray | None = None
+    x: np.ndarray | None = None
 
     def draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """``n`` joint draws of ``(s, v)``, each (n, M)."""
@@ -210,68 +216,153 @@ def _equilibrium_and_jacobian(pde: StringPDE) -> tuple[np.ndarray, np.ndarray]:
     return x, jac(x)
 
 
+class MovingHorizonEstimator:
+    """Moving-horizon estimate of a string's state with a model linearised about its equilibrium.
+
+    Built once per model (equilibrium, Jacobian and its eigendecomposition, the modal basis); each
+    :meth:`estimate` is then one small linear least-squares problem, fast enough for every control step.
+
+    Parameters
+    ----------
+    pde : StringPDE
+        The model; its grid holds the estimate.
+    window : int
+        Most recent frames the estimate fits.
+    n_modes : int
+        Sine modes of deflection and of velocity the estimate corrects.
+    z0 : float
+        Position of the model's first node in the observations' coordinates [m].
+
+    Notes
+    -----
+    The trajectory over the window is ``x(t) = x_eq + exp(A (t - t_a)) (x_a0 + B theta)``, ``t_a`` the
+    window's first frame, ``A`` the Jacobian at the equilibrium ``x_eq``, ``B`` the sine modes of
+    deflection and velocity, ``x_a0`` an initial guess (the field GP's estimate at ``t_a``, or zero).
+    ``theta`` is the linear least-squares fit to the valid observations; its covariance is the
+    least-squares one (residual variance times ``(H^T H)^-1``), carried to any later time by the same
+    linear flow (:meth:`deflection_std`).
+    """
+
+    def __init__(self, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0) -> None:
+        if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 5:
+            raise ConfigError(f"`window` must be an integer >= 5 frames; got {window!r}.")
+        if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or n_modes < 1:
+            raise ConfigError(f"`n_modes` must be an integer >= 1; got {n_modes!r}.")
+        self.pde, self.window, self.n_modes, self.z0 = pde, int(window), int(n_modes), float(z0)
+        self.nodes = pde.z + self.z0
+        self.x_eq_, A = _equilibrium_and_jacobian(pde)
+        self._w, V = np.linalg.eig(A)
+        self._V, self._Vinv = V, np.linalg.inv(V)
+        modes = np.sin(np.pi * np.outer(np.arange(1, n_modes + 1), pde.z / pde.length))
+        self.basis_ = np.concatenate([pde.state_from_deflection(modes, np.zeros_like(modes)),
+                                      pde.state_from_deflection(np.zeros_like(modes), modes)])  # (2K, n_state)
+        self._D = _deflection_matrix(pde)  # deflection at the nodes from the state (cumulative strain)
+        self._P = np.zeros((pde.n_points, pde.n_state))  # velocity at the nodes (= e_p = p)
+        self._P[1:-1, : pde.n_points - 2] = np.eye(pde.n_points - 2)
+        self._obs_map: tuple[bytes, np.ndarray] | None = None
+
+    def _flow_matrices(self, taus: np.ndarray) -> np.ndarray:
+        """``exp(A tau)`` for each tau, shape (T, n_state, n_state) (real part: A is real)."""
+        e = np.exp(np.multiply.outer(np.asarray(taus, dtype=float), self._w))  # (T, n)
+        return np.einsum("ij,tj,jk->tik", self._V, e, self._Vinv).real
+
+    def _observation_matrix(self, z_obs: np.ndarray) -> np.ndarray:
+        key = np.asarray(z_obs, dtype=float).tobytes()
+        if self._obs_map is None or self._obs_map[0] != key:
+            interp = CubicSpline(self.nodes, np.eye(self.nodes.size), axis=0)(z_obs)  # (N_obs, grid)
+            self._obs_map = (key, interp @ self._D)
+        return self._obs_map[1]
+
+    def estimate(self, history: DeflectionField, *, at: float | None = None, initial: str = "field-gp") -> StateEstimate:
+        """Estimate ``(s, s_t)`` at time ``at`` (default: the last frame) from the recent frames.
+
+        Parameters
+        ----------
+        history : DeflectionField
+            Observed frames (only the last ``window`` are read).
+        at : float, optional
+            Time of the estimate, at or after the last frame [s] (a short prediction by the linear flow).
+        initial : {"field-gp", "zero"}
+            Initial guess ``x_a0`` at the window's first frame: a field GP fitted on the window (its
+            hyperparameters learned each call: about 0.1 s), or the equilibrium (the modal fit alone: a
+            millisecond).
+
+        Returns
+        -------
+        StateEstimate
+            With ``state_cov``, the covariance of the model state, for :meth:`deflection_std`.
+
+        Raises
+        ------
+        DataError
+            If the history is too short or too sparsely observed, or ``at`` precedes its last frame.
+        """
+        if initial not in ("field-gp", "zero"):
+            raise ConfigError(f"`initial` must be 'field-gp' or 'zero'; got {initial!r}.")
+        if history.n_frames < 5:
+            raise DataError(f"State estimation needs at least 5 observed frames; got {history.n_frames}.")
+        recent = history.select_frames(max(0, history.n_frames - self.window), None)
+        if recent.mask.sum() < 4 * self.n_modes:
+            raise DataError("Too few valid observations in the recent frames for a moving-horizon estimate.")
+        t_last = float(recent.t[-1])
+        t_b = t_last if at is None else float(at)
+        if t_b < t_last - 1e-12:
+            raise DataError(f"`at` = {t_b} precedes the last observed frame ({t_last}); the estimate is causal.")
+        pde, ta = self.pde, float(recent.t[0])
+        if initial == "field-gp":
+            gp = FieldGP().fit(recent)
+            s_a = gp.predict_grid([ta], self.nodes)[0]
+            v_a = gp.predict_grid([ta], self.nodes, dt=1)[0]
+            x_a0 = pde.state_from_deflection(s_a, v_a) - self.x_eq_
+        else:
+            x_a0 = np.zeros(pde.n_state)
+        C = self._observation_matrix(recent.z)
+        F = self._flow_matrices(np.concatenate([recent.t - ta, [t_b - ta]]))  # frames, then the estimate time
+        CF = C @ F[:-1]  # (W, N_obs, n_state)
+        # Points at the fixed ends (a zero row of C) say nothing about the state; counting them would
+        # shrink the residual variance's degrees of freedom estimate.
+        m = recent.mask & (np.abs(C).sum(axis=1) > 0)[None, :]
+        H = (CF @ self.basis_.T)[m]  # valid observations x 2K
+        r = (recent.s - C @ self.x_eq_ - CF @ x_a0)[m]
+        theta, *_ = np.linalg.lstsq(H, r, rcond=None)
+        dof = max(1, r.size - theta.size)
+        sigma2 = float(np.sum((r - H @ theta) ** 2) / dof)
+        cov_theta = sigma2 * np.linalg.pinv(H.T @ H)
+        x_b = self.x_eq_ + F[-1] @ (x_a0 + theta @ self.basis_)
+        Phi_b = F[-1] @ self.basis_.T  # (n_state, 2K)
+        state_cov = Phi_b @ cov_theta @ Phi_b.T
+        G = np.vstack([self._D, self._P])
+        cov = G @ state_cov @ G.T
+        return StateEstimate(t=t_b, z=self.nodes, s=self._D @ x_b, v=self._P @ x_b, cov=0.5 * (cov + cov.T),
+                             noise_var=sigma2, state_cov=0.5 * (state_cov + state_cov.T), x=x_b)
+
+    def deflection_std(self, estimate: StateEstimate, lead_times: np.ndarray) -> np.ndarray:
+        """Std of the deflection at the nodes ``lead_times`` after the estimate, carried by the linear flow.
+
+        Returns
+        -------
+        ndarray (n_points, len(lead_times))
+            ``sqrt(diag(D exp(A tau) Sigma exp(A tau)^T D^T))``, ``Sigma`` the estimate's ``state_cov``.
+        """
+        if estimate.state_cov is None:
+            raise DataError("The estimate carries no state covariance; make it with MovingHorizonEstimator.estimate.")
+        lead = np.asarray(lead_times, dtype=float)
+        if np.any(lead < 0):
+            raise DataError("Lead times must be >= 0 (after the estimate).")
+        M = self._D @ self._flow_matrices(lead)  # (T, n_points, n_state)
+        var = np.einsum("tij,jk,tik->it", M, estimate.state_cov, M)
+        return np.sqrt(np.maximum(var, 0.0))
+
+
 def estimate_state_mhe(
     history: DeflectionField, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0
 ) -> StateEstimate:
     """Moving-horizon estimate of ``(s, s_t)`` at the last frame with the model ``pde``, linearised.
 
-    The trajectory over the last ``window`` frames is modelled as ``x(t) = x_eq + exp(A (t - t_a)) dx``
-    with ``A`` the Jacobian of the model at its equilibrium; ``dx`` is the field GP's estimate at the
-    window start plus corrections in ``n_modes`` sine modes of deflection and velocity, fitted by linear
-    least squares to the valid observations. The covariance is the least-squares one (residual variance
-    times ``(H^T H)^-1``) mapped to ``(s, s_t)`` at the last frame.
+    One call of :class:`MovingHorizonEstimator` with the field GP's initial guess (see there); build the
+    estimator once instead when estimating repeatedly with the same model.
     """
-    if history.n_frames < 5:
-        raise DataError(f"State estimation needs at least 5 observed frames; got {history.n_frames}.")
-    recent = history.select_frames(max(0, history.n_frames - window), None)
-    if recent.mask.sum() < 4 * n_modes:
-        raise DataError("Too few valid observations in the recent frames for a moving-horizon estimate.")
-    nodes = pde.z + z0
-    gp = FieldGP().fit(recent)
-    ta = float(recent.t[0])
-    s_a = gp.predict_grid([ta], nodes)[0]
-    v_a = gp.predict_grid([ta], nodes, dt=1)[0]
-    x_eq, A = _equilibrium_and_jacobian(pde)
-    w, V = np.linalg.eig(A)
-    Vinv = np.linalg.inv(V)
-    L = pde.length
-    modes = np.sin(np.pi * np.outer(np.arange(1, n_modes + 1), pde.z / L))
-    basis = np.concatenate([pde.state_from_deflection(modes, np.zeros_like(modes)),
-                            pde.state_from_deflection(np.zeros_like(modes), modes)])  # (2K, n_state)
-    x_a0 = pde.state_from_deflection(s_a, v_a) - x_eq
-    interp = CubicSpline(nodes, np.eye(nodes.size), axis=0)(recent.z)  # (N_obs, grid)
-    C = interp @ _deflection_matrix(pde)  # deflection at observed z from the state
-    dt = recent.t - ta
-
-    def flow(dx: np.ndarray, tau: float) -> np.ndarray:
-        return (V @ (np.exp(w * tau) * (Vinv @ dx))).real
-
-    rows, rhs_obs = [], []
-    y_eq = C @ x_eq
-    for k in range(recent.n_frames):
-        m = recent.mask[k]
-        if not m.any():
-            continue
-        Phi = np.stack([flow(b, dt[k]) for b in basis], axis=1)  # (n_state, 2K)
-        rows.append((C @ Phi)[m])
-        rhs_obs.append((recent.s[k] - y_eq - C @ flow(x_a0, dt[k]))[m])
-    H = np.vstack(rows)
-    r = np.concatenate(rhs_obs)
-    theta, *_ = np.linalg.lstsq(H, r, rcond=None)
-    dof = max(1, r.size - theta.size)
-    sigma2 = float(np.sum((r - H @ theta) ** 2) / dof)
-    cov_theta = sigma2 * np.linalg.pinv(H.T @ H)
-    tb = float(recent.t[-1]) - ta
-    x_b = x_eq + flow(x_a0 + theta @ basis, tb)
-    Phi_b = np.stack([flow(b, tb) for b in basis], axis=1)
-    # (s, v) at the nodes from the state: deflection by cumulative strain, velocity = e_p (= p here).
-    S_of_x = _deflection_matrix(pde)
-    P_of_x = np.zeros((pde.n_points, pde.n_state))
-    P_of_x[1:-1, : pde.n_points - 2] = np.eye(pde.n_points - 2)
-    G = np.vstack([S_of_x, P_of_x]) @ Phi_b
-    cov = G @ cov_theta @ G.T
-    return StateEstimate(t=float(history.t[-1]), z=nodes, s=S_of_x @ x_b, v=P_of_x @ x_b,
-                         cov=0.5 * (cov + cov.T), noise_var=sigma2)
+    return MovingHorizonEstimator(pde, window=window, n_modes=n_modes, z0=z0).estimate(history)
 
 
 def _deflection_matrix(pde: StringPDE) -> np.ndarray:
