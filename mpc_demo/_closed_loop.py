@@ -81,7 +81,7 @@ class ClosedLoopConfig:
     fine_dt: float = 0.001
     fit_fraction: float = 0.5
     delta: float = 0.05
-    calibration_stride: int = 2
+    calibration_stride: int = 1
     speed_factor: float = 1.2
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)

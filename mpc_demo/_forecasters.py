@@ -23,9 +23,10 @@ import torch
 from scipy.interpolate import CubicSpline
 
 from piml_casadi import ConfigError, DataError, DeflectionField, calibrate_band
-from piml_casadi.gp import FieldGP, GPdPHS, GPdPHSConfig
+from piml_casadi.gp import GPdPHS, GPdPHSConfig
 from piml_casadi.nominal import NominalLSTM, NominalLSTMForecaster, load_nominal
 from piml_casadi.export import ExportConfig, export_functions
+from piml_casadi.forecast import MovingHorizonEstimator, StateEstimate
 from piml_casadi.pde import StringPDE
 
 from ._scenario import ObstacleTruth
@@ -269,12 +270,16 @@ class GPdPHSForecastConfig:
     Parameters
     ----------
     model : GPdPHSConfig
-        Options of the GP-dPHS fit (small settings fit in about a second).
+        Options of the GP-dPHS fit. The default keeps the library's 30 time slices, 15 of them for the
+        evidence, and 20 nodes, and trims the random features and optimiser iterations (which changed
+        nothing measured): about 6 s on the demo's 0.4 s of frames. Fewer slices fit in a second but
+        doubled the forecast error on the recordings (scratch runs, rms 1.5 -> 3 mm at 40 ms lead).
     n_samples : int
         Pathwise sample Hamiltonians in the ensemble (std).
     state_window : int
-        Most recent frames the state estimator's field GP conditions on (hyperparameters fixed to the
-        model's field GP).
+        Most recent frames the moving-horizon state estimate fits.
+    mhe_modes : int
+        Sine modes of deflection and of velocity the state estimate fits.
     max_step : float
         RK4 step [s] of the numpy back end.
     seed : int
@@ -285,10 +290,11 @@ class GPdPHSForecastConfig:
         export's grid ``t0 + dt * (1 .. horizon)``; ``"numpy"``: the batched RK4 of this module.
     """
 
-    model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=12, n_opt_slices=6, n_nodes=15,
+    model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
                                        max_iter=60, n_features=100)
     n_samples: int = 4
-    state_window: int = 20
+    state_window: int = 30
+    mhe_modes: int = 6
     max_step: float = 0.01
     seed: int = 0
     backend: str = "export"
@@ -298,8 +304,10 @@ class GPdPHSForecastConfig:
             raise ConfigError(f"`model` must be a GPdPHSConfig; got {type(self.model).__name__}.")
         if self.n_samples < 2:
             raise ConfigError(f"`n_samples` must be >= 2 for a standard deviation; got {self.n_samples}.")
-        if self.state_window < 4:
-            raise ConfigError(f"`state_window` must be >= 4 frames; got {self.state_window}.")
+        if self.state_window < 5:
+            raise ConfigError(f"`state_window` must be >= 5 frames; got {self.state_window}.")
+        if self.mhe_modes < 1:
+            raise ConfigError(f"`mhe_modes` must be >= 1; got {self.mhe_modes}.")
         if not (math.isfinite(self.max_step) and self.max_step > 0):
             raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
         if self.backend not in ("export", "numpy"):
@@ -323,15 +331,14 @@ class GPdPHSForecaster:
 
     Notes
     -----
-    State estimate at each forecast: a field GP with the model's field-GP hyperparameters, conditioned on
-    the last ``state_window`` frames, gives ``s`` and ``s_t`` at the last frame and their posterior
-    variances ``var_s``, ``var_v``. The std at horizon time ``t`` (``tau = t - t_last``) is the predictive
-    std of an observation: the ensemble's spread, the state uncertainty carried forward at first order
-    for an oscillation of the observed dominant angular frequency ``omega_`` (a velocity error ``e_v``
-    displaces it by ``e_v sin(omega tau) / omega``, bounded by its envelope ``min(tau, 1 / omega)``), and
-    no observation noise (the band is for the motion, which is what the flight must clear):
-    ``std^2 = var_ensemble + var_s + var_v min(tau, 1/omega)^2``. The
-    fixed ends have std 0 (floored at 1 um). Its scale is then set by the conformal ``kappa``.
+    State estimate at each forecast: the moving-horizon estimate of the posterior-mean model linearised
+    about its equilibrium (:class:`piml_casadi.forecast.MovingHorizonEstimator`, built once per fit):
+    the sine-mode state that best explains the last ``state_window`` frames through the model's own
+    dynamics, a millisecond per call. The std at horizon time ``t`` is the ensemble's spread plus the
+    estimate's uncertainty carried to ``t`` by the same linear flow (its shape in time and along the
+    obstacle follows the dynamics); no observation noise (the band is for the motion, which is what the
+    flight must clear). The fixed ends have std 0 (floored at 1 um). Its scale is then set by the
+    conformal ``kappa``.
     """
 
     name = "gp-dphs"
@@ -354,10 +361,9 @@ class GPdPHSForecaster:
             )
         cfg = self.config
         self.model_ = GPdPHS(cfg.model).fit(train)
-        fg = self.model_.field_gp_
-        self.hyper_ = {"lengthscales": fg.lengthscales_, "sigma_f2": fg.sigma_f2_, "noise_var": fg.noise_var_,
-                       "frame_noise_var": fg.frame_noise_var_}
-        self.omega_ = _dominant_omega(train)
+        # The estimator linearises the posterior-mean model: the ensemble's first member.
+        self.mhe_ = MovingHorizonEstimator(self.model_.pde(n), window=cfg.state_window, n_modes=cfg.mhe_modes,
+                                           z0=float(train.z[0]))
         members = [self.model_.mean_] + list(self.model_.sample(cfg.n_samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = self.model_.pde(n, density=self.grad_)
@@ -368,16 +374,16 @@ class GPdPHSForecaster:
             self.export_ = ex["forecast"]
         return self
 
-    def _state(self, history: DeflectionField, at: float | None = None) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def _state(self, history: DeflectionField, at: float | None = None) -> StateEstimate:
         if not hasattr(self, "model_"):
             raise ConfigError("Call fit(train_field) before forecast() on GPdPHSForecaster.")
-        w = history.select_frames(max(0, history.n_frames - self.config.state_window))
-        gp = FieldGP(self.model_.config.field_gp).fit(w, hyperparameters=self.hyper_)
-        t_last = float(w.t[-1]) if at is None else float(at)
-        s, var_s = gp.predict_grid([t_last], self.z_nodes, return_var=True)
-        v, var_v = gp.predict_grid([t_last], self.z_nodes, dt=1, return_var=True)
-        x0 = self.pde_.state_from_deflection(s[0], v[0])
-        return t_last, x0, var_s[0], var_v[0]
+        return self.mhe_.estimate(history, at=at, initial="zero")
+
+    def _with_state_var(self, var_ensemble: np.ndarray, state: StateEstimate, lead: np.ndarray) -> np.ndarray:
+        """Std from the ensemble's variance (n_nodes, T) plus the state estimate's, ends held at zero."""
+        var = var_ensemble + self.mhe_.deflection_std(state, lead) ** 2
+        var[[0, -1], :] = 0.0  # the fixed ends do not move
+        return np.sqrt(np.maximum(var, 1e-12))
 
     def forecast_batch(self, histories: list[DeflectionField], lead_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Forecasts from several histories at the same lead times after each one's last frame.
@@ -390,20 +396,12 @@ class GPdPHSForecaster:
             raise DataError("Lead times must be >= 0 (after the last observed frame).")
         states = [self._state(h) for h in histories]
         M = self.grad_.n_members
-        x0 = np.stack([st[1] for st in states])  # (B, n_state)
-        x0m = np.repeat(x0[None], M, axis=0)  # (M, B, n_state)
+        x0m = np.repeat(np.stack([st.x for st in states])[None], M, axis=0)  # (M, B, n_state)
         traj = rk4_ensemble(self.pde_, x0m, 0.0, lead, self.config.max_step)  # (M, B, T, N)
         mean = np.transpose(traj[0], (0, 2, 1))
-        var_s = np.stack([st[2] for st in states])[:, :, None]
-        var_v = np.stack([st[3] for st in states])[:, :, None]
-        drift = np.minimum(lead, 1.0 / self.omega_)[None, None, :] ** 2
-        var = np.transpose(traj[1:].var(axis=0, ddof=1), (0, 2, 1)) + var_s + var_v * drift
-        var[:, [0, -1], :] = 0.0  # the fixed ends do not move
-        return mean, np.sqrt(np.maximum(var, 1e-12))
-
-    def _variance_terms(self, var_s: np.ndarray, var_v: np.ndarray, lead: np.ndarray) -> np.ndarray:
-        drift = np.minimum(lead, 1.0 / self.omega_)[None, :] ** 2
-        return var_s[:, None] + var_v[:, None] * drift
+        var_ens = np.transpose(traj[1:].var(axis=0, ddof=1), (0, 2, 1))
+        std = np.stack([self._with_state_var(v, st, lead) for v, st in zip(var_ens, states)])
+        return mean, std
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(mean, std)`` at the planner's nodes and ``times`` (each after the last observed frame).
@@ -418,27 +416,14 @@ class GPdPHSForecaster:
             t0 = float(times[0]) - self.dt
             if t0 >= t_last - 1e-12 and np.allclose(times, t0 + self.dt * np.arange(1, self.horizon + 1), rtol=0,
                                                     atol=1e-9):
-                _, x0, var_s, var_v = self._state(history, at=t0)
-                mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(x0, 0))
+                state = self._state(history, at=t0)
+                mean, std_ens = (np.asarray(a, dtype=float) for a in self.export_(state.x, 0))
                 if np.all(np.isfinite(mean)) and np.all(np.isfinite(std_ens)):
-                    var = std_ens**2 + self._variance_terms(var_s, var_v, times - t0)
-                    var[[0, -1], :] = 0.0  # the fixed ends do not move
-                    return mean, np.sqrt(np.maximum(var, 1e-12))
+                    return mean, self._with_state_var(std_ens**2, state, times - t0)
                 # A compact sample left its fitted region and diverged: use the exact ensemble instead.
                 self.n_export_fallbacks_ = getattr(self, "n_export_fallbacks_", 0) + 1
         mean, std = self.forecast_batch([history], times - t_last)
         return mean[0], std[0]
-
-
-def _dominant_omega(field: DeflectionField) -> float:
-    """Dominant angular frequency of a field's frames [rad/s] (peak of the summed amplitude spectrum)."""
-    s = np.where(field.mask, field.s, 0.0)
-    dt = float(np.median(np.diff(field.t)))
-    spec = np.abs(np.fft.rfft(s - s.mean(axis=0), axis=0)).sum(axis=1)
-    freqs = np.fft.rfftfreq(field.n_frames, dt)
-    if spec.size < 2:
-        raise DataError("The training field is too short to find its oscillation frequency; give more frames.")
-    return float(2.0 * np.pi * max(freqs[1 + int(np.argmax(spec[1:]))], 1e-3))
 
 
 def calibrate_kappa(

@@ -278,7 +278,8 @@ def test_gp_forecast_shapes_and_band(gp_forecaster, sim_episode):
     times = hist.t[-1] + 0.01 * np.arange(1, 11)
     mean, std = gp_forecaster.forecast(hist, times)
     assert mean.shape == std.shape == (8, 10)
-    assert np.all(std > 0) and np.all(std[1:-1] >= np.sqrt(gp_forecaster.hyper_["noise_var"]) * (1 - 1e-12))
+    # Interior nodes carry the state estimate's uncertainty; the fixed ends only the 1 um floor.
+    assert np.all(std[1:-1] > 1e-6) and np.all(std[[0, -1]] <= 1e-6)
     truth = sim_episode.truth.at(times, gp_forecaster.z_nodes).T
     # Learned from 0.3 s of noisy frames with tiny settings: the forecast must still beat holding the last
     # frame, the trivial forecast, over the next 0.1 s.
@@ -291,7 +292,7 @@ def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
     fc.fit(sim_episode.observed.select_frames(0, 68))
     assert fc.export_ is not None
     hist = sim_episode.observed.select_frames(0, 120)
-    t0 = hist.t[-1] + 0.002  # between frames: the state is extrapolated to t0 by the field GP
+    t0 = hist.t[-1] + 0.002  # between frames: the state estimate is carried to t0 by the model's flow
     times = t0 + 0.01 * np.arange(1, 11)
     mean, std = fc.forecast(hist, times)
     assert mean.shape == std.shape == (8, 10)
