@@ -2,8 +2,8 @@
 
 Per episode: the frames before ``t_start`` are the observation window. The GP-dPHS is learned from its
 first ``fit_fraction`` and its band multiplier kappa calibrated (conformal, :func:`calibrate_kappa`) on
-forecasts whose targets lie in the rest of the window. The obstacle speed bound of the planner's temporal
-padding comes from the window too. Then, each control step ``dt``, the frames observed so far go to the
+forecasts whose targets lie in the rest of the window. The bounds on the obstacle's speed (per node) and
+slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each control step ``dt``, the frames observed so far go to the
 planner's forecaster, the MPC is solved and its first acceleration applied for ``dt`` (exact double
 integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
 
@@ -42,7 +42,7 @@ __all__ = [
     "EpisodeResult",
     "run_episode",
     "summarise",
-    "observed_speed_bound",
+    "observed_motion_bounds",
     "details",
 ]
 
@@ -69,7 +69,7 @@ class ClosedLoopConfig:
     calibration_stride : int
         Frames between calibration forecast origins.
     speed_factor : float
-        Safety factor on the largest obstacle speed seen in the observation window.
+        Safety factor on the largest obstacle speeds and slope seen in the (denoised) observation window.
     planner : PlannerConfig
         MPC options (horizon, dt, nodes, weights).
     forecast : GPdPHSForecastConfig
@@ -173,8 +173,10 @@ class EpisodeResult:
         Calibrated kappa of ``gp-dphs`` (None if not run).
     n_calibration : int
         Calibration forecasts kappa rests on.
-    obstacle_speed : float
-        Speed bound used by the planners' padding [m/s].
+    obstacle_speed : ndarray (n_nodes,)
+        Speed bounds per node used by the planners' padding [m/s].
+    obstacle_slope : float
+        Slope bound ``|ds/dz|`` used by the padding.
     forecasts : dict
         ``{forecaster name: {step: (mean, std)}}`` of the forecasts made (for plots).
     z_nodes : ndarray
@@ -189,19 +191,39 @@ class EpisodeResult:
     runs: dict
     kappa: float | None
     n_calibration: int
-    obstacle_speed: float
+    obstacle_speed: np.ndarray
+    obstacle_slope: float
     forecasts: dict
     z_nodes: np.ndarray
     ood: bool | None = None
 
 
-def observed_speed_bound(frames: np.ndarray, fps: float, lag: int = 4) -> float:
-    """Largest speed of any point over ``lag``-frame differences [m/s] (averaging noise over the lag)."""
-    frames = np.asarray(frames, dtype=float)
-    if frames.shape[0] <= lag:
-        raise DataError(f"Need more than {lag} frames to estimate the obstacle's speed; got {frames.shape[0]}.")
-    d = np.abs(frames[lag:] - frames[:-lag]) * fps / lag
-    return float(np.nanmax(d))
+def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:
+    """Speed bound near each node [m/s] and slope bound ``max |ds/dz|`` of a complete field's frames.
+
+    The speed near node ``j`` is the largest frame-to-frame speed of any of the field's points between
+    nodes ``j - 1`` and ``j + 1`` (what the planner's padding at node ``j`` needs); pass a denoised field
+    (:func:`denoised`), or the differences of noise dominate (3 mm frame noise at 226 fps is 0.9 m/s).
+
+    Raises
+    ------
+    DataError
+        If the field has fewer than 2 frames or 2 points, or masked entries.
+    """
+    if field.n_frames < 2 or field.z.size < 2:
+        raise DataError("Need at least 2 frames of 2 points to bound the obstacle's motion.")
+    if not bool(field.mask.all()):
+        raise DataError("The field must be complete to bound the obstacle's motion; denoise or fill it first.")
+    speed = np.abs(np.diff(field.s, axis=0) / np.diff(field.t)[:, None]).max(axis=0)  # per point
+    slope = float(np.abs(np.diff(field.s, axis=1) / np.diff(field.z)[None, :]).max())
+    z = np.asarray(z_nodes, dtype=float)
+    lo = np.r_[z[0], z[:-1]]
+    hi = np.r_[z[1:], z[-1]]
+    per_node = np.array([speed[(field.z >= a - 1e-12) & (field.z <= b + 1e-12)].max(initial=0.0)
+                         for a, b in zip(lo, hi)])
+    # A node whose neighbourhood holds no point of the field takes the nearest points' speed.
+    nearest = speed[np.abs(field.z[None, :] - z[:, None]).argmin(axis=1)]
+    return np.maximum(per_node, nearest), slope
 
 
 def _fine_path(times: np.ndarray, states: np.ndarray, controls: np.ndarray, fine_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -282,8 +304,9 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         )
     z_nodes = planner.z_nodes
     pre = obs.select_frames(0, n_start)
-    speed = cfg.speed_factor * observed_speed_bound(np.where(pre.mask, pre.s, np.nan), fps)
-    planner.set_obstacle_speed(speed)
+    pre_clean = denoised(pre)  # the motion without the camera's noise: speed bounds and kappa's targets
+    speeds, slope = observed_motion_bounds(pre_clean, z_nodes)
+    planner.set_obstacle_speed(cfg.speed_factor * speeds, slope=cfg.speed_factor * slope)
 
     ood = None if monitor is None else bool(monitor.run(pre).declared_ood)
     forecasters: dict[str, object] = {}
@@ -299,7 +322,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         if "gp-dphs" in names:
             kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
                                               dt=pc.dt, delta=cfg.delta, stride=cfg.calibration_stride,
-                                              targets=denoised(pre))
+                                              targets=pre_clean)
             if not math.isfinite(kappa_gp):
                 raise DataError(
                     f"{n_cal} calibration forecasts are too few for delta = {cfg.delta}; lengthen the observation "
@@ -366,8 +389,8 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         if progress is not None:
             progress(name)
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
-    return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal, obstacle_speed=speed,
-                         forecasts=named_cache, z_nodes=z_nodes, ood=ood)
+    return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal, obstacle_speed=planner.obstacle_speed,
+                         obstacle_slope=planner.obstacle_slope, forecasts=named_cache, z_nodes=z_nodes, ood=ood)
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -6,15 +6,20 @@ warm-started from the previous solution shifted by one step.
 
 Collision constraint at horizon step ``k`` and obstacle node ``j`` (squared distances, smooth):
 
-    |r_k - c_j(t_k)|^2 >= (r + pad + kappa sigma_j(t_k))^2 + (h / 2)^2
+    |r_k - c_j(t_k)|^2 >= (kappa sigma_j(t_k) + sqrt((r + m)^2 + (D_j / 2)^2))^2
 
-``c_j = end0 + z_j chord_dir + mean_j up``. Two paddings make a constraint on sampled points and times
-hold for the continuous motion of a curve:
-
-- spatial, ``(h / 2)^2`` with ``h`` the node spacing: a point at distance ``>= sqrt(R^2 + (h/2)^2)`` from both
-  end points of a straight segment of length ``h`` is at distance ``>= R`` from the whole segment;
-- temporal, ``pad = (v_robot + v_obstacle) dt / 2``: the robot-node distance changes at most at the sum
-  of the speeds, so distances ``>= R + pad`` at two steps ``dt`` apart stay ``>= R`` in between.
+``c_j = end0 + z_j chord_dir + mean_j up``. It makes a constraint on sampled nodes and steps hold for the
+continuous motion of the curve between them. Between nodes ``j, j+1`` and steps ``k, k+1`` the vector from
+the robot to the obstacle is, to first order, a bilinear patch spanned by its four corners; the point of
+a parallelogram nearest the origin is within half its longer diagonal ``D`` of a corner, and if it is
+interior, it is the origin's orthogonal projection onto the patch's plane, so every corner at distance
+``>= sqrt(R^2 + (D/2)^2)`` keeps the whole patch at ``>= R``. The diagonal is at most the relative motion
+in one step plus one segment: ``D_j = (v_max + v_j) dt + h sqrt(1 + slope^2)``, with ``v_j`` a bound on the
+speed of the obstacle near node ``j``, ``h`` the node spacing and ``slope`` a bound on ``|ds/dz|``. The
+margin ``m`` (:attr:`PlannerConfig.shape_margin`) covers the second-order terms: the curve's bow between
+nodes, its acceleration between steps, the robot's, and the patch's twist. Where the band holds
+(``|c_true - c_j| <= kappa sigma_j`` at the corners) the true corners then satisfy the same bound with
+``kappa = 0``.
 """
 
 from __future__ import annotations
@@ -47,7 +52,13 @@ class PlannerConfig:
         Obstacle nodes in the collision constraints (evenly spaced, ends included).
     obstacle_speed : float
         Initial bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets
-        it from each observation window with :meth:`MPCPlanner.set_obstacle_speed`.
+        per-node bounds from each observation window with :meth:`MPCPlanner.set_obstacle_speed`.
+    shape_margin : float
+        Distance added to the robot radius for the second-order terms of the continuous-motion bound
+        (module notes) [m]. At the largest swing the scenarios hold (70 mm, 4 Hz, 12 nodes 38 mm apart,
+        10 ms steps) they are: the curve's bow between nodes ``|s_zz| h^2 / 8 = 0.7 mm``, its acceleration
+        between steps ``|s_tt| dt^2 / 8 = 0.55 mm``, the robot's ``a_max dt^2 / 8 = 0.1 mm`` and the patch's
+        twist ``|s_zt| h dt / 4 = 1.2 mm``: 2.6 mm, so 3 mm by default.
     w_goal, w_terminal, w_control : float
         Weights of the squared distance to the goal per step, at the last step, and of the squared
         acceleration.
@@ -61,6 +72,7 @@ class PlannerConfig:
     dt: float = 0.01
     n_nodes: int = 12
     obstacle_speed: float = 1.5
+    shape_margin: float = 0.003
     w_goal: float = 1.0
     w_terminal: float = 10.0
     w_control: float = 1e-4
@@ -74,7 +86,7 @@ class PlannerConfig:
             raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
-        for name in ("obstacle_speed", "w_goal", "w_terminal", "w_control", "w_box"):
+        for name in ("obstacle_speed", "shape_margin", "w_goal", "w_terminal", "w_control", "w_box"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"`{name}` must be a non-negative number; got {v!r}.")
@@ -149,10 +161,12 @@ class MPCPlanner:
         rob = scenario.robot
         N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
         self.z_nodes = np.linspace(0.0, scenario.length, J)
-        h = scenario.length / (J - 1)
+        self._h = scenario.length / (J - 1)
         opti = ca.Opti()
-        speed = opti.parameter()  # obstacle speed bound, set per episode without rebuilding
-        self._pad_expr = 0.5 * (rob.v_max + speed) * dt
+        # Half the patch diagonal per node (module notes): set per episode from the obstacle's speed and
+        # slope bounds, without rebuilding.
+        half_diag = opti.parameter(J)
+        reach = ca.sqrt((rob.radius + cfg.shape_margin) ** 2 + half_diag**2)  # (J,) needed with kappa = 0
         X = opti.variable(6, N + 1)
         U = opti.variable(3, N)
         x0 = opti.parameter(6)
@@ -190,7 +204,7 @@ class MPCPlanner:
             cy = ca.DM(base[1]) + up[1] * mean[:, k]
             cz = ca.DM(base[2]) + up[2] * mean[:, k]
             d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
-            need = (rob.radius + self._pad_expr + kappa * std[:, k]) ** 2 + (0.5 * h) ** 2
+            need = (kappa * std[:, k] + reach) ** 2
             opti.subject_to(d2 - need >= 0)
         opti.solver("ipopt", {"expand": True, "print_time": False},
                     {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": 1e-6,
@@ -200,23 +214,37 @@ class MPCPlanner:
                      "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                      "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
         self._opti, self._X, self._U = opti, X, U
-        self._x0, self._mean, self._std, self._kappa, self._speed = x0, mean, std, kappa, speed
+        self._x0, self._mean, self._std, self._kappa, self._half_diag = x0, mean, std, kappa, half_diag
         self.set_obstacle_speed(cfg.obstacle_speed)
         self.reset()
 
-    def set_obstacle_speed(self, speed: float) -> None:
-        """Set the obstacle speed bound [m/s] of the temporal padding (a parameter: no rebuild).
+    def set_obstacle_speed(self, speed: float | np.ndarray, *, slope: float = 0.0) -> None:
+        """Set the obstacle's speed bound [m/s] and slope bound of the continuous-motion padding (no rebuild).
+
+        Parameters
+        ----------
+        speed : float or array_like (n_nodes,)
+            Bound on the obstacle's speed, one for all nodes or one per node (for node ``j`` it must bound
+            the speed of the curve between its neighbours ``j - 1`` and ``j + 1``).
+        slope : float
+            Bound on ``|ds/dz|`` of the curve (its segments are at most ``h sqrt(1 + slope^2)`` long).
 
         Raises
         ------
         ConfigError
-            If ``speed`` is negative or not finite.
+            If a bound is negative or not finite, or ``speed`` has the wrong length.
         """
-        if not (math.isfinite(speed) and speed >= 0):
-            raise ConfigError(f"`speed` must be a finite number >= 0 m/s; got {speed}.")
-        self.obstacle_speed = float(speed)
-        self.pad = 0.5 * (self.scenario.robot.v_max + self.obstacle_speed) * self.config.dt
-        self._opti.set_value(self._speed, self.obstacle_speed)
+        J = self.config.n_nodes
+        v = np.broadcast_to(np.asarray(speed, dtype=float), (J,)) if np.ndim(speed) == 0 else np.asarray(speed, dtype=float)
+        if v.shape != (J,) or not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+            raise ConfigError(f"`speed` must be one finite number >= 0 m/s or {J} of them (one per node); got {speed!r}.")
+        if not (math.isfinite(slope) and slope >= 0):
+            raise ConfigError(f"`slope` must be a finite number >= 0; got {slope}.")
+        self.obstacle_speed = v.copy()
+        self.obstacle_slope = float(slope)
+        diag = (self.scenario.robot.v_max + v) * self.config.dt + self._h * math.sqrt(1.0 + slope**2)
+        self.half_diag = 0.5 * diag
+        self._opti.set_value(self._half_diag, self.half_diag)
 
     def reset(self) -> None:
         """Forget the previous plan (the next solve starts cold)."""

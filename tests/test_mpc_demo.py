@@ -336,7 +336,9 @@ def test_closed_loop_on_static_obstacle_keeps_clearance():
     sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
     cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8, planner=PlannerConfig(horizon=10, n_nodes=8))
     res = run_episode(ep, sc, cfg)
-    assert res.obstacle_speed == 0.0
+    # The denoised static field moves by the field GP's rounding only (2e-6 m/s measured; 1e-4 m/s would pad by
+    # half a micrometre); the slope bound is that of the 5 mm sine times the speed factor.
+    assert np.all(res.obstacle_speed <= 1e-4) and res.obstacle_slope <= 1.2 * 0.005 * np.pi / 0.4191 * 1.01
     for run in res.runs.values():
         assert run.reached and not run.collided and run.min_clearance >= 0.0 and run.failed == 0
 
