@@ -3,8 +3,8 @@
 Per episode: the frames before ``t_start`` are the observation window. The GP-dPHS is learned from its
 first ``fit_fraction`` and its band multiplier kappa calibrated (conformal, :func:`calibrate_kappa`) on
 forecasts whose targets lie in the rest of the window. The bounds on the obstacle's speed (per node) and
-slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each control step ``dt``, the frames observed so far go to the
-planner's forecaster, the MPC is solved and its first acceleration applied for ``dt`` (exact double
+slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each
+control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its first acceleration applied for ``dt`` (exact double
 integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
 
 The obstacle does not react to the robot, so a forecast depends only on the time: it is computed once
@@ -201,9 +201,11 @@ class EpisodeResult:
 def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:
     """Speed bound near each node [m/s] and slope bound ``max |ds/dz|`` of a complete field's frames.
 
-    The speed near node ``j`` is the largest frame-to-frame speed of any of the field's points between
-    nodes ``j - 1`` and ``j + 1`` (what the planner's padding at node ``j`` needs); pass a denoised field
-    (:func:`denoised`), or the differences of noise dominate (3 mm frame noise at 226 fps is 0.9 m/s).
+    The speed near node ``j`` is the largest frame-to-frame speed of the field's points from the last one
+    at or before node ``j - 1`` to the first one at or after node ``j + 1``: it bounds the speed of the
+    curve (interpolated between the points) near node ``j``, which the planner's padding at ``j`` needs.
+    Pass a denoised field (:func:`denoised`), or the differences of noise dominate (3 mm frame noise at
+    226 fps is 0.9 m/s).
 
     Raises
     ------
@@ -217,13 +219,10 @@ def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple
     speed = np.abs(np.diff(field.s, axis=0) / np.diff(field.t)[:, None]).max(axis=0)  # per point
     slope = float(np.abs(np.diff(field.s, axis=1) / np.diff(field.z)[None, :]).max())
     z = np.asarray(z_nodes, dtype=float)
-    lo = np.r_[z[0], z[:-1]]
-    hi = np.r_[z[1:], z[-1]]
-    per_node = np.array([speed[(field.z >= a - 1e-12) & (field.z <= b + 1e-12)].max(initial=0.0)
-                         for a, b in zip(lo, hi)])
-    # A node whose neighbourhood holds no point of the field takes the nearest points' speed.
-    nearest = speed[np.abs(field.z[None, :] - z[:, None]).argmin(axis=1)]
-    return np.maximum(per_node, nearest), slope
+    first = np.clip(np.searchsorted(field.z, np.r_[z[0], z[:-1]] + 1e-12, side="right") - 1, 0, None)
+    last = np.searchsorted(field.z, np.r_[z[1:], z[-1]] - 1e-12, side="left")
+    per_node = np.array([speed[i : j + 1].max() for i, j in zip(first, np.minimum(last, speed.size - 1))])
+    return per_node, slope
 
 
 def _fine_path(times: np.ndarray, states: np.ndarray, controls: np.ndarray, fine_dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -288,7 +287,6 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     elif planner.config != pc or planner.scenario != scenario:
         raise ConfigError("`planner` was built for another scenario or planner config; build it from these.")
     obs = episode.observed
-    fps = obs.fps or 1.0 / float(np.median(np.diff(obs.t)))
     horizon_s = pc.horizon * pc.dt
     if episode.t_end < episode.t_start + cfg.t_run + horizon_s - 1e-9:
         raise DataError(
@@ -389,8 +387,9 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         if progress is not None:
             progress(name)
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
-    return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal, obstacle_speed=planner.obstacle_speed,
-                         obstacle_slope=planner.obstacle_slope, forecasts=named_cache, z_nodes=z_nodes, ood=ood)
+    return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal,
+                         obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
+                         forecasts=named_cache, z_nodes=z_nodes, ood=ood)
 
 
 def _finite_or_none(x: float) -> float | None:

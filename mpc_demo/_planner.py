@@ -235,9 +235,12 @@ class MPCPlanner:
             If a bound is negative or not finite, or ``speed`` has the wrong length.
         """
         J = self.config.n_nodes
-        v = np.broadcast_to(np.asarray(speed, dtype=float), (J,)) if np.ndim(speed) == 0 else np.asarray(speed, dtype=float)
+        v = np.asarray(speed, dtype=float)
+        v = np.full(J, float(v)) if v.ndim == 0 else v
         if v.shape != (J,) or not (np.all(np.isfinite(v)) and np.all(v >= 0)):
-            raise ConfigError(f"`speed` must be one finite number >= 0 m/s or {J} of them (one per node); got {speed!r}.")
+            raise ConfigError(
+                f"`speed` must be one finite number >= 0 m/s or {J} of them (one per node); got {speed!r}."
+            )
         if not (math.isfinite(slope) and slope >= 0):
             raise ConfigError(f"`slope` must be a finite number >= 0; got {slope}.")
         self.obstacle_speed = v.copy()

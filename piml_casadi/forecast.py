@@ -28,7 +28,8 @@ from .gp import FieldGP, FieldGPConfig, GPdPHS
 from .pde import StringPDE
 
 __all__ = [
-    "Forecast", "ForecastConfig", "MovingHorizonEstimator", "StateEstimate", "estimate_state", "estimate_state_mhe", "forecast_density",
+    "Forecast", "ForecastConfig", "MovingHorizonEstimator", "StateEstimate", "estimate_state", "estimate_state_mhe",
+    "forecast_density",
     "forecast_model",
 ]
 
@@ -273,7 +274,8 @@ class MovingHorizonEstimator:
             self._obs_map = (key, interp @ self._D)
         return self._obs_map[1]
 
-    def estimate(self, history: DeflectionField, *, at: float | None = None, initial: str = "field-gp") -> StateEstimate:
+    def estimate(self, history: DeflectionField, *, at: float | None = None,
+                 initial: str = "field-gp") -> StateEstimate:
         """Estimate ``(s, s_t)`` at time ``at`` (default: the last frame) from the recent frames.
 
         Parameters

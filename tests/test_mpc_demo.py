@@ -31,6 +31,7 @@ from mpc_demo import (
 )
 from mpc_demo._cli import main
 from mpc_demo._forecasters import rk4_ensemble
+from mpc_demo._closed_loop import observed_motion_bounds
 from mpc_demo._planner import double_integrator_step
 from piml_casadi import ConfigError, DataError, DeflectionField
 from piml_casadi.gp import GPdPHSConfig
@@ -421,3 +422,24 @@ def test_calibrate_kappa_scores_against_the_given_targets(sim_episode, gp_foreca
     assert n == n2 >= 2 and k_shift > 5 * k_obs
     with pytest.raises(DataError, match="frames"):
         calibrate_kappa(gp_forecaster, obs, targets=obs.select_frames(0, 100), **kw)
+
+
+def test_observed_motion_bounds_of_a_standing_wave():
+    """Per-node speed and slope bounds of s = A sin(pi z / L) cos(omega t), sampled at 2 kHz on 41 points."""
+    L, A, omega = 0.4191, 0.05, 2 * np.pi * 4.0
+    t = np.arange(0.0, 0.5, 1 / 2000)
+    z = np.linspace(0.0, L, 41)
+    s = A * np.sin(np.pi * z / L)[None] * np.cos(omega * t)[:, None]
+    nodes = np.linspace(0.0, L, 8)
+    speed, slope = observed_motion_bounds(DeflectionField(t=t, z=z, s=s), nodes)
+    # Node j's bound must cover the curve's speed anywhere between its neighbours, A omega sin(pi z / L) at
+    # the position of that range nearest mid-span, and not exceed the peak speed A omega. Frame differences
+    # at 2 kHz see 99.99 % of a 4 Hz peak speed (the sinc of 6 mrad), hence the 1e-4.
+    lo, hi = np.r_[nodes[0], nodes[:-1]], np.r_[nodes[1:], nodes[-1]]
+    best = np.clip(L / 2, lo, hi)
+    assert np.all(speed >= A * omega * np.sin(np.pi * best / L) * (1 - 1e-4))
+    assert np.all(speed <= A * omega * (1 + 1e-9))
+    assert slope == pytest.approx(A * np.pi / L, rel=0.01)  # chord slopes of 10 mm cells: 0.02 % low
+    masked = DeflectionField(t=t, z=z, s=s, mask=np.ones_like(s, dtype=bool) & (np.arange(z.size) != 3)[None])
+    with pytest.raises(DataError, match="complete"):
+        observed_motion_bounds(masked, nodes)
