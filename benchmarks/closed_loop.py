@@ -156,6 +156,11 @@ def main(argv: list[str] | None = None) -> int:
         blocks[source] = {"summary": summary, "details": details(results, planners), "targets": _targets(summary)}
         print(f"\n== {source} ==")
         print(format_table(summary, blocks[source]["details"]))
+        band = blocks[source]["details"].get("gp-dphs", {}).get("band")
+        if band:
+            print(f"gp-dphs band during the flights: {band['missed']} of {band['forecasts']} forecasts left it "
+                  f"somewhere ({band['miss_rate']:.1%}; delta {cfg.delta}), {band['entry_miss_rate']:.2%} of the "
+                  f"entries; largest score {band['max_score']:.0f}")
         print("targets:", json.dumps(blocks[source]["targets"]))
     bar.close()
     out = {

@@ -43,6 +43,7 @@ __all__ = [
     "run_episode",
     "summarise",
     "observed_motion_bounds",
+    "band_coverage",
     "details",
 ]
 
@@ -422,9 +423,53 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     return out
 
 
+def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> dict:
+    """How often the true motion left a planner's band ``mean +- kappa std`` in its forecaster's forecasts.
+
+    Each forecast the forecaster made during the flights (one per control step, all horizon steps and
+    planner nodes) is checked against the episode's truth. Returns ``{"forecasts", "missed", "miss_rate",
+    "entry_miss_rate", "max_score"}``: a forecast is missed if the truth leaves the band at any of its
+    entries (the event the conformal level ``delta`` bounds), ``entry_miss_rate`` is the fraction of single
+    entries outside, and ``max_score`` the largest ``|truth - mean| / std`` seen (compare with kappa).
+
+    Raises
+    ------
+    DataError
+        If no result flew ``name`` or it made no forecast.
+    """
+    n_fc = n_miss = n_entries = n_entry_miss = 0
+    max_score = 0.0
+    for r in results:
+        run = r.runs.get(name)
+        if run is None:
+            continue
+        flown = [x.times for x in r.runs.values() if x.times.size > 1]
+        if not flown:
+            continue
+        dt = float(flown[0][1] - flown[0][0])  # the control step, shared by all planners of an episode
+        for k, (mean, std) in r.forecasts.get(name, {}).items():
+            if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+                continue
+            t_now = r.episode.t_start + k * dt
+            times = t_now + dt * np.arange(1, mean.shape[1] + 1)
+            err = np.abs(r.episode.truth.at(times, r.z_nodes).T - mean)
+            out = err > run.kappa * std
+            n_fc += 1
+            n_miss += int(out.any())
+            n_entries += out.size
+            n_entry_miss += int(out.sum())
+            with np.errstate(divide="ignore", invalid="ignore"):
+                max_score = max(max_score, float(np.nanmax(np.where(std > 0, err / std, np.inf))))
+    if n_fc == 0:
+        raise DataError(f"No finite `{name}` forecast was flown; nothing to check the band on.")
+    return {"forecasts": n_fc, "missed": n_miss, "miss_rate": n_miss / n_fc,
+            "entry_miss_rate": n_entry_miss / n_entries, "max_score": max_score}
+
+
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
-    """Further figures: per planner reached count, median path length, fallbacks; per episode kappa, the
-    number of calibration forecasts and the monitor's OOD decision."""
+    """Further figures: per planner reached count, median path length, fallbacks; for ``gp-dphs`` the band's
+    coverage of the true motion during the flights (:func:`band_coverage`); per episode kappa, the number
+    of calibration forecasts and the monitor's OOD decision."""
     names = list(names or results[0].runs)
     out = {}
     for name in names:
@@ -436,6 +481,8 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "fallback_brake": int(sum(r.fallbacks["brake"] for r in runs)),
             "solves": int(sum(r.solve_ms.size for r in runs)),
         }
+    if "gp-dphs" in names:
+        out["gp-dphs"]["band"] = band_coverage(results)
     out["kappa"] = [r.kappa for r in results]
     out["ood_declared"] = [r.ood for r in results]
     out["n_calibration"] = [r.n_calibration for r in results]

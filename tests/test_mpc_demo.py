@@ -6,6 +6,7 @@ import io
 import json
 import math
 from contextlib import redirect_stdout
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from mpc_demo import (
     PlannerConfig,
     RobotConfig,
     ScenarioConfig,
+    band_coverage,
     path_clearance,
     recording_episode,
     recording_windows,
@@ -326,6 +328,15 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     # One forecast per control step, shared by the two GP-dPHS planners.
     assert len(res.forecasts["gp-dphs"]) == max(gp.solve_ms.size, res.runs["gp-dphs-mean"].solve_ms.size)
     assert res.forecasts["gp-dphs"] is res.forecasts["gp-dphs-mean"]
+    # The band's coverage during the flight: every flown forecast is checked; with kappa just above the
+    # largest score nothing is missed, with kappa 0 every forecast is (the interior never matches exactly).
+    band = band_coverage([res])
+    assert band["forecasts"] == len(res.forecasts["gp-dphs"])
+    assert 0.0 <= band["entry_miss_rate"] <= band["miss_rate"] <= 1.0 and band["max_score"] > 0
+    with_kappa = lambda k: replace(res, runs={**res.runs, "gp-dphs": replace(gp, kappa=k)})  # noqa: E731
+    assert band_coverage([with_kappa(1.0001 * band["max_score"])])["missed"] == 0
+    assert band_coverage([with_kappa(0.0)])["missed"] == band["forecasts"]
+    assert (band["missed"] == 0) == (gp.kappa >= band["max_score"])
 
 
 def test_closed_loop_on_static_obstacle_keeps_clearance():
