@@ -128,7 +128,7 @@ class PlannerRun:
     failed : int
         Solves IPOPT did not finish successfully (the fallback was applied).
     fallbacks : dict
-        ``{"shifted": n, "brake": n}``.
+        ``{"shifted": n, "retreat": n}``.
     reached : bool
         Whether the robot reached the goal within ``t_run``.
     time_to_goal : float
@@ -353,7 +353,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         planner.reset()
         x = np.concatenate([np.array(scenario.start), np.zeros(3)])
         times, states, controls, solve_ms, plans = [episode.t_start], [x.copy()], [], [], []
-        failed, fallbacks, reached_at = 0, {"shifted": 0, "brake": 0}, math.nan
+        failed, fallbacks, reached_at = 0, {"shifted": 0, "retreat": 0}, math.nan
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
             mean, std = forecast(name, k, t_now)
@@ -478,7 +478,7 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "reached": int(sum(r.reached for r in runs)),
             "path_length_m_median": float(np.median([r.path_length for r in runs])),
             "fallback_shifted": int(sum(r.fallbacks["shifted"] for r in runs)),
-            "fallback_brake": int(sum(r.fallbacks["brake"] for r in runs)),
+            "fallback_retreat": int(sum(r.fallbacks["retreat"] for r in runs)),
             "solves": int(sum(r.solve_ms.size for r in runs)),
         }
     if "gp-dphs" in names:

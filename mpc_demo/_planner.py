@@ -64,6 +64,9 @@ class PlannerConfig:
         acceleration.
     w_box : float
         Weight of the (L1 + L2) penalty on leaving the corridor (a soft constraint) [1/m].
+    retreat_speed : float
+        Speed at which a robot with no plan left backs away from the obstacle's plane (the fallback after
+        the shifted previous plan runs out) [m/s]; at most ``v_max``. 0 brakes to rest in place.
     max_iter : int
         IPOPT iteration limit per solve.
     """
@@ -77,6 +80,7 @@ class PlannerConfig:
     w_terminal: float = 10.0
     w_control: float = 1e-4
     w_box: float = 1e3
+    retreat_speed: float = 0.2
     max_iter: int = 50
 
     def __post_init__(self) -> None:
@@ -86,7 +90,8 @@ class PlannerConfig:
             raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
-        for name in ("obstacle_speed", "shape_margin", "w_goal", "w_terminal", "w_control", "w_box"):
+        for name in ("obstacle_speed", "shape_margin", "w_goal", "w_terminal", "w_control", "w_box",
+                     "retreat_speed"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"`{name}` must be a non-negative number; got {v!r}.")
@@ -113,7 +118,7 @@ class PlanResult:
     message : str
         IPOPT's return status.
     u0 : numpy.ndarray (3,)
-        Acceleration to apply now (from the plan, the shifted previous plan, or a brake when the solve
+        Acceleration to apply now (from the plan, the shifted previous plan, or a retreat when the solve
         failed).
     states : numpy.ndarray (N + 1, 6)
         Planned states (after a failure: the fallback plan).
@@ -122,7 +127,8 @@ class PlanResult:
     solve_ms : float
         Wall-clock time of the solve call [ms].
     fallback : str
-        ``"none"``, ``"shifted"`` (previous plan shifted by one step) or ``"brake"``.
+        ``"none"``, ``"shifted"`` (previous plan shifted by one step) or ``"retreat"`` (no plan left: stop
+        along the obstacle's plane and back away from it, :attr:`PlannerConfig.retreat_speed`).
     """
 
     success: bool
@@ -159,6 +165,10 @@ class MPCPlanner:
         self.config = config or PlannerConfig()
         cfg = self.config
         rob = scenario.robot
+        if cfg.retreat_speed > rob.v_max:
+            raise ConfigError(
+                f"`retreat_speed` ({cfg.retreat_speed} m/s) must not exceed the robot's v_max ({rob.v_max} m/s)."
+            )
         N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
         self.z_nodes = np.linspace(0.0, scenario.length, J)
         self._h = scenario.length / (J - 1)
@@ -253,14 +263,18 @@ class MPCPlanner:
         """Forget the previous plan (the next solve starts cold)."""
         self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._plan_left: np.ndarray | None = None
+        self._fallback_plan: tuple[np.ndarray, np.ndarray] | None = None  # (X, U) flown after a failure
 
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N = self.config.horizon
-        if self._prev is None:
+        if self._prev is not None:
+            Xp, Up = self._prev[0], self._prev[1]
+        elif self._fallback_plan is not None:
+            Xp, Up = self._fallback_plan
+        else:
             Xg = np.repeat(x0[:, None], N + 1, axis=1)
             Xg[3:] = 0.0
             return Xg, np.zeros((3, N))
-        Xp, Up, _ = self._prev
         Xg = np.concatenate([Xp[:, 1:], Xp[:, -1:]], axis=1)
         Xg[:, 0] = x0
         Ug = np.concatenate([Up[:, 1:], np.zeros((3, 1))], axis=1)
@@ -308,8 +322,8 @@ class MPCPlanner:
         Xg, Ug = self._initial_guess(x0)
         opti.set_initial(self._X, Xg)
         opti.set_initial(self._U, Ug)
-        if self._prev is not None:
-            opti.set_initial(opti.lam_g, self._prev[2])
+        # Opti keeps the last multipliers it was given: a cold start must reset them.
+        opti.set_initial(opti.lam_g, self._prev[2] if self._prev is not None else 0.0)
         t0 = time.perf_counter()
         try:
             sol = opti.solve()
@@ -325,6 +339,7 @@ class MPCPlanner:
             Us = np.asarray(sol.value(self._U)).reshape(3, -1)
             lam = np.asarray(sol.value(opti.lam_g)).ravel()
             self._prev = (Xs, Us, lam)
+            self._fallback_plan = None
             self._plan_left = Us.T.copy()
             return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
         return self._fallback(x0, message, solve_ms)
@@ -335,22 +350,31 @@ class MPCPlanner:
 
     def _fallback(self, x0: np.ndarray, message: str, solve_ms: float) -> PlanResult:
         cfg, rob = self.config, self.scenario.robot
+        # The rest of the last solved plan, while it lasts (its padding is recomputed from the current state).
         if self._plan_left is not None and self._plan_left.shape[0] > 1:
             controls = self._plan_left[1:]
             kind = "shifted"
         else:
             controls = np.zeros((0, 3))
-            kind = "brake"
-        # Pad the rest of the horizon with a brake (decelerate each axis to rest within a_max).
+            kind = "retreat"
+        # Pad the rest of the horizon with a retreat: the obstacle lies in its plane, so the distance from the
+        # plane bounds the clearance from below and grows as the robot backs away, whatever the obstacle does;
+        # a robot braked next to the curve stays where a growing band closes in (and every later solve starts
+        # there).
+        sc = self.scenario
+        normal = np.cross(sc.chord_dir, sc.up)
+        side = 1.0 if float((x0[:3] - sc.end0) @ normal) >= 0 else -1.0
+        v_away = side * cfg.retreat_speed * normal
         out = [c for c in controls]
         x = x0.copy()
         states = [x.copy()]
         for k in range(cfg.horizon):
             if k >= len(out):
-                out.append(np.clip(-x[3:] / cfg.dt, -rob.a_max, rob.a_max))
+                out.append(np.clip((v_away - x[3:]) / cfg.dt, -rob.a_max, rob.a_max))
             x = double_integrator_step(x, out[k], cfg.dt)
             states.append(x.copy())
         U = np.array(out[: cfg.horizon])
-        self._plan_left = U if kind == "shifted" else None
+        self._plan_left = controls if kind == "shifted" else None
         self._prev = None  # the next solve starts cold: the multipliers of a failed solve mislead
+        self._fallback_plan = (np.array(states).T, U.T.copy())  # but from the plan flown (dynamically consistent)
         return PlanResult(False, message, U[0].copy(), np.array(states), U, solve_ms, kind)

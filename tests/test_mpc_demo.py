@@ -209,14 +209,21 @@ def test_planner_reports_infeasible_and_falls_back():
     bad = planner.solve(x, np.zeros((6, 10)), np.ones((6, 10)), 1.0)
     assert not bad.success and bad.fallback == "shifted"
     np.testing.assert_allclose(bad.u0, ok.controls[1])
+    # The solved plan is flown while it lasts (9 more steps of 10), then the robot retreats.
+    kinds = [planner.fallback(x, "test").fallback for _ in range(9)]
+    assert kinds == ["shifted"] * 8 + ["retreat"]
     planner.reset()
-    brake = planner.solve(x + np.r_[0, 0, 0, 0.3, 0, 0], np.zeros((6, 10)), np.ones((6, 10)), 1.0)
-    assert not brake.success and brake.fallback == "brake"
-    assert brake.u0[0] < 0  # decelerating the x velocity
-    assert np.all(np.abs(brake.controls) <= sc.robot.a_max + 1e-12)
+    back = planner.solve(x + np.r_[0, 0, 0, 0.3, 0, 0], np.zeros((6, 10)), np.ones((6, 10)), 1.0)
+    assert not back.success and back.fallback == "retreat"
+    assert back.u0[0] < 0 and back.u0[1] < 0  # decelerating along the plane, backing away from it (y < 0 side)
+    assert np.all(np.abs(back.controls) <= sc.robot.a_max + 1e-12)
+    np.testing.assert_allclose(back.states[-1, 3:], [0.0, -planner.config.retreat_speed, 0.0], atol=1e-12)
+    assert np.all(np.diff(back.states[:, 1]) < 0)  # always moving away from the plane y = 0
+    with pytest.raises(ConfigError, match="retreat_speed"):
+        MPCPlanner(sc, PlannerConfig(retreat_speed=2 * sc.robot.v_max))
     # Without a usable forecast the closed loop asks for the fallback directly: reported as a failure.
     none = planner.fallback(x, "forecast not finite")
-    assert not none.success and none.message == "forecast not finite" and none.fallback in ("shifted", "brake")
+    assert not none.success and none.message == "forecast not finite" and none.fallback in ("shifted", "retreat")
 
 
 def test_planner_rejects_bad_forecast_shapes():
