@@ -43,7 +43,7 @@ from mpc_demo import (  # noqa: E402
     simulated_episode,
     summarise,
 )
-from mpc_demo._cli import format_table  # noqa: E402
+from mpc_demo._cli import format_band, format_table  # noqa: E402
 from mpc_demo._plots import plot_episode  # noqa: E402
 from piml_casadi._io import atomic_path, atomic_write_text  # noqa: E402
 from piml_casadi.nominal import load_monitor, load_nominal  # noqa: E402
@@ -158,9 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         print(format_table(summary, blocks[source]["details"]))
         band = blocks[source]["details"].get("gp-dphs", {}).get("band")
         if band:
-            print(f"gp-dphs band during the flights: {band['missed']} of {band['forecasts']} forecasts left it "
-                  f"somewhere ({band['miss_rate']:.1%}; delta {cfg.delta}), {band['entry_miss_rate']:.2%} of the "
-                  f"entries; largest score {band['max_score']:.0f}")
+            print(format_band(band, cfg.delta))
         print("targets:", json.dumps(blocks[source]["targets"]))
     bar.close()
     out = {

@@ -82,6 +82,13 @@ def format_table(summary: dict, extra: dict | None = None) -> str:
     return "\n".join(lines)
 
 
+def format_band(band: dict, delta: float) -> str:
+    """One line on the GP-dPHS band's coverage of the true motion during the flights (:func:`band_coverage`)."""
+    return (f"gp-dphs band during the flights: the truth left it in {band['missed']} of {band['forecasts']} "
+            f"forecasts ({band['miss_rate']:.1%}, conformal level delta {delta}) and at {band['entry_miss_rate']:.2%} "
+            f"of their entries; largest |truth - mean| / std {band['max_score']:.0f}")
+
+
 def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     """Run the episodes described by parsed ``args``; returns (summary, results, table text)."""
     if args.episodes < 1:
@@ -124,6 +131,8 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
         f"\nnominal monitor declared OOD (physics branch) in {n_ood} of {len(results)} observation windows"
         + (f"; GP-dPHS kappa per episode: {kappas}" if kappas else "")
     )
+    if extra.get("gp-dphs", {}).get("band"):
+        text += "\n" + format_band(extra["gp-dphs"]["band"], cfg.delta)
     return summary, results, text
 
 

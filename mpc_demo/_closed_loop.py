@@ -482,7 +482,10 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "solves": int(sum(r.solve_ms.size for r in runs)),
         }
     if "gp-dphs" in names:
-        out["gp-dphs"]["band"] = band_coverage(results)
+        try:
+            out["gp-dphs"]["band"] = band_coverage(results)
+        except DataError:  # no finite forecast was flown: nothing to report
+            out["gp-dphs"]["band"] = None
     out["kappa"] = [r.kappa for r in results]
     out["ood_declared"] = [r.ood for r in results]
     out["n_calibration"] = [r.n_calibration for r in results]
