@@ -261,20 +261,18 @@ class MPCPlanner:
 
     def reset(self) -> None:
         """Forget the previous plan (the next solve starts cold)."""
-        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # (X, U, multipliers) to warm-start from: the last solution, or after a failure the plan flown with
+        # no multipliers (those of a failed solve mislead)
+        self._prev: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self._plan_left: np.ndarray | None = None
-        self._fallback_plan: tuple[np.ndarray, np.ndarray] | None = None  # (X, U) flown after a failure
 
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N = self.config.horizon
-        if self._prev is not None:
-            Xp, Up = self._prev[0], self._prev[1]
-        elif self._fallback_plan is not None:
-            Xp, Up = self._fallback_plan
-        else:
+        if self._prev is None:
             Xg = np.repeat(x0[:, None], N + 1, axis=1)
             Xg[3:] = 0.0
             return Xg, np.zeros((3, N))
+        Xp, Up, _ = self._prev
         Xg = np.concatenate([Xp[:, 1:], Xp[:, -1:]], axis=1)
         Xg[:, 0] = x0
         Ug = np.concatenate([Up[:, 1:], np.zeros((3, 1))], axis=1)
@@ -322,8 +320,9 @@ class MPCPlanner:
         Xg, Ug = self._initial_guess(x0)
         opti.set_initial(self._X, Xg)
         opti.set_initial(self._U, Ug)
-        # Opti keeps the last multipliers it was given: a cold start must reset them.
-        opti.set_initial(opti.lam_g, self._prev[2] if self._prev is not None else 0.0)
+        # Opti keeps the last multipliers it was given: a start without them must reset them.
+        lam0 = None if self._prev is None else self._prev[2]
+        opti.set_initial(opti.lam_g, 0.0 if lam0 is None else lam0)
         t0 = time.perf_counter()
         try:
             sol = opti.solve()
@@ -339,7 +338,6 @@ class MPCPlanner:
             Us = np.asarray(sol.value(self._U)).reshape(3, -1)
             lam = np.asarray(sol.value(opti.lam_g)).ravel()
             self._prev = (Xs, Us, lam)
-            self._fallback_plan = None
             self._plan_left = Us.T.copy()
             return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
         return self._fallback(x0, message, solve_ms)
@@ -375,6 +373,5 @@ class MPCPlanner:
             states.append(x.copy())
         U = np.array(out[: cfg.horizon])
         self._plan_left = controls if kind == "shifted" else None
-        self._prev = None  # the next solve starts cold: the multipliers of a failed solve mislead
-        self._fallback_plan = (np.array(states).T, U.T.copy())  # but from the plan flown (dynamically consistent)
+        self._prev = (np.array(states).T, U.T.copy(), None)  # the plan flown: dynamically consistent
         return PlanResult(False, message, U[0].copy(), np.array(states), U, solve_ms, kind)
