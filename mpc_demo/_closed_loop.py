@@ -4,8 +4,8 @@ Per episode: the frames before ``t_start`` are the observation window. The GP-dP
 first ``fit_fraction`` and its band multiplier kappa calibrated (conformal, :func:`calibrate_kappa`) on
 forecasts whose targets lie in the rest of the window. The bounds on the obstacle's speed (per node) and
 slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each
-control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its first acceleration applied for ``dt`` (exact double
-integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
+control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its
+first acceleration applied for ``dt`` (exact double integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
 
 The obstacle does not react to the robot, so a forecast depends only on the time: it is computed once
 per forecaster and control step and shared by the planners that use the same forecaster
@@ -186,6 +186,8 @@ class EpisodeResult:
         The plug-and-play decision on the observation window: whether the nominal LSTM's conformal
         monitor declared the obstacle out of distribution (so the physics branch, GP-dPHS, is the one
         the product would use); None when no monitor was given.
+    dt : float
+        Control step [s] (the step between forecasts and between their horizon steps).
     """
 
     episode: Episode
@@ -197,6 +199,12 @@ class EpisodeResult:
     forecasts: dict
     z_nodes: np.ndarray
     ood: bool | None = None
+    dt: float = math.nan
+
+    def forecast_times(self, step: int, horizon: int) -> np.ndarray:
+        """Times [s] of the horizon steps of the forecast made at control step ``step``."""
+        t_now = self.episode.t_start + step * self.dt
+        return t_now + self.dt * np.arange(1, horizon + 1)
 
 
 def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:
@@ -390,7 +398,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
     return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal,
                          obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
-                         forecasts=named_cache, z_nodes=z_nodes, ood=ood)
+                         forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt)
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -443,15 +451,10 @@ def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> di
         run = r.runs.get(name)
         if run is None:
             continue
-        flown = [x.times for x in r.runs.values() if x.times.size > 1]
-        if not flown:
-            continue
-        dt = float(flown[0][1] - flown[0][0])  # the control step, shared by all planners of an episode
         for k, (mean, std) in r.forecasts.get(name, {}).items():
             if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
                 continue
-            t_now = r.episode.t_start + k * dt
-            times = t_now + dt * np.arange(1, mean.shape[1] + 1)
+            times = r.forecast_times(k, mean.shape[1])
             err = np.abs(r.episode.truth.at(times, r.z_nodes).T - mean)
             out = err > run.kappa * std
             n_fc += 1

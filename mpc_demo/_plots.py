@@ -62,7 +62,7 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
         if k in fc:
             mean, std = fc[k]
             j = int(np.argmin(np.abs(result.z_nodes - z_r)))
-            th = ep.t_start + k * (ref.times[1] - ref.times[0]) + (ref.times[1] - ref.times[0]) * np.arange(1, mean.shape[1] + 1)
+            th = result.forecast_times(k, mean.shape[1])
             kap = ref.kappa
             ax_t.fill_between(th - ep.t_start, mean[j] - kap * std[j], mean[j] + kap * std[j], color="tab:blue",
                               alpha=0.3, label=f"GP-dPHS band (kappa {kap:.2f})")
