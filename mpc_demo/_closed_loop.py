@@ -470,9 +470,10 @@ def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> di
 
 
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
-    """Further figures: per planner reached count, median path length, fallbacks; for ``gp-dphs`` the band's
-    coverage of the true motion during the flights (:func:`band_coverage`); per episode kappa, the number
-    of calibration forecasts and the monitor's OOD decision."""
+    """Further figures: per planner reached count, median path length, fallbacks and, per episode
+    (``"per_episode"``), time to goal (None if not reached), minimum clearance, solves and failed solves;
+    for ``gp-dphs`` the band's coverage of the true motion during the flights (:func:`band_coverage`); per
+    episode kappa, the number of calibration forecasts and the monitor's OOD decision."""
     names = list(names or results[0].runs)
     out = {}
     for name in names:
@@ -483,6 +484,13 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "fallback_shifted": int(sum(r.fallbacks["shifted"] for r in runs)),
             "fallback_retreat": int(sum(r.fallbacks["retreat"] for r in runs)),
             "solves": int(sum(r.solve_ms.size for r in runs)),
+            # per episode, in the order of ``results``: which flights are late, fail or come close
+            "per_episode": {
+                "time_to_goal_s": [_finite_or_none(r.time_to_goal) for r in runs],
+                "min_clearance_m": [float(r.min_clearance) for r in runs],
+                "solves": [int(r.solve_ms.size) for r in runs],
+                "failed_solves": [int(r.failed) for r in runs],
+            },
         }
     if "gp-dphs" in names:
         try:

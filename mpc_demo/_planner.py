@@ -68,7 +68,11 @@ class PlannerConfig:
         Speed at which a robot with no plan left backs away from the obstacle's plane (the fallback after
         the shifted previous plan runs out) [m/s]; at most ``v_max``. 0 brakes to rest in place.
     max_iter : int
-        IPOPT iteration limit per solve.
+        IPOPT iteration limit per solve. 30 by default: on the rightdown replays the solves that converge take
+        a median 6-9 iterations and 99 % of them at most 30, while the ones that cannot (a band that closes
+        the corridor) run to the limit, at about 1 ms per iteration. Measured on the 20 rightdown windows
+        side by side: the limit of 50 gave 417 failed solves and a 95th-percentile solve time of 56 ms, the
+        limit of 30 gave 425 and 36 ms.
     """
 
     horizon: int = 20
@@ -81,7 +85,7 @@ class PlannerConfig:
     w_control: float = 1e-4
     w_box: float = 1e3
     retreat_speed: float = 0.2
-    max_iter: int = 50
+    max_iter: int = 30
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
@@ -216,7 +220,9 @@ class MPCPlanner:
             d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
             need = (kappa * std[:, k] + reach) ** 2
             opti.subject_to(d2 - need >= 0)
-        opti.solver("ipopt", {"expand": True, "print_time": False},
+        # Bounds on single variables (the accelerations, the corridor slacks) go to IPOPT as bounds, not as
+        # constraint rows (measured: median solve 14 -> 7 ms on a rightdown window).
+        opti.solver("ipopt", {"expand": True, "print_time": False, "detect_simple_bounds": True},
                     {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": 1e-6,
                      "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
                      # Warm start from the shifted previous primal-dual point (measured: median 13 -> 9

@@ -24,6 +24,7 @@ from mpc_demo import (
     RobotConfig,
     ScenarioConfig,
     band_coverage,
+    details,
     path_clearance,
     recording_episode,
     recording_windows,
@@ -344,6 +345,12 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     assert band_coverage([with_kappa(1.0001 * band["max_score"])])["missed"] == 0
     assert band_coverage([with_kappa(0.0)])["missed"] == band["forecasts"]
     assert (band["missed"] == 0) == (gp.kappa >= band["max_score"])
+    # The per-episode figures in details() are those of the flights.
+    for name, run in res.runs.items():
+        per = details([res])[name]["per_episode"]
+        assert per["time_to_goal_s"] == [run.time_to_goal if run.reached else None]
+        assert per["solves"] == [run.solve_ms.size] and per["failed_solves"] == [run.failed]
+        assert per["min_clearance_m"] == [run.min_clearance]
 
 
 def test_closed_loop_on_static_obstacle_keeps_clearance():
