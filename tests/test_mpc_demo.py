@@ -173,6 +173,10 @@ def test_planner_reaches_goal_without_obstacle():
     assert all(r.success for r in results)
     speeds = np.linalg.norm(states[:, 3:], axis=1)
     assert speeds.max() <= sc.robot.v_max * (1 + 1e-6)  # IPOPT's constraint tolerance is 1e-6 relative
+    # The acceleration bounds are passed to IPOPT as variable bounds, which it keeps up to its relaxation of
+    # 1e-8 relative; the start accelerates at the bound.
+    accel = np.abs(np.array([r.u0 for r in results]))
+    assert accel.max() <= sc.robot.a_max * (1 + 1e-7) and accel.max() >= 0.99 * sc.robot.a_max
     # Straight line: the 0.5 m trip takes at least 0.5 / v_max plus the time to accelerate.
     assert len(results) * planner.config.dt >= 0.5 / sc.robot.v_max
 
