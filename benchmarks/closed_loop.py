@@ -10,6 +10,9 @@ simulated episode, and checks the issue's targets:
 - ``gp-dphs`` median time to goal within 15 % of the oracle's;
 - MPC solve time median <= 20 ms and 95th percentile <= 50 ms (20-step horizon).
 
+It also reports, per source, the ratio of the GP-dPHS planner's time to goal to the oracle's window by
+window (``time_to_goal_paired``, not a target).
+
 Run: ``.venv/bin/python benchmarks/closed_loop.py [--episodes 100] [--recording-episodes 20]``.
 """
 
@@ -71,6 +74,23 @@ def _targets(summary: dict) -> dict:
         out["gp_dphs_solve_median_le_20ms"] = p["gp-dphs"]["solve_ms_median"] <= 20.0
         out["gp_dphs_solve_p95_le_50ms"] = p["gp-dphs"]["solve_ms_p95"] <= 50.0
     return out
+
+
+def _paired_time(details: dict, name: str = "gp-dphs", ref: str = "oracle") -> dict | None:
+    """Per-window ratio of a planner's time to goal to the oracle's, over the windows both reached.
+
+    Not a target (the target compares the medians over each planner's own reached flights, as the table
+    does); it separates "slower in every window" from "a period late in a few windows".
+    """
+    if name not in details or ref not in details:
+        return None
+    a = details[name]["per_episode"]["time_to_goal_s"]
+    b = details[ref]["per_episode"]["time_to_goal_s"]
+    r = np.array([x / y for x, y in zip(a, b) if x is not None and y is not None])
+    if r.size == 0:
+        return None
+    return {"windows": int(r.size), "ratio_median": float(np.median(r)), "ratio_mean": float(np.mean(r)),
+            "ratio_max": float(r.max()), "windows_over_1.15": int((r > 1.15).sum())}
 
 
 def _run(source: str, episodes: list, scenario, cfg, planner, lstm, monitor, bar) -> list:
@@ -153,13 +173,18 @@ def main(argv: list[str] | None = None) -> int:
         if first is None:
             first = results[0]
         summary = summarise(results, planners)
-        blocks[source] = {"summary": summary, "details": details(results, planners), "targets": _targets(summary)}
+        extra = details(results, planners)
+        blocks[source] = {"summary": summary, "details": extra, "targets": _targets(summary),
+                          "time_to_goal_paired": _paired_time(extra)}
         print(f"\n== {source} ==")
         print(format_table(summary, blocks[source]["details"]))
         band = blocks[source]["details"].get("gp-dphs", {}).get("band")
         if band:
             print(format_band(band, cfg.delta))
         print("targets:", json.dumps(blocks[source]["targets"]))
+        if blocks[source]["time_to_goal_paired"]:
+            print("gp-dphs / oracle time to goal per window (both reached):",
+                  json.dumps(blocks[source]["time_to_goal_paired"]))
     bar.close()
     out = {
         "command": "python benchmarks/closed_loop.py " + " ".join(argv if argv is not None else sys.argv[1:]),
