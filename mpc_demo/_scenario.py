@@ -33,6 +33,7 @@ __all__ = [
 ]
 
 _LENGTH = 0.4191
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # step of the recording windows' starts (fraction of the span)
 
 
 def _vec3(name: str, value: object) -> tuple[float, float, float]:
@@ -320,6 +321,11 @@ def recording_windows(path: str | Path, *, first_frame: int = 102) -> Deflection
     return _fill_masked(field)
 
 
+def _window_start(seed: int, n_starts: int) -> int:
+    """Start frame of seed ``seed``'s window among ``n_starts`` possible ones (module function for tests)."""
+    return min(n_starts - 1, int(math.floor((seed * _GOLDEN) % 1.0 * n_starts)))
+
+
 def recording_episode(
     recording: DeflectionField,
     seed: int,
@@ -330,6 +336,10 @@ def recording_episode(
 ) -> Episode:
     """An episode replaying a window of a recording; the seed picks where the window starts.
 
+    Seed ``s`` starts the window at the fraction ``frac(s * golden ratio)`` of the possible starts (a Weyl
+    sequence): consecutive seeds give distinct windows spread evenly over the recording. (Independent
+    random starts repeated 2 of 20 windows on rightdown and 1 on leftdown.)
+
     The camera sees the recording as it is; the truth the flight is checked against is the recording
     without its noise (:func:`denoised`, the field GP's posterior mean over the window).
 
@@ -337,6 +347,8 @@ def recording_episode(
     ------
     DataError
         If the recording is shorter than the observation window plus the run and one horizon.
+    ConfigError
+        On a negative or non-integer seed.
     """
     need = t_obs + t_run + horizon_s
     if recording.duration < need:
@@ -344,10 +356,11 @@ def recording_episode(
             f"The recording spans {recording.duration:.2f} s; an episode needs {need:.2f} s (observation window "
             f"{t_obs} s + run {t_run} s + horizon {horizon_s} s). Use a longer recording or shorten `t_obs`/`t_run`."
         )
-    rng = np.random.default_rng([int(seed), 7])
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
     fps = recording.fps or 1.0 / float(np.median(np.diff(recording.t)))
     n_need = int(math.ceil(need * fps)) + 2
-    first = int(rng.integers(0, recording.n_frames - n_need + 1))
+    first = _window_start(int(seed), recording.n_frames - n_need + 1)
     window = recording.select_frames(first, first + n_need)
     window = window.replace(t=window.t - window.t[0])
     return Episode(observed=window, truth=ObstacleTruth(denoised(window)), t_start=t_obs, t_end=float(window.t[-1]),

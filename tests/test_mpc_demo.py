@@ -36,6 +36,7 @@ from mpc_demo._cli import main
 from mpc_demo._forecasters import rk4_ensemble
 from mpc_demo._closed_loop import observed_motion_bounds
 from mpc_demo._planner import double_integrator_step
+from mpc_demo._scenario import _window_start
 from piml_casadi import ConfigError, DataError, DeflectionField
 from piml_casadi.gp import GPdPHSConfig
 
@@ -397,6 +398,20 @@ def test_recording_episode_replays_shared_data(shared_data_dir):
     res = run_episode(ep, ScenarioConfig(), ClosedLoopConfig(planners=("oracle",), t_run=0.3,
                                                              planner=PlannerConfig(horizon=10, n_nodes=8)))
     assert res.runs["oracle"].solve_ms.size >= 1
+
+
+def test_recording_windows_of_consecutive_seeds_are_distinct_and_spread():
+    # 401 possible starts: rightdown's with the benchmark's 3 s episodes. The golden-ratio steps give 20
+    # distinct starts whose gaps take at most three values (the three-gap theorem), the largest below
+    # 2.5 times the even spacing (401 / 20).
+    starts = np.array([_window_start(s, 401) for s in range(20)])
+    assert len(set(starts)) == 20 and starts.min() >= 0 and starts.max() <= 400
+    gaps = np.diff(np.sort(np.r_[starts, 401]))
+    assert gaps.max() < 2.5 * 401 / 20
+    assert _window_start(5, 1) == 0  # a recording with one possible window
+    field = DeflectionField(t=np.arange(0.0, 4.0, 0.01), z=np.linspace(0, 0.4, 5), s=np.zeros((400, 5)))
+    with pytest.raises(ConfigError, match="seed"):
+        recording_episode(field, -1)
 
 
 # ----------------------------------------------------------------------------- command line
