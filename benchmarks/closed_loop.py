@@ -4,7 +4,7 @@ Simulated nonlinear string (``--episodes``, default 100) and replays of each sha
 (``--recording-episodes`` per recording, default 20; skipped with a message when the shared folder is
 absent). Prints a table per source, writes ``benchmarks/results/closed_loop.json`` and
 ``benchmarks/results/closed_loop.png`` (collisions, clearances, solve times) plus the figure of the first
-simulated episode, and checks the issue's targets:
+episode run (simulated unless ``--episodes 0``), and checks the issue's targets:
 
 - zero collisions for ``gp-dphs`` and ``oracle``;
 - ``gp-dphs`` median time to goal within 15 % of the oracle's;
@@ -128,7 +128,7 @@ def _figure(blocks: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=100, help="simulated episodes (default 100)")
+    ap.add_argument("--episodes", type=int, default=100, help="simulated episodes (default 100; 0: recordings only)")
     ap.add_argument("--recording-episodes", type=int, default=20, help="episodes per shared recording (default 20)")
     ap.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--planners", default=",".join(PLANNERS), help="comma-separated planners (default all)")
@@ -142,12 +142,12 @@ def main(argv: list[str] | None = None) -> int:
     monitor = load_monitor()
     horizon_s = cfg.planner.horizon * cfg.planner.dt
 
-    sources: dict[str, list] = {
-        "simulated": [
+    sources: dict[str, list] = {}
+    if args.episodes > 0:  # 0: the recordings alone
+        sources["simulated"] = [
             (lambda s=s: simulated_episode(s, t_run=cfg.t_run, horizon_s=horizon_s))
             for s in range(args.seed, args.seed + args.episodes)
         ]
-    }
     data = _shared_dir() / "data" / "pnp-piml"
     skipped = []
     for name in RECORDINGS:
@@ -163,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
             (lambda s=s, rec=rec: recording_episode(rec, s, t_run=cfg.t_run, horizon_s=horizon_s))
             for s in range(args.seed, args.seed + args.recording_episodes)
         ]
+    if not sources:
+        print("error: nothing to run; give --episodes or --recording-episodes above 0 (and the shared recordings)",
+              file=sys.stderr)
+        return 1
     total = sum(len(v) for v in sources.values()) * len(planners)
     bar = tqdm(total=total, desc="episodes x planners", unit="flight", file=sys.stderr)
     blocks = {}
