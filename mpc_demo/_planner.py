@@ -69,10 +69,10 @@ class PlannerConfig:
         the shifted previous plan runs out) [m/s]; at most ``v_max``. 0 brakes to rest in place.
     max_iter : int
         IPOPT iteration limit per solve. 30 by default: on the rightdown replays the solves that converge take
-        a median 6-9 iterations and 99 % of them at most 30, while the ones that cannot (a band that closes
-        the corridor) run to the limit, at about 1 ms per iteration. Measured on the 20 rightdown windows
-        side by side: the limit of 50 gave 417 failed solves and a 95th-percentile solve time of 56 ms, the
-        limit of 30 gave 425 and 36 ms.
+        a median 6-9 iterations and 99 % of them about 30 or fewer, while the ones that cannot (a band that
+        closes the corridor) run to the limit, at about 1 ms per iteration. Measured on 20 rightdown windows
+        side by side (two runs sharing the machine's two cores): the limit of 50 gave 417 failed solves and a
+        95th-percentile solve time of 56 ms, the limit of 30 gave 425 and 36 ms.
     """
 
     horizon: int = 20
