@@ -46,6 +46,13 @@ def _vec3(name: str, value: object) -> tuple[float, float, float]:
     return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
+def _seed(seed: object) -> int:
+    """An episode seed as an int; ConfigError unless it is a non-negative integer."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
+    return int(seed)
+
+
 def _positive(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ConfigError(f"`{name}` must be a positive number; got {value!r}.")
@@ -250,11 +257,10 @@ def simulated_episode(
     ConfigError
         On a negative seed or non-positive durations.
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
+    seed = _seed(seed)
     for name, value in (("t_obs", t_obs), ("t_run", t_run), ("horizon_s", horizon_s)):
         _positive(name, value)
-    rng = np.random.default_rng([int(seed), 6])
+    rng = np.random.default_rng([seed, 6])
     cfg = StringConfig(
         n_points=n_points,
         fps=fps * oversample,
@@ -356,11 +362,10 @@ def recording_episode(
             f"The recording spans {recording.duration:.2f} s; an episode needs {need:.2f} s (observation window "
             f"{t_obs} s + run {t_run} s + horizon {horizon_s} s). Use a longer recording or shorten `t_obs`/`t_run`."
         )
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
+    seed = _seed(seed)
     fps = recording.fps or 1.0 / float(np.median(np.diff(recording.t)))
     n_need = int(math.ceil(need * fps)) + 2
-    first = _window_start(int(seed), recording.n_frames - n_need + 1)
+    first = _window_start(seed, recording.n_frames - n_need + 1)
     window = recording.select_frames(first, first + n_need)
     window = window.replace(t=window.t - window.t[0])
     return Episode(observed=window, truth=ObstacleTruth(denoised(window)), t_start=t_obs, t_end=float(window.t[-1]),
