@@ -123,10 +123,12 @@ class PlannerRun:
     controls : ndarray (K, 3)
         Applied accelerations.
     solve_ms : ndarray (<= K,)
-        Wall-clock time of each MPC solve [ms] (a step with a non-finite forecast is not solved: it
-        flies the fallback and counts as failed).
+        Wall-clock time of each MPC solve [ms]. Steps without an IPOPT run are not in it: a problem shown
+        infeasible before solving (``infeasible``) or a non-finite forecast; both fly the fallback and
+        count as failed.
     failed : int
-        Solves IPOPT did not finish successfully (the fallback was applied).
+        Steps whose plan failed (IPOPT did not finish successfully, the problem was shown infeasible, or
+        the forecast was not finite): the fallback was applied.
     fallbacks : dict
         ``{"shifted": n, "retreat": n}``.
     reached : bool
@@ -143,6 +145,9 @@ class PlannerRun:
         Band multiplier used.
     plans : list of ndarray
         Planned positions (N + 1, 3) per control step.
+    infeasible : int
+        Failed steps whose problem was shown infeasible before solving (no reachable position clears the
+        band; :meth:`MPCPlanner.solve`).
     """
 
     name: str
@@ -160,6 +165,7 @@ class PlannerRun:
     first_collision_time: float | None
     kappa: float
     plans: list
+    infeasible: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -361,13 +367,16 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         planner.reset()
         x = np.concatenate([np.array(scenario.start), np.zeros(3)])
         times, states, controls, solve_ms, plans = [episode.t_start], [x.copy()], [], [], []
-        failed, fallbacks, reached_at = 0, {"shifted": 0, "retreat": 0}, math.nan
+        failed, infeasible, fallbacks, reached_at = 0, 0, {"shifted": 0, "retreat": 0}, math.nan
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
             mean, std = forecast(name, k, t_now)
             if np.all(np.isfinite(mean)) and np.all(np.isfinite(std)):
                 res = planner.solve(x, mean, std, kappas[name])
-                solve_ms.append(res.solve_ms)
+                if res.solved:
+                    solve_ms.append(res.solve_ms)
+                else:
+                    infeasible += 1
             else:  # a diverged forecast: no solve, the fallback plan is flown and the step counts as failed
                 res = planner.fallback(x, "forecast not finite")
             if not res.success:
@@ -391,7 +400,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
             failed=failed, fallbacks=fallbacks, reached=bool(math.isfinite(reached_at)), time_to_goal=reached_at,
             path_length=float(np.linalg.norm(np.diff(pf, axis=0), axis=1).sum()),
             min_clearance=clr.min_clearance, collided=clr.collided, first_collision_time=clr.first_collision_time,
-            kappa=kappas[name], plans=plans,
+            kappa=kappas[name], plans=plans, infeasible=infeasible,
         )
         if progress is not None:
             progress(name)
@@ -410,7 +419,8 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
 
     Per planner: ``collisions`` (episodes with a collision), ``min_clearance_m`` (smallest over all
     episodes), ``time_to_goal_s`` (median over the episodes that reached the goal; None if none did),
-    ``solve_ms_median`` and ``solve_ms_p95`` (over all solves), ``failed_solves`` (total).
+    ``solve_ms_median`` and ``solve_ms_p95`` (over all IPOPT solves), ``failed_solves`` (total failed
+    steps, those shown infeasible before solving included).
     """
     if not results:
         raise DataError("No episode results to summarise.")
@@ -470,8 +480,10 @@ def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> di
 
 
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
-    """Further figures: per planner reached count, median path length, fallbacks and, per episode
-    (``"per_episode"``), time to goal (None if not reached), minimum clearance, solves and failed solves;
+    """Further figures: per planner reached count, median path length, fallbacks, IPOPT solves, failed
+    steps shown infeasible before solving (``infeasible_unsolved``, part of the failed solves) and, per
+    episode (``"per_episode"``), time to goal (None if not reached), minimum clearance, solves, failed
+    solves and those shown infeasible;
     for ``gp-dphs`` the band's coverage of the true motion during the flights (:func:`band_coverage`); per
     episode kappa, the number of calibration forecasts and the monitor's OOD decision."""
     names = list(names or results[0].runs)
@@ -484,12 +496,14 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "fallback_shifted": int(sum(r.fallbacks["shifted"] for r in runs)),
             "fallback_retreat": int(sum(r.fallbacks["retreat"] for r in runs)),
             "solves": int(sum(r.solve_ms.size for r in runs)),
+            "infeasible_unsolved": int(sum(r.infeasible for r in runs)),
             # per episode, in the order of ``results``: which flights are late, fail or come close
             "per_episode": {
                 "time_to_goal_s": [_finite_or_none(r.time_to_goal) for r in runs],
                 "min_clearance_m": [float(r.min_clearance) for r in runs],
                 "solves": [int(r.solve_ms.size) for r in runs],
                 "failed_solves": [int(r.failed) for r in runs],
+                "infeasible_unsolved": [int(r.infeasible) for r in runs],
             },
         }
     if "gp-dphs" in names:

@@ -4,36 +4,41 @@ The problem is built once (:meth:`MPCPlanner.__init__`); each control step only 
 robot's state, the obstacle forecast mean and std at the horizon steps, kappa) and solves with IPOPT,
 warm-started from the previous solution shifted by one step.
 
-Collision constraint at horizon step ``k`` and obstacle node ``j`` (squared distances, smooth):
+Collision constraint at horizon step ``k`` and collision point ``j`` (squared distances, smooth):
 
     |r_k - c_j(t_k)|^2 >= (kappa sigma_j(t_k) + sqrt((r + m)^2 + (D_j / 2)^2))^2
 
-``c_j = end0 + z_j chord_dir + mean_j up``. It makes a constraint on sampled nodes and steps hold for the
-continuous motion of the curve between them. Between nodes ``j, j+1`` and steps ``k, k+1`` the vector from
-the robot to the obstacle is, to first order, a bilinear patch spanned by its four corners; the point of
-a parallelogram nearest the origin is within half its longer diagonal ``D`` of a corner, and if it is
-interior, it is the origin's orthogonal projection onto the patch's plane, so every corner at distance
-``>= sqrt(R^2 + (D/2)^2)`` keeps the whole patch at ``>= R``. The diagonal is at most the relative motion
-in one step plus one segment: ``D_j = (v_max + v_j) dt + h sqrt(1 + slope^2)``, with ``v_j`` a bound on the
-speed of the obstacle near node ``j``, ``h`` the node spacing and ``slope`` a bound on ``|ds/dz|``. The
-margin ``m`` (:attr:`PlannerConfig.shape_margin`) covers the second-order terms: the curve's bow between
-nodes, its acceleration between steps, the robot's, and the patch's twist. Where the band holds
-(``|c_true - c_j| <= kappa sigma_j`` at the corners) the true corners then satisfy the same bound with
-``kappa = 0``.
+``c_j = end0 + z_j chord_dir + mean_j up``. The collision points are the forecast's nodes and
+``subdivide - 1`` points between each pair, where mean and std are interpolated linearly: the band at a
+point holds wherever the band at its two nodes does, up to the true curve's bow between the nodes.
+
+The constraint makes one on sampled points and steps hold for the continuous motion of the curve between
+them. Between points ``j, j+1`` and steps ``k, k+1`` the vector from the robot to the obstacle is, to
+first order, a bilinear patch spanned by its four corners; the point of a parallelogram nearest the
+origin is within half its longer diagonal ``D`` of a corner, and if it is interior, it is the origin's
+orthogonal projection onto the patch's plane, so every corner at distance ``>= sqrt(R^2 + (D/2)^2)``
+keeps the whole patch at ``>= R``. The diagonal is at most the relative motion in one step plus one
+segment: ``D_j = (v_max + v_j) dt + h sqrt(1 + slope^2)``, with ``v_j`` a bound on the speed of the
+obstacle near point ``j``, ``h`` the points' spacing and ``slope`` a bound on ``|ds/dz|``. Halving ``h``
+(``subdivide = 2``) takes the padding of the robot's 30 mm radius from about 18 mm to 11 mm at the
+recordings' speeds (1.6 m/s, slope 0.5). The margin ``m`` (:attr:`PlannerConfig.shape_margin`) covers the second-order terms:
+the curve's bow between nodes, its acceleration between steps, the robot's, and the patch's twist. Where
+the band holds (``|c_true - c_j| <= kappa sigma_j`` at the corners) the true corners then satisfy the
+same bound with ``kappa = 0``.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
 
 from piml_casadi import ConfigError, DataError
 
-from ._scenario import ScenarioConfig
+from ._scenario import ScenarioConfig, obstacle_world_points
 
 __all__ = ["PlannerConfig", "PlanResult", "MPCPlanner", "double_integrator_step"]
 
@@ -49,7 +54,15 @@ class PlannerConfig:
     dt : float
         Step length of the horizon and of the control loop [s].
     n_nodes : int
-        Obstacle nodes in the collision constraints (evenly spaced, ends included).
+        Obstacle nodes of the forecast (evenly spaced, ends included).
+    subdivide : int
+        Collision points per segment between nodes: the constraints hold at the nodes and at
+        ``subdivide - 1`` evenly spaced points between each pair, where the forecast is interpolated
+        linearly, on the segments within reach of the corridor. Shorter segments shrink the
+        continuous-motion padding (module notes); 1 constrains the nodes alone. 2 by default: on the 20
+        rightdown windows, with 1 three flights never reached the goal and the median time to goal was
+        0.70 s against the oracle's 0.59; with 2, 19 reached, 0.63 s against 0.59 (scratch side-by-side
+        run, same episodes).
     obstacle_speed : float
         Initial bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets
         per-node bounds from each observation window with :meth:`MPCPlanner.set_obstacle_speed`.
@@ -58,7 +71,9 @@ class PlannerConfig:
         (module notes) [m]. At the largest swing the scenarios hold (70 mm, 4 Hz, 12 nodes 38 mm apart,
         10 ms steps) they are: the curve's bow between nodes ``|s_zz| h^2 / 8 = 0.7 mm``, its acceleration
         between steps ``|s_tt| dt^2 / 8 = 0.55 mm``, the robot's ``a_max dt^2 / 8 = 0.1 mm`` and the patch's
-        twist ``|s_zt| h dt / 4 = 1.2 mm``: 2.6 mm, so 3 mm by default.
+        twist ``|s_zt| h dt / 4 = 1.2 mm``: 2.6 mm, so 3 mm by default. With ``subdivide = S`` the bow enters
+        twice (at the interpolated points, then ``1 / S^2`` of it between them) and the twist shrinks by
+        ``1 / S``: 2.1 mm for ``S = 2``.
     w_goal, w_terminal, w_control : float
         Weights of the squared distance to the goal per step, at the last step, and of the squared
         acceleration.
@@ -78,6 +93,7 @@ class PlannerConfig:
     horizon: int = 20
     dt: float = 0.01
     n_nodes: int = 12
+    subdivide: int = 2
     obstacle_speed: float = 1.5
     shape_margin: float = 0.003
     w_goal: float = 1.0
@@ -92,6 +108,8 @@ class PlannerConfig:
             raise ConfigError(f"`horizon` must be an integer >= 1; got {self.horizon!r}.")
         if isinstance(self.n_nodes, bool) or not isinstance(self.n_nodes, int) or self.n_nodes < 2:
             raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
+        if isinstance(self.subdivide, bool) or not isinstance(self.subdivide, int) or self.subdivide < 1:
+            raise ConfigError(f"`subdivide` must be an integer >= 1 (1: the nodes alone); got {self.subdivide!r}.")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
         for name in ("obstacle_speed", "shape_margin", "w_goal", "w_terminal", "w_control", "w_box",
@@ -133,6 +151,9 @@ class PlanResult:
     fallback : str
         ``"none"``, ``"shifted"`` (previous plan shifted by one step) or ``"retreat"`` (no plan left: stop
         along the obstacle's plane and back away from it, :attr:`PlannerConfig.retreat_speed`).
+    solved : bool
+        Whether IPOPT ran. False when the problem was shown infeasible before solving (``solve_ms`` is then
+        the time of that check) or :meth:`MPCPlanner.fallback` was called.
     """
 
     success: bool
@@ -142,6 +163,7 @@ class PlanResult:
     controls: np.ndarray
     solve_ms: float
     fallback: str = "none"
+    solved: bool = True
 
 
 class MPCPlanner:
@@ -175,12 +197,20 @@ class MPCPlanner:
             )
         N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
         self.z_nodes = np.linspace(0.0, scenario.length, J)
-        self._h = scenario.length / (J - 1)
+        self._seg, frac, self._spacing = self._collision_points(scenario, cfg)
+        P = self._seg.size
+        # W interpolates node values to the collision points (linearly: the band at a point is the
+        # interpolated band, which holds where the nodes' does).
+        W = np.zeros((P, J))
+        W[np.arange(P), self._seg] = 1.0 - frac
+        W[np.arange(P), self._seg + 1] += frac
+        self._interp = W
+        self.z_points = W @ self.z_nodes
         opti = ca.Opti()
-        # Half the patch diagonal per node (module notes): set per episode from the obstacle's speed and
-        # slope bounds, without rebuilding.
-        half_diag = opti.parameter(J)
-        reach = ca.sqrt((rob.radius + cfg.shape_margin) ** 2 + half_diag**2)  # (J,) needed with kappa = 0
+        # Half the patch diagonal per collision point (module notes): set per episode from the obstacle's
+        # speed and slope bounds, without rebuilding.
+        half_diag = opti.parameter(P)
+        reach = ca.sqrt((rob.radius + cfg.shape_margin) ** 2 + half_diag**2)  # (P,) needed with kappa = 0
         X = opti.variable(6, N + 1)
         U = opti.variable(3, N)
         x0 = opti.parameter(6)
@@ -209,16 +239,18 @@ class MPCPlanner:
             opti.subject_to(X[i, 1:] <= hi[i] + E)
         cost += cfg.w_box * (ca.sum2(E) + ca.sumsqr(E))
         opti.minimize(cost)
-        base = scenario.end0[:, None] + scenario.chord_dir[:, None] * self.z_nodes[None, :]  # (3, J)
+        base = scenario.end0[:, None] + scenario.chord_dir[:, None] * self.z_points[None, :]  # (3, P)
         up = scenario.up
+        Wd = ca.DM(W)
+        mean_p, std_p = (m if P == J else ca.mtimes(Wd, m) for m in (mean, std))  # (P, N)
         for k in range(N):
             p = X[:3, k + 1]
-            # (3, J) world node positions at step k+1 from the forecast mean
-            cx = ca.DM(base[0]) + up[0] * mean[:, k]
-            cy = ca.DM(base[1]) + up[1] * mean[:, k]
-            cz = ca.DM(base[2]) + up[2] * mean[:, k]
+            # (3, P) world positions of the collision points at step k+1 from the forecast mean
+            cx = ca.DM(base[0]) + up[0] * mean_p[:, k]
+            cy = ca.DM(base[1]) + up[1] * mean_p[:, k]
+            cz = ca.DM(base[2]) + up[2] * mean_p[:, k]
             d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
-            need = (kappa * std[:, k] + reach) ** 2
+            need = (kappa * std_p[:, k] + reach) ** 2
             opti.subject_to(d2 - need >= 0)
         # Bounds on single variables (the accelerations, the corridor slacks) go to IPOPT as bounds, not as
         # constraint rows (measured: median solve 14 -> 7 ms on a rightdown window).
@@ -229,10 +261,35 @@ class MPCPlanner:
                      # iterations, 20 % less solve time on the default scenario).
                      "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                      "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
-        self._opti, self._X, self._U = opti, X, U
+        self._opti, self._X, self._U, self._E = opti, X, U, E
         self._x0, self._mean, self._std, self._kappa, self._half_diag = x0, mean, std, kappa, half_diag
         self.set_obstacle_speed(cfg.obstacle_speed)
         self.reset()
+
+    @staticmethod
+    def _collision_points(scenario: ScenarioConfig, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Collision points as (segment, fraction along it), and the longer spacing beside each point.
+
+        Segments within reach of the corridor (its extent along the chord, widened by the robot's radius,
+        the shape margin and one node spacing) get ``subdivide`` sub-segments; elsewhere the nodes alone,
+        whose padding stays that of the whole segment, so a robot outside the corridor is still kept clear.
+        """
+        J, S = cfg.n_nodes, cfg.subdivide
+        H = scenario.length / (J - 1)
+        corners = np.array(np.meshgrid(*zip(scenario.box_lower, scenario.box_upper))).reshape(3, -1).T
+        along = (corners - scenario.end0) @ scenario.chord_dir
+        widen = scenario.robot.radius + cfg.shape_margin + H
+        lo, hi = along.min() - widen, along.max() + widen
+        seg, frac, length = [], [], []
+        for j in range(J - 1):
+            n = S if (j + 1) * H >= lo and j * H <= hi else 1
+            seg += [j] * n
+            frac += list(np.arange(n) / n)
+            length += [H / n] * n
+        seg, frac = np.array(seg + [J - 2]), np.array(frac + [1.0])
+        sub = np.array(length)
+        spacing = np.maximum(np.r_[sub[:1], sub], np.r_[sub, sub[-1:]])  # patches on both sides of a point
+        return seg, frac, spacing
 
     def set_obstacle_speed(self, speed: float | np.ndarray, *, slope: float = 0.0) -> None:
         """Set the obstacle's speed bound [m/s] and slope bound of the continuous-motion padding (no rebuild).
@@ -261,7 +318,12 @@ class MPCPlanner:
             raise ConfigError(f"`slope` must be a finite number >= 0; got {slope}.")
         self.obstacle_speed = v.copy()
         self.obstacle_slope = float(slope)
-        diag = (self.scenario.robot.v_max + v) * self.config.dt + self._h * math.sqrt(1.0 + slope**2)
+        # Node j's bound covers the curve from node j - 1 to j + 1, so a point between nodes j and j + 1
+        # (where both patches beside it lie) may take the smaller of the two.
+        W = self._interp
+        on_node = np.isclose(W.max(axis=1), 1.0)
+        v_pt = np.where(on_node, v[np.argmax(W, axis=1)], np.minimum(v[self._seg], v[self._seg + 1]))
+        diag = (self.scenario.robot.v_max + v_pt) * self.config.dt + self._spacing * math.sqrt(1.0 + slope**2)
         self.half_diag = 0.5 * diag
         self._opti.set_value(self._half_diag, self.half_diag)
 
@@ -286,6 +348,10 @@ class MPCPlanner:
 
     def solve(self, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> PlanResult:
         """Plan from state ``x0`` against the forecast; fall back when IPOPT fails.
+
+        Before IPOPT runs, a cheap check looks for a horizon step at which no position the robot can reach
+        clears the band (:meth:`_blocked_step`); such a problem has no solution, so the fallback is flown
+        at once (``PlanResult.solved`` False) instead of IPOPT running to its iteration limit.
 
         Parameters
         ----------
@@ -318,6 +384,13 @@ class MPCPlanner:
             raise DataError("`mean` and `std` must be finite and `std` non-negative.")
         if not (math.isfinite(kappa) and kappa >= 0):
             raise DataError(f"`kappa` must be a finite number >= 0; got {kappa}.")
+        t0 = time.perf_counter()
+        blocked = self._blocked_step(x0, mean, std, float(kappa))
+        check_ms = 1e3 * (time.perf_counter() - t0)
+        if blocked is not None:  # provably infeasible: no IPOPT run to its iteration limit
+            res = self._fallback(x0, f"Infeasible: no reachable position clears the band at step {blocked}",
+                                 check_ms)
+            return replace(res, solved=False)
         opti = self._opti
         opti.set_value(self._x0, x0)
         opti.set_value(self._mean, mean)
@@ -326,6 +399,10 @@ class MPCPlanner:
         Xg, Ug = self._initial_guess(x0)
         opti.set_initial(self._X, Xg)
         opti.set_initial(self._U, Ug)
+        # Slacks that make the guess meet the corridor: a guess outside it (after a fallback flew the robot
+        # out) with zero slacks starts IPOPT infeasible, and it then ran every later solve to max_iter.
+        lo, hi = np.array(self.scenario.box_lower)[:, None], np.array(self.scenario.box_upper)[:, None]
+        opti.set_initial(self._E, np.maximum(0.0, np.maximum(lo - Xg[:3, 1:], Xg[:3, 1:] - hi).max(axis=0)))
         # Opti keeps the last multipliers it was given: a start without them must reset them.
         lam0 = None if self._prev is None else self._prev[2]
         opti.set_initial(opti.lam_g, 0.0 if lam0 is None else lam0)
@@ -336,7 +413,7 @@ class MPCPlanner:
         except RuntimeError:
             sol = None
             ok = False
-        solve_ms = 1e3 * (time.perf_counter() - t0)
+        solve_ms = check_ms + 1e3 * (time.perf_counter() - t0)
         stats = opti.stats()
         message = str(stats.get("return_status", "unknown"))
         if ok:
@@ -348,9 +425,31 @@ class MPCPlanner:
             return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
         return self._fallback(x0, message, solve_ms)
 
+    def _blocked_step(self, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> int | None:
+        """First horizon step at which every position the robot can reach violates a collision constraint.
+
+        At step ``k`` the robot is within ``sqrt(3) a_max t_k^2 / 2`` of ``p0 + v0 t_k`` (each acceleration
+        component is bounded; the speed bound and the soft corridor only shrink or do not limit that set).
+        If that ball lies inside a point's padded band, no plan exists: IPOPT would run to its iteration
+        limit. 0.1 mm of slack keeps a problem IPOPT can still solve within its tolerance from being
+        called infeasible. ``None`` if no step is blocked this way (the problem may still be infeasible).
+        """
+        cfg, sc = self.config, self.scenario
+        W = self._interp
+        t = cfg.dt * np.arange(1, cfg.horizon + 1)
+        centre = x0[:3, None] + x0[3:, None] * t[None, :]  # (3, N)
+        ball = math.sqrt(3.0) * sc.robot.a_max * t**2 / 2
+        s = W @ mean  # (P, N)
+        pts = obstacle_world_points(sc, np.broadcast_to(self.z_points[:, None], s.shape), s)  # (P, N, 3)
+        dist = np.linalg.norm(pts - centre.T[None], axis=-1)  # (P, N)
+        reach = np.sqrt((sc.robot.radius + cfg.shape_margin) ** 2 + self.half_diag**2)
+        need = kappa * (W @ std) + reach[:, None]
+        hit = np.any(dist + ball[None, :] < need - 1e-4, axis=0)
+        return int(np.argmax(hit)) + 1 if hit.any() else None
+
     def fallback(self, x0: np.ndarray, message: str) -> PlanResult:
         """The fallback plan without solving (for example when no usable forecast exists): a failed result."""
-        return self._fallback(np.asarray(x0, dtype=float), message, 0.0)
+        return replace(self._fallback(np.asarray(x0, dtype=float), message, 0.0), solved=False)
 
     def _fallback(self, x0: np.ndarray, message: str, solve_ms: float) -> PlanResult:
         cfg, rob = self.config, self.scenario.robot

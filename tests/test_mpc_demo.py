@@ -214,6 +214,7 @@ def test_planner_reports_infeasible_and_falls_back():
     # A band wider than the corridor around the whole string: no feasible point anywhere.
     bad = planner.solve(x, np.zeros((6, 10)), np.ones((6, 10)), 1.0)
     assert not bad.success and bad.fallback == "shifted"
+    assert not bad.solved and bad.message.startswith("Infeasible")  # shown before any IPOPT iteration
     np.testing.assert_allclose(bad.u0, ok.controls[1])
     # The solved plan is flown while it lasts (9 more steps of 10), then the robot retreats.
     kinds = [planner.fallback(x, "test").fallback for _ in range(9)]
@@ -230,6 +231,49 @@ def test_planner_reports_infeasible_and_falls_back():
     # Without a usable forecast the closed loop asks for the fallback directly: reported as a failure.
     none = planner.fallback(x, "forecast not finite")
     assert not none.success and none.message == "forecast not finite" and none.fallback in ("shifted", "retreat")
+
+
+def test_planner_recovers_outside_the_corridor():
+    """A fallback can fly the robot out of the (soft) corridor; the next solves must still converge."""
+    sc = ScenarioConfig()
+    planner = MPCPlanner(sc, PlannerConfig())
+    planner.set_obstacle_speed(1.5, slope=0.5)
+    x = np.array([0.044, 0.2, 0.076, 0.0, 0.2, 0.0])  # 36 mm above the corridor, past the obstacle's plane
+    far = np.ones((12, 20))  # the string 1 m up: no collision constraint is active
+    for _ in range(3):
+        res = planner.solve(x, far, np.zeros_like(far), 0.0)
+        assert res.success, res.message
+        x = double_integrator_step(x, res.u0, planner.config.dt)
+    assert x[2] < 0.076  # heading back into the corridor
+
+
+def test_infeasibility_check_agrees_with_ipopt():
+    """Where the check says no reachable position clears the band, IPOPT finds no plan either."""
+    sc = ScenarioConfig()
+    planner = MPCPlanner(sc, PlannerConfig(horizon=10))
+    planner.set_obstacle_speed(1.0, slope=0.3)
+    rng = np.random.default_rng(3)
+    z = planner.z_nodes
+    blocked = free = 0
+    for _ in range(40):
+        x = np.r_[rng.uniform(0.02, 0.14), rng.uniform(-0.09, -0.03), rng.uniform(-0.04, 0.04),
+                  0.0, rng.uniform(0.0, 1.0), 0.0]
+        mean = np.repeat((rng.uniform(-0.03, 0.03) * np.sin(np.pi * z / sc.length))[:, None], 10, axis=1)
+        std = np.full_like(mean, 1e-3)
+        kappa = float(rng.uniform(0.0, 10.0))
+        step = planner._blocked_step(x, mean, std, kappa)
+        planner.reset()
+        planner._blocked_step = lambda *a: None  # IPOPT's own verdict (an instance attribute, deleted below)
+        try:
+            res = planner.solve(x, mean, std, kappa)
+        finally:
+            del planner._blocked_step
+        if step is not None:
+            blocked += 1
+            assert not res.success, f"IPOPT solved a problem shown infeasible at step {step}"
+        else:
+            free += 1
+    assert blocked >= 5 and free >= 5  # both kinds drawn
 
 
 def test_planner_rejects_bad_forecast_shapes():
@@ -372,6 +416,59 @@ def test_closed_loop_on_static_obstacle_keeps_clearance():
     assert np.all(res.obstacle_speed <= 1e-4) and res.obstacle_slope <= 1.2 * 0.005 * np.pi / 0.4191 * 1.01
     for run in res.runs.values():
         assert run.reached and not run.collided and run.min_clearance >= 0.0 and run.failed == 0
+
+
+@pytest.mark.parametrize("subdivide", [1, 2])
+def test_oracle_clears_a_swinging_string_between_samples(subdivide):
+    """The continuous-motion padding holds between nodes and steps: 50 mm, 4 Hz standing wave, true future."""
+    L, A, omega = 0.4191, 0.05, 2 * np.pi * 4.0
+    t = np.arange(0.0, 1.6, 1 / 226)
+    z = np.linspace(0.0, L, 11)
+    s = A * np.sin(np.pi * z / L)[None] * np.cos(omega * t)[:, None]
+    field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
+    ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="swing")
+    cfg = ClosedLoopConfig(planners=("oracle",), t_run=1.0, planner=PlannerConfig(subdivide=subdivide))
+    run = run_episode(ep, ScenarioConfig(), cfg).runs["oracle"]
+    # Checked against the true motion every 1 ms; the path passes within 20 mm of the string, so the
+    # constraints were active and the clearance comes from the padding, not from a detour.
+    assert run.reached and not run.collided
+    assert 0.0 <= run.min_clearance <= 0.02
+
+
+def test_planner_padding_of_subdivided_segments():
+    # A corridor as wide as the string: every segment is within reach, so every one is subdivided.
+    sc = ScenarioConfig(box_lower=(-0.25, -0.3, -0.04), box_upper=(0.25, 0.3, 0.04))
+    J, S = 6, 3
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=J, subdivide=S))
+    v = np.array([0.1, 0.5, 0.9, 0.9, 0.4, 0.2])
+    planner.set_obstacle_speed(v, slope=0.75)
+    h = sc.length / (J - 1) / S
+    np.testing.assert_allclose(planner.z_points, np.linspace(0.0, sc.length, (J - 1) * S + 1), atol=1e-15)
+    # A node keeps its own speed bound; a point between nodes j and j + 1 takes the smaller of theirs.
+    v_pt = np.array([v[0]] + [x for j in range(J - 1) for x in [min(v[j], v[j + 1])] * (S - 1) + [v[j + 1]]])
+    expected = 0.5 * ((sc.robot.v_max + v_pt) * planner.config.dt + h * np.sqrt(1 + 0.75**2))
+    np.testing.assert_allclose(planner.half_diag, expected, rtol=1e-12)
+    with pytest.raises(ConfigError, match="subdivide"):
+        PlannerConfig(subdivide=0)
+
+
+def test_planner_subdivides_only_near_the_corridor():
+    sc = ScenarioConfig()  # corridor x in [0, 0.16]: the string's right part (x from -0.21 to 0.21)
+    J, S = 12, 2
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=J, subdivide=S))
+    H = sc.length / (J - 1)
+    x = sc.end0[0] + planner.z_points
+    assert set(np.round(planner.z_nodes, 12)) <= set(np.round(planner.z_points, 12))  # every node stays
+    between = x[~np.isin(np.round(planner.z_points, 12), np.round(planner.z_nodes, 12))]
+    # Segments that come within radius + margin + one spacing of the corridor get a midpoint (so a midpoint
+    # lies at most half a spacing beyond that range); the three left of x = -0.095 keep their nodes alone.
+    reach = sc.robot.radius + planner.config.shape_margin + H
+    assert between.min() >= sc.box_lower[0] - reach - H / 2 and between.max() <= sc.box_upper[0] + reach + H / 2
+    assert between.size == 8 and planner.z_points.size == J + 8
+    # A node at the border of the refined region keeps the padding of the whole segment beside it.
+    planner.set_obstacle_speed(0.0, slope=0.0)
+    np.testing.assert_allclose(planner.half_diag.max(), 0.5 * (sc.robot.v_max * planner.config.dt + H), rtol=1e-12)
+    np.testing.assert_allclose(planner.half_diag.min(), 0.5 * (sc.robot.v_max * planner.config.dt + H / S), rtol=1e-12)
 
 
 def test_episode_too_short_is_reported():
