@@ -400,6 +400,9 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
         assert per["time_to_goal_s"] == [run.time_to_goal if run.reached else None]
         assert per["solves"] == [run.solve_ms.size] and per["failed_solves"] == [run.failed]
         assert per["min_clearance_m"] == [run.min_clearance]
+        # Steps shown infeasible before solving are failed steps without an IPOPT solve.
+        assert per["infeasible_unsolved"] == [run.infeasible] and run.infeasible <= run.failed
+        assert run.solve_ms.size + run.infeasible <= len(run.controls)
 
 
 def test_closed_loop_on_static_obstacle_keeps_clearance():
