@@ -207,10 +207,9 @@ class MPCPlanner:
         self._interp = W
         self.z_points = W @ self.z_nodes
         opti = ca.Opti()
-        # Half the patch diagonal per collision point (module notes): set per episode from the obstacle's
-        # speed and slope bounds, without rebuilding.
-        half_diag = opti.parameter(P)
-        reach = ca.sqrt((rob.radius + cfg.shape_margin) ** 2 + half_diag**2)  # (P,) needed with kappa = 0
+        # Distance each collision point needs with kappa = 0 (module notes): set per episode from the
+        # obstacle's speed and slope bounds (:meth:`set_obstacle_speed`), without rebuilding.
+        reach = opti.parameter(P)
         X = opti.variable(6, N + 1)
         U = opti.variable(3, N)
         x0 = opti.parameter(6)
@@ -233,7 +232,7 @@ class MPCPlanner:
         # and a hard box made every later solve infeasible once a fallback had braked the robot outside it.
         E = opti.variable(1, N)
         opti.subject_to(ca.vec(E) >= 0)
-        lo, hi = np.array(scenario.box_lower), np.array(scenario.box_upper)
+        lo, hi = self._box = np.array(scenario.box_lower), np.array(scenario.box_upper)
         for i in range(3):
             opti.subject_to(X[i, 1:] >= lo[i] - E)
             opti.subject_to(X[i, 1:] <= hi[i] + E)
@@ -262,7 +261,7 @@ class MPCPlanner:
                      "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                      "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
         self._opti, self._X, self._U, self._E = opti, X, U, E
-        self._x0, self._mean, self._std, self._kappa, self._half_diag = x0, mean, std, kappa, half_diag
+        self._x0, self._mean, self._std, self._kappa, self._reach_par = x0, mean, std, kappa, reach
         self.set_obstacle_speed(cfg.obstacle_speed)
         self.reset()
 
@@ -325,7 +324,9 @@ class MPCPlanner:
         v_pt = np.where(on_node, v[np.argmax(W, axis=1)], np.minimum(v[self._seg], v[self._seg + 1]))
         diag = (self.scenario.robot.v_max + v_pt) * self.config.dt + self._spacing * math.sqrt(1.0 + slope**2)
         self.half_diag = 0.5 * diag
-        self._opti.set_value(self._half_diag, self.half_diag)
+        rob = self.scenario.robot
+        self._reach = np.sqrt((rob.radius + self.config.shape_margin) ** 2 + self.half_diag**2)
+        self._opti.set_value(self._reach_par, self._reach)
 
     def reset(self) -> None:
         """Forget the previous plan (the next solve starts cold)."""
@@ -401,7 +402,7 @@ class MPCPlanner:
         opti.set_initial(self._U, Ug)
         # Slacks that make the guess meet the corridor: a guess outside it (after a fallback flew the robot
         # out) with zero slacks starts IPOPT infeasible, and it then ran every later solve to max_iter.
-        lo, hi = np.array(self.scenario.box_lower)[:, None], np.array(self.scenario.box_upper)[:, None]
+        lo, hi = (b[:, None] for b in self._box)
         opti.set_initial(self._E, np.maximum(0.0, np.maximum(lo - Xg[:3, 1:], Xg[:3, 1:] - hi).max(axis=0)))
         # Opti keeps the last multipliers it was given: a start without them must reset them.
         lam0 = None if self._prev is None else self._prev[2]
@@ -442,8 +443,7 @@ class MPCPlanner:
         s = W @ mean  # (P, N)
         pts = obstacle_world_points(sc, np.broadcast_to(self.z_points[:, None], s.shape), s)  # (P, N, 3)
         dist = np.linalg.norm(pts - centre.T[None], axis=-1)  # (P, N)
-        reach = np.sqrt((sc.robot.radius + cfg.shape_margin) ** 2 + self.half_diag**2)
-        need = kappa * (W @ std) + reach[:, None]
+        need = kappa * (W @ std) + self._reach[:, None]
         hit = np.any(dist + ball[None, :] < need - 1e-4, axis=0)
         return int(np.argmax(hit)) + 1 if hit.any() else None
 
