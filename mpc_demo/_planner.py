@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -389,9 +389,8 @@ class MPCPlanner:
         blocked = self._blocked_step(x0, mean, std, float(kappa))
         check_ms = 1e3 * (time.perf_counter() - t0)
         if blocked is not None:  # provably infeasible: no IPOPT run to its iteration limit
-            res = self._fallback(x0, f"Infeasible: no reachable position clears the band at step {blocked}",
-                                 check_ms)
-            return replace(res, solved=False)
+            return self._fallback(x0, f"Infeasible: no reachable position clears the band at step {blocked}",
+                                  check_ms, solved=False)
         opti = self._opti
         opti.set_value(self._x0, x0)
         opti.set_value(self._mean, mean)
@@ -449,9 +448,9 @@ class MPCPlanner:
 
     def fallback(self, x0: np.ndarray, message: str) -> PlanResult:
         """The fallback plan without solving (for example when no usable forecast exists): a failed result."""
-        return replace(self._fallback(np.asarray(x0, dtype=float), message, 0.0), solved=False)
+        return self._fallback(np.asarray(x0, dtype=float), message, 0.0, solved=False)
 
-    def _fallback(self, x0: np.ndarray, message: str, solve_ms: float) -> PlanResult:
+    def _fallback(self, x0: np.ndarray, message: str, solve_ms: float, *, solved: bool = True) -> PlanResult:
         cfg, rob = self.config, self.scenario.robot
         # The rest of the last solved plan, while it lasts (its padding is recomputed from the current state).
         if self._plan_left is not None and self._plan_left.shape[0] > 1:
@@ -479,4 +478,4 @@ class MPCPlanner:
         U = np.array(out[: cfg.horizon])
         self._plan_left = controls if kind == "shifted" else None
         self._prev = (np.array(states).T, U.T.copy(), None)  # the plan flown: dynamically consistent
-        return PlanResult(False, message, U[0].copy(), np.array(states), U, solve_ms, kind)
+        return PlanResult(False, message, U[0].copy(), np.array(states), U, solve_ms, kind, solved)
