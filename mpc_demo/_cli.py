@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,7 +14,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from piml_casadi import ConfigError, PimlError
-from piml_casadi._io import atomic_write_text
+from piml_casadi._io import atomic_path, check_output
 
 from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
 from ._forecasters import GPdPHSForecastConfig
@@ -22,6 +24,9 @@ from ._scenario import ScenarioConfig, recording_episode, recording_windows, sim
 __all__ = ["build_parser", "main", "run_demo", "format_table"]
 
 DEFAULT_PLOT_DIR = Path("out") / "demo"
+# Planners whose forecasts come from the nominal model's world (its monitor decides when GP-dPHS is the
+# branch the product would use); with none of them chosen the monitor is not loaded.
+_MONITORED = ("gp-dphs", "gp-dphs-mean", "nominal-lstm")
 
 
 def _planner_list(text: str) -> tuple[str, ...]:
@@ -113,7 +118,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     from piml_casadi.nominal import load_monitor, load_nominal
 
     lstm = load_nominal() if "nominal-lstm" in cfg.planners else None
-    monitor = load_monitor()
+    monitor = load_monitor() if any(name in cfg.planners for name in _MONITORED) else None
     try:
         for i in range(args.episodes):
             seed = args.seed + i
@@ -127,38 +132,120 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
         bar.close()
     summary = summarise(results, cfg.planners)
     extra = details(results, cfg.planners)
-    n_ood = sum(bool(r.ood) for r in results)
     kappas = ", ".join(f"{k:.2f}" for k in extra["kappa"] if k is not None)
-    text = format_table(summary, extra) + (
-        f"\nnominal monitor declared OOD (physics branch) in {n_ood} of {len(results)} observation windows"
-        + (f"; GP-dPHS kappa per episode: {kappas}" if kappas else "")
-    )
+    notes = []
+    if monitor is not None:
+        n_ood = sum(bool(r.ood) for r in results)
+        notes.append(f"nominal monitor declared OOD (physics branch) in {n_ood} of {len(results)} observation windows")
+    if kappas:
+        notes.append(f"GP-dPHS kappa per episode: {kappas}")
+    text = format_table(summary, extra) + ("\n" + "; ".join(notes) if notes else "")
     if extra.get("gp-dphs", {}).get("band"):
         text += "\n" + format_band(extra["gp-dphs"]["band"], cfg.delta)
     return summary, results, text
 
 
+def _missing_dirs(directory: Path) -> list[Path]:
+    """The directories ``mkdir(parents=True)`` would create for ``directory``, outermost first.
+
+    Raises
+    ------
+    ConfigError
+        If a file stands where a directory is needed, or the nearest existing one is not writable.
+    """
+    missing = []
+    d = directory
+    while not d.exists():
+        missing.append(d)
+        if d.is_symlink():  # a dangling link: mkdir would fail on it
+            raise ConfigError(f"`--plot {directory}`: `{d}` is a broken symbolic link; remove it or choose another directory.")
+        d = d.parent if str(d.parent) else Path(".")
+    if not d.is_dir():
+        raise ConfigError(f"`--plot {directory}`: `{d}` is a file, not a directory; choose another directory.")
+    if missing and not os.access(d, os.W_OK):
+        raise ConfigError(f"`--plot {directory}`: directory `{d}` is not writable.")
+    return missing[::-1]
+
+
+def output_plan(args: argparse.Namespace) -> tuple[dict[str, Path], list[Path]]:
+    """Check every output of a run before any episode is flown.
+
+    Returns the files to write (``"png"``, ``"animation"``, ``"json"``) and the directories that will be
+    created for them (outermost first).
+
+    Raises
+    ------
+    ConfigError
+        If an output is a directory, has the wrong extension, would overwrite the replayed recording,
+        or lies in a directory that cannot be created or written.
+    """
+    inputs = [args.recording]
+    files: dict[str, Path] = {}
+    created: list[Path] = []
+    if not args.no_plot:
+        created = _missing_dirs(args.plot)
+        from ._plots import animation_suffix
+
+        files["png"] = args.plot / "episode.png"
+        files["animation"] = args.plot / f"episode{animation_suffix()}"
+        if args.output is None:
+            files["json"] = args.plot / "mpc_demo.json"
+    if args.output is not None:
+        files["json"] = args.output
+    for key, path in files.items():
+        option = "--output" if key == "json" and args.output is not None else "--plot"
+        if any(path.parent == d for d in created):
+            continue  # its directory is created at the end, so nothing can stand in the way
+        check_output(path, inputs=inputs, suffixes=(".json",) if key == "json" else None, option=option)
+    return files, created
+
+
+def write_outputs(files: dict[str, Path], created: list[Path], results: list[EpisodeResult], summary: dict) -> list[Path]:
+    """Write the figures and the JSON summary all or nothing: each to a temporary file, renamed at the end.
+
+    On failure the temporary files and the directories this call created are removed again.
+    """
+    made = []
+    try:
+        for d in created:
+            d.mkdir()
+            made.append(d)
+        with contextlib.ExitStack() as stack:
+            staged = {key: stack.enter_context(atomic_path(path)) for key, path in files.items()}
+            if "png" in files:
+                from ._plots import animate_episode, plot_episode
+
+                scenario = ScenarioConfig()
+                plot_episode(results[0], scenario, staged["png"])
+                animate_episode(results[0], scenario, staged["animation"])
+            if "json" in files:
+                staged["json"].write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    except BaseException:
+        for d in reversed(made):
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only if still empty: never remove what someone else put there
+        raise
+    return list(files.values())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (1 with a one-line message on bad input)."""
+    """Entry point; returns the exit code (1 with a one-line message on bad input, 130 if interrupted).
+
+    Every output path is checked before the first episode runs, and the outputs are written all or
+    nothing at the end, so a failed or interrupted run leaves no file behind.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        files, created = output_plan(args)
         summary, results, table = run_demo(args)
-        written = []
-        out_json = args.output
-        if not args.no_plot:
-            from ._plots import animate_episode, plot_episode
-
-            args.plot.mkdir(parents=True, exist_ok=True)
-            scenario = ScenarioConfig()
-            written.append(plot_episode(results[0], scenario, args.plot / "episode.png"))
-            written.append(animate_episode(results[0], scenario, args.plot / "episode.gif"))
-            out_json = out_json or args.plot / "mpc_demo.json"
-        if out_json is not None:
-            written.append(atomic_write_text(out_json, json.dumps(summary, indent=2) + "\n"))
+        written = write_outputs(files, created, results, summary)
     except PimlError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"{parser.prog}: interrupted; nothing was written", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -24,7 +24,7 @@ from piml_casadi.plots import save_figure  # noqa: E402
 from ._closed_loop import EpisodeResult  # noqa: E402
 from ._scenario import ScenarioConfig  # noqa: E402
 
-__all__ = ["plot_episode", "animate_episode"]
+__all__ = ["plot_episode", "animate_episode", "animation_suffix"]
 
 _COLOURS = {"oracle": "k", "gp-dphs": "tab:blue", "gp-dphs-mean": "tab:cyan", "nominal-lstm": "tab:orange",
             "hold-last": "tab:red"}
@@ -100,6 +100,15 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
     return path
 
 
+def animation_suffix() -> str:
+    """The extension :func:`animate_episode` writes: ``.gif`` with Pillow, else ``.mp4`` with OpenCV."""
+    try:
+        import PIL  # noqa: F401
+    except ImportError:
+        return ".mp4"
+    return ".gif"
+
+
 def animate_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os.PathLike[str], *,
                     every: int = 2, fps: int = 25) -> Path:
     """Write an animation (gif with pillow, else mp4 with OpenCV) of one episode; returns the path written.
@@ -143,17 +152,14 @@ def animate_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str |
         return [line, side, title, *circles_f.values(), *circles_s.values()]
 
     path = Path(path)
-    try:
-        import PIL  # noqa: F401
-
-        target = path.with_suffix(".gif")
+    target = path.with_suffix(animation_suffix())
+    if target.suffix == ".gif":
         anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
         with atomic_path(target, suffix=".gif") as tmp:
             anim.save(tmp, writer=animation.PillowWriter(fps=fps))
-    except ImportError:
+    else:
         import cv2
 
-        target = path.with_suffix(".mp4")
         with atomic_path(target, suffix=".mp4") as tmp:
             writer = None
             for i in frames:

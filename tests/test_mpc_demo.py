@@ -535,7 +535,7 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     code = main(["--recording", str(tmp_path / "missing.mat"), "--no-plot", "--no-progress"])
     assert code == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:")
+    assert len(err) == 1 and err[0].startswith("python -m mpc_demo: error:")
     assert main(["--episodes", "0", "--no-plot", "--no-progress"]) == 1
     with pytest.raises(SystemExit):
         main(["--planners", "magic"])
