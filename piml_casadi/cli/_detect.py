@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .._errors import ConfigError, DataError
-from .._io import check_writable
+from .._io import check_output
 from ..conformal import MonitorConfig, MonitorResult
 from ..field import DeflectionField
 from ..plots import save_figure
@@ -45,7 +45,8 @@ def register(subparsers: Any) -> None:
         "--points", type=int, default=None,
         help="points to import from a .mat recording (default: the model's count, 100)",
     )
-    p.add_argument("--model", default=None, metavar="DIR", help="model directory (default: the shipped models/)")
+    p.add_argument("--model", default=None, metavar="DIR",
+                   help="model directory (default: $PIML_MODEL_DIR, else the model shipped in the package)")
     p.add_argument(
         "--recompute-calibration", action="store_true",
         help="recompute the calibration scores from the recorded calibration trajectories (minutes)",
@@ -119,9 +120,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     if args.points is not None and args.points < 3:
         raise ConfigError(f"`--points` must be at least 3; got {args.points}.")
     if args.plot is not None:
-        if Path(args.plot).suffix.lower() != ".png":
-            raise ConfigError(f"`--plot` must name a .png file; got {args.plot!r}.")
-        check_writable(args.plot)
+        check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     frames = parse_frames(args.frames)
     model_dir = args.model
     n_points = args.points or load_nominal(model_dir).n_points

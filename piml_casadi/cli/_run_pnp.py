@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .._errors import ConfigError
-from .._io import check_writable
+from .._io import check_output
 from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
 from ..plots import save_figure
 from ._common import CommandResult, add_json_flag, load_input, parse_frames
@@ -50,7 +50,8 @@ def register(subparsers: Any) -> None:
         help=(".mat input: let GP-dPHS see frames that repeat the previous one (default: masked for the physics "
               "branch and the scoring; the LSTM always reads complete frames)"),
     )
-    p.add_argument("--model", default=None, metavar="DIR", help="nominal model directory (default: the shipped models/)")
+    p.add_argument("--model", default=None, metavar="DIR",
+                   help="nominal model directory (default: $PIML_MODEL_DIR, else the model shipped in the package)")
     p.add_argument("--plot", default=None, metavar="OUT.png", help="write scores and forecast errors over time")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -121,9 +122,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     if args.samples < 2:
         raise ConfigError(f"`--samples` must be at least 2 (for a standard deviation); got {args.samples}.")
     if args.plot is not None:
-        if Path(args.plot).suffix.lower() != ".png":
-            raise ConfigError(f"`--plot` must name a .png file; got {args.plot!r}.")
-        check_writable(args.plot)
+        check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     cfg = PnPConfig(
         delta=args.delta, switch_delta=args.switch_delta, run_length=args.run_length, fit_frames=args.fit_frames,
         min_fit_frames=args.min_fit_frames, horizon=args.horizon, every=args.every,
