@@ -39,6 +39,8 @@ __all__ = ["TrackedPoints", "read_points", "import_points", "DEFAULT_FPS", "DEFA
 DEFAULT_FPS = 226.0
 #: Length of the spring between its fixed ends [m] (41.91 cm).
 DEFAULT_LENGTH_M = 0.4191
+# Largest image coordinate a recording may hold [px]: a million pixels is beyond any camera's frame.
+_MAX_COORDINATE_PX = 1e6
 
 EndsMode = Literal["recording", "frame", "fit"]
 
@@ -101,8 +103,16 @@ def read_points(path: str | os.PathLike[str]) -> TrackedPoints:
     Raises
     ------
     RecordingError
-        If the file is missing or not a MATLAB file, lacks one of ``x``/``y``/``z``, the arrays differ in
-        length or are empty, or the frame indices are not non-negative integers.
+        If the file is missing or not a MATLAB file, lacks one of ``x``/``y``/``z``, an array is not a
+        vector of real numbers, the arrays differ in length or are empty, the frame indices are not
+        non-negative integers or imply more frames than the file has points, or a finite coordinate
+        lies beyond 10**6 px.
+
+    Notes
+    -----
+    Rows may come in any order: they are grouped by frame with a stable sort, which keeps the file
+    order within a frame. Non-finite coordinates are dropped (a point the tracker lost), but a finite
+    one of astronomic size can only be damage, and it would overflow the geometry downstream.
     """
     path = Path(path)
     if not path.is_file():
@@ -123,17 +133,38 @@ def read_points(path: str | os.PathLike[str]) -> TrackedPoints:
         a = np.asarray(data[k])
         if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
             raise RecordingError(f"`{path}`: array `{k}` must be real numbers; got dtype {a.dtype}.")
+        # MATLAB stores a vector as one row (1, n) or one column (n, 1); a matrix would be flattened into
+        # points that were never tracked.
+        if sum(d > 1 for d in a.shape) > 1:
+            raise RecordingError(
+                f"`{path}`: array `{k}` must be a vector (one row or one column); got shape {a.shape}."
+            )
         arrays[k] = a.astype(float).ravel()
     sizes = {k: v.size for k, v in arrays.items()}
     if len(set(sizes.values())) != 1:
         raise RecordingError(f"`{path}`: arrays `x`, `y`, `z` must have equal length; got {sizes}.")
-    if sizes["z"] == 0:
+    n_rows = sizes["z"]
+    if n_rows == 0:
         raise RecordingError(f"`{path}`: the recording is empty (no tracked points).")
     fz = arrays["z"]
     if not np.all(np.isfinite(fz)) or np.any(fz < 0) or np.any(fz != np.round(fz)):
         raise RecordingError(f"`{path}`: `z` must hold non-negative integer frame indices.")
-    fz = fz.astype(np.int64)
+    # Every frame up to the largest index gets an entry, so the largest index sets what is allocated;
+    # bounding it by the number of points keeps that proportional to the file.
+    if fz.max() >= n_rows:
+        raise RecordingError(
+            f"`{path}`: frame index `z` goes up to {fz.max():.0f}, which makes {fz.max() + 1:.0f} frames from only "
+            f"{n_rows} tracked points; the frame indices are damaged, re-export the recording."
+        )
+    for k in ("x", "y"):
+        c = arrays[k]
+        if np.any(np.abs(c[np.isfinite(c)]) > _MAX_COORDINATE_PX):
+            raise RecordingError(
+                f"`{path}`: array `{k}` holds a coordinate beyond {_MAX_COORDINATE_PX:.0e} px, outside any image; "
+                "the points are damaged, re-export the recording."
+            )
     xy = np.column_stack([arrays["x"], arrays["y"]])
+    fz = fz.astype(np.int64)
     n_frames = int(fz.max()) + 1
     order = np.argsort(fz, kind="stable")  # keeps the file order within a frame
     bounds = np.searchsorted(fz[order], np.arange(n_frames + 1))

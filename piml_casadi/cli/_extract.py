@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+import sys
+import warnings
 from typing import Any
 
 from .._errors import ConfigError
-from .._io import check_writable
+from .._io import check_output, same_file
 from ._common import CommandResult, add_json_flag, parse_int_list
 
 __all__ = ["register"]
@@ -23,7 +24,9 @@ def register(subparsers: Any) -> None:
             "at N positions evenly spaced along the chord between its two fixed ends (both included), and "
             "write the deflection perpendicular to the chord (positive up, metres) as a .npz deflection "
             "field. Positions where the obstacle is occluded or missing are masked. The ends are found in "
-            "the first good frames unless given."
+            "the first good frames unless given. A video cut short (fewer frames decoded than its container "
+            "declares) gives a warning and the field of the frames read; with --json, frames_decoded, "
+            "frames_expected and truncated report it."
         ),
     )
     p.add_argument("video", help="input video (.mp4, .avi or another format OpenCV decodes)")
@@ -93,21 +96,33 @@ def build_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> CommandResult:
-    """Extract, write the field (and the preview), and summarise."""
-    from ..vision import extract_video
+    """Extract, write the field (and the preview), and summarise.
 
-    if not str(args.output).endswith(".npz"):
-        raise ConfigError(f"`-o` must name a .npz file; got `{args.output}`.")
+    A video that decodes to fewer frames than its container declares is reported as one warning line
+    on stderr; the frames read are valid, so the field is written and the exit code stays 0.
+    """
+    from ..vision import VIDEO_SUFFIXES, TruncatedVideoWarning, extract_video
+
+    out = check_output(args.output, inputs=(args.video,), suffixes=(".npz",))
+    if args.preview is not None:
+        preview = check_output(args.preview, inputs=(args.video,), suffixes=VIDEO_SUFFIXES, option="--preview")
+        if same_file(preview, out) or preview.resolve() == out.resolve():
+            raise ConfigError(f"`--preview {preview}` and `-o {out}` are the same file; give two different names.")
     config = build_config(args)
-    out = check_writable(args.output)
-    if Path(args.video).exists() and out.resolve() == Path(args.video).resolve():
-        raise ConfigError("`-o` must not be the input video.")
-    if args.preview is not None and Path(args.preview).resolve() == out.resolve():
-        raise ConfigError("`--preview` and `-o` must be different files.")
-    result = extract_video(args.video, config, preview=args.preview, progress=not args.no_progress)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", TruncatedVideoWarning)
+        result = extract_video(args.video, config, preview=args.preview, progress=not args.no_progress)
+    for w in caught:
+        if issubclass(w.category, TruncatedVideoWarning):
+            print(f"piml-casadi extract: warning: {w.message}", file=sys.stderr)
+        else:  # recording swallowed it: hand it back to the usual filters and display
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
     result.field.save(out)
     data = {
         "frames": result.field.n_frames,
+        "frames_decoded": result.frames_decoded,
+        "frames_expected": result.frames_expected,
+        "truncated": result.truncated,
         "points": result.field.n_points,
         "fps": result.fps,
         "masked_fraction": result.masked_fraction,

@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from .._io import check_writable
+from .._io import check_output
 from ..recordings import DEFAULT_FPS, DEFAULT_LENGTH_M, import_points
 from ._common import CommandResult, add_json_flag, parse_frames
 
@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> CommandResult:
     """Import the recording and write the field; the output is checked before any work is done."""
     frames = parse_frames(args.frames)
-    out = check_writable(args.output)
+    out = check_output(args.output, inputs=(args.recording,), suffixes=(".npz",))
     field = import_points(
         args.recording, frames=frames, n_points=args.points, fps=args.fps, length_m=args.length_m,
         ends=args.ends, mask_repeated=args.mask_repeated,

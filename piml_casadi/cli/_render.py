@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from .._errors import ConfigError
+from .._io import check_output
 from ._common import CommandResult, add_json_flag, parse_frames
 
 __all__ = ["register"]
@@ -41,10 +42,9 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> CommandResult:
     """Render the video and summarise the geometry (the ground truth for extraction)."""
     from ..field import DeflectionField
-    from ..vision import RenderConfig, render_video
-    from ..vision._video import fourcc_for
+    from ..vision import VIDEO_SUFFIXES, RenderConfig, render_video
 
-    fourcc_for(args.output)
+    check_output(args.output, inputs=(args.field,), suffixes=VIDEO_SUFFIXES)
     occlude = None
     if args.occlude is not None:
         a, b = parse_frames(args.occlude)
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     }
     text = (
         f"Rendered {res.n_frames} frames ({config.width} x {config.height}, {res.fps:g} fps) to `{res.path}`; "
-        f"ends {[[round(v, 2) for v in e] for e in g.ends_px]} px, {g.px_per_m:.1f} px/m, "
+        f"ends {[[round(v, 2) for v in e] for e in g.ends_px.tolist()]} px, {g.px_per_m:.1f} px/m, "
         f"spring {g.diameter_px:.1f} px wide"
     )
     return CommandResult(data=data, text=text, files=[str(res.path)])

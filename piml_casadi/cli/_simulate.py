@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from .._errors import ConfigError
-from .._io import check_writable
+from .._io import check_output
 from ..pde import DAMPING_STRUCTURES
 from ._common import CommandResult, add_json_flag
 
@@ -85,9 +85,8 @@ def run(args: argparse.Namespace) -> CommandResult:
     from ..sim import StickConfig, StringConfig, simulate_stick, simulate_string
 
     overrides = _overrides(args)
-    if not str(args.output).endswith(".npz"):
-        raise ConfigError(f"`-o` must name a .npz file; got `{args.output}`.")
-    # Validate the configuration and the output path before any work, so bad input writes nothing.
+    # Validate the output path and the configuration before any work, so bad input writes nothing.
+    out = check_output(args.output, suffixes=(".npz",))
     try:
         config = StringConfig(**overrides) if args.kind == "string" else StickConfig(**overrides)
     except ConfigError as exc:
@@ -95,7 +94,6 @@ def run(args: argparse.Namespace) -> CommandResult:
         for flag, dest, *_ in _OPTIONS:  # name the option the user typed, not the config field
             msg = msg.replace(f"`{dest}`", f"`{flag}`")
         raise ConfigError(msg) from None
-    out = check_writable(args.output)
     extra: dict[str, Any] = {}
     if args.kind == "string":
         sim = simulate_string(config)

@@ -12,8 +12,10 @@ smooth_field, SmoothingResult
 render_video, render_frames, RenderConfig, RenderResult, SpringGeometry, field_profile, scene_geometry
     The synthetic camera: a field drawn as a shaded, anti-aliased coiled spring on a textured background
     with sensor noise and lossy compression, with known ground truth.
-probe_video, FrameReader, VideoWriter, VideoInfo
-    Video input (threaded decoding) and atomic output through OpenCV.
+probe_video, FrameReader, VideoWriter, VideoInfo, VIDEO_SUFFIXES
+    Video input (threaded decoding) and atomic output through OpenCV, and the output suffixes it writes.
+TruncatedVideoWarning
+    Warned when fewer frames can be decoded than a video's container declares.
 """
 
 from __future__ import annotations
@@ -37,7 +39,14 @@ from ._render import (
 )
 from ._segment import DEFAULT_RED as DEFAULT_RED, ColourRange as ColourRange
 from ._smooth import SmoothingResult as SmoothingResult, smooth_field as smooth_field
-from ._video import FrameReader as FrameReader, VideoInfo as VideoInfo, VideoWriter as VideoWriter, probe_video as probe_video
+from ._video import (
+    VIDEO_SUFFIXES as VIDEO_SUFFIXES,
+    FrameReader as FrameReader,
+    TruncatedVideoWarning as TruncatedVideoWarning,
+    VideoInfo as VideoInfo,
+    VideoWriter as VideoWriter,
+    probe_video as probe_video,
+)
 
 __all__ = [
     "CentrelineTracker",
@@ -51,6 +60,8 @@ __all__ = [
     "RenderResult",
     "SmoothingResult",
     "SpringGeometry",
+    "TruncatedVideoWarning",
+    "VIDEO_SUFFIXES",
     "VideoInfo",
     "VideoWriter",
     "extract_frames",

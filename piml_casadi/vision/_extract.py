@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .._errors import ConfigError, DataError, RecordingError
-from .._io import check_writable
+from .._io import check_output
 from ..field import DeflectionField
 from ._centreline import (
     Chord,
@@ -40,7 +40,7 @@ from ._centreline import (
 )
 from ._segment import DEFAULT_RED, ColourRange
 from ._smooth import SmoothingResult, smooth_field
-from ._video import FrameReader, VideoWriter, fourcc_for, probe_video
+from ._video import VIDEO_SUFFIXES, FrameReader, VideoWriter, probe_video
 
 __all__ = ["ExtractConfig", "ExtractionResult", "CentrelineTracker", "extract_video", "extract_frames"]
 
@@ -152,6 +152,11 @@ class ExtractionResult:
         its own thread) [ms]: what bounds the throughput when a core is free for the decoder.
     fps : float
         The recording's frame rate.
+    frames_decoded : int
+        Frames read and measured (the field's ``n_frames``).
+    frames_expected : int or None
+        Frames the source declares (a video container's count), None when unknown. More than
+        ``frames_decoded`` means the file is cut or damaged: the field covers its first frames only.
     smoothing : SmoothingResult or None
         Noise estimates of the temporal smoother, when it ran.
     """
@@ -164,7 +169,14 @@ class ExtractionResult:
     processing_fps: float
     cpu_ms_per_frame: float
     fps: float
+    frames_decoded: int
+    frames_expected: int | None = None
     smoothing: SmoothingResult | None = field(default=None, repr=False)
+
+    @property
+    def truncated(self) -> bool:
+        """True when fewer frames were decoded than the source declares."""
+        return self.frames_expected is not None and self.frames_decoded < self.frames_expected
 
     @property
     def masked_fraction(self) -> float:
@@ -364,7 +376,8 @@ def extract_frames(
     progress : bool
         Show a progress bar on stderr.
     total : int, optional
-        Expected number of frames, for the progress bar.
+        Number of frames the source declares (a video container's count): sizes the progress bar and is
+        recorded as ``frames_expected``.
 
     Returns
     -------
@@ -388,6 +401,11 @@ def extract_frames(
     try:
         first = next(it)
     except StopIteration:
+        if total:
+            raise RecordingError(
+                f"`{source}` declares {total} frames but none could be decoded; the file is damaged, copy or "
+                "export the video again."
+            ) from None
         raise RecordingError(f"`{source}` has no frames; nothing to extract.") from None
     if first.ndim != 3 or first.shape[2] != 3 or first.dtype != np.uint8:
         raise RecordingError(f"Frames must be BGR uint8 images (H, W, 3); got {first.shape} {first.dtype}.")
@@ -505,6 +523,8 @@ def extract_frames(
         "source": f"extract:{source}",
         "provenance": {
             "frames": list(range(T)),
+            "frames_decoded": T,
+            "frames_expected": total,
             "ends_px": ends_full.tolist(),
             "px_per_m": float(px_per_m),
             "length_m": float(length_m),
@@ -539,6 +559,8 @@ def extract_frames(
         processing_fps=T / max(elapsed, 1e-9),
         cpu_ms_per_frame=1e3 * cpu / T,
         fps=float(fps),
+        frames_decoded=T,
+        frames_expected=total,
         smoothing=smoothing,
     )
 
@@ -591,15 +613,23 @@ def extract_video(
     Returns
     -------
     ExtractionResult
+        With ``frames_expected`` the container's frame count and ``frames_decoded`` the frames read.
 
     Raises
     ------
     RecordingError
-        If the file is missing, unreadable or empty.
+        If the file is missing, unreadable or empty, or none of its frames can be decoded.
     ConfigError
-        On inconsistent options (ROI outside the frame, unknown frame rate, bad preview name).
+        On inconsistent options (ROI outside the frame, unknown frame rate, a preview name without
+        ``.mp4`` or ``.avi``, or one that is the input).
     DataError
         If the obstacle's colour is not found.
+
+    Warns
+    -----
+    TruncatedVideoWarning
+        When fewer frames could be decoded than the container declares (a cut or damaged file); the
+        result then covers the frames before the damage.
 
     Notes
     -----
@@ -613,10 +643,7 @@ def extract_video(
         raise ConfigError(f"Video `{path}` does not state its frame rate; give it with `fps` (`--fps`).")
     _roi_bounds(config.roi, info.width, info.height)
     if preview is not None:
-        fourcc_for(preview)
-        check_writable(preview)
-        if Path(preview).resolve() == Path(path).resolve():
-            raise ConfigError("The preview file must not be the input video.")
+        check_output(preview, inputs=(path,), suffixes=VIDEO_SUFFIXES, option="preview")
     writer = None
     on_frame = None
     if preview is not None:
@@ -636,7 +663,7 @@ def extract_video(
                 source=Path(path).name,
                 on_frame=on_frame,
                 progress=progress,
-                total=info.n_frames or None,
+                total=reader.frames_expected,
             )
     except BaseException:
         if writer is not None:
