@@ -92,7 +92,8 @@ class PnPConfig:
     forecast : ForecastConfig
         Settings of the physics forecasts (ensemble size, state-estimation window, ...).
     model_dir : str, optional
-        Directory of the nominal model and its calibration (default: the shipped ``models/``).
+        Directory of the nominal model and its calibration (default: ``$PIML_MODEL_DIR``, else the model
+        shipped in the package; see :func:`piml_casadi.nominal.default_model_dir`).
     progress : bool
         Show a progress bar over frames on stderr.
 

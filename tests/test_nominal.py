@@ -102,33 +102,123 @@ def test_damaged_weights_give_hash_error(tiny_dir: Path, tmp_path: Path) -> None
         load_nominal(d)
 
 
-def test_unreadable_weights_with_matching_hash(tiny_dir: Path, tmp_path: Path) -> None:
-    d = _copy_model(tiny_dir, tmp_path / "m")
-    (d / "nominal_lstm.pt").write_bytes(b"not a torch file")
-    _rehash(d)
-    with pytest.raises(ModelFileError, match="cannot be read"):
-        load_nominal(d)
-
-
 class _Evil:
     def __reduce__(self):  # a pickle that would run code if loaded without weights_only
         return (print, ("executed",))
 
 
-def test_weights_with_code_are_refused(tiny_dir: Path, tmp_path: Path) -> None:
-    d = _copy_model(tiny_dir, tmp_path / "m")
-    torch.save({"x": _Evil()}, d / "nominal_lstm.pt")
-    _rehash(d)
-    with pytest.raises(ModelFileError, match="cannot be read"):
-        load_nominal(d)
+def _save_pt(d: Path, state: object) -> None:
+    torch.save(state, d / "nominal_lstm.pt")
+    _rehash(d)  # past the hash check, so that the reading of the weights themselves is tested
 
 
-def test_mismatching_shapes(tiny_dir: Path, tmp_path: Path) -> None:
-    d = _copy_model(tiny_dir, tmp_path / "m")
-    torch.save(NominalLSTM(LSTMConfig(hidden=9)).state_dict(), d / "nominal_lstm.pt")  # metadata says 8
+def _tiny_state(d: Path) -> dict[str, torch.Tensor]:
+    return torch.load(d / "nominal_lstm.pt", weights_only=True)
+
+
+def _edit_meta(key: str, value: object):
+    """A damage that sets (or, for value None, deletes) the dotted metadata entry ``key``."""
+
+    def damage(d: Path) -> None:
+        meta = json.loads((d / "nominal_lstm.json").read_text())
+        *parents, last = key.split(".")
+        node = meta
+        for part in parents:
+            node = node[part]
+        if value is None:
+            del node[last]
+        else:
+            node[last] = value
+        (d / "nominal_lstm.json").write_text(json.dumps(meta))
+
+    return damage
+
+
+def _not_torch(d: Path) -> None:
+    (d / "nominal_lstm.pt").write_bytes(b"not a torch file")
     _rehash(d)
-    with pytest.raises(ModelFileError, match="does not match the architecture"):
+
+
+def _nan_state(d: Path) -> None:
+    state = _tiny_state(d)
+    state["head.bias"][0] = float("nan")
+    _save_pt(d, state)
+
+
+def _missing_tensor(d: Path) -> None:
+    state = _tiny_state(d)
+    del state["head.bias"]
+    _save_pt(d, state)
+
+
+# Each damage with the phrase its error must contain; every error is one line naming the file and what to do.
+BAD_MODEL_FILES = {
+    "pt_not_torch": (_not_torch, "cannot be read"),
+    "pt_with_code": (lambda d: _save_pt(d, {"x": _Evil()}), "cannot be read"),
+    "pt_not_a_dict": (lambda d: _save_pt(d, [torch.zeros(3)]), "not a state dict of tensors"),
+    "pt_other_shapes": (lambda d: _save_pt(d, NominalLSTM(LSTMConfig(hidden=9)).state_dict()), "does not match the architecture"),
+    "pt_missing_tensor": (_missing_tensor, "missing ['head.bias']"),
+    "pt_nan": (_nan_state, "non-finite"),
+    "json_not_json": (lambda d: (d / "nominal_lstm.json").write_text("{not json"), "not JSON"),
+    "json_not_a_dict": (lambda d: (d / "nominal_lstm.json").write_text("[1, 2]"), "not nominal-LSTM metadata"),
+    "json_no_hidden": (_edit_meta("architecture.hidden", None), "no entry `architecture.hidden`"),
+    "json_hidden_string": (_edit_meta("architecture.hidden", "8"), "`architecture.hidden` must be an integer"),
+    "json_hidden_bool": (_edit_meta("architecture.hidden", True), "`architecture.hidden` must be an integer"),
+    "json_hidden_zero": (_edit_meta("architecture.hidden", 0), "`hidden` must be an integer >= 1"),
+    "json_no_weights": (_edit_meta("weights", None), "no entry `weights.sha256`"),
+    "json_scale_string": (_edit_meta("normalisation.scale", "0.1"), "`normalisation.scale` must be a number"),
+    "json_scale_negative": (_edit_meta("normalisation.scale", -1.0), "`scale` must be a positive finite number"),
+    "json_version_string": (_edit_meta("format_version", "1"), "`format_version` must be an integer"),
+}
+
+
+@pytest.mark.parametrize("what", sorted(BAD_MODEL_FILES))
+def test_bad_model_file_gives_one_line_error(tiny_dir: Path, tmp_path: Path, what: str) -> None:
+    damage, phrase = BAD_MODEL_FILES[what]
+    d = _copy_model(tiny_dir, tmp_path / "m")
+    damage(d)
+    with pytest.raises(ModelFileError) as info:
         load_nominal(d)
+    msg = str(info.value)
+    assert phrase in msg
+    assert "\n" not in msg and str(d) in msg
+    assert "piml-casadi train-nominal" in msg and "PIML_MODEL_DIR" in msg
+
+
+def test_weights_with_code_are_not_run(tiny_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d = _copy_model(tiny_dir, tmp_path / "m")
+    _save_pt(d, {"x": _Evil()})
+    with pytest.raises(ModelFileError):
+        load_nominal(d)
+    assert "executed" not in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------- model location
+def test_shipped_model_dir_is_inside_the_package(monkeypatch: pytest.MonkeyPatch) -> None:
+    import piml_casadi
+
+    monkeypatch.delenv("PIML_MODEL_DIR", raising=False)
+    d = default_model_dir()
+    assert d == Path(piml_casadi.__file__).resolve().parent / "models"
+    for f in ("nominal_lstm.json", "nominal_lstm.pt", "nominal_lstm_calibration.npz"):
+        assert (d / f).is_file()
+
+
+@pytest.mark.parametrize("empty", [False, True])
+def test_model_dir_env_overrides_shipped(tiny_dir: Path, monkeypatch: pytest.MonkeyPatch, empty: bool) -> None:
+    monkeypatch.setenv("PIML_MODEL_DIR", "" if empty else str(tiny_dir))
+    if empty:  # an empty value is "unset", as a shell's `PIML_MODEL_DIR= cmd` means
+        assert default_model_dir().parent.name == "piml_casadi"
+    else:
+        assert default_model_dir() == tiny_dir
+        assert load_nominal().config.hidden == 8
+        assert load_monitor(config=MonitorConfig(delta=0.2, switch_delta=0.2)).calibration.size > 0
+
+
+def test_model_dir_env_pointing_nowhere(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PIML_MODEL_DIR", str(tmp_path / "nope"))
+    with pytest.raises(ModelFileError, match="does not exist.*PIML_MODEL_DIR"):
+        load_nominal()
 
 
 @pytest.mark.parametrize("what", ["missing_meta", "missing_weights", "bad_json", "other_format", "missing_calibration"])

@@ -14,7 +14,9 @@ hidden state linearly to the ``n_horizon`` next frames as increments over the la
 
 Files: ``<name>.pt`` is a plain ``state_dict`` (tensors only, loaded with ``torch.load(weights_only=True)``,
 so loading executes no code), ``<name>.json`` the metadata with the architecture, normalisation, training
-record and the SHA-256 of the ``.pt`` file, which is checked before the weights are read.
+record and the SHA-256 of the ``.pt`` file, which is checked before the weights are read. Every problem
+with these files is a :class:`~piml_casadi._errors.ModelFileError` of one line that names the file and
+ends with what to do (retrain, or point ``PIML_MODEL_DIR`` at a valid model).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ import io
 import json
 import math
 import os
-from dataclasses import asdict, dataclass
+import reprlib
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +39,36 @@ from .._errors import ConfigError, DataError, ModelFileError
 from .._io import atomic_write_bytes, atomic_write_text
 from ..field import DeflectionField
 
-__all__ = ["LSTMConfig", "NominalLSTM", "FORMAT_NAME", "FORMAT_VERSION", "sha256_file"]
+__all__ = ["LSTMConfig", "NominalLSTM", "FORMAT_NAME", "FORMAT_VERSION", "MODEL_DIR_ENV", "sha256_file"]
 
 FORMAT_NAME = "piml_casadi.nominal_lstm"
 FORMAT_VERSION = 1
+MODEL_DIR_ENV = "PIML_MODEL_DIR"
+_REMEDY = f"retrain with `piml-casadi train-nominal --out DIR` or point {MODEL_DIR_ENV} at a valid model directory"
+
+
+def _file_error(problem: str) -> ModelFileError:
+    """A :class:`ModelFileError` of one line: ``problem`` (which names the file), then what to do."""
+    return ModelFileError(f"{problem}; {_REMEDY}.")
+
+
+def _entry(meta: dict[str, Any], mpath: Path, key: str, kind: type | tuple[type, ...], what: str) -> Any:
+    """The metadata entry at the dotted ``key``, checked to be a ``kind`` (never a bool).
+
+    Raises
+    ------
+    ModelFileError
+        Naming the file and the entry, if it is missing or of another type.
+    """
+    value: Any = meta
+    for part in key.split("."):
+        if not isinstance(value, dict) or part not in value:
+            raise _file_error(f"`{mpath}` has no entry `{key}`")
+        value = value[part]
+    # bool is an int subclass, but `"hidden": true` is a damaged file, not one hidden unit
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise _file_error(f"`{mpath}`: entry `{key}` must be {what}; got {reprlib.repr(value)}")
+    return value
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
@@ -253,16 +282,36 @@ class NominalLSTM:
         """A copy of the network's weights."""
         return {k: v.detach().clone() for k, v in self.net.state_dict().items()}
 
-    def _load_state(self, state: Any, what: str) -> None:
-        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-            raise ModelFileError(f"{what} is not a state dict of tensors.")
-        try:
-            self.net.load_state_dict(state, strict=True)
-        except RuntimeError as exc:
-            first = str(exc).strip().splitlines()
-            raise ModelFileError(
-                f"{what} does not match the architecture {asdict(self.config)}: {' '.join(first[:3])}"
-            ) from None
+    def _state_problem(self, state: Any, what: str) -> str | None:
+        """Why ``state`` cannot be this network's weights (starting with ``what``), or None if it can.
+
+        Names, shapes and finiteness are compared here rather than left to ``load_state_dict``, whose
+        message spans several lines and would not fit the one-line errors.
+        """
+        if not isinstance(state, dict) or not all(
+            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+        ):
+            return f"{what} is not a state dict of tensors"
+        expected = self.net.state_dict()
+        arch = f"the architecture {asdict(self.config)}"
+        missing, unexpected = sorted(expected.keys() - state.keys()), sorted(state.keys() - expected.keys())
+        if missing or unexpected:
+            names = ", ".join(f"{label} {keys[:3]}" for label, keys in (("missing", missing), ("unexpected", unexpected)) if keys)
+            return f"{what} does not match {arch}: {names}"
+        for key, ref in expected.items():
+            got = state[key]
+            if got.shape != ref.shape:
+                return f"{what} does not match {arch}: `{key}` has shape {tuple(got.shape)}, not {tuple(ref.shape)}"
+            if not got.is_floating_point() or not bool(torch.isfinite(got).all()):
+                return f"{what} has non-finite or non-float values in `{key}`"
+        return None
+
+    def _load_state(self, state: Any, what: str, *, from_file: bool = False) -> None:
+        problem = self._state_problem(state, what)
+        if problem is not None:
+            # retraining is the remedy for a file, not for a state dict passed in by the caller
+            raise _file_error(problem) if from_file else ModelFileError(f"{problem}.")
+        self.net.load_state_dict(state, strict=True)
 
     def copy(self) -> NominalLSTM:
         """An independent copy (weights, scale and metadata)."""
@@ -317,39 +366,41 @@ class NominalLSTM:
         d = Path(directory)
         mpath, wpath = d / f"{name}.json", d / f"{name}.pt"
         if not mpath.is_file():
-            raise ModelFileError(
-                f"Model metadata `{mpath}` does not exist; train a model with `piml-casadi train-nominal --out DIR`."
-            )
+            raise _file_error(f"Model metadata `{mpath}` does not exist")
         try:
             meta = json.loads(mpath.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ModelFileError(f"`{mpath}` is damaged or not JSON ({exc}).") from None
+        except (OSError, ValueError, RecursionError) as exc:  # ValueError covers JSON and UTF-8 decoding
+            raise _file_error(f"`{mpath}` is damaged or not JSON ({exc})") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
-            raise ModelFileError(f"`{mpath}` is not nominal-LSTM metadata (format {FORMAT_NAME!r} expected).")
-        if meta.get("format_version") != FORMAT_VERSION:
-            raise ModelFileError(
-                f"`{mpath}` has format_version {meta.get('format_version')!r}; this version reads {FORMAT_VERSION}."
-            )
-        try:
-            arch = {k: meta["architecture"][k] for k in ("n_points", "n_history", "n_horizon", "hidden", "layers")}
-            cfg = LSTMConfig(**arch)
-            scale = float(meta["normalisation"]["scale"])
-            expected = str(meta["weights"]["sha256"])
-        except (KeyError, TypeError, ValueError, ConfigError) as exc:
-            raise ModelFileError(f"`{mpath}` lacks or has invalid architecture/normalisation/weights entries ({exc}).") from None
+            raise _file_error(f"`{mpath}` is not nominal-LSTM metadata (format {FORMAT_NAME!r} expected)")
+        version = _entry(meta, mpath, "format_version", int, "an integer")
+        if version != FORMAT_VERSION:
+            raise _file_error(f"`{mpath}` has format_version {version}; this version reads {FORMAT_VERSION}")
+        arch = {f.name: _entry(meta, mpath, f"architecture.{f.name}", int, "an integer") for f in fields(LSTMConfig)}
+        scale = _entry(meta, mpath, "normalisation.scale", (int, float), "a number")
+        expected = _entry(meta, mpath, "weights.sha256", str, "a hex string")
+        try:  # the values' ranges, checked by the constructors
+            model = cls(LSTMConfig(**arch), scale=scale, meta=meta)
+        except ConfigError as exc:
+            raise _file_error(f"`{mpath}`: {str(exc).rstrip('.')}") from None
         if not wpath.is_file():
-            raise ModelFileError(f"Weights file `{wpath}` does not exist (metadata `{mpath}` refers to it).")
-        actual = sha256_file(wpath)
+            raise _file_error(f"Weights file `{wpath}` does not exist (metadata `{mpath}` refers to it)")
+        try:
+            actual = sha256_file(wpath)
+        except OSError as exc:
+            raise _file_error(f"Weights file `{wpath}` cannot be read ({exc})") from None
         if actual != expected:
-            raise ModelFileError(
+            raise _file_error(
                 f"Weights file `{wpath}` has SHA-256 {actual[:12]}..., but its metadata records {expected[:12]}...: "
-                "the file is damaged or belongs to another model. Restore it or retrain."
+                "the file is damaged or belongs to another model"
             )
         try:
             state = torch.load(wpath, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many types on damaged files (pickle, zip, runtime)
-            raise ModelFileError(f"Weights file `{wpath}` cannot be read as a state dict ({type(exc).__name__}: {exc}).") from None
-        try:
-            return cls(cfg, scale=scale, state_dict=state, meta=meta)
-        except ConfigError as exc:
-            raise ModelFileError(f"`{mpath}`: {exc}") from None
+            # torch's own message is several lines and suggests weights_only=False, which would run the
+            # file's code: only the exception type is kept.
+            raise _file_error(
+                f"Weights file `{wpath}` cannot be read as a state dict of tensors ({type(exc).__name__})"
+            ) from None
+        model._load_state(state, f"Weights file `{wpath}`", from_file=True)
+        return model

@@ -1,37 +1,57 @@
 """Locating and loading the shipped nominal model and its stored conformal calibration.
 
-Where the shipped model lives: ``models/`` at the repository root (``models/nominal_lstm.pt``,
-``models/nominal_lstm.json``, ``models/nominal_lstm_calibration.npz``). The package is installed editable
-from a clone, so the directory is found relative to this file (``<repo>/piml_casadi/nominal/`` ->
-``<repo>/models``), which works both in a fresh clone and in the editable install. The environment
-variable ``PIML_MODEL_DIR`` points elsewhere (for example at a model trained with
-``piml-casadi train-nominal --out DIR``); every loader also takes an explicit ``directory``.
+Where the shipped model lives: in the package, ``piml_casadi/models/`` (``nominal_lstm.pt``,
+``nominal_lstm.json``, ``nominal_lstm_calibration.npz``), installed with it as package data. It is found
+with :mod:`importlib.resources`, which gives the same directory in an installed wheel and in the
+editable install of a clone. The environment variable ``PIML_MODEL_DIR`` points elsewhere (for example at
+a model trained with ``piml-casadi train-nominal --out DIR``); every loader also takes an explicit
+``directory``, which wins over both.
 """
 
 from __future__ import annotations
 
 import os
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from .._errors import ConfigError, ModelFileError
 from ..conformal import ConformalCalibration, ConformalMonitor, MonitorConfig, SwitchCalibration, calibration_scores
-from ._model import NominalLSTM, sha256_file
+from ._model import MODEL_DIR_ENV, NominalLSTM, _file_error, sha256_file
 from ._train import _dataset
 
-__all__ = ["default_model_dir", "load_nominal", "load_monitor", "DEFAULT_NAME", "MODEL_DIR_ENV"]
+__all__ = ["default_model_dir", "shipped_model_dir", "load_nominal", "load_monitor", "DEFAULT_NAME", "MODEL_DIR_ENV"]
 
 DEFAULT_NAME = "nominal_lstm"
-MODEL_DIR_ENV = "PIML_MODEL_DIR"
+
+
+def shipped_model_dir() -> Path:
+    """The directory of the model shipped in the package, ``piml_casadi/models/``.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ModelFileError
+        If the package is imported from a zip archive, whose members are not files that torch and numpy
+        can open.
+    """
+    # The top-level package, since the models sit beside the subpackages rather than in this one.
+    found = resources.files(__name__.partition(".")[0]).joinpath("models")
+    if not isinstance(found, Path):
+        raise _file_error(f"The shipped model `{found}` is inside an archive, not a directory")
+    return found
 
 
 def default_model_dir() -> Path:
-    """``$PIML_MODEL_DIR`` if set, else ``models/`` at the repository root."""
+    """``$PIML_MODEL_DIR`` if set (and not empty), else :func:`shipped_model_dir`."""
     env = os.environ.get(MODEL_DIR_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "models"
+    return shipped_model_dir()
 
 
 def load_nominal(directory: str | os.PathLike[str] | None = None, name: str = DEFAULT_NAME) -> NominalLSTM:
