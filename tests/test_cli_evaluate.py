@@ -125,3 +125,13 @@ def test_predict_rejects_a_model_of_another_version(field_path, tmp_path, capsys
     code, _, err = _run(["predict", str(tmp_path / "v99.npz"), "--from", str(field_path), "--horizon", "0.05",
                          "-o", str(out)], capsys)
     assert code == 1 and "version 99" in err and not out.exists()
+
+
+def test_a_field_is_used_at_the_positions_it_holds(field_path, tmp_path, capsys):
+    code, out, _ = _run(["evaluate", str(field_path), "--methods", "dmd", "--json"], capsys)
+    assert code == 0 and json.loads(out)["points"] == DeflectionField.load(field_path).n_points
+    model = tmp_path / "m.npz"
+    for command in (["fit", str(field_path), "-o", str(model)], ["evaluate", str(field_path), "--methods", "dmd"]):
+        code, _, err = _run(command + ["--points", "20"], capsys)
+        assert code == 1 and "a field of 12 points" in err and len(err.strip().splitlines()) == 1
+    assert not model.exists()

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 import numpy as np
 
 from .._errors import ConfigError
-from .._io import check_writable
+from .._io import check_output
 from ..evaluate import DEFAULT_METHODS, METHODS, evaluate
 from ..field import DeflectionField
 from ..forecast import ForecastConfig, forecast_model
@@ -17,13 +18,20 @@ from ._common import CommandResult, add_json_flag, load_input, parse_frames
 
 __all__ = ["register"]
 
+DEFAULT_POINTS = 20
+# Every ensemble member is integrated over all forecast frames and kept as a (frames x points) array;
+# 100000 frames (over seven minutes at 226 fps) is far beyond any horizon a forecast of a vibrating
+# obstacle means anything for, and bounds what a mistyped --horizon or --fps can allocate.
+MAX_FORECAST_FRAMES = 100_000
+
 
 def _add_input(p: argparse.ArgumentParser, *, default_frames: str | None) -> None:
     p.add_argument("--frames", metavar="A:B", default=default_frames,
                    help="half-open frame range in the input's own numbering" +
                    (f" (default: {default_frames})" if default_frames else " (default: all)"))
-    p.add_argument("--points", type=int, default=20, metavar="N",
-                   help="points along the obstacle: imported from a .mat, or resampled from a field (default: 20)")
+    p.add_argument("--points", type=int, default=None, metavar="N",
+                   help=f"points along the obstacle a .mat recording is imported at (default: {DEFAULT_POINTS}); a "
+                        ".npz field keeps the positions it holds (N, if given, must be their number)")
     p.add_argument("--keep-repeated", action="store_true",
                    help="keep recording frames that repeat the previous frame exactly (default: mask them, they "
                         "carry no new observation)")
@@ -34,13 +42,33 @@ def _add_input(p: argparse.ArgumentParser, *, default_frames: str | None) -> Non
 
 
 def _read(args: argparse.Namespace) -> DeflectionField:
-    if args.points < 3:
+    """The input field: a .npz at its own positions, a .mat imported at ``--points`` positions.
+
+    A field is never resampled along z: spline values between its points would enter the fits as if
+    they were observations.
+    """
+    if args.points is not None and args.points < 3:
         raise ConfigError(f"`--points` must be >= 3; got {args.points}.")
-    field = load_input(args.input, parse_frames(args.frames), args.points, mask_repeated=not args.keep_repeated,
+    n_points = DEFAULT_POINTS if args.points is None else args.points
+    field = load_input(args.input, parse_frames(args.frames), n_points, mask_repeated=not args.keep_repeated,
                        ends=args.ends)
-    if field.n_points != args.points:
-        field = field.resample_z(args.points)
+    if args.points is not None and field.n_points != args.points:
+        raise ConfigError(
+            f"`--points {args.points}`: `{args.input}` is a field of {field.n_points} points, which is used at the "
+            f"positions it has; omit `--points`, or import the recording again with `import-points --points "
+            f"{args.points}`."
+        )
     return field
+
+
+def _check_seed(seed: int) -> None:
+    if seed < 0:
+        raise ConfigError(f"`--seed` must be a non-negative integer; got {seed}.")
+
+
+def _check_positive(value: float, option: str, unit: str) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"`{option}` must be a finite positive number of {unit}; got {value}.")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -93,12 +121,13 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
         raise ConfigError(f"`--methods` must be a comma-separated subset of {','.join(METHODS)}; got {args.methods!r}.")
     if not (0.0 < args.train_frac < 1.0):
         raise ConfigError(f"`--train-frac` must be in (0, 1); got {args.train_frac}.")
-    if args.plot:
-        check_writable(args.plot)
     if args.slices < 4:
         raise ConfigError(f"`--slices` must be >= 4; got {args.slices}.")
     if args.samples < 2:
         raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
+    _check_seed(args.seed)
+    if args.plot:
+        check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     field = _read(args)
     gp_cfg = GPdPHSConfig(n_slices=args.slices, n_opt_slices=max(2, min(args.slices, GPdPHSConfig().n_opt_slices)))
     result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed, gp_config=gp_cfg,
@@ -122,7 +151,7 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
 
 
 def run_fit(args: argparse.Namespace) -> CommandResult:
-    out = check_writable(args.output)
+    out = check_output(args.output, inputs=[args.input], suffixes=(".npz",))
     field = _read(args)
     model = GPdPHS(GPdPHSConfig(damping=args.damping)).fit(field)
     save_model(model, out, provenance={"source": str(args.input), "frames": field.frame_numbers.tolist(),
@@ -134,17 +163,26 @@ def run_fit(args: argparse.Namespace) -> CommandResult:
 
 
 def run_predict(args: argparse.Namespace) -> CommandResult:
-    if not (args.horizon > 0):
-        raise ConfigError(f"`--horizon` must be a positive number of seconds; got {args.horizon}.")
+    _check_positive(args.horizon, "--horizon", "seconds")
+    if args.fps is not None:
+        _check_positive(args.fps, "--fps", "frames per second")
     if args.samples < 2:
         raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
-    out = check_writable(args.output)
+    _check_seed(args.seed)
+    out = check_output(args.output, inputs=[args.model, args.history], suffixes=(".npz",))
     model = load_model(args.model)
     history = DeflectionField.load(args.history)
-    fps = args.fps or history.fps
-    if not fps:
-        raise ConfigError("The history has no fps; give `--fps`.")
-    n = max(1, int(round(args.horizon * fps)))
+    fps = history.fps if args.fps is None else args.fps
+    if fps is None:
+        raise ConfigError(f"`--from {args.history}` records no fps; give `--fps`.")
+    frames = args.horizon * fps  # both finite, but the product may still overflow to inf
+    if not frames < MAX_FORECAST_FRAMES + 0.5:
+        raise ConfigError(f"`--horizon {args.horizon}` at {fps:g} fps is {frames:.3g} frames, more than the "
+                          f"{MAX_FORECAST_FRAMES} a forecast may have; give a shorter horizon or a lower `--fps`.")
+    n = round(frames)
+    if n < 1:
+        raise ConfigError(f"`--horizon {args.horizon}` is shorter than one frame at {fps:g} fps "
+                          f"({1 / fps:.3g} s); give a longer horizon.")
     times = history.t[-1] + np.arange(1, n + 1) / fps
     fc = forecast_model(model, history, times, config=ForecastConfig(n_samples=args.samples, seed=args.seed))
     fc.save(out, meta={"fps": fps, "source": f"predict:{args.model}",
