@@ -78,6 +78,8 @@ def workspace(tmp_path_factory) -> Path:
     # A directory of the user's with foreign files, and one that holds the model.
     (ws / "proj").mkdir()
     (ws / "proj" / "notes.txt").write_text("x\n")
+    (ws / "theirs").mkdir()
+    (ws / "theirs" / "nominal_lstm.json").write_text('{"mine": true}\n')  # same name, not a training result
     (ws / "work").mkdir()
     shutil.copy(ws / "model.npz", ws / "work" / "model.npz")
     assert cli_main(["render", str(ws / "field.npz"), "-o", str(ws / "video.avi"), "--width", "320", "--height", "180",
@@ -222,6 +224,8 @@ CASES = {
     # train-nominal
     "train-nominal/missing-dir": Case(P, ("train-nominal", "--out", "nodir"), "nodir"),
     "train-nominal/out-is-file": Case(P, ("train-nominal", "--out", "afile"), "afile"),
+    "train-nominal/foreign-model-files": Case(P, ("train-nominal", "--out", "theirs", "--epochs", "1"), "theirs",
+                                              interrupt="piml_casadi.nominal._train:_dataset"),
     "train-nominal/out-of-range": Case(P, ("train-nominal", "--out", "proj", "--epochs", "0"), "epochs"),
     # the demo
     "mpc_demo/output-missing-dir": Case(D, ("--output", "nodir/x.json", "--no-plot"), "nodir"),

@@ -12,6 +12,7 @@ starts without any forecasting.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -27,7 +28,7 @@ from .._errors import ConfigError, DataError
 from .._io import atomic_write_with
 from ..conformal import SwitchCalibration, calibration_scores, sliding_windows, window_scores
 from ..field import DeflectionField
-from ._model import LSTMConfig, NominalLSTM, _check_int, sha256_file
+from ._model import FORMAT_NAME, LSTMConfig, NominalLSTM, _check_int, sha256_file
 
 __all__ = ["TrainConfig", "TrainResult", "train_nominal", "stack_frames", "heldout_error", "CALIBRATION_SUFFIX"]
 
@@ -187,6 +188,42 @@ def _gather(frames: torch.Tensor, idx: np.ndarray, span: int) -> torch.Tensor:
     return frames[traj[:, None], t]  # (B, span, N)
 
 
+def check_model_dir(out_dir: str | os.PathLike[str], name: str = "nominal_lstm") -> Path:
+    """Check, before any training, that the model files may be written into ``out_dir``; return it as a Path.
+
+    Training replaces ``<name>.pt``, ``<name>.json`` and ``<name>_calibration.npz`` only when they are an
+    earlier training result (the metadata file is a nominal-LSTM metadata file); any other file of those
+    names is the user's and is never overwritten.
+
+    Raises
+    ------
+    ConfigError
+        If ``out_dir`` is not an existing, writable directory, or holds files of those names that training
+        did not write.
+    """
+    out = Path(out_dir)
+    if not out.is_dir() or not os.access(out, os.W_OK):
+        raise ConfigError(f"`out_dir` `{out}` must be an existing, writable directory; create it first.")
+    meta_path = out / f"{name}.json"
+    targets = [out / f"{name}.pt", meta_path, out / f"{name}{CALIBRATION_SUFFIX}"]
+    existing = [p.name for p in targets if p.exists() or p.is_symlink()]
+    if existing and not _is_training_result(meta_path):
+        raise ConfigError(f"`{out}` already holds {', '.join(existing)}, which are not an earlier nominal-model "
+                          f"training result; choose another directory or move them away.")
+    return out
+
+
+def _is_training_result(meta_path: Path) -> bool:
+    """True if ``meta_path`` is a regular file holding the metadata :meth:`NominalLSTM.save` writes."""
+    if meta_path.is_symlink() or not meta_path.is_file():
+        return False
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == FORMAT_NAME and isinstance(meta.get("training"), dict)
+
+
 def train_nominal(
     config: TrainConfig | None = None,
     *,
@@ -216,9 +253,7 @@ def train_nominal(
         If ``out_dir`` is not a writable directory or the configuration is invalid.
     """
     cfg = config or TrainConfig()
-    out = Path(out_dir)
-    if not out.is_dir() or not os.access(out, os.W_OK):
-        raise ConfigError(f"`out_dir` `{out}` must be an existing, writable directory; create it first.")
+    out = check_model_dir(out_dir, name)
     seeds = cfg.dataset_seeds()
     lc = cfg.lstm
     span = lc.n_history + lc.n_horizon
