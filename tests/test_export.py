@@ -528,11 +528,10 @@ def test_failed_write_leaves_nothing(exported, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_missing_compiler_keeps_casadi_files(exported, tmp_path):
+def test_missing_compiler_writes_nothing(exported, tmp_path):
     with pytest.raises(ConfigError, match="compiler"):
         write_export(exported, tmp_path / "exp", codegen=True, compiler="no-such-cc-piml")
-    assert all((tmp_path / "exp" / f"{n}.casadi").is_file() for n in FUNCTION_NAMES)
-    assert (tmp_path / "exp" / "manifest.json").is_file()
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_export_does_not_modify_the_model(model):

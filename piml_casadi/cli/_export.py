@@ -27,7 +27,10 @@ def register(subparsers: Any) -> None:
         ),
     )
     p.add_argument("model", metavar="MODEL.npz", help="model file written by save_model / `piml-casadi fit`")
-    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output directory (replaced if it exists)")
+    p.add_argument("-o", "--output", required=True, metavar="DIR",
+                   help="output directory: created, or replaced if it is empty or an earlier export holding only "
+                        "the files its manifest lists (any other file, the model file or the working directory "
+                        "in it is refused); a failed or interrupted export leaves it as it was")
     p.add_argument("--horizon", type=int, default=50, help="forecast/rollout steps N (default 50)")
     p.add_argument("--dt", type=float, default=0.005, help="integrator step [s] (default 0.005)")
     p.add_argument("--grid", type=int, default=20, help="grid nodes M, fixed ends included (default 20)")
@@ -44,17 +47,22 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> CommandResult:
-    """Load the model, build the functions, write them; return the manifest summary."""
+    """Check the options and the output, load the model, build the functions, write them; return the summary."""
     from ..export import ExportConfig, export_functions, write_export
+    from ..export._export import check_export_target
     from ..gp import load_model
 
     cfg = ExportConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, samples=args.samples, seed=args.seed,
                        sample_form="exact" if args.exact_samples else "chebyshev", parametric=args.parametric)
+    # Refuse an output the export may not replace, or a missing compiler, before the slow build.
+    compiler = args.compiler if args.codegen else None
+    check_export_target(args.output, inputs=[args.model], compiler=compiler)
     model = load_model(args.model)
     exported = export_functions(model, cfg)
     exported.manifest["model_file"] = {"name": Path(args.model).name,
                                        "sha256": hashlib.sha256(Path(args.model).read_bytes()).hexdigest()}
-    manifest_path = write_export(exported, args.output, codegen=args.codegen, compiler=args.compiler)
+    manifest_path = write_export(exported, args.output, codegen=args.codegen, compiler=args.compiler,
+                                 inputs=[args.model])
     manifest = json.loads(manifest_path.read_text())
     approx = manifest["forecast"]["approximation"]
     sizes = manifest["graph_sizes"]

@@ -30,9 +30,12 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
+import stat
 import subprocess
 import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -42,13 +45,13 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from .._errors import ConfigError
-from .._io import atomic_write_text, check_parent
+from .._io import check_parent
 from ..gp import GPdPHS
 from ..pde import StringPDE
 from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
 
-__all__ = ["ExportConfig", "ExportedModel", "export_functions", "write_export", "model_hash", "FUNCTION_NAMES",
-           "MANIFEST_SCHEMA", "MANIFEST_VERSION"]
+__all__ = ["ExportConfig", "ExportedModel", "export_functions", "write_export", "check_export_target", "model_hash",
+           "FUNCTION_NAMES", "MANIFEST_SCHEMA", "MANIFEST_VERSION"]
 
 FUNCTION_NAMES = ("hamiltonian", "hamiltonian_var", "energy", "rhs", "step", "rollout", "forecast", "deflection_at")
 MANIFEST_SCHEMA = "piml-casadi/export"
@@ -118,7 +121,8 @@ class ExportConfig:
             raise ConfigError(f"`grid` must be >= 3 nodes (two fixed ends and an interior node); got {self.grid}.")
         if self.samples < 2:
             raise ConfigError(f"`samples` must be >= 2 (an ensemble std needs two members); got {self.samples}.")
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+        if isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float, np.integer, np.floating))
+                                             and math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
         object.__setattr__(self, "dt", float(self.dt))
         if self.sample_form not in ("chebyshev", "exact"):
@@ -237,6 +241,56 @@ def _rk4(f, x, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def _rk4_growth(lam: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """Largest ``|R(lambda dt)|`` over the eigenvalues, for each step; ``R`` is RK4's amplification polynomial."""
+    z = np.multiply.outer(dt, lam)
+    return np.abs(1 + z * (1 + z / 2 * (1 + z / 3 * (1 + z / 4)))).max(axis=-1)
+
+
+def _rk4_stable_dt(lam: np.ndarray) -> float:
+    """Largest step for which RK4 is stable on every eigenvalue in ``lam`` (and at every smaller step).
+
+    RK4's region reaches ``|lambda dt| = 2 sqrt(2)`` on the imaginary axis but less elsewhere (2.785 on
+    the real axis, about 2.66 at 116 degrees, where a damped string's fastest modes lie), so the bound
+    is found from the amplification itself: a scan up to ``|lambda dt| = 4`` (the region lies within
+    2.96), refined by bisection.
+    """
+    lam = lam[np.abs(lam) > 0]
+    if lam.size == 0:
+        return math.inf
+    # A rounding error right of the imaginary axis counts as on it: that mode does not grow, and RK4
+    # would otherwise look unstable at every step.
+    lam = np.minimum(lam.real, 0.0) + 1j * lam.imag
+    tol = 1 + 1e-12
+    grid = np.linspace(0.0, 4.0 / np.abs(lam).max(), 4001)
+    k = int(np.argmax(_rk4_growth(lam, grid) > tol))  # grid[0] = 0 is stable, grid[-1] is not
+    lo, hi = grid[k - 1], grid[k]
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_growth(lam, np.array([mid]))[0] <= tol else (lo, mid)
+    return float(lo)
+
+
+def _check_stable_dt(model: GPdPHS, cfg: ExportConfig) -> float:
+    """Refuse a ``dt`` for which RK4 is unstable on the model's dynamics linearised about their equilibrium.
+
+    Returns the largest stable step for the eigenvalues of the Jacobian of ``rhs`` at the equilibrium
+    on the export's grid (:func:`_rk4_stable_dt`).
+    """
+    from ..forecast import _equilibrium_and_jacobian  # the linearisation the moving-horizon estimator uses
+
+    _, jac = _equilibrium_and_jacobian(model.pde(cfg.grid))
+    lam = np.linalg.eigvals(jac)
+    dt_max = _rk4_stable_dt(lam)
+    if cfg.dt > dt_max:
+        digits = 10.0 ** (math.floor(math.log10(dt_max)) - 2)
+        shown = math.floor(dt_max / digits) * digits  # rounded down: the bound shown is itself stable
+        raise ConfigError(f"`dt` = {cfg.dt:g} s is too large for the export's RK4 integrator: the model linearised "
+                          f"on {cfg.grid} grid nodes has eigenvalues up to |lambda| = {np.abs(lam).max():.4g} 1/s, "
+                          f"so RK4 is stable only for dt <= {shown:.3g} s; choose a smaller dt (or fewer grid nodes).")
+    return dt_max
+
+
 def _region(model: GPdPHS, margin: float) -> np.ndarray:
     X = np.asarray(model.mean_.centres, dtype=float)
     lo, hi = X.min(axis=0), X.max(axis=0)
@@ -309,7 +363,9 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     Raises
     ------
     ConfigError
-        If the model is not fitted or an option is out of range.
+        If the model is not fitted, an option is out of range, or ``dt`` exceeds the largest step for which
+        RK4 is stable on the model's dynamics linearised about their equilibrium (written to the manifest
+        as ``horizon.dt_max_stable``).
     """
     if not isinstance(model, GPdPHS) or not hasattr(model, "mean_"):
         raise ConfigError("`model` must be a fitted GPdPHS (call `fit` or `load_model` first).")
@@ -319,6 +375,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
             cfg = ExportConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, **overrides})
         except TypeError as exc:
             raise ConfigError(f"Unknown export option ({exc}).") from None
+    dt_max = _check_stable_dt(model, cfg)
     M, N, K = cfg.grid, cfg.horizon, cfg.samples
     pde = model.pde(M)
     n_state, n_cent = pde.n_state, model.mean_.centres.shape[0]
@@ -433,6 +490,8 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
                                        ["z", "k", "mean", "std"], ["s_mean", "s_std", "point"])
 
     manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
+    # Also the bound for the dt given to `step`; null for a model without dynamics (JSON has no infinity).
+    manifest["horizon"]["dt_max_stable"] = dt_max if math.isfinite(dt_max) else None
     return ExportedModel(functions=fns, manifest=manifest, samples=list(dens), exact_samples=exact, state_draws=xi)
 
 
@@ -498,48 +557,218 @@ def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) 
 
 
 # ---------------------------------------------------------------------- files
-def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *, codegen: bool = False,
-                 compiler: str = "gcc", cflags: tuple[str, ...] = ("-O2",)) -> Path:
-    """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
+_MANIFEST = "manifest.json"
+_CODEGEN_FILES = {"source": "piml_export.c", "header": "piml_export.h", "library": "libpiml_export.so"}
+# Temporary directories are named `.NAME.piml-export-PID.XXXX` beside the target, so that a later export
+# can tell the leftovers of a killed run from anything else and remove only those.
+_TEMP_TAG = "piml-export"
 
-    The files are written into a temporary directory beside ``directory`` that is renamed into place
-    when complete, so a failed run leaves nothing (an existing ``directory`` is replaced only then).
-    With ``codegen``, C sources of all functions (``DIR/piml_export.c``) and a shared library
-    ``DIR/libpiml_export.so`` built with ``compiler`` are added afterwards; load one function with
-    ``casadi.external(NAME, "DIR/libpiml_export.so")``.
+
+def check_export_target(directory: str | os.PathLike[str], *, inputs: Iterable[str | os.PathLike[str] | None] = (),
+                        compiler: str | None = None) -> Path:
+    """Check, before any work is done, that an export may write ``directory``; return the directory it replaces.
+
+    An export replaces its whole directory, so the directory must be new, empty, or an earlier export:
+    one whose ``manifest.json`` says ``"schema": "piml-casadi/export"`` and that holds only files that
+    manifest lists (the ``.casadi`` files, the manifest, the generated C and library). It may not be or
+    contain the working directory or one of ``inputs``. A symbolic link is followed: the directory it
+    points at is checked (and later replaced), the link stays.
+
+    Parameters
+    ----------
+    directory : path-like
+        The output directory.
+    inputs : iterable of path-like
+        Files the export reads (the model file; ``None`` entries are skipped).
+    compiler : str, optional
+        The C compiler of ``codegen``; when given, it must be found on PATH.
+
+    Returns
+    -------
+    Path
+        ``directory`` with symbolic links resolved.
 
     Raises
     ------
     ConfigError
-        If the parent of ``directory`` does not exist or is not writable, ``directory`` is a file, or
-        (with ``codegen``) the compiler is missing or fails -- the ``.casadi`` files and the manifest are
-        then already written.
+        If the parent directory does not exist or is not writable, ``directory`` is a file, is or contains
+        the working directory or an input, holds anything an earlier export did not write, or the
+        compiler is not found.
     """
-    target = check_parent(directory)
-    parent = target.parent if str(target.parent) else Path(".")
+    given = check_parent(directory)
+    target = check_parent(os.path.realpath(given))  # a link may point into a missing or read-only directory
     if target.exists() and not target.is_dir():
-        raise ConfigError(f"Cannot write `{target}`: it is a file; give a directory.")
-    manifest = dict(exported.manifest)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=parent))
+        raise ConfigError(f"Cannot write `{given}`: it is a file; give a directory.")
     try:
+        cwd = Path(os.path.realpath(os.getcwd()))
+    except OSError:  # the working directory was deleted: nothing to protect
+        cwd = None
+    if cwd is not None and cwd.is_relative_to(target):
+        raise ConfigError(f"Cannot export to `{given}`: an export replaces its whole directory and this one is or "
+                          f"contains the working directory; choose a new directory.")
+    for inp in inputs:
+        if inp is not None and Path(os.path.realpath(inp)).is_relative_to(target):
+            raise ConfigError(f"Cannot export to `{given}`: an export replaces its whole directory and this one "
+                              f"contains the input `{inp}`; choose a new directory.")
+    if target.is_dir():
+        _check_replaceable(target, given)
+    if compiler is not None:
+        _find_compiler(compiler)
+    return target
+
+
+def _check_replaceable(target: Path, given: Path) -> None:
+    """Refuse a non-empty directory unless every entry is a regular file its export manifest lists."""
+    try:
+        names = os.listdir(target)
+    except OSError as exc:
+        raise ConfigError(f"Cannot export to `{given}`: it cannot be listed ({exc.strerror}); "
+                          f"choose a new directory.") from None
+    if not names:
+        return
+    listed = _export_files(target / _MANIFEST)
+    if listed is None:
+        raise ConfigError(f"Cannot export to `{given}`: it holds files and is not an earlier export (no "
+                          f"{MANIFEST_SCHEMA} {_MANIFEST}), so replacing it would delete them; choose a new or "
+                          f"empty directory.")
+    foreign = sorted(n for n in names if n not in listed or not _is_regular_file(target / n))
+    if foreign:
+        shown = ", ".join(f"`{n}`" for n in foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise ConfigError(f"Cannot export to `{given}`: it holds {shown}, which the earlier export did not write "
+                          f"and replacing the directory would delete; move them away or choose a new directory.")
+
+
+def _is_regular_file(path: Path) -> bool:
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except OSError:  # gone since the listing: not something to replace unseen
+        return False
+
+
+def _export_files(manifest_path: Path) -> set[str] | None:
+    """Names an export manifest lists (itself included), or None if the file is not an export manifest."""
+    try:
+        man = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):  # missing, unreadable, not UTF-8 or not JSON
+        return None
+    if not isinstance(man, dict) or man.get("schema") != MANIFEST_SCHEMA:
+        return None
+    names = {_MANIFEST}
+    files, cg = man.get("files"), man.get("codegen")
+    if isinstance(files, dict):
+        names.update(v for v in files.values() if isinstance(v, str))
+    if isinstance(cg, dict):  # only its file entries: "compiler" names no file of the directory
+        names.update(v for k, v in cg.items() if k in _CODEGEN_FILES and isinstance(v, str))
+    return names
+
+
+def _find_compiler(compiler: str) -> str:
+    cc = shutil.which(compiler)
+    if cc is None:
+        raise ConfigError(f"`codegen` needs a C compiler, but `{compiler}` was not found on PATH; install gcc or "
+                          f"drop --codegen.")
+    return cc
+
+
+def _temp_dir(target: Path) -> Path:
+    return Path(tempfile.mkdtemp(prefix=f".{target.name}.{_TEMP_TAG}-{os.getpid()}.", dir=target.parent))
+
+
+def _remove_stale(target: Path) -> None:
+    """Remove temporary directories of earlier exports to ``target`` whose process no longer exists."""
+    own = re.compile(rf"\.{re.escape(target.name)}\.{_TEMP_TAG}-(\d+)\.\w+")
+    for entry in os.scandir(target.parent):
+        m = own.fullmatch(entry.name)
+        if m is None or not entry.is_dir(follow_symlinks=False):
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+        except ProcessLookupError:
+            shutil.rmtree(entry.path, ignore_errors=True)
+        except (OSError, OverflowError):  # alive under another user, or no valid PID: not provably stale
+            pass
+
+
+def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *, codegen: bool = False,
+                 compiler: str = "gcc", cflags: tuple[str, ...] = ("-O2",),
+                 inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
+    """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
+
+    ``directory`` must be new, empty, or an earlier export (see :func:`check_export_target`). Everything
+    -- the ``.casadi`` files, the manifest and, with ``codegen``, the C sources ``DIR/piml_export.c``
+    and ``.h`` and the shared library ``DIR/libpiml_export.so`` built with ``compiler`` -- is written
+    into one temporary directory ``.DIR.piml-export-PID.XXXX`` beside ``directory``, which then takes
+    its place by a rename. An error or interrupt at any point leaves ``directory`` as it was (or
+    absent); temporary directories of a killed export are removed by the next export to the same
+    directory. Load a compiled function with ``casadi.external(NAME, "DIR/libpiml_export.so")``.
+
+    Parameters
+    ----------
+    exported : ExportedModel
+        The functions and manifest from :func:`export_functions`.
+    directory : path-like
+        The output directory; a symbolic link is followed (the link stays).
+    codegen : bool
+        Also generate C and build the shared library.
+    compiler : str
+        C compiler for ``codegen``.
+    cflags : tuple of str
+        Compiler flags besides ``-fPIC -shared``.
+    inputs : iterable of path-like
+        Files the export was made from (the model file); ``directory`` may not contain them.
+
+    Returns
+    -------
+    Path
+        ``directory / "manifest.json"``.
+
+    Raises
+    ------
+    ConfigError
+        If :func:`check_export_target` refuses ``directory``, the existing directory cannot be replaced,
+        or (with ``codegen``) the compiler is missing or fails; nothing is written then.
+    """
+    inputs = tuple(inputs)  # checked twice
+    target = check_export_target(directory, inputs=inputs, compiler=compiler if codegen else None)
+    _remove_stale(target)
+    tmp = _temp_dir(target)
+    try:
+        manifest = dict(exported.manifest)
         for name, f in exported.functions.items():
             f.save(str(tmp / f"{name}.casadi"))
         manifest["files"] = {name: f"{name}.casadi" for name in exported.functions}
-        atomic_write_text(tmp / "manifest.json", json.dumps(manifest, indent=1))
+        if codegen:
+            manifest["codegen"] = _codegen(exported, tmp, compiler, cflags)
+        # A plain write: the directory, not the file, is what is renamed into place.
+        (tmp / _MANIFEST).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
         _permissions(tmp)
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old.", dir=parent))
-            os.replace(target, old / "d")
-        os.replace(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        check_export_target(directory, inputs=inputs)  # again: files may have appeared during a long compile
+        _swap(tmp, target, Path(directory))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if codegen:
-        _codegen(exported, target, manifest, compiler, cflags)
-    return target / "manifest.json"
+    return Path(directory) / _MANIFEST
+
+
+def _swap(new: Path, target: Path, given: Path) -> None:
+    """Rename ``new`` to ``target``; an existing ``target`` is moved aside first and put back on failure."""
+    aside = old = None
+    try:
+        if target.exists():
+            aside = _temp_dir(target)
+            old = aside / "old"
+            os.replace(target, old)
+        os.replace(new, target)
+    except BaseException as exc:
+        if old is not None and old.exists() and not target.exists():
+            os.replace(old, target)
+        if aside is not None and not old.exists():
+            os.rmdir(aside)
+        if isinstance(exc, OSError):
+            raise ConfigError(f"Cannot replace `{given}` ({exc.strerror or exc}); choose a new directory.") from None
+        raise
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
 
 
 def _permissions(directory: Path) -> None:
@@ -551,28 +780,24 @@ def _permissions(directory: Path) -> None:
         os.chmod(f, (0o777 if f.suffix == ".so" else 0o666) & ~umask)
 
 
-def _codegen(exported: ExportedModel, target: Path, manifest: dict, compiler: str, cflags: tuple[str, ...]) -> None:
-    cc = shutil.which(compiler)
-    if cc is None:
-        raise ConfigError(f"`--codegen` needs a C compiler, but `{compiler}` was not found on PATH; the .casadi "
-                          f"files and manifest were written to `{target}`. Install gcc or drop --codegen.")
-    with tempfile.TemporaryDirectory(dir=target) as work:
-        cg = ca.CodeGenerator("piml_export.c", {"with_header": True})
-        for f in exported.functions.values():
-            cg.add(f)
-        cg.generate(work + os.sep)
-        lib = Path(work) / "libpiml_export.so"
-        cmd = [cc, "-fPIC", "-shared", *cflags, str(Path(work) / "piml_export.c"), "-o", str(lib), "-lm"]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise ConfigError(f"C compilation failed ({' '.join(cmd)}): {res.stderr.strip()[:500]}; the .casadi "
-                              f"files were written to `{target}`.")
-        for name in ("piml_export.c", "piml_export.h", "libpiml_export.so"):
-            os.replace(Path(work) / name, target / name)
-    _permissions(target)
-    manifest = dict(manifest)
-    manifest["codegen"] = {"source": "piml_export.c", "header": "piml_export.h", "library": "libpiml_export.so",
-                           "compiler": compiler, "flags": list(cflags),
-                           "load": "casadi.external(NAME, 'DIR/libpiml_export.so')"}
-    atomic_write_text(target / "manifest.json", json.dumps(manifest, indent=1))
-    _permissions(target)
+def _codegen(exported: ExportedModel, work: Path, compiler: str, cflags: tuple[str, ...]) -> dict:
+    """Generate C for every function in ``work`` and compile it there; return the manifest's ``codegen`` entry."""
+    cc = _find_compiler(compiler)
+    cg = ca.CodeGenerator(_CODEGEN_FILES["source"], {"with_header": True})
+    for f in exported.functions.values():
+        cg.add(f)
+    cg.generate(str(work) + os.sep)
+    lib = work / _CODEGEN_FILES["library"]
+    cmd = [cc, "-fPIC", "-shared", *cflags, str(work / _CODEGEN_FILES["source"]), "-o", str(lib), "-lm"]
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, errors="replace")
+    except OSError as exc:
+        raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was written; "
+                          f"give a working C compiler or drop --codegen.") from None
+    if res.returncode != 0 or not lib.is_file():
+        # One line for the CLI: the compiler's output squeezed and cut.
+        said = " ".join(res.stderr.split())[:400] or "no message"
+        raise ConfigError(f"C compilation with `{compiler}` failed (exit {res.returncode}: {said}), so nothing was "
+                          f"written; fix the compiler or drop --codegen.")
+    return {**_CODEGEN_FILES, "compiler": compiler, "flags": list(cflags),
+            "load": "casadi.external(NAME, 'DIR/libpiml_export.so')"}
