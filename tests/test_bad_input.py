@@ -278,3 +278,17 @@ def test_bad_input_is_one_line_and_changes_nothing(key, workspace, tmp_path, mon
         assert code == 1 and lines[0].startswith(f"{prog}: error: ")
         assert case.match.lower() in lines[0].lower(), lines[0]
     assert _tree(ws) == before
+
+
+def test_a_reader_closing_stdout_early_gives_no_traceback(tmp_path):
+    """``piml-casadi ... --json | head -0``: the closed pipe ends the command quietly, its file complete."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "piml_casadi.cli", "simulate", "string", "-o", "s.npz",
+                             "--duration", "0.2", "--json"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # closed before the command prints: its first write meets a broken pipe
+    err = proc.stderr.read().decode()
+    assert proc.wait() == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+    assert DeflectionField.load(tmp_path / "s.npz").n_frames > 0

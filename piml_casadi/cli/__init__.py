@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from .._errors import PimlError
-from ._common import CommandResult, emit
+from ._common import CommandResult, closed_stdout, emit
 
 __all__ = ["main", "build_parser"]
 
@@ -60,7 +60,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"piml-casadi {args.command}: interrupted", file=sys.stderr)
         return 130
-    emit(result, as_json=getattr(args, "json", False))
+    try:
+        emit(result, as_json=getattr(args, "json", False))
+    except BrokenPipeError:
+        return closed_stdout()
     return 0
 
 

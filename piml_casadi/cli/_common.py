@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,7 +18,7 @@ from .._errors import ConfigError
 from ..field import DeflectionField
 
 __all__ = [
-    "CommandResult", "emit", "add_json_flag", "load_input", "parse_frames", "parse_int_list", "to_jsonable",
+    "CommandResult", "closed_stdout", "emit", "add_json_flag", "load_input", "parse_frames", "parse_int_list", "to_jsonable",
 ]
 
 
@@ -54,6 +56,17 @@ def emit(result: CommandResult, *, as_json: bool) -> None:
         print(json.dumps(to_jsonable(result.data), indent=2))
     elif result.text:
         print(result.text)
+
+
+def closed_stdout() -> int:
+    """Handle a reader that closed stdout early (``... --json | head``); return the exit code 1.
+
+    The remaining output goes to ``os.devnull`` so that the interpreter's final flush does not raise
+    again; the command's files are already complete at this point.
+    """
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 1
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:
