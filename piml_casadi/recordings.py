@@ -177,6 +177,11 @@ def read_points(path: str | os.PathLike[str]) -> TrackedPoints:
     return TrackedPoints(source=str(path), n_frames=n_frames, points=tuple(points))
 
 
+# Largest field an import builds (frames x points): 2**27 float64 values are 1 GiB, far above any
+# recording (the shared ones give about 1200 x 100) and below what the machine holds.
+_MAX_FIELD_ENTRIES = 2**27
+
+
 def _check_options(n_points: int, fps: float, length_m: float, min_points: int, max_gap: float, ends: str) -> None:
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 3:
         raise ConfigError(f"`n_points` must be an integer >= 3 (both ends and one inside); got {n_points!r}.")
@@ -387,6 +392,12 @@ def import_points(
     repeated_in = repeated[(repeated >= first) & (repeated < stop)]
     rep_set = set(repeated_in.tolist()) if mask_repeated else set()
     frame_numbers = np.arange(first, stop)
+    if frame_numbers.size * int(n_points) > _MAX_FIELD_ENTRIES:
+        raise ConfigError(
+            f"`n_points` {n_points} over {frame_numbers.size} frames would make a field of "
+            f"{frame_numbers.size * int(n_points):.3g} values (more than {_MAX_FIELD_ENTRIES:.3g}); import fewer "
+            f"points or a shorter frame range."
+        )
     z = np.linspace(0.0, float(length_m), int(n_points))
     s = np.full((frame_numbers.size, z.size), np.nan)
     scales = []

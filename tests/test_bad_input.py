@@ -72,7 +72,6 @@ def workspace(tmp_path_factory) -> Path:
     (ws / "text.avi").write_text("not a video\n")
     (ws / "notes.txt").write_text("the user's notes\n")
     (ws / "afile").write_text("a file where a directory is expected\n")
-    os.link(ws / "field.npz", ws / "field_link.npz")  # a second name of the same inode
     os.symlink("field.npz", ws / "field_sym.npz")
     os.chmod(ws / "notes.txt", 0o600)  # a mode the checks would notice being reset
     # A directory of the user's with foreign files, and one that holds the model.
@@ -84,6 +83,10 @@ def workspace(tmp_path_factory) -> Path:
     shutil.copy(ws / "model.npz", ws / "work" / "model.npz")
     assert cli_main(["render", str(ws / "field.npz"), "-o", str(ws / "video.avi"), "--width", "320", "--height", "180",
                      "--no-progress"]) == 0
+    # An earlier export, and one the user has since put a file into.
+    assert cli_main(["export", str(ws / "model.npz"), "-o", str(ws / "prev"), "--horizon", "5"]) == 0
+    shutil.copytree(ws / "prev", ws / "prev_notes")
+    (ws / "prev_notes" / "notes.txt").write_text("mine\n")
     data = (ws / "video.avi").read_bytes()
     (ws / "trunc_video.avi").write_bytes(data[: len(data) // 2])
     return ws
@@ -139,6 +142,8 @@ CASES = {
     "import-points/huge-frame-index": Case(P, ("import-points", "huge_index.mat", "-o", "out.npz"), "frame"),
     "import-points/nan-option": Case(P, ("import-points", "rec.mat", "-o", "out.npz", "--fps", "nan"), "fps"),
     "import-points/out-of-range": Case(P, ("import-points", "rec.mat", "-o", "out.npz", "--points", "1"), "points"),
+    "import-points/huge-point-count": Case(P, ("import-points", "rec.mat", "-o", "out.npz", "--points", "1000000000"),
+                                           "points"),
     "import-points/output-is-input": Case(P, ("import-points", "rec.mat", "-o", "rec.mat"), "rec.mat"),
     "import-points/wrong-extension": Case(P, ("import-points", "rec.mat", "-o", "x.txt"), ".npz"),
     "import-points/unwritable": Case(P, ("import-points", "rec.mat", "-o", "afile/out.npz"), "afile"),
@@ -186,6 +191,10 @@ CASES = {
     "export/foreign-files": Case(P, ("export", "model.npz", "-o", "proj"), "proj"),
     "export/reads-from-target": Case(P, ("export", "work/model.npz", "-o", "work"), "work"),
     "export/working-directory": Case(P, ("export", "model.npz", "-o", "."), "."),
+    "export/foreign-file-in-earlier-export": Case(P, ("export", "model.npz", "-o", "prev_notes", "--horizon", "5"),
+                                                  "notes.txt"),
+    "export/interrupted-over-earlier-export": Case(P, ("export", "model.npz", "-o", "prev", "--horizon", "5"),
+                                                   "interrupted", interrupt="piml_casadi.export._export:_permissions"),
     "export/target-is-file": Case(P, ("export", "model.npz", "-o", "afile"), "afile"),
     "export/unstable-dt": Case(P, ("export", "model.npz", "-o", "out", "--dt", "10"), "dt"),
     "export/out-of-range": Case(P, ("export", "model.npz", "-o", "out", "--horizon", "0"), "horizon"),
@@ -202,16 +211,16 @@ CASES = {
     "render/wrong-schema": Case(P, ("render", "model.npz", "-o", "out.avi"), "model.npz"),
     "render/wrong-extension": Case(P, ("render", "field.npz", "-o", "out.txt"), "out.txt"),
     "render/nan-option": Case(P, ("render", "field.npz", "-o", "out.avi", "--noise", "nan"), "noise"),
-    "render/out-of-range": Case(P, ("render", "field.npz", "-o", "out.avi", "--width", "0"), "width"),
+    "render/out-of-range": Case(P, ("render", "field.npz", "-o", "out.avi", "--width", "0"), "frame size"),
     "render/interrupted": Case(P, ("render", "field.npz", "-o", "out.avi", "--width", "64", "--height", "36"),
                                "interrupted", interrupt="piml_casadi.vision:render_video"),
     # extract
-    "extract/missing": Case(P, ("extract", "missing.avi", "-o", "out.npz"), "missing.avi"),
-    "extract/empty": Case(P, ("extract", "empty.avi", "-o", "out.npz"), "empty.avi"),
-    "extract/not-a-video": Case(P, ("extract", "text.avi", "-o", "out.npz"), "text.avi"),
-    "extract/output-is-input": Case(P, ("extract", "video.avi", "-o", "video.avi"), "video.avi"),
-    "extract/out-of-range": Case(P, ("extract", "video.avi", "-o", "out.npz", "--points", "1"), "points"),
-    "extract/preview-extension": Case(P, ("extract", "video.avi", "-o", "out.npz", "--preview", "x.txt"), "x.txt"),
+    "extract/missing": Case(P, ("extract", "missing.avi", "-o", "out.npz", "--length-m", "0.42"), "missing.avi"),
+    "extract/empty": Case(P, ("extract", "empty.avi", "-o", "out.npz", "--length-m", "0.42"), "empty.avi"),
+    "extract/not-a-video": Case(P, ("extract", "text.avi", "-o", "out.npz", "--length-m", "0.42"), "text.avi"),
+    "extract/output-is-input": Case(P, ("extract", "video.avi", "-o", "video.avi", "--length-m", "0.42"), "video.avi"),
+    "extract/out-of-range": Case(P, ("extract", "video.avi", "-o", "out.npz", "--points", "1", "--length-m", "0.42"), "points"),
+    "extract/preview-extension": Case(P, ("extract", "video.avi", "-o", "out.npz", "--preview", "x.txt", "--length-m", "0.42"), "x.txt"),
     # detect
     "detect/missing": Case(P, ("detect", "missing.npz"), "missing.npz"),
     "detect/out-of-range": Case(P, ("detect", "field.npz", "--delta", "2"), "delta"),
@@ -259,6 +268,7 @@ def test_bad_input_is_one_line_and_changes_nothing(key, workspace, tmp_path, mon
     case = CASES[key]
     ws = tmp_path / "ws"
     shutil.copytree(workspace, ws, symlinks=True)
+    os.link(ws / "field.npz", ws / "field_link.npz")  # a second name of the same inode (copytree splits links)
     before = _tree(ws)
     monkeypatch.chdir(ws)
     if case.interrupt:

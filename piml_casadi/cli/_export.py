@@ -48,8 +48,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> CommandResult:
     """Check the options and the output, load the model, build the functions, write them; return the summary."""
-    from ..export import ExportConfig, export_functions, write_export
-    from ..export._export import check_export_target
+    from ..export import ExportConfig, check_export_target, export_functions, write_export
     from ..gp import load_model
 
     cfg = ExportConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, samples=args.samples, seed=args.seed,

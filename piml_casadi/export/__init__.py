@@ -1,15 +1,17 @@
-"""CasADi export of a fitted GP-dPHS (issue 8; DESIGN.md section 6).
+"""CasADi export of a fitted GP-dPHS.
 
 ``export_functions(model, horizon=, dt=, grid=, samples=, seed=)`` builds the functions
 ``hamiltonian``, ``hamiltonian_var``, ``energy``, ``rhs``, ``step``, ``rollout``, ``forecast`` and
 ``deflection_at``; ``write_export`` saves them as ``DIR/NAME.casadi`` with a JSON manifest (and, with
-``codegen=True``, C sources and a shared library).
+``codegen=True``, C sources and a shared library). ``check_export_target`` says, before any work,
+whether a directory may receive an export: a new or empty one, or an earlier export and nothing else.
 """
 
 from ._export import (
     FUNCTION_NAMES as FUNCTION_NAMES,
     ExportConfig as ExportConfig,
     ExportedModel as ExportedModel,
+    check_export_target as check_export_target,
     export_functions as export_functions,
     model_hash as model_hash,
     write_export as write_export,
@@ -21,6 +23,7 @@ __all__ = [
     "ChebyshevDensity",
     "ExportConfig",
     "ExportedModel",
+    "check_export_target",
     "export_functions",
     "fit_chebyshev",
     "model_hash",
