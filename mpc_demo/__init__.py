@@ -2,7 +2,9 @@
 
 do-mpc-like templates, each usable on its own: the scenario (:class:`ScenarioConfig`, the true motion
 in :class:`Episode`), the model and MPC (:class:`MPCPlanner`, configured by :class:`PlannerConfig` and
-built once), the forecasters (one :class:`Forecaster` protocol), the closed-loop runner
+built once), the forecasters only the demo has (the oracle, the LSTM rolled out to the horizon times;
+the GP-dPHS forecaster and the baselines are the package's, all with the interface
+:class:`piml_casadi.forecast.Forecaster`), the closed-loop runner
 (:func:`run_episode`, :func:`summarise`) and the plots (:mod:`mpc_demo._plots`). Run
 ``python -m mpc_demo --help``.
 """
@@ -20,16 +22,7 @@ from ._closed_loop import (
     summarise as summarise,
 )
 from ._collision import ClearanceResult as ClearanceResult, path_clearance as path_clearance, segment_distance as segment_distance
-from ._forecasters import (
-    EnsembleGrad as EnsembleGrad,
-    Forecaster as Forecaster,
-    GPdPHSForecastConfig as GPdPHSForecastConfig,
-    GPdPHSForecaster as GPdPHSForecaster,
-    HoldLastForecaster as HoldLastForecaster,
-    LSTMForecaster as LSTMForecaster,
-    OracleForecaster as OracleForecaster,
-    calibrate_kappa as calibrate_kappa,
-)
+from ._forecasters import LSTMForecaster as LSTMForecaster, OracleForecaster as OracleForecaster
 from ._planner import MPCPlanner as MPCPlanner, PlannerConfig as PlannerConfig, PlanResult as PlanResult
 from ._scenario import (
     Episode as Episode,
@@ -46,13 +39,8 @@ __all__ = [
     "PLANNERS",
     "ClearanceResult",
     "ClosedLoopConfig",
-    "EnsembleGrad",
     "Episode",
     "EpisodeResult",
-    "Forecaster",
-    "GPdPHSForecastConfig",
-    "GPdPHSForecaster",
-    "HoldLastForecaster",
     "LSTMForecaster",
     "MPCPlanner",
     "ObstacleTruth",
@@ -63,7 +51,6 @@ __all__ = [
     "RobotConfig",
     "ScenarioConfig",
     "band_coverage",
-    "calibrate_kappa",
     "details",
     "obstacle_world_points",
     "path_clearance",

@@ -17,7 +17,7 @@ from piml_casadi import ConfigError, PimlError
 from piml_casadi._io import atomic_path, check_output
 
 from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
-from ._forecasters import GPdPHSForecastConfig
+from piml_casadi.forecast import GPdPHSForecastConfig
 from ._planner import MPCPlanner, PlannerConfig
 from ._scenario import ScenarioConfig, recording_episode, recording_windows, simulated_episode
 

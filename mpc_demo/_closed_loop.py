@@ -22,18 +22,14 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from piml_casadi import ConfigError, DataError
+from piml_casadi.baselines import HoldLast
+from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibrate_kappa
+from piml_casadi.motion import denoised, observed_motion_bounds
 
 from ._collision import path_clearance
-from ._forecasters import (
-    GPdPHSForecastConfig,
-    GPdPHSForecaster,
-    HoldLastForecaster,
-    LSTMForecaster,
-    OracleForecaster,
-    calibrate_kappa,
-)
+from ._forecasters import LSTMForecaster, OracleForecaster
 from ._planner import MPCPlanner, PlannerConfig, double_integrator_step
-from ._scenario import Episode, ScenarioConfig, denoised, obstacle_world_points
+from ._scenario import Episode, ScenarioConfig, obstacle_world_points
 
 __all__ = [
     "PLANNERS",
@@ -42,7 +38,6 @@ __all__ = [
     "EpisodeResult",
     "run_episode",
     "summarise",
-    "observed_motion_bounds",
     "band_coverage",
     "details",
 ]
@@ -213,33 +208,6 @@ class EpisodeResult:
         return t_now + self.dt * np.arange(1, horizon + 1)
 
 
-def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:
-    """Speed bound near each node [m/s] and slope bound ``max |ds/dz|`` of a complete field's frames.
-
-    The speed near node ``j`` is the largest frame-to-frame speed of the field's points from the last one
-    at or before node ``j - 1`` to the first one at or after node ``j + 1``: it bounds the speed of the
-    curve (interpolated between the points) near node ``j``, which the planner's padding at ``j`` needs.
-    Pass a denoised field (:func:`denoised`), or the differences of noise dominate (3 mm frame noise at
-    226 fps is 0.9 m/s).
-
-    Raises
-    ------
-    DataError
-        If the field has fewer than 2 frames or 2 points, or masked entries.
-    """
-    if field.n_frames < 2 or field.z.size < 2:
-        raise DataError("Need at least 2 frames of 2 points to bound the obstacle's motion.")
-    if not bool(field.mask.all()):
-        raise DataError("The field must be complete to bound the obstacle's motion; denoise or fill it first.")
-    speed = np.abs(np.diff(field.s, axis=0) / np.diff(field.t)[:, None]).max(axis=0)  # per point
-    slope = float(np.abs(np.diff(field.s, axis=1) / np.diff(field.z)[None, :]).max())
-    z = np.asarray(z_nodes, dtype=float)
-    first = np.clip(np.searchsorted(field.z, np.r_[z[0], z[:-1]] + 1e-12, side="right") - 1, 0, None)
-    last = np.searchsorted(field.z, np.r_[z[1:], z[-1]] - 1e-12, side="left")
-    per_node = np.array([speed[i : j + 1].max() for i, j in zip(first, np.minimum(last, speed.size - 1))])
-    return per_node, slope
-
-
 def _fine_path(times: np.ndarray, states: np.ndarray, controls: np.ndarray, fine_dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact robot positions at fine time steps under piecewise-constant accelerations."""
     t0, t1 = float(times[0]), float(times[-1])
@@ -347,17 +315,19 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         forecasters["nominal-lstm"] = LSTMForecaster(z_nodes, lstm_model)
         kappas["nominal-lstm"] = 0.0
     if "hold-last" in names:
-        forecasters["hold-last"] = HoldLastForecaster(z_nodes)
+        forecasters["hold-last"] = HoldLast(z_nodes)
         kappas["hold-last"] = 0.0
 
     cache: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
 
     def forecast(name: str, k: int, t_now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, std) in the planner's layout, (n_nodes, horizon), computed once per forecaster and step."""
         fc = forecasters[name]
         per = cache.setdefault(id(fc), {})
         if k not in per:
             n_seen = int(np.searchsorted(obs.t, t_now + 1e-9, side="right"))
-            per[k] = fc.forecast(obs.select_frames(0, n_seen), t_now + pc.dt * np.arange(1, pc.horizon + 1))
+            f = fc.forecast(obs.select_frames(0, n_seen), t_now + pc.dt * np.arange(1, pc.horizon + 1))
+            per[k] = (f.mean.T, f.std.T)
         return per[k]
 
     goal = np.array(scenario.goal)

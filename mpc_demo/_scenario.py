@@ -18,7 +18,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from piml_casadi import ConfigError, DataError, DeflectionField, StringConfig, import_points, simulate_string
-from piml_casadi.gp import FieldGP
+from piml_casadi.motion import denoised
 
 __all__ = [
     "RobotConfig",
@@ -29,7 +29,6 @@ __all__ = [
     "simulated_episode",
     "recording_episode",
     "recording_windows",
-    "denoised",
 ]
 
 _LENGTH = 0.4191
@@ -300,18 +299,6 @@ def _fill_masked(field: DeflectionField) -> DeflectionField:
     return field.replace(s=s, mask=np.ones_like(field.mask))
 
 
-def denoised(field: DeflectionField) -> DeflectionField:
-    """The field GP's posterior mean of a field at its own frames and positions: the motion without noise.
-
-    A recording's tracked points carry about 3 mm of noise shared by each frame (the field GP's frame
-    noise; camera or tracker, not the spring), which no forecast can or should predict. Columns that are
-    identically zero (fixed ends) are held at zero and not fitted.
-    """
-    s = FieldGP().fit(field.without_pinned()).predict_grid(field.t, field.z)
-    s[:, field.pinned] = 0.0
-    return field.replace(s=s, mask=np.ones_like(field.mask))
-
-
 def recording_windows(path: str | Path, *, first_frame: int = 102) -> DeflectionField:
     """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
 
@@ -347,7 +334,7 @@ def recording_episode(
     random starts repeated 2 of 20 windows on rightdown and 1 on leftdown.)
 
     The camera sees the recording as it is; the truth the flight is checked against is the recording
-    without its noise (:func:`denoised`, the field GP's posterior mean over the window).
+    without its noise (:func:`piml_casadi.motion.denoised`, the field GP's posterior mean over the window).
 
     Raises
     ------

@@ -7,6 +7,7 @@
 - ``vanilla-gp``: the field GP on s(t, z) extrapolated in time (the paper's GP baseline).
 - ``dmd``: dynamic mode decomposition with time-delay embedding (PyDMD's ``HankelDMD``), fitted on the
   training frames and run forward: what a purely data-driven user would pick.
+- ``hold-last``: the last complete frame held (nothing to fit): what a planner without a model assumes.
 
 Each baseline has ``fit(train)`` returning ``self`` and ``forecast(history, times) -> Forecast``.
 """
@@ -21,11 +22,11 @@ from scipy.optimize import least_squares
 
 from ._errors import ConfigError, DataError
 from .field import DeflectionField
-from .forecast import Forecast, ForecastConfig, estimate_state, forecast_density
+from .forecast import Forecast, ForecastConfig, at_positions, estimate_state, forecast_density
 from .gp import FieldGP
 from .pde import DAMPING_STRUCTURES, StringPDE
 
-__all__ = ["LinearDensity", "LinearWave", "VanillaGP", "HankelDMDForecaster"]
+__all__ = ["HankelDMDForecaster", "HoldLast", "LinearDensity", "LinearWave", "VanillaGP"]
 
 
 @dataclass(frozen=True)
@@ -199,3 +200,30 @@ class HankelDMDForecaster:
         mean = np.repeat(self.static_[None], times.size, axis=0)
         mean[:, self.moving_] = rec[steps]
         return Forecast(t=times, z=history.z.copy(), mean=mean, std=None, method="dmd")
+
+
+class HoldLast:
+    """The last complete frame held at every forecast time, std 0.
+
+    Parameters
+    ----------
+    z_out : array_like, optional
+        Output positions [m] (default: the history's own).
+    """
+
+    name = "hold-last"
+
+    def __init__(self, z_out: np.ndarray | None = None) -> None:
+        self.z_out = None if z_out is None else np.asarray(z_out, dtype=float)
+
+    def fit(self, train: DeflectionField) -> HoldLast:
+        """Nothing to learn; returns ``self``."""
+        return self
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
+        """The last complete frame of ``history`` at every time in ``times``."""
+        times = np.asarray(times, dtype=float)
+        z = history.z.copy() if self.z_out is None else self.z_out
+        s = at_positions(history.z, history.last_complete_frame(), z)
+        mean = np.repeat(s[None], times.size, axis=0)
+        return Forecast(t=times, z=z, mean=mean, std=np.zeros_like(mean), method=self.name)

@@ -25,7 +25,7 @@ from piml_casadi import ConfigError
 from piml_casadi.cli import main
 from piml_casadi.export import ExportConfig, export_functions
 from piml_casadi.export._export import check_export_target
-from piml_casadi.forecast import _equilibrium_and_jacobian
+from piml_casadi.forecast import equilibrium_and_jacobian
 from piml_casadi.gp import GPdPHS, GPdPHSConfig, save_model
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -284,7 +284,7 @@ def test_unstable_dt_is_refused_with_the_stable_bound(model, model_file, tmp_pat
     # Independently: RK4's amplification on the linearised dynamics stays within 1 up to the bound and
     # exceeds it just beyond (this damped model's fastest modes lie off the imaginary axis, where RK4's
     # region is smaller than its reach 2 sqrt(2) on the axis).
-    _, jac = _equilibrium_and_jacobian(model.pde(20))
+    _, jac = equilibrium_and_jacobian(model.pde(20))
     lam = np.linalg.eigvals(jac)
 
     def growth(dt):

@@ -13,11 +13,7 @@ import pytest
 
 from mpc_demo import (
     ClosedLoopConfig,
-    EnsembleGrad,
     Episode,
-    GPdPHSForecastConfig,
-    GPdPHSForecaster,
-    HoldLastForecaster,
     MPCPlanner,
     ObstacleTruth,
     PlannerConfig,
@@ -33,12 +29,13 @@ from mpc_demo import (
     simulated_episode,
 )
 from mpc_demo._cli import main
-from mpc_demo._forecasters import rk4_ensemble
-from mpc_demo._closed_loop import observed_motion_bounds
 from mpc_demo._planner import double_integrator_step
 from mpc_demo._scenario import _window_start
 from piml_casadi import ConfigError, DataError, DeflectionField
+from piml_casadi.baselines import HoldLast
+from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibrate_kappa, rk4_ensemble
 from piml_casadi.gp import GPdPHSConfig
+from piml_casadi.motion import denoised, observed_motion_bounds
 
 R = 0.03  # robot radius used in the hand-made cases
 
@@ -336,15 +333,15 @@ def test_rk4_matches_adaptive_solver(gp_forecaster, sim_episode):
 def test_gp_forecast_shapes_and_band(gp_forecaster, sim_episode):
     hist = sim_episode.observed.select_frames(0, 120)
     times = hist.t[-1] + 0.01 * np.arange(1, 11)
-    mean, std = gp_forecaster.forecast(hist, times)
-    assert mean.shape == std.shape == (8, 10)
+    fc = gp_forecaster.forecast(hist, times)
+    assert fc.mean.shape == fc.std.shape == (10, 8) and fc.backend == "numpy" and "fallback" not in fc.info
     # Interior nodes carry the state estimate's uncertainty; the fixed ends only the 1 um floor.
-    assert np.all(std[1:-1] > 1e-6) and np.all(std[[0, -1]] <= 1e-6)
-    truth = sim_episode.truth.at(times, gp_forecaster.z_nodes).T
+    assert np.all(fc.std[:, 1:-1] > 1e-6) and np.all(fc.std[:, [0, -1]] <= 1e-6)
+    truth = sim_episode.truth.at(times, gp_forecaster.z_nodes)
     # Learned from 0.3 s of noisy frames with tiny settings: the forecast must still beat holding the last
     # frame, the trivial forecast, over the next 0.1 s.
-    hold = HoldLastForecaster(gp_forecaster.z_nodes).forecast(hist, times)[0]
-    assert np.sqrt(np.mean((mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
+    hold = HoldLast(gp_forecaster.z_nodes).forecast(hist, times).mean
+    assert np.sqrt(np.mean((fc.mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
 
 
 def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
@@ -354,17 +351,16 @@ def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
     hist = sim_episode.observed.select_frames(0, 120)
     t0 = hist.t[-1] + 0.002  # between frames: the state estimate is carried to t0 by the model's flow
     times = t0 + 0.01 * np.arange(1, 11)
-    mean, std = fc.forecast(hist, times)
-    assert mean.shape == std.shape == (8, 10)
-    assert np.all(std[1:-1] > 0) and np.all(std[[0, -1]] <= 1e-6)
-    truth = sim_episode.truth.at(times, fc.z_nodes).T
-    hold = HoldLastForecaster(fc.z_nodes).forecast(hist, times)[0]
-    assert np.sqrt(np.mean((mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
-    # Off the export's time grid the numpy ensemble answers; both integrate the same model, so they agree
-    # to within the compact samples' approximation and the ensembles' different members: a few mm at most
-    # on a ~40 mm swing (5 mm bound).
-    mean_np, _ = fc.forecast(hist, times[:5])
-    np.testing.assert_allclose(mean_np, mean[:, :5], rtol=0, atol=5e-3)
+    f = fc.forecast(hist, times)
+    assert f.backend == "casadi" and f.mean.shape == f.std.shape == (10, 8)
+    assert np.all(f.std[:, 1:-1] > 0) and np.all(f.std[:, [0, -1]] <= 1e-6)
+    truth = sim_episode.truth.at(times, fc.z_nodes)
+    hold = HoldLast(fc.z_nodes).forecast(hist, times).mean
+    assert np.sqrt(np.mean((f.mean - truth) ** 2)) < np.sqrt(np.mean((hold - truth) ** 2))
+    # Off the export's time grid the numpy ensemble answers, and the result says so.
+    off = fc.forecast(hist, times[:5])
+    assert off.backend == "numpy" and "grid" in off.info["fallback"]
+    np.testing.assert_allclose(off.mean, f.mean[:5], rtol=0, atol=5e-3)
 
 
 # ----------------------------------------------------------------------------- closed loop
@@ -542,7 +538,6 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
 
 
 def test_denoised_truth_is_closer_to_the_motion_than_the_observations():
-    from mpc_demo._scenario import denoised
     from piml_casadi import StringConfig, simulate_string
 
     sim = simulate_string(StringConfig(n_points=21, duration=0.5, noise_std=0.003, seed=4))
@@ -555,8 +550,6 @@ def test_denoised_truth_is_closer_to_the_motion_than_the_observations():
 
 
 def test_calibrate_kappa_scores_against_the_given_targets(sim_episode, gp_forecaster):
-    from mpc_demo import calibrate_kappa
-
     obs = sim_episode.observed.select_frames(0, 130)
     kw = dict(first_origin=70, last_target=130, horizon=5, dt=0.01, delta=0.2, stride=10)
     k_obs, n = calibrate_kappa(gp_forecaster, obs, **kw)

@@ -1,0 +1,61 @@
+"""Forecasts of a deflection field with uncertainty: one engine, one interface.
+
+- **Interface** (:class:`Forecaster`): ``forecast(history, times) -> Forecast``, ``mean`` and ``std`` of
+  shape ``(len(times), n_positions)``. The GP-dPHS forecaster, the baselines and the nominal LSTM have it.
+- **State estimates**: the field GP's posterior (:func:`estimate_state`) or a moving-horizon estimate with
+  the model, linearised about its equilibrium (:class:`MovingHorizonEstimator`), built once per model and
+  a millisecond per estimate. Both are causal: nothing after the forecast start is read.
+- **Ensembles**: the posterior-mean density and pathwise sample Hamiltonians (:meth:`GPdPHS.sample`) of a
+  fitted model; the forecast mean is the posterior-mean model's trajectory and the std the samples'
+  spread (:func:`ensemble_statistics`, the one definition). :class:`GPdPHSForecaster` integrates them with
+  fixed-step RK4 (:func:`rk4_step`), in numpy or through the exported CasADi ``forecast`` function, and
+  says which in :attr:`Forecast.backend`; :func:`forecast_model` integrates each member with the adaptive
+  solver, for evaluations.
+- **Calibration**: :func:`calibrate_kappa` scales a forecaster's band by split conformal prediction on
+  frames observed before the forecasts are used.
+"""
+
+from ._calibrate import calibrate_kappa as calibrate_kappa
+from ._config import ForecastConfig as ForecastConfig
+from ._ensemble import (
+    EnsembleGrad as EnsembleGrad,
+    ensemble_statistics as ensemble_statistics,
+    rk4_ensemble as rk4_ensemble,
+    rk4_step as rk4_step,
+)
+from ._estimate import (
+    MovingHorizonEstimator as MovingHorizonEstimator,
+    equilibrium_and_jacobian as equilibrium_and_jacobian,
+    estimate_state as estimate_state,
+    estimate_state_mhe as estimate_state_mhe,
+)
+from ._gpdphs import (
+    BACKENDS as BACKENDS,
+    GPdPHSForecastConfig as GPdPHSForecastConfig,
+    GPdPHSForecaster as GPdPHSForecaster,
+)
+from ._physics import forecast_density as forecast_density, forecast_model as forecast_model
+from ._protocol import Forecaster as Forecaster, at_positions as at_positions
+from ._result import Forecast as Forecast, StateEstimate as StateEstimate
+
+__all__ = [
+    "BACKENDS",
+    "EnsembleGrad",
+    "Forecast",
+    "ForecastConfig",
+    "Forecaster",
+    "GPdPHSForecastConfig",
+    "GPdPHSForecaster",
+    "MovingHorizonEstimator",
+    "StateEstimate",
+    "at_positions",
+    "calibrate_kappa",
+    "ensemble_statistics",
+    "equilibrium_and_jacobian",
+    "estimate_state",
+    "estimate_state_mhe",
+    "forecast_density",
+    "forecast_model",
+    "rk4_ensemble",
+    "rk4_step",
+]

@@ -1,0 +1,185 @@
+"""Ensembles of closed-form densities: one batched gradient, one fixed-step integrator, one set of statistics.
+
+:class:`EnsembleGrad` evaluates the gradients of several densities of one fitted GP-dPHS in one vectorised
+call; :func:`rk4_step` is the classical Runge-Kutta step (written once for numpy arrays and CasADi symbols:
+the export builds its functions from it); :func:`rk4_ensemble` integrates a batch of states with it; and
+:func:`ensemble_statistics` is the one definition of a forecast's mean and standard deviation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TypeVar
+
+import numpy as np
+
+from .._errors import ConfigError, DataError
+from ..pde import StringPDE
+
+__all__ = ["EnsembleGrad", "ensemble_statistics", "rk4_ensemble", "rk4_step"]
+
+X = TypeVar("X")
+
+
+def rk4_step(f: Callable[[X], X], x: X, h: float) -> X:
+    """One classical Runge-Kutta step of ``dx/dt = f(x)`` from ``x`` over ``h``.
+
+    Written with ``+`` and ``*`` only, so ``x`` may be a numpy array (any batch shape ``f`` accepts) or a
+    CasADi symbol: the numpy integrator and the exported CasADi functions take the same steps.
+    """
+    k1 = f(x)
+    k2 = f(x + 0.5 * h * k1)
+    k3 = f(x + 0.5 * h * k2)
+    k4 = f(x + h * k3)
+    return x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def ensemble_statistics(centre: np.ndarray, samples: np.ndarray, *, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The forecast's mean and standard deviation from an ensemble: the one definition the package uses.
+
+    Parameters
+    ----------
+    centre : ndarray
+        The trajectory of the posterior-mean model (the forecast mean: it carries no Monte Carlo noise).
+    samples : ndarray
+        Trajectories of the sample models, stacked along ``axis`` (at least two).
+    axis : int
+        The members' axis of ``samples``.
+
+    Returns
+    -------
+    mean, std : ndarray
+        ``centre`` itself, and the samples' standard deviation about their own average with ``K - 1`` in
+        the denominator (the unbiased variance of ``K`` draws).
+
+    Raises
+    ------
+    DataError
+        If fewer than two samples are given.
+    """
+    samples = np.asarray(samples, dtype=float)
+    if samples.shape[axis] < 2:
+        raise DataError(f"An ensemble standard deviation needs at least 2 samples; got {samples.shape[axis]}.")
+    return np.asarray(centre, dtype=float), samples.std(axis=axis, ddof=1)
+
+
+class EnsembleGrad:
+    """Gradients of several closed-form densities at once: member ``m`` acts on ``p[m], q[m]``.
+
+    Parameters
+    ----------
+    densities : list
+        The posterior-mean :class:`~piml_casadi.gp.SEGradientExpansion` and/or
+        :class:`~piml_casadi.gp.SampleDensity` objects of one model; all expansions must share their
+        centres, length scales and signal variance (they do for one fitted GP-dPHS).
+
+    Notes
+    -----
+    Evaluating all members in one vectorised call replaces ``2 M`` small numpy calls per right-hand side
+    by one: for a 7-member ensemble on 12 nodes it is about ten times faster. The formulas are those of the
+    classes themselves (``grad`` of ``sum_i k(x, c_i) r_i^T L^-1 w_i`` and of the RFF cosine sum), and
+    the test suite checks them against each member's own ``grad``.
+    """
+
+    def __init__(self, densities: list) -> None:
+        exps, priors = [], []
+        for d in densities:
+            if hasattr(d, "correction"):
+                exps.append(d.correction)
+                priors.append(d.prior)
+            else:
+                exps.append(d)
+                priors.append(None)
+        ref = exps[0]
+        for e in exps[1:]:
+            if e.centres.shape != ref.centres.shape or not np.allclose(e.centres, ref.centres) or not np.allclose(
+                e.lengthscales, ref.lengthscales
+            ):
+                raise ConfigError("EnsembleGrad needs densities of one model (shared centres and length scales).")
+        self.n_members = len(densities)
+        self.centres = np.asarray(ref.centres, dtype=float)
+        self.inv_l2 = 1.0 / np.asarray(ref.lengthscales, dtype=float) ** 2
+        self.sigma_f2 = float(ref.sigma_f2)
+        self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) * self.inv_l2  # (M, C, 2)
+        self.quadratic = np.stack([np.asarray(e.quadratic, dtype=float) for e in exps])  # (M, 2) prior means
+        F = max((pr.omega.shape[0] for pr in priors if pr is not None), default=0)
+        self.omega = np.zeros((self.n_members, F, 2))
+        self.phase = np.zeros((self.n_members, F))
+        self.coef = np.zeros((self.n_members, F))  # members without a prior keep zero coefficients
+        for m, pr in enumerate(priors):
+            if pr is not None:
+                f = pr.omega.shape[0]
+                self.omega[m, :f] = pr.omega
+                self.phase[m, :f] = pr.phase
+                self.coef[m, :f] = pr.amplitude * np.asarray(pr.coef, dtype=float)
+
+    def __call__(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        if p.shape[0] != self.n_members:
+            raise DataError(f"EnsembleGrad expects {self.n_members} members on axis 0; got shape {p.shape}.")
+        shape = p.shape
+        M = self.n_members
+        x0 = p.reshape(M, -1, 1)
+        x1 = q.reshape(M, -1, 1)
+        c, il, w = self.centres, self.inv_l2, self.w_scaled
+        r0 = x0 - c[None, None, :, 0]  # (M, P, C)
+        r1 = x1 - c[None, None, :, 1]
+        k = self.sigma_f2 * np.exp(-0.5 * (r0 * r0 * il[0] + r1 * r1 * il[1]))
+        w0, w1 = w[:, None, :, 0], w[:, None, :, 1]
+        krw = k * (r0 * w0 + r1 * w1)
+        g0 = np.sum(k * w0 - il[0] * krw * r0, axis=-1)
+        g1 = np.sum(k * w1 - il[1] * krw * r1, axis=-1)
+        g0 = g0 + self.quadratic[:, None, 0] * x0[..., 0]
+        g1 = g1 + self.quadratic[:, None, 1] * x1[..., 0]
+        if self.omega.shape[1]:
+            om0, om1 = self.omega[:, None, :, 0], self.omega[:, None, :, 1]
+            sn = np.sin(x0 * om0 + x1 * om1 + self.phase[:, None, :]) * self.coef[:, None, :]
+            g0 = g0 - np.sum(sn * om0, axis=-1)
+            g1 = g1 - np.sum(sn * om1, axis=-1)
+        return g0.reshape(shape), g1.reshape(shape)
+
+
+def rk4_ensemble(pde: StringPDE, x0: np.ndarray, t0: float, times: np.ndarray, max_step: float) -> np.ndarray:
+    """Integrate a batch of states with fixed-step RK4 and return the deflections at ``times``.
+
+    Parameters
+    ----------
+    pde : StringPDE
+        Method-of-lines model whose right-hand side accepts the batch (for an ensemble: a model driven by
+        :class:`EnsembleGrad`, members on axis 0).
+    x0 : ndarray (..., n_state)
+        Initial states at ``t0``.
+    times : ndarray (T,)
+        Output times, each >= ``t0`` and increasing.
+    max_step : float
+        Largest RK4 step [s]; each interval between output times is split evenly.
+
+    Returns
+    -------
+    ndarray (..., T, N)
+        Deflections at the nodes.
+
+    Notes
+    -----
+    Fixed-step RK4 is used instead of the adaptive solver because the same steps then serve a whole batch
+    (ensemble members and calibration origins) at once. Its stability limit on the wave part is
+    ``|lambda| dt < 2.8`` with ``|lambda| <= 2 c / dz``: 12 nodes on the 0.42 m, 4 Hz string give
+    ``2 c / dz = 176 1/s``, so the default 10 ms step (1.76) is inside it; the relative phase error on the
+    4 Hz mode over 0.2 s is about ``(omega dt)^4 omega t / 120 = 1.6e-4`` (the tests compare with the
+    adaptive solver).
+    """
+    times = np.asarray(times, dtype=float)
+    x = np.array(x0, dtype=float)
+    out = np.empty(x.shape[:-1] + (times.size, pde.n_points))
+    t = float(t0)
+    for i, t_next in enumerate(times):
+        span = float(t_next) - t
+        if span > 0:
+            n = max(1, int(math.ceil(span / max_step - 1e-9)))
+            h = span / n
+            for _ in range(n):
+                x = rk4_step(lambda y: pde.rhs(t, y), x, h)
+            t = float(t_next)
+        out[..., i, :] = pde.deflection(x)
+    return out

@@ -1,0 +1,225 @@
+"""The GP-dPHS forecaster a planner calls every control step: fitted once, a few milliseconds per forecast.
+
+It holds a fitted :class:`~piml_casadi.gp.GPdPHS`, a moving-horizon state estimator linearised about the
+posterior-mean model's equilibrium, and an ensemble (the posterior-mean density first, then pathwise
+samples). Each forecast estimates the state from the frames seen so far, integrates the ensemble and
+returns a :class:`Forecast` whose ``backend`` says which integrator produced it:
+
+- ``"casadi"``: the ``forecast`` function of :func:`piml_casadi.export.export_functions` (the ensemble
+  as compact Chebyshev densities, fixed-step RK4), when the forecast times are its grid
+  ``t0 + dt * (1 .. horizon)``;
+- ``"numpy"``: the same RK4 steps in numpy on the exact densities (:func:`rk4_ensemble`, all members
+  and histories as one batch).
+
+A forecast the CasADi back end cannot make (times off its grid, or a member that left the region its
+Chebyshev fit covers and diverged) comes from the numpy back end and says so: ``backend`` is then
+``"numpy"`` and ``info["fallback"]`` gives the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._errors import ConfigError, DataError
+from ..field import DeflectionField
+from ..gp import GPdPHS, GPdPHSConfig
+from ._ensemble import EnsembleGrad, ensemble_statistics, rk4_ensemble
+from ._estimate import MovingHorizonEstimator
+from ._result import Forecast, StateEstimate
+
+__all__ = ["BACKENDS", "GPdPHSForecastConfig", "GPdPHSForecaster"]
+
+#: The integrators a :class:`GPdPHSForecaster` can use.
+BACKENDS = ("casadi", "numpy")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GPdPHSForecastConfig:
+    """Options of :class:`GPdPHSForecaster`.
+
+    Parameters
+    ----------
+    model : GPdPHSConfig
+        Options of the GP-dPHS fit. The default keeps the library's 30 time slices, 15 of them for the
+        evidence, and 20 nodes, and trims the random features and optimiser iterations: about 6 s on
+        0.4 s of frames.
+    n_samples : int
+        Pathwise sample Hamiltonians in the ensemble (the std).
+    state_window : int
+        Most recent frames the moving-horizon state estimate fits.
+    mhe_modes : int
+        Sine modes of deflection and of velocity the state estimate fits.
+    max_step : float
+        Largest RK4 step of the numpy back end [s].
+    seed : int
+        Seed of the samples.
+    backend : {"casadi", "numpy"}
+        Integrator of the forecasts (see the module's description).
+    """
+
+    model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
+                                       max_iter=60, n_features=100)
+    n_samples: int = 4
+    state_window: int = 30
+    mhe_modes: int = 6
+    max_step: float = 0.01
+    seed: int = 0
+    backend: str = "casadi"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, GPdPHSConfig):
+            raise ConfigError(f"`model` must be a GPdPHSConfig; got {type(self.model).__name__}.")
+        if self.n_samples < 2:
+            raise ConfigError(f"`n_samples` must be >= 2 for a standard deviation; got {self.n_samples}.")
+        if self.state_window < 5:
+            raise ConfigError(f"`state_window` must be >= 5 frames; got {self.state_window}.")
+        if self.mhe_modes < 1:
+            raise ConfigError(f"`mhe_modes` must be >= 1; got {self.mhe_modes}.")
+        if not (math.isfinite(self.max_step) and self.max_step > 0):
+            raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"`backend` must be one of {', '.join(BACKENDS)}; got {self.backend!r}.")
+
+
+class GPdPHSForecaster:
+    """GP-dPHS forecasts at a planner's nodes: posterior-mean model for the mean, samples for the std.
+
+    Parameters
+    ----------
+    z_nodes : array_like
+        Output nodes [m], evenly spaced from 0 to the obstacle's length (the method-of-lines grid).
+    config : GPdPHSForecastConfig, optional
+    horizon, dt : int and float, optional
+        The grid ``t0 + dt * (1 .. horizon)`` of the CasADi back end (both or neither; without them every
+        forecast comes from the numpy back end).
+
+    Attributes
+    ----------
+    model_ : GPdPHS
+        The fitted model (set by :meth:`fit` or :meth:`from_model`).
+    mhe_ : MovingHorizonEstimator
+        The state estimator, linearised about the posterior-mean model's equilibrium.
+
+    Notes
+    -----
+    The state at each forecast is the moving-horizon estimate of the posterior-mean model: the sine-mode
+    state that best explains the last ``state_window`` frames through the model's own dynamics, a
+    millisecond per call. The std at lead time ``tau`` adds, to the ensemble's spread
+    (:func:`ensemble_statistics`), the estimate's uncertainty carried to ``tau`` by the same linear flow;
+    it has no observation noise (the band is for the motion). The fixed ends have std 0, floored at 1 um
+    so that derivatives of a band stay finite.
+    """
+
+    name = "gp-dphs"
+
+    def __init__(self, z_nodes: np.ndarray, config: GPdPHSForecastConfig | None = None, *,
+                 horizon: int | None = None, dt: float | None = None) -> None:
+        self.z_nodes = np.asarray(z_nodes, dtype=float)
+        self.config = config or GPdPHSForecastConfig()
+        if (horizon is None) != (dt is None):
+            raise ConfigError("Give both `horizon` and `dt` (the CasADi back end's grid) or neither.")
+        self.horizon, self.dt = horizon, dt
+
+    def fit(self, train: DeflectionField) -> GPdPHSForecaster:
+        """Learn the GP-dPHS from ``train`` (frames observed before the forecasts); returns self."""
+        self._check_nodes(train.length)
+        return self._prepare(GPdPHS(self.config.model).fit(train), z0=float(train.z[0]))
+
+    def from_model(self, model: GPdPHS, *, z0: float = 0.0) -> GPdPHSForecaster:
+        """Use an already fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`); returns self.
+
+        ``z0`` is the position of the model's first node in the coordinates of the histories [m].
+        """
+        if not isinstance(model, GPdPHS) or not hasattr(model, "mean_"):
+            raise ConfigError("`model` must be a fitted GPdPHS (call `fit` or `load_model` first).")
+        self._check_nodes(model.length_)
+        return self._prepare(model, z0=float(z0))
+
+    def _check_nodes(self, length: float) -> None:
+        n = self.z_nodes.size
+        if n < 3 or not np.allclose(self.z_nodes, np.linspace(0.0, length, n), rtol=0, atol=1e-9):
+            raise ConfigError(
+                "The forecast nodes must be at least 3, evenly spaced from 0 to the obstacle's length "
+                f"({length:.4g} m), for the GP-dPHS grid; give their number instead of custom positions."
+            )
+
+    def _prepare(self, model: GPdPHS, *, z0: float) -> GPdPHSForecaster:
+        cfg, n = self.config, self.z_nodes.size
+        self.model_ = model
+        self.mhe_ = MovingHorizonEstimator(model.pde(n), window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
+        members = [model.mean_] + list(model.sample(cfg.n_samples, seed=cfg.seed))
+        self.grad_ = EnsembleGrad(members)
+        self.pde_ = model.pde(n, density=self.grad_)
+        self.export_ = None
+        if cfg.backend == "casadi" and self.horizon is not None:
+            from ..export import ExportConfig, export_functions
+
+            ex = export_functions(model, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n,
+                                                      samples=cfg.n_samples, seed=cfg.seed))
+            self.export_ = ex["forecast"]
+        return self
+
+    def _state(self, history: DeflectionField, at: float | None = None) -> StateEstimate:
+        if not hasattr(self, "model_"):
+            raise ConfigError("Call fit(train_field) or from_model(model) before forecast() on GPdPHSForecaster.")
+        return self.mhe_.estimate(history, at=at, initial="zero")
+
+    def _with_state_var(self, var_ensemble: np.ndarray, state: StateEstimate, lead: np.ndarray) -> np.ndarray:
+        """Std from the ensemble's variance (T, n_nodes) plus the state estimate's, ends held at zero."""
+        var = var_ensemble + self.mhe_.deflection_std(state, lead).T ** 2
+        var[:, [0, -1]] = 0.0  # the fixed ends do not move
+        return np.sqrt(np.maximum(var, 1e-12))
+
+    def forecast_batch(self, histories: list[DeflectionField], lead_times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Numpy-back-end forecasts from several histories at the same lead times after each one's last frame.
+
+        Returns ``(mean, std)``, each of shape ``(len(histories), len(lead_times), n_nodes)``; integrating
+        all histories as one batch is what makes a calibration run cheap.
+        """
+        mean, std, _ = self._batch(histories, lead_times)
+        return mean, std
+
+    def _batch(self, histories: list[DeflectionField], lead_times: np.ndarray):
+        lead = np.asarray(lead_times, dtype=float)
+        if np.any(lead < 0):
+            raise DataError("Lead times must be >= 0 (after the last observed frame).")
+        states = [self._state(h) for h in histories]
+        M = self.grad_.n_members
+        x0m = np.repeat(np.stack([st.x for st in states])[None], M, axis=0)  # (M, B, n_state)
+        traj = rk4_ensemble(self.pde_, x0m, 0.0, lead, self.config.max_step)  # (M, B, T, N)
+        mean, std_ens = ensemble_statistics(traj[0], traj[1:])
+        std = np.stack([self._with_state_var(s**2, st, lead) for s, st in zip(std_ens, states)])
+        return mean, std, states
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
+        """Forecast at the nodes and ``times`` (each after the last observed frame of ``history``).
+
+        With the CasADi back end and ``times = t0 + dt * (1 .. horizon)`` the state is estimated at ``t0``
+        (at most one frame after the last one: a short extrapolation by the linear flow) and the exported
+        ``forecast`` function integrates the ensemble. ``noise_var`` of the result is the residual
+        variance of the state estimate's fit to the frames.
+        """
+        times = np.asarray(times, dtype=float)
+        t_last = float(history.t[-1])
+        fallback = None
+        if self.export_ is not None:
+            t0 = float(times[0]) - self.dt if times.size else math.nan
+            on_grid = (times.size == self.horizon and t0 >= t_last - 1e-12
+                       and np.allclose(times, t0 + self.dt * np.arange(1, self.horizon + 1), rtol=0, atol=1e-9))
+            if on_grid:
+                state = self._state(history, at=t0)
+                mean, std_ens = (np.asarray(a, dtype=float).T for a in self.export_(state.x, 0))
+                if np.all(np.isfinite(mean)) and np.all(np.isfinite(std_ens)):
+                    std = self._with_state_var(std_ens**2, state, times - t0)
+                    return Forecast(t=times, z=self.mhe_.nodes, mean=mean, std=std, noise_var=state.noise_var,
+                                    method=self.name, backend="casadi", info={"state_t": state.t})
+                fallback = "a Chebyshev member of the CasADi ensemble diverged"
+            else:
+                fallback = "the forecast times are not the CasADi back end's grid"
+        mean, std, (state,) = self._batch([history], times - t_last)
+        info = {"state_t": state.t} if fallback is None else {"state_t": state.t, "fallback": fallback}
+        return Forecast(t=times, z=self.mhe_.nodes, mean=mean[0], std=std[0], noise_var=state.noise_var,
+                        method=self.name, backend="numpy", info=info)

@@ -1,0 +1,130 @@
+"""Forecasts from energy densities or a fitted GP-dPHS with the package's adaptive integrator."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from tqdm.auto import tqdm
+
+from .._errors import DataError
+from ..field import DeflectionField
+from ..gp import GPdPHS
+from ..pde import StringPDE
+from ._config import ForecastConfig
+from ._estimate import estimate_state, estimate_state_mhe
+from ._result import Forecast
+
+__all__ = ["forecast_density", "forecast_model"]
+
+
+def _check_times(history: DeflectionField, times: np.ndarray) -> np.ndarray:
+    times = np.asarray(times, dtype=float)
+    if times.ndim != 1 or times.size < 1 or np.any(np.diff(times) <= 0):
+        raise DataError("Forecast `times` must be a non-empty, strictly increasing 1-D array.")
+    if times[0] <= history.t[-1]:
+        raise DataError("Forecast `times` must lie after the last observed frame (causal forecast).")
+    return times
+
+
+def _integrate(pde: StringPDE, s0: np.ndarray, v0: np.ndarray, t0: float, times: np.ndarray,
+               cfg: ForecastConfig) -> tuple[np.ndarray, bool]:
+    x0 = pde.state_from_deflection(s0, v0)
+    sol = pde.solve(x0, np.concatenate([[t0], times]), rtol=cfg.rtol, atol=cfg.atol)
+    return sol.s[1:], sol.success
+
+
+def forecast_density(
+    densities: Sequence[object],
+    history: DeflectionField,
+    times: np.ndarray,
+    *,
+    damping: str,
+    c: float,
+    force: float = 0.0,
+    z_out: np.ndarray | None = None,
+    config: ForecastConfig | None = None,
+    method: str = "physics",
+) -> Forecast:
+    """Forecast with one or more energy densities (an ensemble when several), from a causal state estimate.
+
+    Parameters
+    ----------
+    densities : sequence
+        Objects with ``grad(p, q)`` (and ``h``); one gives a point forecast (``std`` None, unless the state
+        uncertainty is drawn), several an ensemble.
+    history : DeflectionField
+        Observed frames up to the forecast start.
+    times : array_like
+        Absolute forecast times, after the last observed frame.
+    damping, c, force :
+        Damping structure, coefficient and body force of the dPHS.
+    z_out : array_like, optional
+        Output positions (default: the history's).
+    config : ForecastConfig, optional
+    method : str
+        Name recorded in the result.
+    """
+    cfg = config or ForecastConfig()
+    times = _check_times(history, times)
+    length = history.length
+    z0 = float(history.z[0])
+    nodes = np.linspace(0.0, length, cfg.grid)
+    if cfg.estimator == "mhe":
+        # The estimator linearises the model being evaluated: the ensemble's first member (the mean
+        # density for a point forecast).
+        pde0 = StringPDE(densities[0], n_points=cfg.grid, length=length, damping=damping, c=c, force=force)
+        state = estimate_state_mhe(history, pde0, window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
+    else:
+        state = estimate_state(history, nodes + z0, window=cfg.state_window)
+    rng = np.random.default_rng(cfg.seed)
+    n = len(densities)
+    if n > 1 and cfg.state_uncertainty:
+        s0s, v0s = state.draw(n, rng)
+    else:
+        s0s, v0s = np.repeat(state.s[None], n, 0), np.repeat(state.v[None], n, 0)
+    members, failed = [], 0
+    for i in tqdm(range(n), desc=f"forecast {method}", disable=not cfg.progress or n == 1, leave=False):
+        pde = StringPDE(densities[i], n_points=cfg.grid, length=length, damping=damping, c=c, force=force)
+        s, ok = _integrate(pde, s0s[i], v0s[i], state.t, times, cfg)
+        if ok and np.all(np.isfinite(s)):
+            members.append(s)
+        else:
+            failed += 1
+    if not members:
+        raise DataError(f"Every one of the {n} forecast members failed to integrate; the model is unstable here.")
+    z_out = history.z if z_out is None else np.asarray(z_out, dtype=float)
+    S = CubicSpline(nodes + z0, np.stack(members), axis=2)(z_out)  # (K, T, N)
+    mean = S.mean(axis=0)
+    std = S.std(axis=0, ddof=1) if S.shape[0] > 1 else None
+    return Forecast(t=times, z=z_out, mean=mean, std=std, noise_var=state.noise_var, method=method,
+                    info={"members": len(members), "failed_members": failed, "state_t": state.t})
+
+
+def forecast_model(
+    model: GPdPHS,
+    history: DeflectionField,
+    times: np.ndarray,
+    *,
+    z_out: np.ndarray | None = None,
+    config: ForecastConfig | None = None,
+    mean_only: bool = False,
+) -> Forecast:
+    """Forecast a fitted :class:`GPdPHS`: an ensemble of sample Hamiltonians, or the posterior mean only.
+
+    Returns
+    -------
+    Forecast
+        ``mean`` and ``std`` of the deflection per time and point (``std`` None with ``mean_only``).
+    """
+    cfg = config or ForecastConfig()
+    model._check_fitted()
+    if abs(history.length - model.length_) > 1e-6 * model.length_:
+        raise DataError(
+            f"The history spans {history.length:.6g} m but the model was fitted on {model.length_:.6g} m; "
+            "forecast a recording of the same obstacle."
+        )
+    densities = [model.mean_] if mean_only else model.sample(cfg.n_samples, seed=cfg.seed)
+    return forecast_density(densities, history, times, damping=model.damping_, c=model.c_, force=model.force_,
+                            z_out=z_out, config=cfg, method="gp-dphs-mean" if mean_only else "gp-dphs")
