@@ -42,7 +42,7 @@ from scipy.interpolate import CubicSpline
 from ._errors import ConfigError, DataError
 from .field import DeflectionField
 
-__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES"]
+__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "staggered_rhs"]
 
 DAMPING_STRUCTURES = ("viscous", "structural")
 Damping = Literal["viscous", "structural"]
@@ -59,6 +59,44 @@ class EnergyDensity(Protocol):
 
 
 GradFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def _half_cell_efforts(hp_left, hq_left, hp_right, hq_right):  # noqa: ANN001, ANN202 - numpy or CasADi rows
+    """Efforts ``e_p`` at the interior nodes and ``e_q`` on the cells from the half-cell gradients (rows)."""
+    return 0.5 * (hp_right[:, :-1] + hp_left[:, 1:]), 0.5 * (hq_left + hq_right)
+
+
+def staggered_rhs(hp_left, hq_left, hp_right, hq_right, G, R, force):  # noqa: ANN001, ANN201 - numpy or CasADi
+    """``dx/dt = (J - R) e + f`` of the staggered grid from the density's gradient on every half cell.
+
+    The one definition of the discretized dynamics: :meth:`StringPDE.rhs` calls it on numpy arrays and
+    the CasADi export on symbols. Cell ``k`` pairs its strain with the momentum at its left node
+    (``hp_left[:, k], hq_left[:, k]``, the gradient there) and at its right node; interior node ``i`` is
+    the right node of cell ``i - 1`` and the left node of cell ``i``, so its effort ``e_p`` averages
+    those two, and the cell's ``e_q`` averages its two halves.
+
+    Parameters
+    ----------
+    hp_left, hq_left, hp_right, hq_right : (B, N-1) numpy arrays or CasADi rows (1, N-1)
+        ``(dh/dp, dh/dq)`` at the left and at the right half of every cell.
+    G, R : matrices
+        The node-to-cell difference matrix and the damping matrix of :class:`StringPDE`.
+    force : float
+        The body force on the momentum.
+
+    Returns
+    -------
+    (B, 2N-3) array or CasADi row
+        ``(dp at the interior nodes, dq on the cells)``.
+    """
+    e_p, e_q = _half_cell_efforts(hp_left, hq_left, hp_right, hq_right)
+    dp = -(e_q @ G) - e_p @ R + force  # -G^T e_q - R e_p + f on rows (R is symmetric)
+    dq = e_p @ G.T
+    if isinstance(dp, np.ndarray):
+        return np.concatenate([dp, dq], axis=-1)
+    import casadi as ca
+
+    return ca.horzcat(dp, dq)
 
 
 @dataclass(frozen=True)
@@ -195,22 +233,26 @@ class StringPDE:
         _, q = self.split_state(np.asarray(x, dtype=float))
         return p_nodes[..., :-1], p_nodes[..., 1:], q
 
-    def efforts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
+    def _half_cell_grads(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(dh/dp, dh/dq)`` at the left and right half of every cell, each ``[..., N-1]``."""
         p_left, p_right, q = self._pairs(x)
         hp_l, hq_l = (np.asarray(a, dtype=float) for a in self._grad(p_left, q))
         hp_r, hq_r = (np.asarray(a, dtype=float) for a in self._grad(p_right, q))
-        # Interior node i is the right node of cell i-1 and the left node of cell i.
-        e_p = 0.5 * (hp_r[..., :-1] + hp_l[..., 1:])
-        e_q = 0.5 * (hq_l + hq_r)
-        return e_p, e_q
+        return hp_l, hq_l, hp_r, hq_r
+
+    def efforts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
+        grads = self._half_cell_grads(x)
+        batch = grads[0].shape[:-1]
+        e_p, e_q = _half_cell_efforts(*(g.reshape(-1, self.n_points - 1) for g in grads))
+        return e_p.reshape(batch + (-1,)), e_q.reshape(batch + (-1,))
 
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
-        """Right-hand side ``dx/dt = (J - R) e`` for one state or a batch ``x[..., 2N-3]``."""
-        e_p, e_q = self.efforts(x)
-        dp = -e_q @ self.G - e_p @ self.R + self.force  # -G^T e_q - R e_p + f (R symmetric), batched
-        dq = e_p @ self.G.T
-        return np.concatenate([dp, dq], axis=-1)
+        """Right-hand side ``dx/dt = (J - R) e`` for one state or a batch ``x[..., 2N-3]`` (:func:`staggered_rhs`)."""
+        grads = self._half_cell_grads(x)
+        batch = grads[0].shape[:-1]
+        rows = [g.reshape(-1, self.n_points - 1) for g in grads]
+        return staggered_rhs(*rows, self.G, self.R, self.force).reshape(batch + (self.n_state,))
 
     def energy(self, x: np.ndarray) -> np.ndarray:
         """Discrete energy ``H(x) = dz sum_k [h(p_k, q_k) + h(p_{k+1}, q_k)] / 2`` (needs ``.h``)."""

@@ -92,11 +92,12 @@ def _np_rollout(pde, x0, dt, n):
     return np.array(out).T
 
 
-def _np_forecast(model, densities, x0, dt, n, starts=None):
-    """Mean and std over the members; ``starts`` (n_state, K) gives each member its own initial state."""
+def _np_forecast(model, mean_density, densities, x0, dt, n, starts=None):
+    """The mean member's trajectory and the samples' std (ddof 1); ``starts`` (n_state, K) gives each sample
+    its own initial state."""
     x0s = [x0] * len(densities) if starts is None else list(starts.T)
     S = np.stack([_np_rollout(model.pde(GRID, density=d), x, dt, n) for d, x in zip(densities, x0s)])
-    return S.mean(axis=0), S.std(axis=0)
+    return _np_rollout(model.pde(GRID, density=mean_density), x0, dt, n), S.std(axis=0, ddof=1)
 
 
 # ---------------------------------------------------------------------- point functions
@@ -248,7 +249,7 @@ def test_forecast_equals_rk4_ensemble_of_its_densities(model, exported):
     x0 = _x0(model.pde(GRID))
     mean, std = (_np(a) for a in exported["forecast"](x0, 0))
     assert mean.shape == std.shape == (GRID, HORIZON)
-    ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON)
+    ref_mean, ref_std = _np_forecast(model, exported.mean_density, exported.samples, x0, DT, HORIZON)
     scale = np.abs(ref_mean).max()
     assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
     assert_allclose(std, ref_std, rtol=0, atol=1e-9 * scale)  # sqrt near small variances loses some digits
@@ -256,18 +257,19 @@ def test_forecast_equals_rk4_ensemble_of_its_densities(model, exported):
 
 
 def test_forecast_with_initial_state_uncertainty(model, exported):
-    # Member k starts from x0 + x0_chol xi_k with the draws fixed at export time.
+    # Sample k starts from x0 + x0_chol xi_k with the draws fixed at export time, the mean member from x0.
     x0 = _x0(model.pde(GRID))
     chol = np.tril(np.random.default_rng(3).uniform(0, 2e-3, (x0.size, x0.size)))
     mean, std = (_np(a) for a in exported["forecast"](x0, chol))
     starts = x0[:, None] + chol @ exported.state_draws
-    ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON, starts=starts)
+    ref_mean, ref_std = _np_forecast(model, exported.mean_density, exported.samples, x0, DT, HORIZON, starts=starts)
     scale = np.abs(ref_mean).max()
     assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
     assert_allclose(std, ref_std, rtol=0, atol=1e-9 * scale)
-    # the state spread adds to the model spread
-    _, std0 = (_np(a) for a in exported["forecast"](x0, 0))
+    # the state spread adds to the model spread, and the mean member does not move with it
+    mean0, std0 = (_np(a) for a in exported["forecast"](x0, 0))
     assert np.mean(std[1:-1]) > np.mean(std0[1:-1])
+    assert np.array_equal(mean, mean0)
 
 
 def test_forecast_close_to_the_exact_samples(model, exported):
@@ -277,7 +279,7 @@ def test_forecast_close_to_the_exact_samples(model, exported):
     assert max(info["rel_rms_grad_error_per_sample"]) <= 1e-6
     x0 = _x0(model.pde(GRID))
     mean, std = (_np(a) for a in exported["forecast"](x0, 0))
-    ref_mean, ref_std = _np_forecast(model, exported.exact_samples, x0, DT, HORIZON)
+    ref_mean, ref_std = _np_forecast(model, model.mean_, exported.exact_samples, x0, DT, HORIZON)
     # A relative gradient error of 1e-6 changes the dynamics by ~1e-6 relative; over 10 steps (well under
     # a period) the deflections differ by ~1e-6 of their size. 1e-4 leaves margin for the error maximum
     # exceeding its RMS.
@@ -290,7 +292,7 @@ def test_exact_sample_forecast_matches_reference(model):
     ex = export_functions(model, horizon=3, grid=GRID, samples=2, seed=1, sample_form="exact")
     x0 = _x0(model.pde(GRID), seed=2)
     mean, std = (_np(a) for a in ex["forecast"](x0, 0))
-    ref_mean, ref_std = _np_forecast(model, model.sample(2, seed=1), x0, DT, 3)
+    ref_mean, ref_std = _np_forecast(model, model.mean_, model.sample(2, seed=1), x0, DT, 3)
     scale = np.abs(ref_mean).max()
     assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)
     assert_allclose(std, ref_std, rtol=0, atol=1e-9 * scale)
@@ -587,7 +589,7 @@ def test_members_leaving_the_fit_region_stay_bounded_and_match_reference(model, 
     _, q = model.pde(GRID).split_state(x0)
     assert np.abs(q).max() > q1
     mean, std = (_np(a) for a in exported["forecast"](x0, 0))
-    ref_mean, ref_std = _np_forecast(model, exported.samples, x0, DT, HORIZON)
+    ref_mean, ref_std = _np_forecast(model, exported.mean_density, exported.samples, x0, DT, HORIZON)
     assert np.all(np.isfinite(mean)) and np.all(np.isfinite(std))
     scale = np.abs(ref_mean).max()
     assert_allclose(mean, ref_mean, rtol=0, atol=1e-10 * scale)

@@ -20,6 +20,7 @@ from ._config import ForecastConfig as ForecastConfig
 from ._ensemble import (
     EnsembleGrad as EnsembleGrad,
     ensemble_statistics as ensemble_statistics,
+    ensemble_variance as ensemble_variance,
     rk4_ensemble as rk4_ensemble,
     rk4_step as rk4_step,
 )
@@ -51,6 +52,7 @@ __all__ = [
     "at_positions",
     "calibrate_kappa",
     "ensemble_statistics",
+    "ensemble_variance",
     "equilibrium_and_jacobian",
     "estimate_state",
     "estimate_state_mhe",

@@ -9,7 +9,7 @@ the export builds its functions from it); :func:`rk4_ensemble` integrates a batc
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
 import numpy as np
@@ -17,7 +17,7 @@ import numpy as np
 from .._errors import ConfigError, DataError
 from ..pde import StringPDE
 
-__all__ = ["EnsembleGrad", "ensemble_statistics", "rk4_ensemble", "rk4_step"]
+__all__ = ["EnsembleGrad", "ensemble_statistics", "ensemble_variance", "rk4_ensemble", "rk4_step"]
 
 X = TypeVar("X")
 
@@ -35,13 +35,27 @@ def rk4_step(f: Callable[[X], X], x: X, h: float) -> X:
     return x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def ensemble_variance(samples: Sequence[X]) -> X:
+    """Unbiased variance of ``K >= 2`` draws, each a numpy array or a CasADi expression of one shape.
+
+    ``sum_k (s_k - avg)^2 / (K - 1)`` with ``avg`` the draws' average (two passes, as ``numpy.var``).
+    Written with ``+``, ``-``, ``*`` and ``/`` only, so the exported ``forecast`` function computes its
+    std with this same definition.
+    """
+    K = len(samples)
+    if K < 2:
+        raise DataError(f"An ensemble standard deviation needs at least 2 samples; got {K}.")
+    avg = sum(samples[1:], samples[0]) / K
+    return sum(((s - avg) * (s - avg) for s in samples[1:]), (samples[0] - avg) * (samples[0] - avg)) / (K - 1)
+
+
 def ensemble_statistics(centre: np.ndarray, samples: np.ndarray, *, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The forecast's mean and standard deviation from an ensemble: the one definition the package uses.
 
     Parameters
     ----------
     centre : ndarray
-        The trajectory of the posterior-mean model (the forecast mean: it carries no Monte Carlo noise).
+        The trajectory of the posterior-mean model: the forecast mean (it carries no Monte Carlo noise).
     samples : ndarray
         Trajectories of the sample models, stacked along ``axis`` (at least two).
     axis : int
@@ -50,18 +64,15 @@ def ensemble_statistics(centre: np.ndarray, samples: np.ndarray, *, axis: int = 
     Returns
     -------
     mean, std : ndarray
-        ``centre`` itself, and the samples' standard deviation about their own average with ``K - 1`` in
-        the denominator (the unbiased variance of ``K`` draws).
+        ``centre`` itself, and the square root of :func:`ensemble_variance` of the samples.
 
     Raises
     ------
     DataError
         If fewer than two samples are given.
     """
-    samples = np.asarray(samples, dtype=float)
-    if samples.shape[axis] < 2:
-        raise DataError(f"An ensemble standard deviation needs at least 2 samples; got {samples.shape[axis]}.")
-    return np.asarray(centre, dtype=float), samples.std(axis=axis, ddof=1)
+    draws = list(np.moveaxis(np.asarray(samples, dtype=float), axis, 0))
+    return np.asarray(centre, dtype=float), np.sqrt(ensemble_variance(draws))
 
 
 class EnsembleGrad:

@@ -58,6 +58,9 @@ class GPdPHSForecastConfig:
         Seed of the samples.
     backend : {"casadi", "numpy"}
         Integrator of the forecasts (see the module's description).
+    sample_form : {"chebyshev", "exact"}
+        The CasADi back end's densities: compact Chebyshev fits (fast; their error is measured and in
+        :attr:`export_info_`) or the exact closed forms, as the numpy back end integrates (slow: for checks).
     """
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
@@ -68,6 +71,7 @@ class GPdPHSForecastConfig:
     max_step: float = 0.01
     seed: int = 0
     backend: str = "casadi"
+    sample_form: str = "chebyshev"
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
@@ -82,6 +86,8 @@ class GPdPHSForecastConfig:
             raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
         if self.backend not in BACKENDS:
             raise ConfigError(f"`backend` must be one of {', '.join(BACKENDS)}; got {self.backend!r}.")
+        if self.sample_form not in ("chebyshev", "exact"):
+            raise ConfigError(f"`sample_form` must be 'chebyshev' or 'exact'; got {self.sample_form!r}.")
 
 
 class GPdPHSForecaster:
@@ -102,6 +108,8 @@ class GPdPHSForecaster:
         The fitted model (set by :meth:`fit` or :meth:`from_model`).
     mhe_ : MovingHorizonEstimator
         The state estimator, linearised about the posterior-mean model's equilibrium.
+    export_info_ : dict or None
+        The CasADi back end's approximation report (the manifest's ``forecast.approximation``).
 
     Notes
     -----
@@ -153,13 +161,15 @@ class GPdPHSForecaster:
         members = [model.mean_] + list(model.sample(cfg.n_samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = model.pde(n, density=self.grad_)
-        self.export_ = None
+        self.export_, self.export_info_ = None, None
         if cfg.backend == "casadi" and self.horizon is not None:
             from ..export import ExportConfig, export_functions
 
             ex = export_functions(model, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n,
-                                                      samples=cfg.n_samples, seed=cfg.seed))
+                                                      samples=cfg.n_samples, seed=cfg.seed,
+                                                      sample_form=cfg.sample_form))
             self.export_ = ex["forecast"]
+            self.export_info_ = ex.manifest["forecast"]["approximation"]
         return self
 
     def _state(self, history: DeflectionField, at: float | None = None) -> StateEstimate:
@@ -202,6 +212,8 @@ class GPdPHSForecaster:
         ``forecast`` function integrates the ensemble. ``noise_var`` of the result is the residual
         variance of the state estimate's fit to the frames.
         """
+        if not hasattr(self, "model_"):
+            raise ConfigError("Call fit(train_field) or from_model(model) before forecast() on GPdPHSForecaster.")
         times = np.asarray(times, dtype=float)
         t_last = float(history.t[-1])
         fallback = None

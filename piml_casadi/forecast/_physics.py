@@ -13,6 +13,7 @@ from ..field import DeflectionField
 from ..gp import GPdPHS
 from ..pde import StringPDE
 from ._config import ForecastConfig
+from ._ensemble import ensemble_statistics
 from ._estimate import estimate_state, estimate_state_mhe
 from ._result import Forecast
 
@@ -52,8 +53,10 @@ def forecast_density(
     Parameters
     ----------
     densities : sequence
-        Objects with ``grad(p, q)`` (and ``h``); one gives a point forecast (``std`` None, unless the state
-        uncertainty is drawn), several an ensemble.
+        Objects with ``grad(p, q)`` (and ``h``). One gives a point forecast (``std`` None). Several give an
+        ensemble: the first is the centre, whose trajectory from the state estimate's mean is the forecast
+        mean, and the others (at least two) are samples, each started from its own draw of the state
+        (with ``state_uncertainty``), whose spread is the std (:func:`ensemble_statistics`).
     history : DeflectionField
         Observed frames up to the forecast start.
     times : array_like
@@ -80,25 +83,29 @@ def forecast_density(
         state = estimate_state(history, nodes + z0, window=cfg.state_window)
     rng = np.random.default_rng(cfg.seed)
     n = len(densities)
+    # The first density is the centre (its trajectory, from the estimate's mean, is the forecast mean);
+    # the others are samples, each started from its own draw of the state when that is uncertain.
+    s0s, v0s = np.repeat(state.s[None], n, 0), np.repeat(state.v[None], n, 0)
     if n > 1 and cfg.state_uncertainty:
-        s0s, v0s = state.draw(n, rng)
-    else:
-        s0s, v0s = np.repeat(state.s[None], n, 0), np.repeat(state.v[None], n, 0)
+        s0s[1:], v0s[1:] = state.draw(n - 1, rng)
     members, failed = [], 0
     for i in tqdm(range(n), desc=f"forecast {method}", disable=not cfg.progress or n == 1, leave=False):
         pde = StringPDE(densities[i], n_points=cfg.grid, length=length, damping=damping, c=c, force=force)
         s, ok = _integrate(pde, s0s[i], v0s[i], state.t, times, cfg)
         if ok and np.all(np.isfinite(s)):
             members.append(s)
+        elif i == 0:
+            raise DataError("The forecast's centre (the first density) failed to integrate; the model is unstable here.")
         else:
             failed += 1
-    if not members:
-        raise DataError(f"Every one of the {n} forecast members failed to integrate; the model is unstable here.")
+    if n > 1 and len(members) < 3:
+        raise DataError(f"{failed} of the {n - 1} forecast samples failed to integrate, leaving too few for a "
+                        "standard deviation; the model is unstable here.")
     z_out = history.z if z_out is None else np.asarray(z_out, dtype=float)
-    S = CubicSpline(nodes + z0, np.stack(members), axis=2)(z_out)  # (K, T, N)
-    mean = S.mean(axis=0)
-    std = S.std(axis=0, ddof=1) if S.shape[0] > 1 else None
+    S = CubicSpline(nodes + z0, np.stack(members), axis=2)(z_out)  # (members, T, N)
+    mean, std = ensemble_statistics(S[0], S[1:]) if n > 1 else (S[0], None)
     return Forecast(t=times, z=z_out, mean=mean, std=std, noise_var=state.noise_var, method=method,
+                    backend="adaptive",
                     info={"members": len(members), "failed_members": failed, "state_t": state.t})
 
 
@@ -111,12 +118,14 @@ def forecast_model(
     config: ForecastConfig | None = None,
     mean_only: bool = False,
 ) -> Forecast:
-    """Forecast a fitted :class:`GPdPHS`: an ensemble of sample Hamiltonians, or the posterior mean only.
+    """Forecast a fitted :class:`GPdPHS` with the adaptive integrator: the posterior-mean model's trajectory
+    and the spread of ``n_samples`` sample Hamiltonians, or the posterior mean only.
 
     Returns
     -------
     Forecast
-        ``mean`` and ``std`` of the deflection per time and point (``std`` None with ``mean_only``).
+        ``mean`` and ``std`` of the deflection per time and point (``std`` None with ``mean_only``);
+        ``backend`` is ``"adaptive"``.
     """
     cfg = config or ForecastConfig()
     model._check_fitted()
@@ -125,6 +134,6 @@ def forecast_model(
             f"The history spans {history.length:.6g} m but the model was fitted on {model.length_:.6g} m; "
             "forecast a recording of the same obstacle."
         )
-    densities = [model.mean_] if mean_only else model.sample(cfg.n_samples, seed=cfg.seed)
+    densities = [model.mean_] if mean_only else [model.mean_, *model.sample(cfg.n_samples, seed=cfg.seed)]
     return forecast_density(densities, history, times, damping=model.damping_, c=model.c_, force=model.force_,
                             z_out=z_out, config=cfg, method="gp-dphs-mean" if mean_only else "gp-dphs")

@@ -1,0 +1,148 @@
+"""The forecasting engine: every back end gives the same forecast, and every forecaster has one interface.
+
+Contract: on one fitted model, the numpy back end (RK4 on the exact densities) and the exported CasADi
+``forecast`` (the same RK4 steps on the same exact densities) give the same mean and std to 1e-9 relative;
+with the compact Chebyshev densities the CasADi forecast differs by no more than their measured
+approximation allows; and a forecast never comes from another back end than the configured one without
+saying so in the result.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from piml_casadi import ConfigError, DeflectionField, StringConfig, simulate_string
+from piml_casadi.baselines import HankelDMDForecaster, HoldLast, LinearWave, VanillaGP
+from piml_casadi.forecast import (
+    Forecast,
+    ForecastConfig,
+    Forecaster,
+    GPdPHSForecastConfig,
+    GPdPHSForecaster,
+    ensemble_statistics,
+    ensemble_variance,
+    forecast_model,
+)
+from piml_casadi.gp import GPdPHSConfig
+
+TINY = GPdPHSConfig(damping="structural", n_slices=8, n_opt_slices=4, n_nodes=10, max_iter=30, n_features=50)
+HORIZON, DT, NODES = 8, 0.005, 10
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_string(StringConfig(n_points=20, duration=0.6, noise_std=0.001, seed=2))
+
+
+@pytest.fixture(scope="module")
+def train(sim) -> DeflectionField:
+    return sim.field.select_frames(0, 90)
+
+
+@pytest.fixture(scope="module")
+def history(sim) -> DeflectionField:
+    return sim.field.select_frames(0, 120)
+
+
+def _forecaster(train, backend, sample_form="chebyshev", model=None):
+    cfg = GPdPHSForecastConfig(model=TINY, n_samples=3, max_step=DT, backend=backend, sample_form=sample_form)
+    fc = GPdPHSForecaster(np.linspace(0.0, train.length, NODES), cfg, horizon=HORIZON, dt=DT)
+    return fc.fit(train) if model is None else fc.from_model(model, z0=float(train.z[0]))
+
+
+@pytest.fixture(scope="module")
+def numpy_fc(train):
+    return _forecaster(train, "numpy")
+
+
+@pytest.fixture(scope="module")
+def grid_times(history):
+    # The CasADi grid starting at the last frame: both back ends then estimate the state at the same time
+    # and take the same RK4 steps of DT.
+    return float(history.t[-1]) + DT * np.arange(1, HORIZON + 1)
+
+
+def test_numpy_and_exact_casadi_back_ends_agree(numpy_fc, train, history, grid_times):
+    exact = _forecaster(train, "casadi", "exact", model=numpy_fc.model_)
+    a = numpy_fc.forecast(history, grid_times)
+    b = exact.forecast(history, grid_times)
+    assert (a.backend, b.backend) == ("numpy", "casadi") and "fallback" not in b.info
+    assert a.mean.shape == b.mean.shape == a.std.shape == b.std.shape == (HORIZON, NODES)
+    # The same densities, state, steps and statistics: only the order of floating-point operations differs
+    # (numpy's batched gradient against CasADi's SX), so 1e-9 relative to the largest value is rounding.
+    assert_allclose(b.mean, a.mean, rtol=0, atol=1e-9 * np.abs(a.mean).max())
+    assert_allclose(b.std, a.std, rtol=0, atol=1e-9 * a.std.max())
+    assert np.array_equal(b.t, a.t) and np.array_equal(b.z, a.z)
+
+
+def test_chebyshev_casadi_back_end_is_within_its_approximation(numpy_fc, train, history, grid_times):
+    cheb = _forecaster(train, "casadi", model=numpy_fc.model_)
+    assert cheb.export_info_["form"] == "chebyshev" and cheb.export_info_["met"]
+    a = numpy_fc.forecast(history, grid_times)
+    b = cheb.forecast(history, grid_times)
+    assert b.backend == "casadi"
+    # Gradients within 1e-6 relative (the fit tolerance) change the dynamics by as much; over 8 steps, far
+    # less than a period, the deflections move by about that fraction: 1e-4 leaves room for the error's
+    # maximum over its RMS. The std is dominated by the state estimate's part, which both share.
+    scale = np.abs(a.mean).max()
+    assert np.abs(b.mean - a.mean).max() < 1e-4 * scale
+    assert np.abs(b.std - a.std).max() < 1e-4 * scale
+
+
+def test_a_forecast_says_which_back_end_made_it(numpy_fc, train, history, grid_times):
+    cheb = _forecaster(train, "casadi", model=numpy_fc.model_)
+    off = cheb.forecast(history, grid_times[:3])  # not the CasADi grid
+    assert off.backend == "numpy" and "grid" in off.info["fallback"]
+    cheb.export_ = lambda x0, chol: (np.full((NODES, HORIZON), np.nan),) * 2  # a diverged member
+    diverged = cheb.forecast(history, grid_times)
+    assert diverged.backend == "numpy" and "diverged" in diverged.info["fallback"]
+    assert np.all(np.isfinite(diverged.mean))
+    assert numpy_fc.forecast(history, grid_times).info.get("fallback") is None
+
+
+def test_forecast_before_fit_is_a_clear_error(history, grid_times):
+    fc = GPdPHSForecaster(np.linspace(0.0, history.length, NODES), horizon=HORIZON, dt=DT)
+    with pytest.raises(ConfigError, match="fit"):
+        fc.forecast(history, grid_times)
+
+
+def test_ensemble_statistics_is_the_posterior_mean_and_the_samples_unbiased_spread():
+    rng = np.random.default_rng(0)
+    centre, samples = rng.normal(size=(4, 3)), rng.normal(size=(5, 4, 3))
+    mean, std = ensemble_statistics(centre, samples)
+    assert np.array_equal(mean, centre)
+    assert_allclose(std, samples.std(axis=0, ddof=1), rtol=1e-14)
+    assert_allclose(ensemble_variance(list(samples)), samples.var(axis=0, ddof=1), rtol=1e-14)
+    with pytest.raises(Exception, match="2 samples"):
+        ensemble_statistics(centre, samples[:1])
+
+
+def test_forecast_model_mean_is_the_posterior_mean_model(numpy_fc, history, grid_times):
+    cfg = ForecastConfig(grid=NODES, n_samples=3, state_uncertainty=False)
+    ens = forecast_model(numpy_fc.model_, history, grid_times, config=cfg)
+    mean_only = forecast_model(numpy_fc.model_, history, grid_times, config=cfg, mean_only=True)
+    assert ens.backend == mean_only.backend == "adaptive"
+    assert np.array_equal(ens.mean, mean_only.mean) and mean_only.std is None and np.all(ens.std >= 0)
+
+
+# ----------------------------------------------------------------------------- one interface
+def _every_forecaster(train, numpy_fc):
+    yield numpy_fc
+    yield LinearWave(grid=11, n_modes=2, config=ForecastConfig(grid=11)).fit(train)
+    yield VanillaGP().fit(train)
+    yield HankelDMDForecaster(delays=10, svd_rank=4).fit(train)
+    yield HoldLast()
+
+
+def test_every_forecaster_has_the_one_interface(train, history, numpy_fc):
+    times = float(history.t[-1]) + 0.01 * np.arange(1, 6)
+    for fc in _every_forecaster(train, numpy_fc):
+        assert isinstance(fc, Forecaster)
+        f = fc.forecast(history, times)
+        name = type(fc).__name__
+        assert isinstance(f, Forecast), name
+        assert np.array_equal(f.t, times) and f.mean.shape == (times.size, f.z.size), name
+        assert f.std is None or f.std.shape == f.mean.shape, name
+        assert np.all(np.isfinite(f.mean)), name
