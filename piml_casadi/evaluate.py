@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass, field as dc_field, replace
 from typing import Any
 
 import numpy as np
@@ -132,7 +132,7 @@ def evaluate(
     *,
     train_frac: float = 0.8,
     methods: Sequence[str] = DEFAULT_METHODS,
-    seed: int = 0,
+    seed: int | None = None,
     gp_config: GPdPHSConfig | None = None,
     forecast_config: ForecastConfig | None = None,
     progress: Callable[[str], None] | None = None,
@@ -147,8 +147,9 @@ def evaluate(
         Training fraction in (0, 1).
     methods : sequence of str
         Names from :data:`METHODS`.
-    seed : int
-        Seed of the ensemble (samples and state draws).
+    seed : int, optional
+        Seed of the ensembles (samples and state draws) of every physics method; it replaces the seed of
+        ``forecast_config`` when both are given (default: that seed, or 0).
     gp_config, forecast_config : optional
         Options of GP-dPHS and of the physics forecasts.
     progress : callable, optional
@@ -172,7 +173,10 @@ def evaluate(
     if not train.mask.any(axis=1).sum() >= 10:
         raise DataError("Fewer than 10 training frames have valid observations; use more frames.")
     gp_cfg = gp_config or GPdPHSConfig()
-    fc_cfg = forecast_config or ForecastConfig(seed=seed)
+    fc_cfg = forecast_config or ForecastConfig()
+    if seed is not None:
+        fc_cfg = replace(fc_cfg, seed=seed)
+    seed = fc_cfg.seed
     lw_cfg = ForecastConfig(grid=fc_cfg.grid, state_window=fc_cfg.state_window, estimator=fc_cfg.estimator,
                             mhe_modes=fc_cfg.mhe_modes, seed=seed)
     shared: dict = {}

@@ -160,6 +160,9 @@ class PnPResult:
         Last observed frame of each forecast.
     branches : numpy.ndarray of str, shape (F,)
         ``"nominal"``, ``"physics"`` or ``"none"`` per forecast (see :data:`BRANCHES`).
+    failures : dict
+        Origin frame -> why the physics branch gave no forecast there (a ``"none"`` forecast after the
+        switch); empty when every physics forecast succeeded.
     mean, std : numpy.ndarray, shape (F, horizon, N)
         Forecast mean [m] and std [m] at the field's points (std NaN for nominal forecasts; both NaN
         for ``"none"``).
@@ -171,7 +174,7 @@ class PnPResult:
         valid observations of the scored field (one normaliser, so that errors are comparable over time).
     branch_nmse : dict
         Per branch with forecasts: ``mean((forecast - observed)^2) / var(observed)`` pooled over that
-        branch's forecasts (DESIGN.md section 8).
+        branch's forecasts.
     delta, threshold, decision_level : float
         Per-window level and threshold, and the level a run of scores must exceed to switch.
     calibration_size : int
@@ -200,6 +203,7 @@ class PnPResult:
     decision_level: float
     calibration_size: int
     model: GPdPHS | None = field(default=None, repr=False)
+    failures: dict[int, str] = field(default_factory=dict)
 
     @property
     def switched(self) -> bool:
@@ -318,6 +322,7 @@ class PlugAndPlay:
         fit_range: tuple[int, int] | None = None
         fit_message = ""
         model: GPdPHS | None = None
+        failures: dict[int, str] = {}
         first_origin = mon.predictor.n_history - 1
 
         for i in tqdm(range(n), desc="run-pnp", unit="frame", disable=not cfg.progress):
@@ -347,8 +352,8 @@ class PlugAndPlay:
                     fc = forecast_model(model, hist, fld.t[i + 1 : i + 1 + hz], config=cfg.forecast)
                     mean, branch = fc.mean, "physics"
                     std = fc.std if fc.std is not None else nan_block
-                except PimlError:
-                    pass  # recorded as "none": no forecast from this origin
+                except PimlError as exc:  # recorded as "none", with the reason
+                    failures[int(nums[i])] = str(exc)
             else:
                 with _one_torch_thread():
                     nom = self._nominal(fld, i)
@@ -398,6 +403,7 @@ class PlugAndPlay:
             observed=obs,
             errors=errors,
             branch_nmse=branch_nmse,
+            failures=failures,
             delta=mon.calibration.delta,
             threshold=mon.threshold,
             decision_level=mon.decision_level,

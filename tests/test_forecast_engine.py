@@ -146,3 +146,15 @@ def test_every_forecaster_has_the_one_interface(train, history, numpy_fc):
         assert np.array_equal(f.t, times) and f.mean.shape == (times.size, f.z.size), name
         assert f.std is None or f.std.shape == f.mean.shape, name
         assert np.all(np.isfinite(f.mean)), name
+
+
+def test_evaluate_seed_reaches_the_gp_dphs_ensemble_with_a_forecast_config(sim):
+    from piml_casadi.evaluate import evaluate
+
+    field = sim.field.select_frames(0, 110)
+    cfg = ForecastConfig(grid=NODES, n_samples=3, seed=0)
+    std = {seed: evaluate(field, methods=["gp-dphs"], seed=seed, gp_config=TINY,
+                          forecast_config=cfg).methods["gp-dphs"].forecast.std for seed in (0, 1)}
+    assert not np.allclose(std[0], std[1])  # another seed, other samples
+    again = evaluate(field, methods=["gp-dphs"], gp_config=TINY, forecast_config=cfg).methods["gp-dphs"].forecast.std
+    assert np.array_equal(again, std[0])  # no seed given: the config's

@@ -93,7 +93,7 @@ def test_switches_on_simulated_string(pp: PlugAndPlay, string_result: PnPResult,
     # the fit waits for min_fit_frames frames, and uses the newest fit_frames frames up to the fit frame
     assert res.fit_frame == max(res.switch_frame, TINY.min_fit_frames - 1)
     assert res.fit_range == (max(0, res.fit_frame - TINY.fit_frames + 1), res.fit_frame)
-    assert res.model is not None and res.fit_message == ""
+    assert res.model is not None and res.fit_message == "" and res.failures == {}
     counts = res.branch_counts()
     assert counts["physics"] >= 3 and counts["nominal"] >= 1 and counts["none"] == 0
     phys = res.branches == "physics"
@@ -104,6 +104,21 @@ def test_switches_on_simulated_string(pp: PlugAndPlay, string_result: PnPResult,
     assert res.branch_nmse["physics"] < 0.1 * res.branch_nmse["nominal"]
     _check_bookkeeping(res, string_field, TINY)
     _check_matches_batch_monitor(pp, res, string_field)
+
+
+def test_a_failed_physics_forecast_is_recorded_with_its_reason(pp: PlugAndPlay, string_field, monkeypatch) -> None:
+    import piml_casadi.pnp as pnp_module
+    from piml_casadi import DataError
+
+    def unstable(*args, **kwargs):
+        raise DataError("every member diverged")
+
+    monkeypatch.setattr(pnp_module, "forecast_model", unstable)
+    res = pp.run(string_field)
+    assert res.switched and res.branch_counts()["physics"] == 0
+    none = res.origin_frames[res.branches == "none"]
+    assert none.size >= 3 and set(res.failures) == set(int(f) for f in none)
+    assert all("diverged" in why for why in res.failures.values())
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
