@@ -14,7 +14,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from piml_casadi import ConfigError, PimlError
-from piml_casadi._io import atomic_path, check_output
+from piml_casadi.files import atomic_path, check_output
 
 from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
 from piml_casadi.forecast import GPdPHSForecastConfig

@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 
-from piml_casadi._io import atomic_path  # noqa: E402
+from piml_casadi.files import atomic_path  # noqa: E402
 from piml_casadi.plots import save_figure  # noqa: E402
 
 from ._closed_loop import EpisodeResult  # noqa: E402
