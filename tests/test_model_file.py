@@ -20,7 +20,7 @@ from piml_casadi import DeflectionField, ModelFileError
 from piml_casadi.cli import main
 from piml_casadi.forecast import ForecastConfig, forecast_model
 from piml_casadi.gp import FieldGPConfig, GPdPHS, GPdPHSConfig, load_model, save_model
-from piml_casadi.gp._dphs import _design_sizes
+from piml_casadi.gp._model_file import _design_sizes
 from piml_casadi.sim import StringConfig, simulate_string
 
 # A model of 49 gradient points fits in well under a second; the field GP's options differ from the

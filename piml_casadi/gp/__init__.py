@@ -1,18 +1,18 @@
 """Gaussian processes of the package: the field GP on s(t, z) and the GP-dPHS on the energy density."""
 
-from ._dphs import (
-    DerivativeData as DerivativeData,
-    GPdPHS as GPdPHS,
-    GPdPHSConfig as GPdPHSConfig,
-    load_model as load_model,
-    save_model as save_model,
-)
+from ._dphs import DerivativeData as DerivativeData, GPdPHS as GPdPHS, GPdPHSConfig as GPdPHSConfig
 from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,
     SEGradientExpansion as SEGradientExpansion,
 )
 from ._field_gp import FieldGP as FieldGP, FieldGPConfig as FieldGPConfig
+from ._model_file import (
+    MODEL_SCHEMA as MODEL_SCHEMA,
+    MODEL_VERSION as MODEL_VERSION,
+    load_model as load_model,
+    save_model as save_model,
+)
 
 __all__ = [
     "DerivativeData",
@@ -20,6 +20,8 @@ __all__ = [
     "FieldGPConfig",
     "GPdPHS",
     "GPdPHSConfig",
+    "MODEL_SCHEMA",
+    "MODEL_VERSION",
     "RandomFourierFunction",
     "SEGradientExpansion",
     "SampleDensity",

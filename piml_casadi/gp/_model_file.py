@@ -1,0 +1,354 @@
+"""GP-dPHS model files: :func:`save_model` writes a fitted :class:`GPdPHS`, :func:`load_model` reads and checks one.
+
+A model file is an ``.npz`` archive (no pickle) of the arrays prediction needs plus a JSON header
+``meta`` with the schema name :data:`MODEL_SCHEMA`, the format version :data:`MODEL_VERSION`, the
+hyperparameters and the configuration. Reading never executes code and checks everything before it
+is used: a file is untrusted input.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+from scipy import sparse
+from threadpoolctl import threadpool_limits
+
+from .._errors import ConfigError, ModelFileError
+from .._io import atomic_write_with
+from ..pde import DAMPING_STRUCTURES
+from ._dphs import GPdPHS, GPdPHSConfig, _grad_gram
+from ._expansion import SEGradientExpansion
+
+__all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
+
+MODEL_SCHEMA = "piml-casadi/gp-dphs"
+MODEL_VERSION = 3
+
+# The arrays of a model file besides `meta`, with the dtype kinds they may have (float, integer).
+_ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f"}
+_HEADER_FIELDS = ("damping", "c", "force", "length", "z0", "prior_tension", "sigma_f2", "lengthscales",
+                  "noise_var", "nll", "evidence", "jitter", "config", "provenance")
+# A header is a few kB (the provenance lists the training frames); a megabyte of JSON is no model file.
+_MAX_META_CHARS = 1_000_000
+# Loading rebuilds the dense Gram matrix and its Cholesky factor for the header's design, so a forged
+# header could ask for any amount of memory. The default design (30 slices x 20 nodes) needs about
+# 110 MB; fitting a design that needs more than this would have taken as much memory, and hours.
+_MAX_LOAD_BYTES = 4 * 2**30
+# Stored and recomputed posterior-mean weights agree to round-off (1e-14 relative on the shared
+# recordings, whose Gram matrices have condition numbers near 1e6); this leaves room for far worse
+# conditioning and still detects any edit of the weights, the data or the hyperparameters.
+_WEIGHTS_RTOL = 1e-6
+_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+                RuntimeError)
+
+
+def _triplets(A: sparse.spmatrix) -> np.ndarray:
+    coo = sparse.coo_matrix(A)
+    return np.stack([coo.row.astype(float), coo.col.astype(float), coo.data])
+
+
+def _design_sizes(n_slices: int, n_nodes: int) -> tuple[int, int, int]:
+    """Rows of ``M`` (the data), gradient points (the centres) and the most nonzeros of ``M`` for a design.
+
+    Per slice (see :meth:`GPdPHS._design`, which builds them): ``n_nodes - 2`` rows ``q_t = D e_p``
+    (2 nonzeros each), as many rows ``p_t = D e_q + c S e_p`` (at most 5) and ``n_nodes`` kinematic rows
+    (1); then one gauge row (1) and one gauge point.
+    """
+    ni = n_nodes - 2
+    return n_slices * (2 * ni + n_nodes) + 1, n_slices * n_nodes + 1, n_slices * (7 * ni + n_nodes) + 1
+
+
+def _load_bytes(rows: int, points: int) -> int:
+    """Approximate memory :func:`load_model` needs for a design: the gradient Gram matrix with its
+    intermediates (about ``11 n^2`` doubles for ``n`` points), the dense ``M`` and ``M K``, ``C`` and ``L``."""
+    return 8 * (11 * points**2 + 4 * rows * points + 2 * rows**2)
+
+
+def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict | None = None) -> Path:
+    """Write a fitted :class:`GPdPHS` to ``path`` (``.npz`` arrays plus a JSON header; no pickle).
+
+    The file holds what prediction needs: the expansion (centres, weights), the operator ``M`` as
+    sparse triplets, the data and noise, the hyperparameters, damping, ``c``, body force, the full
+    configuration (the field GP's options included) and ``provenance``. The Cholesky factor is rebuilt
+    on load (deterministically), which keeps the file small. Not stored: ``field_gp_`` and ``data_``,
+    which need the training field (``provenance`` is where to name it).
+    """
+    model._check_fitted()
+    meta = {
+        "schema": MODEL_SCHEMA, "version": MODEL_VERSION,
+        "damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_, "z0": model.z0_,
+        "prior_tension": model.prior_tension_,
+        "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
+        "noise_var": list(model.noise_var_), "nll": model.nll_, "evidence": model.evidence_,
+        "jitter": model.jitter_,
+        "config": dataclasses.asdict(model.config),
+        "provenance": provenance or {},
+    }
+    arrays = {
+        "centres": model.mean_.centres, "weights": model.mean_.weights,
+        "M": _triplets(sparse.csr_matrix(model._M)), "M_shape": np.array(model._M.shape),
+        "y": model._y, "noise_diag": model._noise_diag, "meta": np.array(json.dumps(meta)),
+    }
+    return atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+# --- reading: every check names the field it fails on, and every size is checked before it is allocated
+def _invalid(path: Path, what: str) -> ModelFileError:
+    return ModelFileError(f"`{path}` is not a valid GP-dPHS model file: {what}; "
+                          f"refit the model with `piml-casadi fit`.")
+
+
+def _damaged(path: Path, exc: BaseException) -> ModelFileError:
+    detail = " ".join(str(exc).split())[:200]  # the CLI prints one line
+    return ModelFileError(f"`{path}` is damaged or not a GP-dPHS model file ({detail}); "
+                          f"give a model file written by `piml-casadi fit`.")
+
+
+def _show(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _number(value: object, name: str, path: Path, *, low: float | None = None, strict: bool = False) -> float:
+    """``value`` as a finite float, at least ``low`` (above it with ``strict``)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    try:
+        v = float(value) if ok else math.nan  # type: ignore[arg-type]
+    except OverflowError:  # an integer beyond the float range
+        v = math.nan
+    if not math.isfinite(v) or (low is not None and (v <= low if strict else v < low)):
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        raise _invalid(path, f"`{name}` must be a finite number{bound}; got {_show(value)}")
+    return v
+
+
+def _numbers(value: object, name: str, path: Path, n: int, **bounds) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise _invalid(path, f"`{name}` must be a list of {n} numbers; got {_show(value)}")
+    return tuple(_number(v, f"{name}[{i}]", path, **bounds) for i, v in enumerate(value))
+
+
+def _options(cls: type, value: object, name: str, path: Path):
+    """Rebuild an options dataclass from its header object, each field of the type of its default."""
+    if not isinstance(value, dict):
+        raise _invalid(path, f"`{name}` must be an object; got {_show(value)}")
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    unknown, missing = sorted(set(value) - set(defaults)), sorted(set(defaults) - set(value))
+    if unknown:
+        raise _invalid(path, f"`{name}` has unknown fields {unknown}")
+    if missing:
+        raise _invalid(path, f"`{name}` lacks fields {missing}")
+    kwargs = {}
+    for key, default in defaults.items():
+        v, where = value[key], f"{name}.{key}"
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _options(type(default), v, where, path)
+        elif isinstance(default, float):
+            kwargs[key] = _number(v, where, path)
+        else:  # bool, int or str (the literal choices); the dataclass checks the values themselves
+            kind = bool if isinstance(default, bool) else type(default)
+            if type(v) is not kind:
+                raise _invalid(path, f"`{where}` must be of type {kind.__name__}; got {_show(v)}")
+            kwargs[key] = v
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        raise _invalid(path, f"`{name}`: {str(exc).rstrip('.')}") from None
+
+
+def _model_from_header(meta: object, path: Path) -> GPdPHS:
+    """A :class:`GPdPHS` holding the header's validated configuration and scalar attributes (no arrays yet)."""
+    if not isinstance(meta, dict) or meta.get("schema") != MODEL_SCHEMA:
+        schema = meta.get("schema") if isinstance(meta, dict) else None
+        raise ModelFileError(f"`{path}` is not a GP-dPHS model file (its header's schema is {_show(schema)}); "
+                             f"give a model file written by `piml-casadi fit`.")
+    version = meta.get("version")
+    if type(version) is not int or version != MODEL_VERSION:
+        raise ModelFileError(f"`{path}` is GP-dPHS model version {_show(version)}; this piml_casadi reads version "
+                             f"{MODEL_VERSION}, so refit the model with `piml-casadi fit`.")
+    missing = [k for k in _HEADER_FIELDS if k not in meta]
+    if missing:
+        raise _invalid(path, f"its header lacks {missing}")
+    model = GPdPHS(_options(GPdPHSConfig, meta["config"], "config", path))
+    cfg = model.config
+    damping = meta["damping"]
+    if not isinstance(damping, str) or damping not in DAMPING_STRUCTURES:
+        raise _invalid(path, f"`damping` must be one of {list(DAMPING_STRUCTURES)}; got {_show(damping)}")
+    if cfg.damping not in ("auto", damping):
+        raise _invalid(path, f"`damping` {damping!r} contradicts `config.damping` {cfg.damping!r}")
+    model.damping_ = damping
+    model.c_ = _number(meta["c"], "c", path, low=0.0)
+    model.force_ = _number(meta["force"], "force", path)
+    model.length_ = _number(meta["length"], "length", path, low=0.0, strict=True)
+    model.z0_ = _number(meta["z0"], "z0", path)
+    model.prior_tension_ = _number(meta["prior_tension"], "prior_tension", path, low=0.0)
+    if (cfg.prior_mean == "linear-string") != (model.prior_tension_ > 0):
+        raise _invalid(path, f"`prior_tension` {model.prior_tension_:g} contradicts `config.prior_mean` "
+                             f"{cfg.prior_mean!r} (positive for 'linear-string', zero for 'zero')")
+    model.sigma_f2_ = _number(meta["sigma_f2"], "sigma_f2", path, low=0.0, strict=True)
+    model.lengthscales_ = _numbers(meta["lengthscales"], "lengthscales", path, 2, low=0.0, strict=True)
+    model.noise_var_ = _numbers(meta["noise_var"], "noise_var", path, 3, low=0.0, strict=True)
+    model.nll_ = _number(meta["nll"], "nll", path)
+    model.jitter_ = _number(meta["jitter"], "jitter", path, low=0.0)
+    model.evidence_ = _evidence(meta["evidence"], model, path)
+    if not isinstance(meta["provenance"], dict):
+        raise _invalid(path, f"`provenance` must be an object; got {_show(meta['provenance'])}")
+    model.provenance_ = meta["provenance"]
+    return model
+
+
+def _evidence(value: object, model: GPdPHS, path: Path) -> dict:
+    """The header's evidence: one entry per structure fitted, the selected one the best, with its ``nll`` and ``c``."""
+    fitted = DAMPING_STRUCTURES if model.config.damping == "auto" else (model.config.damping,)
+    if not isinstance(value, dict) or sorted(value) != sorted(fitted):
+        raise _invalid(path, f"`evidence` must have one entry for each of {list(fitted)}; got {_show(value)}")
+    out = {}
+    for s, entry in value.items():
+        if not isinstance(entry, dict) or sorted(entry) != ["c", "nll"]:
+            raise _invalid(path, f"`evidence.{s}` must be an object with `nll` and `c`; got {_show(entry)}")
+        out[s] = {"nll": _number(entry["nll"], f"evidence.{s}.nll", path),
+                  "c": _number(entry["c"], f"evidence.{s}.c", path, low=0.0)}
+    best = out[model.damping_]
+    if best != {"nll": model.nll_, "c": model.c_} or any(e["nll"] < best["nll"] for e in out.values()):
+        raise _invalid(path, f"`evidence` contradicts `damping`, `nll` or `c` (the selected structure has the "
+                             f"lowest `nll`, and its entry repeats `nll` and `c`)")
+    return out
+
+
+def _member_header(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> tuple[tuple, np.dtype]:
+    """Shape and dtype of an ``.npz`` member from its ``.npy`` header, without reading the data."""
+    try:
+        with zf.open(info) as f:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise ValueError(f"`{info.filename}` has .npy format version {version}")
+    except _READ_ERRORS as exc:
+        raise _damaged(path, exc) from None
+    return shape, dtype
+
+
+def _member_data(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> np.ndarray:
+    try:
+        with zf.open(info) as f:
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except _READ_ERRORS as exc:
+        raise _damaged(path, exc) from None
+
+
+def _read_meta(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> object:
+    shape, dtype = _member_header(zf, info, path)
+    if shape != () or dtype.kind != "U" or dtype.itemsize // 4 > _MAX_META_CHARS:
+        raise _invalid(path, f"`meta` must be one JSON string of at most {_MAX_META_CHARS} characters; "
+                             f"got shape {shape} and dtype {dtype}")
+    try:
+        return json.loads(str(_member_data(zf, info, path)[()]))
+    except (ValueError, RecursionError) as exc:
+        raise _damaged(path, exc) from None
+
+
+def _read_arrays(zf: zipfile.ZipFile, members: dict, model: GPdPHS, path: Path) -> dict[str, np.ndarray]:
+    """The arrays, each checked against the header's design before it is read, then for its values."""
+    s, n = model.config.n_slices, model.config.n_nodes
+    rows, points, max_nnz = _design_sizes(s, n)
+    design = f"{s} slices x {n} nodes"
+    need = _load_bytes(rows, points)
+    if need > _MAX_LOAD_BYTES:
+        raise _invalid(path, f"its design ({design}) would need {need / 2**30:.3g} GiB to load, more than the "
+                             f"{_MAX_LOAD_BYTES / 2**30:g} GiB a model file may ask for")
+    expected = {"centres": (points, 2), "weights": (points, 2), "M": (3, max_nnz), "M_shape": (2,),
+                "y": (rows,), "noise_diag": (rows,)}
+    for name, want in expected.items():
+        shape, dtype = _member_header(zf, members[name], path)
+        fits = len(shape) == len(want) and (shape[0] == 3 and shape[1] <= max_nnz if name == "M" else shape == want)
+        if not fits or dtype.kind not in _ARRAY_KINDS[name]:
+            kind = "integers" if _ARRAY_KINDS[name] == "iu" else "floats"
+            size = f"(3, at most {max_nnz})" if name == "M" else str(want)
+            raise _invalid(path, f"`{name}` has shape {shape} and dtype {dtype}, but its design ({design}) "
+                                 f"implies {size} {kind}")
+    arrays = {name: _member_data(zf, members[name], path) for name in expected}
+    for name in ("centres", "weights", "M", "y", "noise_diag"):
+        arrays[name] = arrays[name].astype(float)
+        if not np.all(np.isfinite(arrays[name])):
+            raise _invalid(path, f"`{name}` holds NaN or infinite values")
+    if not np.all(arrays["noise_diag"] > 0):
+        raise _invalid(path, "`noise_diag` must be positive (field-GP variance plus a learned noise)")
+    shape = tuple(int(v) for v in arrays["M_shape"])
+    if shape != (rows, 2 * points):
+        raise _invalid(path, f"`M_shape` is {shape}, but `y` and `centres` of its design ({design}) imply "
+                             f"{(rows, 2 * points)}")
+    idx = arrays["M"][:2]
+    if (np.any(idx != np.round(idx)) or np.any(idx < 0) or np.any(idx[0] >= rows)
+            or np.any(idx[1] >= 2 * points)):
+        raise _invalid(path, f"`M` has row or column indices that are not whole numbers within `M_shape` {shape}")
+    return arrays
+
+
+def load_model(path: str | os.PathLike[str]) -> GPdPHS:
+    """Read a model written by :func:`save_model` (no code is executed) and check it.
+
+    Every header field is checked for its type and range, every array for its dtype and for the
+    shape the header's design (``n_slices`` x ``n_nodes``) implies before it is read, then for finite
+    values and indices within the operator. The Cholesky factor is rebuilt, and the stored weights
+    must equal the posterior mean it gives (``M^T C^-1 y``) to round-off: the loaded model's mean,
+    variance and samples then all come from the same posterior, and an edited file is refused.
+    ``field_gp_`` and ``data_`` are not stored (see :func:`save_model`); ``provenance_`` is set.
+
+    Raises
+    ------
+    ModelFileError
+        If the file is missing, damaged, not a GP-dPHS model, of another version, or inconsistent;
+        the message names the field.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"Model file `{path}` does not exist; give a model file written by `piml-casadi fit`.")
+    try:
+        zf = zipfile.ZipFile(path)
+    except _READ_ERRORS as exc:
+        raise _damaged(path, exc) from None
+    with zf:
+        members = {i.filename[:-4]: i for i in zf.infolist() if i.filename.endswith(".npy")}
+        if "meta" not in members:
+            raise ModelFileError(f"`{path}` is not a GP-dPHS model file (it has no `meta` header); "
+                                 f"give a model file written by `piml-casadi fit`.")
+        model = _model_from_header(_read_meta(zf, members["meta"], path), path)
+        missing = sorted(set(_ARRAY_KINDS) - set(members))
+        if missing:
+            raise _invalid(path, f"it lacks arrays {missing}")
+        arrays = _read_arrays(zf, members, model, path)
+    r, c, v = arrays["M"]
+    model._M = sparse.csr_matrix((v, (r.astype(int), c.astype(int))), shape=tuple(arrays["M_shape"])).toarray()
+    model._X = arrays["centres"]
+    model._y = arrays["y"]
+    model._noise_diag = arrays["noise_diag"]
+    with threadpool_limits(1):
+        K = _grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
+        C = model._M @ K @ model._M.T
+        C = 0.5 * (C + C.T)
+        C[np.diag_indices_from(C)] += model._noise_diag + model.jitter_
+        try:
+            model._L = np.linalg.cholesky(C)
+        except np.linalg.LinAlgError:
+            raise _invalid(path, "its posterior covariance is not positive definite") from None
+        beta = (model._M.T @ model._solve(model._y)).reshape(-1, 2)
+    weights = arrays["weights"]
+    gap = float(np.linalg.norm(weights - beta))
+    scale = float(np.linalg.norm(beta))
+    if not gap <= _WEIGHTS_RTOL * scale:
+        raise _invalid(path, f"its `weights` differ from the posterior mean its operator, data and hyperparameters "
+                             f"give (relative difference {gap / max(scale, 1e-300):.2g}), so the file was altered")
+    model.mean_ = SEGradientExpansion(centres=model._X.copy(), weights=weights,
+                                      lengthscales=np.asarray(model.lengthscales_), sigma_f2=model.sigma_f2_,
+                                      quadratic=model._quadratic())
+    return model
