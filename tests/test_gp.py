@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -113,10 +115,7 @@ def test_field_gp_joint_posterior_diagonal_matches_variances(field_gp, sim):
 # ---------------------------------------------------------------------------------------------- GP-dPHS
 def test_evidence_gradient_matches_finite_differences(small_model):
     m = small_model
-    des = m._design("structural", np.arange(4))
-    des["jitter"] = 1e-6
-    des["gauge_var"] = 1e-6
-    des["prior"] = True
+    des = m._design("structural", np.arange(4), prior=True, gauge_var=1e-6, jitter=1e-6)
     theta = m._initial(des) + np.random.default_rng(0).normal(0, 0.2, 9)
     _, grad = m._nll(theta, des)
     h = 1e-6  # central differences of a smooth objective: O(h^2) error, far below the 1e-4 tolerance
@@ -229,6 +228,16 @@ def test_model_file_errors(small_model, tmp_path):
 def test_too_few_frames(sim):
     with pytest.raises(DataError, match="more frames"):
         GPdPHS(SMALL).fit(sim.field.select_frames(0, 8))
+
+
+def test_the_design_is_frozen_and_holds_its_settings(small_model):
+    des = small_model._design("viscous", np.arange(3), prior=False)
+    assert des.damping == "viscous" and list(des.slices) == [0, 1, 2] and des.jitter == 0.0 and not des.prior
+    # gauge_var is set from these slices' data when not given, and taken as given otherwise
+    assert des.gauge_var > 0
+    assert small_model._design("viscous", np.arange(3), prior=False, gauge_var=2.0).gauge_var == 2.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        des.jitter = 1.0  # type: ignore[misc]
 
 
 # ------------------------------------------------------------------------ noise model and derivative data

@@ -83,6 +83,12 @@ def test_the_design_sizes_are_those_of_a_fitted_model(model):
     rows, points, max_nnz = _design_sizes(model.config.n_slices, model.config.n_nodes)
     assert model._M.shape == (rows, 2 * points) and model._X.shape == (points, 2)
     assert np.count_nonzero(model._M) <= max_nnz
+    # and of the design the model builds, with either damping operator (structural has the most nonzeros)
+    for damping in ("viscous", "structural"):
+        des = model._design(damping, np.arange(model.config.n_slices), prior=True)
+        assert des.M0.shape == des.M1.shape == (rows, 2 * points) and des.X.shape == (points, 2)
+        assert des.y.shape == des.var.shape == des.groups.shape == (rows,)
+        assert (abs(des.M0) + abs(des.M1)).nnz <= max_nnz
 
 
 def test_predict_from_the_file_equals_the_in_memory_forecast(model, model_path, field_path, tmp_path, capsys):

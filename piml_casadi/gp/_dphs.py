@@ -196,6 +196,88 @@ class DerivativeData:
                    var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p, n_modes=n)
 
 
+# eq=False on the dataclasses holding arrays: a generated __eq__ would compare arrays elementwise and
+# fail on the truth value, and frozen with eq would try to hash them.
+@dataclass(frozen=True, kw_only=True, eq=False)
+class _Design:
+    """The linear-Gaussian observation model of one damping structure on some time slices.
+
+    The data are ``y = M(c) g + noise`` with ``g`` the gradients ``(e_p, e_q)`` of ``h`` at the points
+    ``X``, interleaved (``e_p`` of point 0, ``e_q`` of point 0, ``e_p`` of point 1, ...), and the rows
+    grouped by equation. Built by :meth:`GPdPHS._design` only (the jitter is set afterwards with
+    :func:`dataclasses.replace`, since it is probed on the design itself).
+
+    Attributes
+    ----------
+    damping : {"viscous", "structural"}
+        Damping structure of the operator.
+    slices : ndarray of int (s,)
+        Indices of the time slices of :class:`DerivativeData` whose data it holds.
+    M0, M1 : scipy.sparse.csr_matrix (rows, 2 n)
+        Operator ``M(c) = M0 + c M1``: ``M0`` the lossless balance equations, the kinematic rows and the
+        gauge row, ``M1`` the damping operator ``S`` in the momentum rows.
+    X : ndarray (n, 2)
+        Gradient points ``(p, q)``: every node of every slice, slice by slice, then the gauge point ``(0, 0)``.
+    y : ndarray (rows,)
+        Data, grouped: ``q_t`` and then ``p_t`` at the interior nodes of every slice, ``p`` at every node
+        of every slice, then the gauge value 0.
+    var : ndarray (rows,)
+        The field GP's posterior variance of each datum (0 for the gauge).
+    groups : ndarray of int (rows,)
+        Equation group of each row (0: ``q_t``, 1: ``p_t``, 2: kinematic, 3: gauge), each with its noise.
+    mp, mq : ndarray (2 n,)
+        Gradients of the prior mean's two terms at ``X``, interleaved like ``g``: ``(p, 0)`` and ``(0, q)``,
+        so that the prior-mean gradient is ``mp + T mq``.
+    prior : bool
+        Whether ``h`` has the linear-string prior mean (its tension is then a hyperparameter).
+    gauge_var : float
+        Fixed noise variance of the gauge row.
+    jitter : float
+        Absolute jitter added to the covariance diagonal.
+    """
+
+    damping: str
+    slices: np.ndarray
+    M0: sparse.csr_matrix
+    M1: sparse.csr_matrix
+    X: np.ndarray
+    y: np.ndarray
+    var: np.ndarray
+    groups: np.ndarray
+    mp: np.ndarray
+    mq: np.ndarray
+    prior: bool
+    gauge_var: float
+    jitter: float
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class _StructureFit:
+    """The fit of one damping structure.
+
+    Attributes
+    ----------
+    design : _Design
+        The posterior design (all slices).
+    theta : ndarray (9,)
+        Hyperparameters at the optimum (see :meth:`GPdPHS._nll`).
+    nll : float
+        Negative log marginal likelihood at the optimum, on the optimisation slices.
+    post : dict
+        The posterior pieces :meth:`GPdPHS._nll` returns without gradient.
+    """
+
+    design: _Design
+    theta: np.ndarray
+    nll: float
+    post: dict
+
+    @property
+    def c(self) -> float:
+        """The damping coefficient at the optimum."""
+        return float(np.exp(self.theta[3]))
+
+
 def _grad_gram(X: np.ndarray, sf2: float, lengthscales: np.ndarray, parts: bool = False):
     """Gradient-gradient SE kernel ``d_x d_x'^T k`` for all point pairs, (2n, 2n), interleaved (e_p, e_q).
 
@@ -330,13 +412,14 @@ class GPdPHS:
                                                   modal_share=cfg.modal_share)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         fits = {s: self._fit_structure(s) for s in structures}
-        self.evidence_ = {s: {"nll": f["nll"], "c": f["c"]} for s, f in fits.items()}
-        best = min(fits, key=lambda s: fits[s]["nll"])
+        self.evidence_ = {s: {"nll": f.nll, "c": f.c} for s, f in fits.items()}
+        best = min(fits, key=lambda s: fits[s].nll)
         self._set_posterior(best, fits[best])
         return self
 
-    def _design(self, damping: str, slices: np.ndarray) -> dict:
-        """Operator ``M(c) = M0 + c M1`` (sparse), data ``y`` and their field-GP variances.
+    def _design(self, damping: str, slices: np.ndarray, *, prior: bool, gauge_var: float | None = None,
+                jitter: float = 0.0) -> _Design:
+        """The :class:`_Design` of ``damping`` on the derivative data of the time slices ``slices``.
 
         Rows, per time slice: ``q_t = D e_p`` and ``p_t = D e_q + c S e_p - g`` at the interior nodes, and
         the kinematic relation ``e_p = s_t = p`` at every node (unit mass density: the velocity is the
@@ -344,6 +427,9 @@ class GPdPHS:
         alone leave free up to ``h + a p``, and carries the fixed-end condition ``e_p = 0`` at the ends.
         ``g`` is a constant body force (gravity, entering through the input port), which makes the
         static sag of a hanging obstacle part of the model rather than an error.
+
+        ``gauge_var`` left out is set from these slices' data; the posterior design is given the one of
+        the optimisation design, so that the posterior is the model whose evidence was optimised.
         """
         d = self.data_
         n = d.z.size
@@ -377,45 +463,49 @@ class GPdPHS:
         # mean gradient is mp + T mq.
         mp = np.stack([X[:, 0], np.zeros(len(X))], axis=1).ravel()
         mq = np.stack([np.zeros(len(X)), X[:, 1]], axis=1).ravel()
-        return {"M0": M0, "M1": M1, "X": X, "y": y, "var": var, "groups": groups, "mp": mp, "mq": mq}
+        if gauge_var is None:
+            # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
+            gauge_var = 1e-6 * float(np.var(d.q)) * float(np.var(y[groups == 1]) + 1e-30)
+        return _Design(damping=damping, slices=slices, M0=M0, M1=M1, X=X, y=y, var=var, groups=groups, mp=mp,
+                       mq=mq, prior=prior, gauge_var=gauge_var, jitter=jitter)
 
-    def _initial(self, des: dict) -> np.ndarray:
+    def _initial(self, des: _Design) -> np.ndarray:
         # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
         # that the prior gradient std matches the spread of the data; noise a small share of each
         # equation's spread; no damping and no body force to start.
-        X, y, groups = des["X"], des["y"], des["groups"]
+        X, y, groups = des.X, des.y, des.groups
         sp, sq = X.std(axis=0) + 1e-12
         lp, lq = 3 * sp, 3 * sq
         noise = [math.log(1e-3 * np.var(y[groups == g]) + 1e-30) for g in range(3)]
         # Tension to start: least squares of the momentum balance p_t = T D q + const (zero damping).
-        Dq = np.asarray(des["M0"] @ des["mq"])[groups == 1]
+        Dq = np.asarray(des.M0 @ des.mq)[groups == 1]
         pt = y[groups == 1] - y[groups == 1].mean()
         t0 = float(pt @ (Dq - Dq.mean()) / max(float((Dq - Dq.mean()) @ (Dq - Dq.mean())), 1e-30))
         log_t = math.log(t0) if t0 > 0 else 0.0
         return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0, log_t])
 
-    def _nll(self, theta: np.ndarray, des: dict, with_grad: bool = True) -> tuple[float, np.ndarray] | dict:
+    def _nll(self, theta: np.ndarray, des: _Design, with_grad: bool = True) -> tuple[float, np.ndarray] | dict:
         """Negative log marginal likelihood and its analytic gradient in ``theta``.
 
         ``theta = (log sigma_f2, log l_p, log l_q, log c, log n_qt, log n_pt, log n_v, g, log T)``; ``T``
-        (the prior-mean tension) is used only with ``des["prior"]``. With
+        (the prior-mean tension) is used only with ``des.prior``. With
         ``W = C^-1 - alpha alpha^T`` every kernel derivative is ``0.5 tr(W dC)``, and since
         ``C = M K M^T + Sigma`` that is a sum over ``G = M^T W M`` times ``dK`` elementwise.
         """
         sf2, lp, lq, c = np.exp(theta[:4])
         noise = np.exp(theta[4:7])
         g = theta[7]
-        tension = math.exp(theta[8]) if des["prior"] else 0.0
-        X, groups = des["X"], des["groups"]
-        M = des["M0"] + c * des["M1"]
+        tension = math.exp(theta[8]) if des.prior else 0.0
+        X, groups = des.X, des.groups
+        M = des.M0 + c * des.M1
         K, (B, k, r, lr, lam) = _grad_gram(X, sf2, np.array([lp, lq]), parts=True)
         n = X.shape[0]
         MK = np.asarray((M @ K))
         C = np.asarray((M @ MK.T).T)
         C = 0.5 * (C + C.T)
-        C[np.diag_indices_from(C)] += des["var"] + np.append(noise, des["gauge_var"])[groups] + des["jitter"]
-        m_grad = des["mp"] + tension * des["mq"] if des["prior"] else np.zeros(2 * n)
-        resid = des["y"] - np.where(groups == 1, -g, 0.0) - M @ m_grad
+        C[np.diag_indices_from(C)] += des.var + np.append(noise, des.gauge_var)[groups] + des.jitter
+        m_grad = des.mp + tension * des.mq if des.prior else np.zeros(2 * n)
+        resid = des.y - np.where(groups == 1, -g, 0.0) - M @ m_grad
         try:
             L = np.linalg.cholesky(C)
         except np.linalg.LinAlgError:
@@ -441,62 +531,57 @@ class GPdPHS:
                     dl = dl + 2.0 * lr[..., cc] * lr[..., dd] * k * ((cc == e) + (dd == e))
                     total += np.sum(G4[:, cc, :, dd] * (dB + dl))
             grad[1 + e] = 0.5 * total
-        M1tW = np.asarray(des["M1"].T @ W)
+        M1tW = np.asarray(des.M1.T @ W)
         grad[3] = c * np.sum(np.asarray((M.T @ M1tW.T).T) * K)  # c tr(W M1 K M^T), both terms
         diagW = np.diag(W)
         for gi in range(3):  # group 3 (the gauge) has a fixed noise level
             grad[4 + gi] = 0.5 * noise[gi] * diagW[groups == gi].sum()
         grad[7] = alpha[groups == 1].sum()
-        if des["prior"]:  # the mean enters the residual: d nll = alpha^T d resid
-            grad[3] -= c * alpha @ (des["M1"] @ m_grad)
-            grad[8] = -tension * alpha @ (M @ des["mq"])
+        if des.prior:  # the mean enters the residual: d nll = alpha^T d resid
+            grad[3] -= c * alpha @ (des.M1 @ m_grad)
+            grad[8] = -tension * alpha @ (M @ des.mq)
         return float(nll), grad
 
-    def _fit_structure(self, damping: str) -> dict:
+    def _fit_structure(self, damping: str) -> _StructureFit:
         n_s = self.data_.t.size
         opt_slices = np.unique(np.linspace(0, n_s - 1, min(self.config.n_opt_slices, n_s)).round().astype(int))
-        des = self._design(damping, opt_slices)
-        des["jitter"] = 0.0
-        des["prior"] = self.config.prior_mean == "linear-string"
-        # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
-        des["gauge_var"] = 1e-6 * float(np.var(self.data_.q)) * float(np.var(des["y"][des["groups"] == 1]) + 1e-30)
+        des = self._design(damping, opt_slices, prior=self.config.prior_mean == "linear-string")
         theta0 = self._initial(des)
-        # Jitter relative to the prior data variance at the start, then held fixed so the gradient is exact.
-        probe = self._nll(theta0, {**des, "jitter": 0.0}, with_grad=False)
-        des["jitter"] = self.config.jitter * float(np.mean(np.diag(probe["C"]))) if probe["ok"] else 1e-8
+        # Jitter relative to the prior data variance at the start (probed without jitter), then held fixed
+        # so the gradient is exact.
+        probe = self._nll(theta0, des, with_grad=False)
+        des = dataclasses.replace(
+            des, jitter=self.config.jitter * float(np.mean(np.diag(probe["C"]))) if probe["ok"] else 1e-8)
         lo = theta0 + np.array([-12, -4, -4, -16, -25, -25, -25, -np.inf, -6])
         hi = theta0 + np.array([12, 4, 4, 16, 8, 8, 8, np.inf, 6])
-        if not des["prior"]:
+        if not des.prior:
             lo[8] = hi[8] = theta0[8]
         lo[3], hi[3] = math.log(1e-8), math.log(1e3)
         res = minimize(self._nll, theta0, args=(des,), jac=True, method="L-BFGS-B",
                        bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
         theta = res.x
-        full = self._design(damping, np.arange(n_s))
-        full["jitter"] = des["jitter"]
-        full["gauge_var"] = des["gauge_var"]
-        full["prior"] = des["prior"]
+        full = self._design(damping, np.arange(n_s), prior=des.prior, gauge_var=des.gauge_var, jitter=des.jitter)
         post = self._nll(theta, full, with_grad=False)
         if not post["ok"]:
             raise DataError("GP-dPHS posterior is numerically singular; raise `jitter` or use fewer slices.")
-        return {"nll": float(res.fun), "c": float(np.exp(theta[3])), "theta": theta, "post": post, **full}
+        return _StructureFit(design=full, theta=theta, nll=float(res.fun), post=post)
 
-    def _set_posterior(self, damping: str, fit: dict) -> None:
-        th = fit["theta"]
+    def _set_posterior(self, damping: str, fit: _StructureFit) -> None:
+        th = fit.theta
         self.damping_ = damping
-        self.c_ = float(np.exp(th[3]))
+        self.c_ = fit.c
         self.sigma_f2_ = float(np.exp(th[0]))
         self.lengthscales_ = (float(np.exp(th[1])), float(np.exp(th[2])))
         self.noise_var_ = tuple(float(v) for v in np.exp(th[4:7]))
         self.force_ = float(-th[7])
-        post = fit["post"]
+        post, des = fit.post, fit.design
         self.prior_tension_ = float(post["tension"])
-        self.nll_ = fit["nll"]
-        self.jitter_ = float(fit["jitter"])
+        self.nll_ = fit.nll
+        self.jitter_ = float(des.jitter)
         self._M = post["M"].toarray()
-        self._X = fit["X"]
+        self._X = des.X
         self._y = post["resid"]  # data minus body force and prior mean: what the GP residual explains
-        self._noise_diag = fit["var"] + np.append(self.noise_var_, fit["gauge_var"])[fit["groups"]]
+        self._noise_diag = des.var + np.append(self.noise_var_, des.gauge_var)[des.groups]
         self._L = post["L"]
         beta = (self._M.T @ post["alpha"]).reshape(-1, 2)
         self.mean_ = SEGradientExpansion(centres=self._X.copy(), weights=beta,
