@@ -1,8 +1,9 @@
-"""Exception types of the package.
+"""Exception and warning types of the package.
 
 Every error a user can cause by bad input is one of these, so that the CLI can turn it into a one-line
 message and a non-zero exit code, and API users can catch a precise type. Each subclasses a built-in
-so that ``except ValueError`` keeps working.
+so that ``except ValueError`` keeps working (and each warning ``UserWarning``, so that the usual
+warning filters apply).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ __all__ = [
     "ModelFileError",
     "ConfigError",
     "DataError",
+    "ConvergenceWarning",
 ]
 
 
@@ -44,3 +46,11 @@ class ConfigError(PimlError, ValueError):
 
 class DataError(PimlError, ValueError):
     """The data given cannot support the requested computation (too few frames, all masked, ...)."""
+
+
+class ConvergenceWarning(UserWarning):
+    """An optimiser stopped without converging; the result is its last iterate, not its optimum.
+
+    A warning rather than an error: the last iterate is often usable, and a small iteration limit set
+    on purpose for speed ends this way too. The message names the fit and what to change.
+    """

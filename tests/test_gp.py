@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
 
 from piml_casadi import DataError, ModelFileError
 from piml_casadi import DeflectionField
-from piml_casadi.gp import DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig, load_model, save_model
+from piml_casadi.gp import (ConvergenceWarning, DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig,
+                            load_model, save_model)
 from piml_casadi.gp._se import se_factor, se_prior_derivative_variance
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -23,15 +25,35 @@ def sim():
     return simulate_string(SIM)
 
 
-@pytest.fixture(scope="module")
-def model(sim):
-    """The recovery model: the default configuration (automatic damping selection)."""
-    return GPdPHS(GPdPHSConfig(damping="auto")).fit(sim.field)
+def _fit_recording_warnings(config: GPdPHSConfig, field: DeflectionField) -> tuple[GPdPHS, list]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        model = GPdPHS(config).fit(field)
+    for w in caught:  # the others go back to the usual filters (and pytest's summary)
+        if not issubclass(w.category, ConvergenceWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return model, [w for w in caught if issubclass(w.category, ConvergenceWarning)]
 
 
 @pytest.fixture(scope="module")
-def small_model(sim):
-    return GPdPHS(SMALL).fit(sim.field.select_frames(0, 100))
+def model_fit(sim):
+    """The recovery model: the default configuration (automatic damping selection), with its warnings."""
+    return _fit_recording_warnings(GPdPHSConfig(damping="auto"), sim.field)
+
+
+@pytest.fixture(scope="module")
+def model(model_fit):
+    return model_fit[0]
+
+
+@pytest.fixture(scope="module")
+def small_fit(sim):
+    return _fit_recording_warnings(SMALL, sim.field.select_frames(0, 100))
+
+
+@pytest.fixture(scope="module")
+def small_model(small_fit):
+    return small_fit[0]
 
 
 # ---------------------------------------------------------------------------------------------- SE factor
@@ -238,6 +260,51 @@ def test_the_design_is_frozen_and_holds_its_settings(small_model):
     assert small_model._design("viscous", np.arange(3), prior=False, gauge_var=2.0).gauge_var == 2.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         des.jitter = 1.0  # type: ignore[misc]
+
+
+# ------------------------------------------------------------------------------- optimiser status
+@pytest.mark.parametrize("fit", ["model_fit", "small_fit"])
+def test_the_test_settings_converge_without_warning(fit, request):
+    # The recovery model uses the package defaults; both stop well before max_iter on the simulator.
+    model, caught = request.getfixturevalue(fit)
+    assert not caught, [str(w.message) for w in caught]
+    assert model.optimizer_success_ is True and model.field_gp_.optimizer_success_ is True
+    assert 0 < model.optimizer_iterations_ < model.config.max_iter
+    assert "CONVERGENCE" in model.optimizer_message_
+
+
+def test_a_field_gp_stopped_at_max_iter_warns_and_keeps_the_status(sim):
+    with pytest.warns(ConvergenceWarning) as record:
+        gp = FieldGP(FieldGPConfig(max_iter=1)).fit(sim.field.select_frames(0, 40))
+    assert gp.optimizer_success_ is False and gp.optimizer_iterations_ == 1
+    assert "ITERATIONS REACHED LIMIT" in gp.optimizer_message_
+    (w,) = record
+    text = str(w.message)
+    # which fit, the optimiser's own message, and what to do
+    assert text.startswith("The field GP's hyperparameter fit did not converge in 1 L-BFGS iterations")
+    assert gp.optimizer_message_ in text and "raise `FieldGPConfig.max_iter" in text and "(now 1)" in text
+    assert w.filename == __file__  # reported where fit was called
+
+
+def test_given_field_gp_hyperparameters_run_no_optimiser(field_gp, sim):
+    hyp = {"lengthscales": field_gp.lengthscales_, "sigma_f2": field_gp.sigma_f2_, "noise_var": field_gp.noise_var_}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        gp = FieldGP().fit(sim.field.select_frames(0, 80), hyperparameters=hyp)
+    assert gp.optimizer_success_ is None and gp.optimizer_message_ is None and gp.optimizer_iterations_ is None
+
+
+def test_a_gpdphs_stopped_at_max_iter_warns_for_every_structure(sim, small_model):
+    cfg = dataclasses.replace(SMALL, damping="auto", max_iter=2)
+    with pytest.warns(ConvergenceWarning) as record:  # the given field GP is not refitted: no warning of its own
+        m = GPdPHS(cfg).fit(sim.field.select_frames(0, 100), field_gp=small_model.field_gp_)
+    assert m.optimizer_success_ is False and m.optimizer_iterations_ == 2
+    texts = sorted(str(w.message) for w in record)
+    assert len(texts) == 2 and all("raise `GPdPHSConfig.max_iter` (now 2)" in t for t in texts)
+    rejected = ({"viscous", "structural"} - {m.damping_}).pop()
+    assert any(f"({m.damping_} damping)" in t for t in texts)
+    assert any(f"({rejected} damping, not selected)" in t for t in texts)
+    assert {w.filename for w in record} == {__file__}
 
 
 # ------------------------------------------------------------------------ noise model and derivative data

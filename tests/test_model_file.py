@@ -24,9 +24,12 @@ from piml_casadi.gp._model_file import _design_sizes
 from piml_casadi.sim import StringConfig, simulate_string
 
 # A model of 49 gradient points fits in well under a second; the field GP's options differ from the
-# defaults so that the round trip shows they are stored.
+# defaults so that the round trip shows they are stored. Its 30 L-BFGS iterations stop the GP-dPHS fit
+# short of convergence on purpose (speed; a model file need not hold an optimum), so the
+# ConvergenceWarning that says so is expected here and silenced.
 TINY = GPdPHSConfig(n_slices=6, n_opt_slices=4, n_nodes=8, damping="structural", max_iter=30,
                     field_gp=FieldGPConfig(max_iter=60))
+pytestmark = pytest.mark.filterwarnings("ignore::piml_casadi._errors.ConvergenceWarning")
 
 
 @pytest.fixture(scope="module")
@@ -77,6 +80,8 @@ def test_round_trip_restores_the_model(model, model_path):
         assert getattr(loaded, name) == getattr(model, name), name
     assert loaded.provenance_ == {"source": "string.npz"}
     assert not hasattr(loaded, "field_gp_") and not hasattr(loaded, "data_")  # documented as not stored
+    for name in ("optimizer_success_", "optimizer_message_", "optimizer_iterations_"):
+        assert hasattr(model, name) and not hasattr(loaded, name), name  # likewise
 
 
 def test_the_design_sizes_are_those_of_a_fitted_model(model):

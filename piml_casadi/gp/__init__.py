@@ -1,5 +1,6 @@
 """Gaussian processes of the package: the field GP on s(t, z) and the GP-dPHS on the energy density."""
 
+from .._errors import ConvergenceWarning as ConvergenceWarning
 from ._dphs import DerivativeData as DerivativeData, GPdPHS as GPdPHS, GPdPHSConfig as GPdPHSConfig
 from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
@@ -15,6 +16,7 @@ from ._model_file import (
 )
 
 __all__ = [
+    "ConvergenceWarning",
     "DerivativeData",
     "FieldGP",
     "FieldGPConfig",

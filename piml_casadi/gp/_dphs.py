@@ -52,6 +52,7 @@ from ..field import DeflectionField
 from ..pde import DAMPING_STRUCTURES, StringPDE
 from ._expansion import RandomFourierFunction, SampleDensity, SEGradientExpansion
 from ._field_gp import FieldGP, FieldGPConfig
+from ._optimizer import OptimizerStatus, warn_if_not_converged
 
 __all__ = ["GPdPHS", "GPdPHSConfig", "DerivativeData"]
 
@@ -265,12 +266,15 @@ class _StructureFit:
         Negative log marginal likelihood at the optimum, on the optimisation slices.
     post : dict
         The posterior pieces :meth:`GPdPHS._nll` returns without gradient.
+    status : OptimizerStatus
+        How the optimiser ended.
     """
 
     design: _Design
     theta: np.ndarray
     nll: float
     post: dict
+    status: OptimizerStatus
 
     @property
     def c(self) -> float:
@@ -345,6 +349,14 @@ class GPdPHS:
         Tension ``T`` of the prior mean (0 for ``prior_mean="zero"``).
     nll_ : float
         Negative log marginal likelihood of the selected structure at the optimum.
+    optimizer_success_ : bool
+        Whether L-BFGS converged for the selected structure. When it did not (for any structure fitted)
+        :meth:`fit` warns with :class:`~piml_casadi._errors.ConvergenceWarning`; a stop at ``max_iter`` is a
+        non-convergence too. Not stored in model files.
+    optimizer_message_ : str
+        The optimiser's reason for stopping, for the selected structure. Not stored in model files.
+    optimizer_iterations_ : int
+        L-BFGS iterations run for the selected structure. Not stored in model files.
     jitter_ : float
         Absolute jitter added to the Gram diagonal.
     mean_ : SEGradientExpansion
@@ -364,7 +376,8 @@ class GPdPHS:
     Notes
     -----
     A model read by :func:`~piml_casadi.gp.load_model` has every attribute above but ``field_gp_`` and
-    ``data_``, which need the training field; it predicts, samples and exports exactly as the fitted one.
+    ``data_``, which need the training field, and the ``optimizer_*`` attributes, which describe the fit
+    rather than the model; it predicts, samples and exports exactly as the fitted one.
     """
 
     def __init__(self, config: GPdPHSConfig | None = None) -> None:
@@ -385,11 +398,30 @@ class GPdPHS:
         -------
         GPdPHS
             ``self``.
+
+        Raises
+        ------
+        DataError
+            If the field has too few frames for the configuration, or a covariance matrix is not positive
+            definite.
+
+        Warns
+        -----
+        ConvergenceWarning
+            If L-BFGS did not converge for a damping structure (or for the field GP, when it is fitted
+            here); see ``optimizer_success_``.
         """
         with threadpool_limits(1):  # BLAS threads oversubscribe badly when the other core is busy
-            return self._fit(field, field_gp)
+            statuses = self._fit(field, field_gp)
+        # Every structure fitted is reported: with damping="auto" the rejected one's evidence decided the
+        # choice, so its optimum matters as much as the selected one's.
+        for s, status in statuses.items():
+            chosen = "" if s == self.damping_ else ", not selected"
+            warn_if_not_converged(status, f"The GP-dPHS hyperparameter fit ({s} damping{chosen})",
+                                  "GPdPHSConfig.max_iter", self.config.max_iter, stacklevel=2)
+        return self
 
-    def _fit(self, field: DeflectionField, field_gp: FieldGP | None) -> GPdPHS:
+    def _fit(self, field: DeflectionField, field_gp: FieldGP | None) -> dict[str, OptimizerStatus]:
         cfg = self.config
         if field.n_frames < 2 * cfg.edge_frames + cfg.n_slices // 2 + 2:
             raise DataError(
@@ -415,7 +447,7 @@ class GPdPHS:
         self.evidence_ = {s: {"nll": f.nll, "c": f.c} for s, f in fits.items()}
         best = min(fits, key=lambda s: fits[s].nll)
         self._set_posterior(best, fits[best])
-        return self
+        return {s: f.status for s, f in fits.items()}
 
     def _design(self, damping: str, slices: np.ndarray, *, prior: bool, gauge_var: float | None = None,
                 jitter: float = 0.0) -> _Design:
@@ -564,7 +596,8 @@ class GPdPHS:
         post = self._nll(theta, full, with_grad=False)
         if not post["ok"]:
             raise DataError("GP-dPHS posterior is numerically singular; raise `jitter` or use fewer slices.")
-        return _StructureFit(design=full, theta=theta, nll=float(res.fun), post=post)
+        return _StructureFit(design=full, theta=theta, nll=float(res.fun), post=post,
+                             status=OptimizerStatus.from_result(res))
 
     def _set_posterior(self, damping: str, fit: _StructureFit) -> None:
         th = fit.theta
@@ -578,6 +611,9 @@ class GPdPHS:
         self.prior_tension_ = float(post["tension"])
         self.nll_ = fit.nll
         self.jitter_ = float(des.jitter)
+        self.optimizer_success_ = fit.status.success
+        self.optimizer_message_ = fit.status.message
+        self.optimizer_iterations_ = fit.status.iterations
         self._M = post["M"].toarray()
         self._X = des.X
         self._y = post["resid"]  # data minus body force and prior mean: what the GP residual explains

@@ -31,6 +31,7 @@ from threadpoolctl import threadpool_limits
 
 from .._errors import ConfigError, DataError
 from ..field import DeflectionField
+from ._optimizer import OptimizerStatus, warn_if_not_converged
 from ._se import se_factor, se_prior_derivative_variance
 
 __all__ = ["FieldGP", "FieldGPConfig"]
@@ -87,6 +88,14 @@ class FieldGP:
         Variance of the frame noise [m^2] (see the module notes).
     log_marginal_likelihood_ : float
         Log evidence at the optimum.
+    optimizer_success_ : bool or None
+        Whether L-BFGS converged (None when the hyperparameters were given to :meth:`fit`). When it did
+        not, :meth:`fit` warns with :class:`~piml_casadi._errors.ConvergenceWarning`; a stop at
+        ``max_iter`` is a non-convergence too.
+    optimizer_message_ : str or None
+        The optimiser's reason for stopping (None when the hyperparameters were given).
+    optimizer_iterations_ : int or None
+        L-BFGS iterations run (None when the hyperparameters were given).
     """
 
     def __init__(self, config: FieldGPConfig | None = None) -> None:
@@ -108,11 +117,21 @@ class FieldGP:
         -------
         FieldGP
             ``self``.
+
+        Warns
+        -----
+        ConvergenceWarning
+            If L-BFGS did not converge (see ``optimizer_success_``).
         """
         with threadpool_limits(1):  # see GPdPHS.fit: BLAS threads oversubscribe on busy cores
-            return self._fit(field, hyperparameters)
+            status = self._fit(field, hyperparameters)
+        if status is not None:
+            warn_if_not_converged(status, "The field GP's hyperparameter fit",
+                                  "FieldGPConfig.max_iter (GPdPHSConfig.field_gp in a GP-dPHS)",
+                                  self.config.max_iter, stacklevel=2)
+        return self
 
-    def _fit(self, field: DeflectionField, hyperparameters: dict | None) -> FieldGP:
+    def _fit(self, field: DeflectionField, hyperparameters: dict | None) -> OptimizerStatus | None:
         if field.n_frames < 2:
             raise DataError("The field GP needs at least 2 frames.")
         n_valid = int(field.mask.sum())
@@ -148,13 +167,18 @@ class FieldGP:
             res = minimize(self._nll, np.clip(theta0, lo, hi), method="L-BFGS-B",
                            bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
             theta = res.x
+            status = OptimizerStatus.from_result(res)
         else:
             lt, lz = hyperparameters["lengthscales"]
             theta = np.log([lt, lz, hyperparameters["sigma_f2"], hyperparameters["noise_var"],
                             max(float(hyperparameters.get("frame_noise_var", 0.0)), 1e-300)])
+            status = None
         self._condition(theta)
         self.log_marginal_likelihood_ = -float(self._nll(theta))
-        return self
+        self.optimizer_success_ = None if status is None else status.success
+        self.optimizer_message_ = None if status is None else status.message
+        self.optimizer_iterations_ = None if status is None else status.iterations
+        return status
 
     def _initial_theta(self, field: DeflectionField, var_y: float) -> np.ndarray:
         # Dominant temporal frequency from the spectrum of the frame-mean-removed data: an SE length

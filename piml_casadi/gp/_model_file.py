@@ -78,7 +78,9 @@ def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict 
     sparse triplets, the data and noise, the hyperparameters, damping, ``c``, body force, the full
     configuration (the field GP's options included) and ``provenance``. The Cholesky factor is rebuilt
     on load (deterministically), which keeps the file small. Not stored: ``field_gp_`` and ``data_``,
-    which need the training field (``provenance`` is where to name it).
+    which need the training field (``provenance`` is where to name it), and the optimiser's status
+    (``optimizer_success_``, ``optimizer_message_``, ``optimizer_iterations_``), which describes how the
+    model was fitted, not the model.
     """
     model._check_fitted()
     meta = {
