@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from piml_casadi import DataError, ModelFileError
+from piml_casadi import ConfigError, DataError, ModelFileError
 from piml_casadi import DeflectionField
 from piml_casadi.gp import (ConvergenceWarning, DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig,
                             load_model, save_model)
@@ -305,6 +305,58 @@ def test_a_gpdphs_stopped_at_max_iter_warns_for_every_structure(sim, small_model
     assert any(f"({m.damping_} damping)" in t for t in texts)
     assert any(f"({rejected} damping, not selected)" in t for t in texts)
     assert {w.filename for w in record} == {__file__}
+
+
+# ------------------------------------------------------------------------- failed factorisations
+def _masked_string_field() -> DeflectionField:
+    """40 frames at 226 fps of a string mode, one entry masked so that the field GP takes its dense path."""
+    t = np.arange(40) / 226.0
+    z = np.linspace(0.0, 0.4, 10)
+    s = 0.01 * np.sin(np.pi * z / 0.4)[None, :] * np.cos(2 * np.pi * 4.0 * t)[:, None]
+    mask = np.ones(s.shape, dtype=bool)
+    mask[3, 4] = False
+    return DeflectionField(t=t, z=z, s=s, mask=mask)
+
+
+def test_a_kernel_matrix_that_is_not_positive_definite_is_a_data_error():
+    # Frames 4.4 ms apart under a 50 ms time length scale are nearly copies of each other: with a noise
+    # of 1e-10 m (variance 1e-20 m^2) the Gram matrix's smallest eigenvalues are far below its largest
+    # times the machine epsilon, and LAPACK's Cholesky meets a negative pivot. 1e-14 m^2 still factorises.
+    hyp = {"lengthscales": (0.05, 0.2), "sigma_f2": 1e-4, "noise_var": 1e-20}
+    with pytest.raises(DataError, match="not positive definite") as err:
+        FieldGP().fit(_masked_string_field(), hyperparameters=hyp)
+    text = str(err.value)
+    assert "399 valid observations" in text and "noise_var = 1e-20 m^2" in text and "frame_noise_var = 0 m^2" in text
+    assert "mask repeated frames" in text and "\n" not in text  # the CLI prints it as one line
+    FieldGP().fit(_masked_string_field(), hyperparameters={**hyp, "noise_var": 1e-14})
+
+
+def test_a_failed_eigendecomposition_is_a_data_error(sim, monkeypatch):
+    # Finite symmetric factors always decompose, so no real input reaches this branch; the failure is
+    # injected to check that it leaves as a DataError naming the hyperparameters.
+    f = sim.field.select_frames(0, 40)
+    hyp = {"lengthscales": (0.05, 0.2), "sigma_f2": 1e-4, "noise_var": 1e-6}
+
+    def fail(*args, **kwargs):
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+    monkeypatch.setattr(np.linalg, "eigh", fail)
+    with pytest.raises(DataError, match=r"cannot be decomposed \(Eigenvalues did not converge\) for l_t = 0.05 s"):
+        FieldGP().fit(f, hyperparameters=hyp)
+
+
+@pytest.mark.parametrize("change,match", [
+    ({"noise_var": 0.0}, "`noise_var` must be a finite number > 0; got 0.0"),
+    ({"lengthscales": (-0.05, 0.2)}, "`lengthscales[0]` must be a finite number > 0"),
+    ({"sigma_f2": float("nan")}, "`sigma_f2` must be a finite number > 0; got nan"),
+    ({"frame_noise_var": -1e-6}, "`frame_noise_var` must be a finite number >= 0"),
+    ({"lengthscales": (0.05,)}, "must hold `lengthscales` (two numbers)"),
+])
+def test_given_field_gp_hyperparameters_are_checked(change, match, sim):
+    hyp = {"lengthscales": (0.05, 0.2), "sigma_f2": 1e-4, "noise_var": 1e-6, **change}
+    with pytest.raises(ConfigError) as err:
+        FieldGP().fit(sim.field.select_frames(0, 40), hyperparameters=hyp)
+    assert match in str(err.value)
 
 
 # ------------------------------------------------------------------------ noise model and derivative data

@@ -23,6 +23,7 @@ With masked entries the exact dense path (Cholesky on the valid entries) is used
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,26 @@ class FieldGPConfig:
             raise ConfigError(f"`max_dense` must be >= 10; got {self.max_dense}.")
         if not (0 < self.min_noise_ratio < 1):
             raise ConfigError(f"`min_noise_ratio` must be in (0, 1); got {self.min_noise_ratio}.")
+
+
+def _given_theta(hyperparameters: dict) -> np.ndarray:
+    """``log`` of given hyperparameters (see :meth:`FieldGP.fit`), each checked: a logarithm of zero or of a
+    negative value would carry NaN into every kernel matrix."""
+    try:
+        lt, lz = hyperparameters["lengthscales"]
+        values = {"lengthscales[0]": lt, "lengthscales[1]": lz, "sigma_f2": hyperparameters["sigma_f2"],
+                  "noise_var": hyperparameters["noise_var"]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"`hyperparameters` must hold `lengthscales` (two numbers), `sigma_f2` and "
+                          f"`noise_var`; {type(exc).__name__}: {exc}.") from None
+    frame = hyperparameters.get("frame_noise_var", 0.0)
+    for name, v in {**values, "frame_noise_var": frame}.items():
+        ok = isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or v < 0 or (v == 0 and name != "frame_noise_var"):
+            bound = ">= 0" if name == "frame_noise_var" else "> 0"
+            raise ConfigError(f"The given hyperparameter `{name}` must be a finite number {bound}; got {v!r}.")
+    return np.log([float(lt), float(lz), float(values["sigma_f2"]), float(values["noise_var"]),
+                   max(float(frame), 1e-300)])
 
 
 class FieldGP:
@@ -118,6 +139,14 @@ class FieldGP:
         FieldGP
             ``self``.
 
+        Raises
+        ------
+        ConfigError
+            If a given hyperparameter is not a positive finite number.
+        DataError
+            If the field has too few valid observations, or the kernel matrix of the observations is not
+            positive definite for the hyperparameters.
+
         Warns
         -----
         ConvergenceWarning
@@ -169,9 +198,7 @@ class FieldGP:
             theta = res.x
             status = OptimizerStatus.from_result(res)
         else:
-            lt, lz = hyperparameters["lengthscales"]
-            theta = np.log([lt, lz, hyperparameters["sigma_f2"], hyperparameters["noise_var"],
-                            max(float(hyperparameters.get("frame_noise_var", 0.0)), 1e-300)])
+            theta = _given_theta(hyperparameters)
             status = None
         self._condition(theta)
         self.log_marginal_likelihood_ = -float(self._nll(theta))
@@ -196,7 +223,11 @@ class FieldGP:
         return float(lt), float(lz), float(sf2), float(sn2), float(sw2)
 
     def _kron_spectrum(self, lt: float, lz: float, sf2: float, sn2: float, sw2: float):
-        """Eigenvectors of both factors and the eigenvalues ``D`` of the Gram matrix (complete grid)."""
+        """Eigenvectors of both factors and the eigenvalues ``D`` of the Gram matrix (complete grid).
+
+        Raises numpy's ``LinAlgError`` if an eigendecomposition fails; the callers turn it into what
+        suits them (a rejected step in the optimisation, a :class:`DataError` in :meth:`_condition`).
+        """
         lam_t, Qt = np.linalg.eigh(sf2 * se_factor(self._t, self._t, lt))
         lam_z, Qz = np.linalg.eigh(se_factor(self._z, self._z, lz))
         D = (np.clip(lam_t, 0, None) + sw2)[:, None] * np.clip(lam_z, 0, None)[None, :] + sn2
@@ -205,7 +236,10 @@ class FieldGP:
     def _nll(self, theta: np.ndarray) -> float:
         hyp = self._factors(theta)
         if self.complete_:
-            Qt, Qz, D = self._kron_spectrum(*hyp)
+            try:
+                Qt, Qz, D = self._kron_spectrum(*hyp)
+            except np.linalg.LinAlgError:
+                return 1e25  # as for a failed Cholesky below: L-BFGS backs off the step
             Yt = Qt.T @ self._y @ Qz
             return float(0.5 * np.sum(Yt**2 / D) + 0.5 * np.sum(np.log(D)) + 0.5 * D.size * np.log(2 * np.pi))
         K, yv = self._dense_gram(*hyp)
@@ -235,13 +269,37 @@ class FieldGP:
         self.noise_var_ = sn2
         self.frame_noise_var_ = sw2
         if self.complete_:
-            Qt, Qz, D = self._kron_spectrum(*hyp)
+            try:
+                Qt, Qz, D = self._kron_spectrum(*hyp)
+            except np.linalg.LinAlgError as exc:
+                # Both factors are symmetric and finite for finite hyperparameters, so this is overflow
+                # (a huge sigma_f2, say) rather than a property of the data.
+                raise self._failed(hyp, f"cannot be decomposed ({exc})",
+                                   "give hyperparameters of the data's scale") from None
             self._Qt, self._Qz, self._W = Qt, Qz, 1.0 / D
             self._alpha = Qt @ ((Qt.T @ self._y @ Qz) * self._W) @ Qz.T  # (nt, nz)
         else:
             K, yv = self._dense_gram(*hyp)
-            self._L = np.linalg.cholesky(K)
+            try:
+                self._L = np.linalg.cholesky(K)
+            except np.linalg.LinAlgError:
+                raise self._failed(
+                    hyp, "is not positive definite (its Cholesky factorisation failed)",
+                    "the observations are nearly copies of each other at these length scales (repeated or "
+                    "duplicate frames, frames much closer than l_t) and the noise is too small to tell them "
+                    "apart: mask repeated frames, or raise the noise floor (`noise_var` when the "
+                    "hyperparameters are given, `FieldGPConfig.min_noise_ratio` when they are learned)") from None
             self._alpha_v = np.linalg.solve(self._L.T, np.linalg.solve(self._L, yv))
+
+    def _failed(self, hyp: tuple[float, float, float, float, float], problem: str, advice: str) -> DataError:
+        """The error of a kernel matrix the linear algebra cannot factorise, naming the hyperparameters."""
+        lt, lz, sf2, sn2, sw2 = hyp
+        sw2 = sw2 if sw2 > 1e-200 else 0.0  # the 1e-300 floor stands for "no frame noise"
+        return DataError(
+            f"The field GP's kernel matrix of the {int(self._mask.sum())} valid observations {problem} for "
+            f"l_t = {lt:.3g} s, l_z = {lz:.3g} m, sigma_f2 = {sf2:.3g} m^2, noise_var = {sn2:.3g} m^2, "
+            f"frame_noise_var = {sw2:.3g} m^2; {advice}."
+        )
 
     # ------------------------------------------------------------------ prediction
     def _check_fitted(self) -> None:
