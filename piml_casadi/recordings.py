@@ -31,6 +31,7 @@ from scipy.interpolate import PchipInterpolator
 from scipy.optimize import least_squares
 
 from ._errors import ConfigError, RecordingError
+from ._validate import check_fraction, check_int, check_positive
 from .field import DeflectionField
 
 __all__ = ["TrackedPoints", "read_points", "import_points", "DEFAULT_FPS", "DEFAULT_LENGTH_M"]
@@ -183,16 +184,12 @@ _MAX_FIELD_ENTRIES = 2**27
 
 
 def _check_options(n_points: int, fps: float, length_m: float, min_points: int, max_gap: float, ends: str) -> None:
-    if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 3:
-        raise ConfigError(f"`n_points` must be an integer >= 3 (both ends and one inside); got {n_points!r}.")
-    if not (np.isfinite(fps) and fps > 0):
-        raise ConfigError(f"`fps` must be a positive frame rate; got {fps!r}.")
-    if not (np.isfinite(length_m) and length_m > 0):
-        raise ConfigError(f"`length_m` must be a positive length in metres; got {length_m!r}.")
+    check_int(n_points, "n_points", minimum=3, reason="(both ends and one inside)")
+    check_positive(fps, "fps", unit="frames per second")
+    check_positive(length_m, "length_m", unit="metres")
     if min_points < 2:
         raise ConfigError(f"`min_points` must be >= 2; got {min_points!r}.")
-    if not (0 < max_gap <= 1):
-        raise ConfigError(f"`max_gap` must be a fraction of the length in (0, 1]; got {max_gap!r}.")
+    check_fraction(max_gap, "max_gap", closed="high")
     if ends not in ("recording", "frame", "fit"):
         raise ConfigError(f"`ends` must be 'recording', 'frame' or 'fit'; got {ends!r}.")
 

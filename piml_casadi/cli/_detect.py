@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from .._errors import ConfigError, DataError
+from .._errors import DataError
 from .._io import check_output
+from .._validate import check_int
 from ..conformal import MonitorConfig, MonitorResult
 from ..field import DeflectionField
 from ..plots import save_figure
@@ -117,8 +118,8 @@ def run(args: argparse.Namespace) -> CommandResult:
     from ..nominal import load_monitor, load_nominal
 
     cfg = MonitorConfig(delta=args.delta, switch_delta=args.switch_delta, run_length=args.run_length)
-    if args.points is not None and args.points < 3:
-        raise ConfigError(f"`--points` must be at least 3; got {args.points}.")
+    if args.points is not None:
+        check_int(args.points, "--points", minimum=3)
     if args.plot is not None:
         check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     frames = parse_frames(args.frames)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import numpy as np
 
 from .._errors import ConfigError
 from .._io import check_output
+from .._validate import check_fraction, check_int, check_positive
 from ..evaluate import DEFAULT_METHODS, METHODS, evaluate
 from ..field import DeflectionField
 from ..forecast import ForecastConfig, forecast_model
@@ -47,8 +47,8 @@ def _read(args: argparse.Namespace) -> DeflectionField:
     A field is never resampled along z: spline values between its points would enter the fits as if
     they were observations.
     """
-    if args.points is not None and args.points < 3:
-        raise ConfigError(f"`--points` must be >= 3; got {args.points}.")
+    if args.points is not None:
+        check_int(args.points, "--points", minimum=3)
     n_points = DEFAULT_POINTS if args.points is None else args.points
     field = load_input(args.input, parse_frames(args.frames), n_points, mask_repeated=not args.keep_repeated,
                        ends=args.ends)
@@ -59,16 +59,6 @@ def _read(args: argparse.Namespace) -> DeflectionField:
             f"{args.points}`."
         )
     return field
-
-
-def _check_seed(seed: int) -> None:
-    if seed < 0:
-        raise ConfigError(f"`--seed` must be a non-negative integer; got {seed}.")
-
-
-def _check_positive(value: float, option: str, unit: str) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"`{option}` must be a finite positive number of {unit}; got {value}.")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -119,13 +109,10 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise ConfigError(f"`--methods` must be a comma-separated subset of {','.join(METHODS)}; got {args.methods!r}.")
-    if not (0.0 < args.train_frac < 1.0):
-        raise ConfigError(f"`--train-frac` must be in (0, 1); got {args.train_frac}.")
-    if args.slices < 4:
-        raise ConfigError(f"`--slices` must be >= 4; got {args.slices}.")
-    if args.samples < 2:
-        raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
-    _check_seed(args.seed)
+    check_fraction(args.train_frac, "--train-frac")
+    check_int(args.slices, "--slices", minimum=4)
+    check_int(args.samples, "--samples", minimum=2)
+    check_int(args.seed, "--seed", minimum=0)
     if args.plot:
         check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     field = _read(args)
@@ -163,12 +150,11 @@ def run_fit(args: argparse.Namespace) -> CommandResult:
 
 
 def run_predict(args: argparse.Namespace) -> CommandResult:
-    _check_positive(args.horizon, "--horizon", "seconds")
+    check_positive(args.horizon, "--horizon", unit="seconds")
     if args.fps is not None:
-        _check_positive(args.fps, "--fps", "frames per second")
-    if args.samples < 2:
-        raise ConfigError(f"`--samples` must be >= 2; got {args.samples}.")
-    _check_seed(args.seed)
+        check_positive(args.fps, "--fps", unit="frames per second")
+    check_int(args.samples, "--samples", minimum=2)
+    check_int(args.seed, "--seed", minimum=0)
     out = check_output(args.output, inputs=[args.model, args.history], suffixes=(".npz",))
     model = load_model(args.model)
     history = DeflectionField.load(args.history)

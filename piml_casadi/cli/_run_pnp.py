@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from .._errors import ConfigError
 from .._io import check_output
+from .._validate import check_int
 from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
 from ..plots import save_figure
 from ._common import CommandResult, add_json_flag, load_input, parse_frames
@@ -117,10 +117,8 @@ def run(args: argparse.Namespace) -> CommandResult:
     """Run ``run-pnp``."""
     from ..forecast import ForecastConfig
 
-    if args.points < 3:
-        raise ConfigError(f"`--points` must be at least 3; got {args.points}.")
-    if args.samples < 2:
-        raise ConfigError(f"`--samples` must be at least 2 (for a standard deviation); got {args.samples}.")
+    check_int(args.points, "--points", minimum=3)
+    check_int(args.samples, "--samples", minimum=2, reason="(for a standard deviation)")
     if args.plot is not None:
         check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     cfg = PnPConfig(

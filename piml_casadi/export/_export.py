@@ -46,6 +46,7 @@ from scipy.linalg import solve_triangular
 
 from .._errors import ConfigError
 from .._io import check_parent
+from .._validate import check_fraction, check_int, check_positive
 from ..gp import GPdPHS
 from ..pde import StringPDE
 from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
@@ -74,7 +75,7 @@ class ExportConfig:
     samples : int
         Number K of pathwise sample densities in the forecast ensemble (>= 2, so that a std exists).
     seed : int
-        Seed of the sample draw (the ensemble is fixed at export time).
+        Seed of the sample draw (non-negative; the ensemble is fixed at export time).
     sample_form : {"chebyshev", "exact"}
         Compact polynomial samples (default; fast, approximation measured) or the exact closed-form
         samples (slow: for checks).
@@ -110,27 +111,19 @@ class ExportConfig:
     angle: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "grid", "samples", "seed", "cheb_max_degree"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise ConfigError(f"`{name}` must be an integer; got {v!r}.")
-            object.__setattr__(self, name, int(v))
-        if self.horizon < 1:
-            raise ConfigError(f"`horizon` must be >= 1 step; got {self.horizon}.")
-        if self.grid < 3:
-            raise ConfigError(f"`grid` must be >= 3 nodes (two fixed ends and an interior node); got {self.grid}.")
-        if self.samples < 2:
-            raise ConfigError(f"`samples` must be >= 2 (an ensemble std needs two members); got {self.samples}.")
-        if isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float, np.integer, np.floating))
-                                             and math.isfinite(self.dt) and self.dt > 0):
-            raise ConfigError(f"`dt` must be a positive number of seconds; got {self.dt!r}.")
-        object.__setattr__(self, "dt", float(self.dt))
+        for name, minimum, maximum, reason in (
+            ("horizon", 1, None, ""),
+            ("grid", 3, None, "(two fixed ends and an interior node)"),
+            ("samples", 2, None, "(an ensemble std needs two members)"),
+            ("seed", 0, None, ""),
+            ("cheb_max_degree", 2, 30, ""),
+        ):
+            value = check_int(getattr(self, name), name, minimum=minimum, maximum=maximum, reason=reason)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "dt", check_positive(self.dt, "dt", unit="seconds"))
         if self.sample_form not in ("chebyshev", "exact"):
             raise ConfigError(f"`sample_form` must be 'chebyshev' or 'exact'; got {self.sample_form!r}.")
-        if not 2 <= self.cheb_max_degree <= 30:
-            raise ConfigError(f"`cheb_max_degree` must be in [2, 30]; got {self.cheb_max_degree}.")
-        if not (0 < self.cheb_tol < 1):
-            raise ConfigError(f"`cheb_tol` must be in (0, 1); got {self.cheb_tol}.")
+        check_fraction(self.cheb_tol, "cheb_tol")
         if not (0 <= self.region_margin <= 10):
             raise ConfigError(f"`region_margin` must be in [0, 10]; got {self.region_margin}.")
         anchor = tuple(float(a) for a in self.anchor)

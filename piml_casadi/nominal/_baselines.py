@@ -21,9 +21,10 @@ import numpy as np
 import torch
 
 from .._errors import ConfigError, DataError
+from .._validate import check_fraction, check_int
 from ..conformal import sliding_windows
 from ..field import DeflectionField
-from ._model import NominalLSTM, _check_int
+from ._model import NominalLSTM
 from ._shipped import load_nominal
 
 __all__ = ["NominalLSTMForecaster", "RetrainConfig", "RetrainedLSTMForecaster", "BASELINES", "make_baseline"]
@@ -110,11 +111,10 @@ class RetrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check_int("epochs", self.epochs, 1)
-        _check_int("batch_size", self.batch_size, 1)
-        _check_int("seed", self.seed, 0)
-        if not (isinstance(self.learning_rate, (int, float)) and 0 < self.learning_rate < 1):
-            raise ConfigError(f"`learning_rate` must be in (0, 1); got {self.learning_rate!r}.")
+        check_int(self.epochs, "epochs", minimum=1)
+        check_int(self.batch_size, "batch_size", minimum=1)
+        check_int(self.seed, "seed", minimum=0)
+        check_fraction(self.learning_rate, "learning_rate")
 
 
 class RetrainedLSTMForecaster(NominalLSTMForecaster):

@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import math
 import os
 import reprlib
 from dataclasses import asdict, dataclass, fields
@@ -37,6 +36,7 @@ from scipy.interpolate import CubicSpline
 
 from .._errors import ConfigError, DataError, ModelFileError
 from .._io import atomic_write_bytes, atomic_write_text
+from .._validate import check_int, check_positive
 from ..field import DeflectionField
 
 __all__ = ["LSTMConfig", "NominalLSTM", "FORMAT_NAME", "FORMAT_VERSION", "MODEL_DIR_ENV", "sha256_file"]
@@ -80,11 +80,6 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ConfigError(f"`{name}` must be an integer >= {minimum}; got {value!r}.")
-
-
 @dataclass(frozen=True, kw_only=True)
 class LSTMConfig:
     """Architecture of the nominal LSTM.
@@ -110,11 +105,11 @@ class LSTMConfig:
     layers: int = 1
 
     def __post_init__(self) -> None:
-        _check_int("n_points", self.n_points, 3)
-        _check_int("n_history", self.n_history, 1)
-        _check_int("n_horizon", self.n_horizon, 1)
-        _check_int("hidden", self.hidden, 1)
-        _check_int("layers", self.layers, 1)
+        check_int(self.n_points, "n_points", minimum=3)
+        check_int(self.n_history, "n_history", minimum=1)
+        check_int(self.n_horizon, "n_horizon", minimum=1)
+        check_int(self.hidden, "hidden", minimum=1)
+        check_int(self.layers, "layers", minimum=1)
 
 
 class _Net(torch.nn.Module):
@@ -164,9 +159,7 @@ class NominalLSTM:
         meta: dict[str, Any] | None = None,
     ) -> None:
         self.config = config or LSTMConfig()
-        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
-            raise ConfigError(f"`scale` must be a positive finite number; got {scale!r}.")
-        self.scale = float(scale)
+        self.scale = check_positive(scale, "scale")
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
             self.net = _Net(self.config).to(torch.float32)
@@ -259,7 +252,7 @@ class NominalLSTM:
         DataError
             If the field has fewer than ``n_history`` frames, masked entries in them, or < 3 points.
         """
-        _check_int("n_steps", n_steps, 1)
+        check_int(n_steps, "n_steps", minimum=1)
         frames = self.prepare(field)
         if frames.shape[0] < self.n_history:
             raise DataError(

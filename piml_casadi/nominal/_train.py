@@ -26,9 +26,10 @@ from tqdm.auto import tqdm
 
 from .._errors import ConfigError, DataError
 from .._io import atomic_write_with
+from .._validate import check_fraction, check_int
 from ..conformal import SwitchCalibration, calibration_scores, sliding_windows, window_scores
 from ..field import DeflectionField
-from ._model import FORMAT_NAME, LSTMConfig, NominalLSTM, _check_int, sha256_file
+from ._model import FORMAT_NAME, LSTMConfig, NominalLSTM, sha256_file
 
 __all__ = ["TrainConfig", "TrainResult", "train_nominal", "stack_frames", "heldout_error", "CALIBRATION_SUFFIX"]
 
@@ -80,16 +81,15 @@ class TrainConfig:
     stick: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _check_int("n_trajectories", self.n_trajectories, 1)
-        _check_int("n_validation", self.n_validation, 1)
-        _check_int("n_calibration", self.n_calibration, 1)
-        _check_int("n_test", self.n_test, 1)
-        _check_int("epochs", self.epochs, 1)
-        _check_int("batch_size", self.batch_size, 1)
-        _check_int("seed", self.seed, 0)
-        _check_int("threads", self.threads, 1)
-        if not (isinstance(self.learning_rate, (int, float)) and 0 < self.learning_rate < 1):
-            raise ConfigError(f"`learning_rate` must be in (0, 1); got {self.learning_rate!r}.")
+        check_int(self.n_trajectories, "n_trajectories", minimum=1)
+        check_int(self.n_validation, "n_validation", minimum=1)
+        check_int(self.n_calibration, "n_calibration", minimum=1)
+        check_int(self.n_test, "n_test", minimum=1)
+        check_int(self.epochs, "epochs", minimum=1)
+        check_int(self.batch_size, "batch_size", minimum=1)
+        check_int(self.seed, "seed", minimum=0)
+        check_int(self.threads, "threads", minimum=1)
+        check_fraction(self.learning_rate, "learning_rate")
         if not isinstance(self.lstm, LSTMConfig):
             raise ConfigError("`lstm` must be an LSTMConfig.")
         if "seed" in self.stick or "n_points" in self.stick:

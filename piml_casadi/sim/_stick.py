@@ -31,7 +31,8 @@ import numpy as np
 
 from .._errors import ConfigError
 from ..field import DeflectionField
-from ._string import DEFAULT_LENGTH, _check_int, _check_nonneg, _check_positive, _normalise, _real
+from .._validate import check_int, check_nonnegative, check_number, check_positive
+from ._string import DEFAULT_LENGTH, _normalise
 
 __all__ = ["StickConfig", "simulate_stick", "stick_dataset", "stick_angles"]
 
@@ -87,18 +88,18 @@ class StickConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _normalise(self, "n_points", _check_int("n_points", self.n_points, 2))
+        _normalise(self, "n_points", check_int(self.n_points, "n_points", minimum=2))
         for name in ("fps", "duration", "length", "gravity"):
-            _normalise(self, name, _check_positive(name, getattr(self, name)))
+            _normalise(self, name, check_positive(getattr(self, name), name))
         if self.pendulum_length is None:
             _normalise(self, "pendulum_length", 2.0 * self.length / 3.0)
-        _normalise(self, "pendulum_length", _check_positive("pendulum_length", self.pendulum_length))
-        _normalise(self, "max_angle", _real("max_angle", self.max_angle, low=0.0, high=math.pi / 2))
+        _normalise(self, "pendulum_length", check_positive(self.pendulum_length, "pendulum_length"))
+        _normalise(self, "max_angle", check_number(self.max_angle, "max_angle", low=0.0, high=math.pi / 2))
         _normalise(
-            self, "angular_velocity_noise", _check_nonneg("angular_velocity_noise", self.angular_velocity_noise)
+            self, "angular_velocity_noise", check_nonnegative(self.angular_velocity_noise, "angular_velocity_noise")
         )
-        _normalise(self, "substeps", _check_int("substeps", self.substeps, 1))
-        _normalise(self, "seed", _check_int("seed", self.seed, 0))
+        _normalise(self, "substeps", check_int(self.substeps, "substeps", minimum=1))
+        _normalise(self, "seed", check_int(self.seed, "seed", minimum=0))
 
     @property
     def n_frames(self) -> int:
@@ -226,8 +227,8 @@ def stick_dataset(*, n_trajectories: int, seed: int = 0, **config_overrides: obj
     ConfigError
         On a bad count, seed or override.
     """
-    _check_int("n_trajectories", n_trajectories, 1)
-    _check_int("seed", seed, 0)
+    check_int(n_trajectories, "n_trajectories", minimum=1)
+    check_int(seed, "seed", minimum=0)
     base = _resolve(None, config_overrides)
     children = np.random.SeedSequence(seed).spawn(n_trajectories)
     # 53-bit seeds stay exact in any JSON reader.

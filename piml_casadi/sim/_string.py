@@ -15,7 +15,6 @@ Gaussian noise. Because the density is known, a learned Hamiltonian can be compa
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -23,6 +22,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from .._errors import ConfigError, DataError
+from .._validate import check_fraction, check_int, check_nonnegative, check_number, check_positive
 from ..field import DeflectionField
 from ..pde import DAMPING_STRUCTURES, StringPDE
 
@@ -47,46 +47,6 @@ DEFAULT_TENSION = (2.0 * DEFAULT_LENGTH * 4.0) ** 2
 #: orthogonal mode of the recordings (frames 102 onwards, 20 points) decays with a Hilbert-envelope
 #: half-life of 0.95 s (rightdown) and 1.22 s (leftdown).
 DEFAULT_HALF_LIFE = 1.1
-
-
-def _real(
-    name: str,
-    value: object,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    closed: str = "",
-) -> float:
-    """``value`` as a float after checking it is a finite real number in the range (bounds open unless
-    ``closed`` holds "low"/"high"); raise ConfigError naming ``name`` otherwise."""
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(float(value))
-    if ok and low is not None:
-        ok = float(value) >= low if "low" in closed else float(value) > low
-    if ok and high is not None:
-        ok = float(value) <= high if "high" in closed else float(value) < high
-    if not ok:
-        if low is not None and high is not None:
-            rng = f"in {'[' if 'low' in closed else '('}{low:g}, {high:g}{']' if 'high' in closed else ')'}"
-        elif low is not None:
-            rng = f"{'>=' if 'low' in closed else '>'} {low:g}"
-        else:
-            rng = "finite"
-        raise ConfigError(f"`{name}` must be a finite number {rng}; got {value!r}.")
-    return float(value)
-
-
-def _check_positive(name: str, value: object) -> float:
-    return _real(name, value, low=0.0)
-
-
-def _check_nonneg(name: str, value: object) -> float:
-    return _real(name, value, low=0.0, closed="low")
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ConfigError(f"`{name}` must be an integer >= {minimum}; got {value!r}.")
-    return int(value)
 
 
 def _normalise(obj: object, name: str, value: object) -> None:
@@ -117,8 +77,8 @@ def default_damping(damping: str, *, length: float = DEFAULT_LENGTH, half_life: 
     """
     if damping not in DAMPING_STRUCTURES:
         raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {damping!r}.")
-    _check_positive("length", length)
-    _check_positive("half_life", half_life)
+    check_positive(length, "length")
+    check_positive(half_life, "half_life")
     gamma = math.log(2.0) / half_life
     if damping == "viscous":
         return 2.0 * gamma
@@ -148,8 +108,8 @@ class StringDensity:
     stiffening: float = 0.0
 
     def __post_init__(self) -> None:
-        _normalise(self, "tension", _check_positive("tension", self.tension))
-        _normalise(self, "stiffening", _check_nonneg("stiffening", self.stiffening))
+        _normalise(self, "tension", check_positive(self.tension, "tension"))
+        _normalise(self, "stiffening", check_nonnegative(self.stiffening, "stiffening"))
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Energy density at each ``(p, q)`` (broadcasting numpy arrays)."""
@@ -246,32 +206,34 @@ class StringConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _normalise(self, "n_points", _check_int("n_points", self.n_points, 3))
-        _normalise(self, "fine_points", _check_int("fine_points", self.fine_points, 5))
+        _normalise(self, "n_points", check_int(self.n_points, "n_points", minimum=3))
+        _normalise(self, "fine_points", check_int(self.fine_points, "fine_points", minimum=5))
         if self.fine_points < self.n_points:
             raise ConfigError(
                 f"`fine_points` ({self.fine_points}) must be >= `n_points` ({self.n_points}): the fine grid "
                 "must resolve at least the observed points."
             )
         for name in ("fps", "duration", "length", "tension"):
-            _normalise(self, name, _check_positive(name, getattr(self, name)))
-        _normalise(self, "stiffening", _check_nonneg("stiffening", self.stiffening))
+            _normalise(self, name, check_positive(getattr(self, name), name))
+        _normalise(self, "stiffening", check_nonnegative(self.stiffening, "stiffening"))
         if self.damping not in DAMPING_STRUCTURES:
             raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {self.damping!r}.")
         if self.c is None:
             _normalise(self, "c", default_damping(self.damping, length=self.length))
-        _normalise(self, "c", _check_nonneg("c", self.c))
-        _normalise(self, "pluck_at", _real("pluck_at", self.pluck_at, low=0.0, high=1.0))
-        _normalise(self, "amplitude", _real("amplitude", self.amplitude))
+        _normalise(self, "c", check_nonnegative(self.c, "c"))
+        _normalise(self, "pluck_at", check_fraction(self.pluck_at, "pluck_at"))
+        _normalise(self, "amplitude", check_number(self.amplitude, "amplitude"))
         if abs(self.amplitude) > self.length:
             raise ConfigError(
                 f"`amplitude` ({self.amplitude} m) must not exceed the length ({self.length} m) in magnitude."
             )
-        _normalise(self, "pluck_width", _real("pluck_width", self.pluck_width, low=0.0, high=0.25, closed="lowhigh"))
-        _normalise(self, "noise_std", _check_nonneg("noise_std", self.noise_std))
+        _normalise(
+            self, "pluck_width", check_number(self.pluck_width, "pluck_width", low=0.0, high=0.25, closed="lowhigh")
+        )
+        _normalise(self, "noise_std", check_nonnegative(self.noise_std, "noise_std"))
         for name in ("rtol", "atol"):
-            _normalise(self, name, _real(name, getattr(self, name), low=0.0, high=1.0))
-        _normalise(self, "seed", _check_int("seed", self.seed, 0))
+            _normalise(self, name, check_fraction(getattr(self, name), name))
+        _normalise(self, "seed", check_int(self.seed, "seed", minimum=0))
 
     @property
     def density(self) -> StringDensity:

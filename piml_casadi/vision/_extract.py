@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from .._errors import ConfigError, DataError, RecordingError
 from .._io import check_output
+from .._validate import check_int, check_positive
 from ..field import DeflectionField
 from ._centreline import (
     Chord,
@@ -43,13 +44,6 @@ from ._smooth import SmoothingResult, smooth_field
 from ._video import VIDEO_SUFFIXES, FrameReader, VideoWriter, probe_video
 
 __all__ = ["ExtractConfig", "ExtractionResult", "CentrelineTracker", "extract_video", "extract_frames"]
-
-
-def _pos_or_none(name: str, value: float | None) -> None:
-    if value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"`{name}` must be a positive finite number; got {value!r}.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,11 +88,10 @@ class ExtractConfig:
     max_extent: float = 1.35
 
     def __post_init__(self) -> None:
-        if isinstance(self.n_points, bool) or not isinstance(self.n_points, (int, np.integer)) or self.n_points < 3:
-            raise ConfigError(f"`n_points` must be an integer >= 3; got {self.n_points!r}.")
-        _pos_or_none("length_m", self.length_m)
-        _pos_or_none("px_per_m", self.px_per_m)
-        _pos_or_none("fps", self.fps)
+        check_int(self.n_points, "n_points", minimum=3)
+        for name in ("length_m", "px_per_m", "fps"):
+            if getattr(self, name) is not None:
+                check_positive(getattr(self, name), name)
         if (self.length_m is None) == (self.px_per_m is None):
             raise ConfigError(
                 "Give exactly one of `length_m` (the known distance between the fixed ends) and `px_per_m` "
@@ -120,8 +113,7 @@ class ExtractConfig:
             object.__setattr__(self, "roi", tuple(int(v) for v in r))
         if not isinstance(self.colour, ColourRange):
             raise ConfigError(f"`colour` must be a ColourRange; got {type(self.colour).__name__}.")
-        if isinstance(self.end_frames, bool) or not isinstance(self.end_frames, int) or self.end_frames < 1:
-            raise ConfigError(f"`end_frames` must be a positive integer; got {self.end_frames!r}.")
+        check_int(self.end_frames, "end_frames", minimum=1)
         if not (0.0 < self.min_extent < 1.0 < self.max_extent):
             raise ConfigError(
                 f"Need 0 < min_extent < 1 < max_extent; got {self.min_extent!r}, {self.max_extent!r}."
@@ -394,7 +386,8 @@ def extract_frames(
     """
     if not isinstance(config, ExtractConfig):
         raise ConfigError(f"`config` must be an ExtractConfig; got {type(config).__name__}.")
-    _pos_or_none("fps", fps)
+    if fps is not None:
+        check_positive(fps, "fps")
     t_start = time.perf_counter()
     cpu_start = time.thread_time()
     it = iter(frames)

@@ -22,17 +22,13 @@ from scipy.interpolate import CubicSpline
 from tqdm import tqdm
 
 from .._errors import ConfigError, DataError
+from .._validate import check_int, check_nonnegative, check_number, check_positive
 from ..field import DeflectionField
 from ._video import VideoWriter, fourcc_for
 
 __all__ = ["RenderConfig", "RenderResult", "SpringGeometry", "render_frames", "render_video", "field_profile", "scene_geometry"]
 
 _SPRING_BGR = np.array([38.0, 30.0, 205.0], dtype=np.float32)
-
-
-def _finite_pos(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise ConfigError(f"`{name}` must be a positive finite number; got {value!r}.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -83,22 +79,16 @@ class RenderConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("width", "height", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise ConfigError(f"`{name}` must be an integer; got {v!r}.")
+        check_int(self.width, "width")
+        check_int(self.height, "height")
         if self.width < 64 or self.height < 36:
             raise ConfigError(f"Frame size must be at least 64 x 36 pixels; got {self.width} x {self.height}.")
-        if self.seed < 0:
-            raise ConfigError(f"`seed` must be non-negative; got {self.seed}.")
-        if not (0.1 <= float(self.span_fraction) <= 0.95):
-            raise ConfigError(f"`span_fraction` must be in [0.1, 0.95]; got {self.span_fraction!r}.")
-        if not (math.isfinite(self.tilt_deg) and abs(self.tilt_deg) <= 30.0):
-            raise ConfigError(f"`tilt_deg` must be within [-30, 30] degrees; got {self.tilt_deg!r}.")
-        _finite_pos("diameter_m", self.diameter_m)
-        _finite_pos("pitch_m", self.pitch_m)
-        if not (math.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
-            raise ConfigError(f"`noise_sigma` must be a non-negative number of 8-bit levels; got {self.noise_sigma!r}.")
+        check_int(self.seed, "seed", minimum=0)
+        check_number(self.span_fraction, "span_fraction", low=0.1, high=0.95, closed="lowhigh")
+        check_number(self.tilt_deg, "tilt_deg", low=-30.0, high=30.0, closed="lowhigh", unit="degrees")
+        check_positive(self.diameter_m, "diameter_m")
+        check_positive(self.pitch_m, "pitch_m")
+        check_nonnegative(self.noise_sigma, "noise_sigma", unit="8-bit levels")
         if self.occlude is not None:
             a, b = self.occlude
             if not (isinstance(a, (int, np.integer)) and isinstance(b, (int, np.integer)) and 0 <= a < b):
@@ -107,9 +97,9 @@ class RenderConfig:
         if not (0.0 <= lo < hi <= 1.0):
             raise ConfigError(f"`occluder_span` must satisfy 0 <= start < end <= 1; got {self.occluder_span!r}.")
         if self.length_m is not None:
-            _finite_pos("length_m", self.length_m)
+            check_positive(self.length_m, "length_m")
         if self.fps is not None:
-            _finite_pos("fps", self.fps)
+            check_positive(self.fps, "fps")
 
 
 @dataclass(frozen=True, kw_only=True)

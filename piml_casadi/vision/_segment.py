@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from .._errors import ConfigError
+from .._validate import check_positive
 
 __all__ = ["ColourRange", "DEFAULT_RED"]
 
@@ -62,9 +63,7 @@ class ColourRange:
         object.__setattr__(self, "lower", _check_triplet("lower", self.lower))
         object.__setattr__(self, "upper", _check_triplet("upper", self.upper))
         for name in ("hue_ramp", "sat_ramp", "val_ramp"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and np.isfinite(v) and v > 0):
-                raise ConfigError(f"`{name}` must be a positive number; got {v!r}.")
+            check_positive(getattr(self, name), name)
         if self.lower[1] > self.upper[1] or self.lower[2] > self.upper[2]:
             raise ConfigError(
                 f"HSV range {self.lower}..{self.upper}: the lower S and V must not exceed the upper ones "
