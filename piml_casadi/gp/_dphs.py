@@ -351,7 +351,7 @@ class GPdPHS:
         Negative log marginal likelihood of the selected structure at the optimum.
     optimizer_success_ : bool
         Whether L-BFGS converged for the selected structure. When it did not (for any structure fitted)
-        :meth:`fit` warns with :class:`~piml_casadi._errors.ConvergenceWarning`; a stop at ``max_iter`` is a
+        :meth:`fit` warns with :class:`~piml_casadi.gp.ConvergenceWarning`; a stop at ``max_iter`` is a
         non-convergence too. Not stored in model files.
     optimizer_message_ : str
         The optimiser's reason for stopping, for the selected structure. Not stored in model files.

@@ -111,7 +111,7 @@ class FieldGP:
         Log evidence at the optimum.
     optimizer_success_ : bool or None
         Whether L-BFGS converged (None when the hyperparameters were given to :meth:`fit`). When it did
-        not, :meth:`fit` warns with :class:`~piml_casadi._errors.ConvergenceWarning`; a stop at
+        not, :meth:`fit` warns with :class:`~piml_casadi.gp.ConvergenceWarning`; a stop at
         ``max_iter`` is a non-convergence too.
     optimizer_message_ : str or None
         The optimiser's reason for stopping (None when the hyperparameters were given).

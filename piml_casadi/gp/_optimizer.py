@@ -2,7 +2,7 @@
 
 Both GPs of the package maximise their evidence with scipy's L-BFGS-B. Its result says whether it
 converged; a fit that ignores it hands back the last iterate as if it were the optimum. The fits keep
-the status as attributes and warn with :class:`~piml_casadi._errors.ConvergenceWarning` otherwise.
+the status as attributes and warn with :class:`~piml_casadi.gp.ConvergenceWarning` otherwise.
 """
 
 from __future__ import annotations
