@@ -13,6 +13,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from piml_casadi import ConfigError, DataError, DeflectionField
+from piml_casadi.baselines import LinearDensity
 from piml_casadi.forecast import MovingHorizonEstimator, estimate_state_mhe
 from piml_casadi.pde import StringPDE
 
@@ -21,17 +22,9 @@ TENSION = 11.24
 FPS = 226.0
 
 
-class LinearDensity:
-    def h(self, p, q):
-        return 0.5 * np.asarray(p) ** 2 + 0.5 * TENSION * np.asarray(q) ** 2
-
-    def grad(self, p, q):
-        return np.asarray(p, dtype=float), TENSION * np.asarray(q, dtype=float)
-
-
 @pytest.fixture(scope="module")
 def pde() -> StringPDE:
-    return StringPDE(LinearDensity(), n_points=12, length=LENGTH, damping="structural", c=0.03)
+    return StringPDE(LinearDensity(TENSION), n_points=12, length=LENGTH, damping="structural", c=0.03)
 
 
 @pytest.fixture(scope="module")

@@ -7,24 +7,12 @@ import pytest
 from numpy.testing import assert_allclose
 
 from piml_casadi import ConfigError, DataError
+from piml_casadi.baselines import LinearDensity  # h = p^2/2 + T q^2/2: the linear wave equation, speed sqrt(T)
 from piml_casadi.pde import StringPDE
 from piml_casadi.sim import StringDensity
 
 LENGTH = 0.4191
 TENSION = 11.24
-
-
-class LinearDensity:
-    """h = p^2/2 + T q^2/2: the linear wave equation with wave speed sqrt(T)."""
-
-    def __init__(self, tension: float) -> None:
-        self.tension = tension
-
-    def h(self, p, q):
-        return 0.5 * np.asarray(p) ** 2 + 0.5 * self.tension * np.asarray(q) ** 2
-
-    def grad(self, p, q):
-        return np.asarray(p, dtype=float), self.tension * np.asarray(q, dtype=float)
 
 
 def _jacobian(pde: StringPDE) -> np.ndarray:
