@@ -7,10 +7,9 @@ import json
 import math
 import os
 import sys
-from dataclasses import dataclass, field
-from typing import Any
-
+from dataclasses import MISSING, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +17,8 @@ from .._errors import ConfigError
 from ..field import DeflectionField
 
 __all__ = [
-    "CommandResult", "closed_stdout", "emit", "add_json_flag", "load_input", "parse_frames", "parse_int_list", "to_jsonable",
+    "CommandResult", "add_json_flag", "add_monitor_options", "closed_stdout", "config_default", "emit", "load_input",
+    "parse_frames", "parse_int_list", "to_jsonable",
 ]
 
 
@@ -29,6 +29,36 @@ class CommandResult:
     data: dict[str, Any]
     text: str = ""
     files: list[str] = field(default_factory=list)
+
+
+def config_default(cls: type, name: str) -> Any:
+    """The default value of field ``name`` of the dataclass ``cls``, for an option's default and its help.
+
+    Options take their defaults from the configuration they fill, so that the two cannot drift apart.
+
+    Parameters
+    ----------
+    cls : type
+        A dataclass, such as :class:`~piml_casadi.ExportConfig`.
+    name : str
+        One of its fields.
+
+    Returns
+    -------
+    Any
+        The field's ``default``, or a fresh value from its ``default_factory``.
+
+    Raises
+    ------
+    KeyError
+        If ``cls`` has no field ``name`` or the field has no default (a mistake in the CLI's code).
+    """
+    f = cls.__dataclass_fields__[name]
+    if f.default is not MISSING:
+        return f.default
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    raise KeyError(f"{cls.__name__}.{name} has no default")
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -72,6 +102,26 @@ def closed_stdout() -> int:
 def add_json_flag(parser: argparse.ArgumentParser) -> None:
     """Add the ``--json`` flag every command takes."""
     parser.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
+
+
+def add_monitor_options(parser: argparse.ArgumentParser, config: type) -> None:
+    """Add ``--delta``, ``--switch-delta`` and ``--run-length``, with the defaults of ``config``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    config : type
+        The dataclass the options fill: :class:`~piml_casadi.MonitorConfig` or
+        :class:`~piml_casadi.PnPConfig` (both have the fields ``delta``, ``switch_delta``, ``run_length``).
+    """
+    delta, switch, run = (config_default(config, name) for name in ("delta", "switch_delta", "run_length"))
+    parser.add_argument("--delta", type=float, default=delta,
+                        help=f"per-window miscoverage level in (0, 1) (default {delta:g})")
+    parser.add_argument("--switch-delta", type=float, default=switch,
+                        help=f"bound on the false-switch probability (default {switch:g})")
+    parser.add_argument("--run-length", type=int, default=run,
+                        help=f"consecutive flagged windows to declare OOD (default {run})")
 
 
 def parse_frames(spec: str | None) -> tuple[int | None, int | None]:

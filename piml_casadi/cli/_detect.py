@@ -15,7 +15,7 @@ from .._validate import check_int
 from ..conformal import MonitorConfig, MonitorResult
 from ..field import DeflectionField
 from ..plots import save_figure
-from ._common import CommandResult, add_json_flag, load_input, parse_frames
+from ._common import CommandResult, add_json_flag, add_monitor_options, load_input, parse_frames
 
 __all__ = ["register", "plot_monitor"]
 
@@ -36,11 +36,7 @@ def register(subparsers: Any) -> None:
         ),
     )
     p.add_argument("input", metavar="FIELD.npz|REC.mat", help="deflection field (.npz) or tracked-points recording (.mat)")
-    p.add_argument("--delta", type=float, default=0.05, help="per-window miscoverage level in (0, 1) (default 0.05)")
-    p.add_argument(
-        "--switch-delta", type=float, default=0.01, help="bound on the false-switch probability (default 0.01)"
-    )
-    p.add_argument("--run-length", type=int, default=3, help="consecutive flagged windows to declare OOD (default 3)")
+    add_monitor_options(p, MonitorConfig)
     p.add_argument("--frames", default=None, metavar="A:B", help="half-open frame range in the input's own numbering")
     p.add_argument(
         "--points", type=int, default=None,

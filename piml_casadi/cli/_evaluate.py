@@ -14,7 +14,7 @@ from ..evaluate import DEFAULT_METHODS, METHODS, evaluate
 from ..field import DeflectionField
 from ..forecast import ForecastConfig, forecast_model
 from ..gp import GPdPHS, GPdPHSConfig, load_model, save_model
-from ._common import CommandResult, add_json_flag, load_input, parse_frames
+from ._common import CommandResult, add_json_flag, config_default, load_input, parse_frames
 
 __all__ = ["register"]
 
@@ -63,6 +63,7 @@ def _read(args: argparse.Namespace) -> DeflectionField:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``evaluate``, ``fit`` and ``predict``."""
+    samples, seed = config_default(ForecastConfig, "n_samples"), config_default(ForecastConfig, "seed")
     p = sub.add_parser(
         "evaluate", help="fit GP-dPHS and baselines on the training frames and score their forecasts",
         description=("Fit each method on the first --train-frac of the frames, forecast the rest causally "
@@ -74,10 +75,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train-frac", type=float, default=0.8, help="training fraction in (0, 1) (default: 0.8)")
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")
-    p.add_argument("--samples", type=int, default=16, help="GP-dPHS ensemble size (default: 16)")
-    p.add_argument("--slices", type=int, default=GPdPHSConfig().n_slices,
-                   help="GP-dPHS derivative-data time slices (default: %(default)s; fewer is faster and coarser)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples", type=int, default=samples, help=f"GP-dPHS ensemble size (default: {samples})")
+    slices = config_default(GPdPHSConfig, "n_slices")
+    p.add_argument("--slices", type=int, default=slices,
+                   help=f"GP-dPHS derivative-data time slices (default: {slices}; fewer is faster and coarser)")
+    p.add_argument("--seed", type=int, default=seed,
+                   help=f"seed of the ensemble (samples and state draws) (default: {seed})")
     p.add_argument("--plot", metavar="OUT.png", help="write a figure of the forecasts and their errors")
     add_json_flag(p)
     p.set_defaults(func=run_evaluate)
@@ -86,7 +89,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("input", metavar="FIELD.npz|REC.mat")
     p.add_argument("-o", "--output", required=True, metavar="MODEL.npz")
     _add_input(p, default_frames=None)
-    p.add_argument("--damping", choices=("auto", "viscous", "structural"), default="auto")
+    damping = config_default(GPdPHSConfig, "damping")
+    p.add_argument("--damping", choices=("auto", "viscous", "structural"), default=damping,
+                   help=f"damping structure; auto fits both, keeps the one of higher evidence (default: {damping})")
     add_json_flag(p)
     p.set_defaults(func=run_fit)
 
@@ -97,9 +102,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=float, required=True, metavar="SECONDS")
     p.add_argument("-o", "--output", required=True, metavar="FORECAST.npz",
                    help="a deflection field holding the mean, plus an array `std`")
-    p.add_argument("--samples", type=int, default=16)
+    p.add_argument("--samples", type=int, default=samples, help=f"ensemble size (default: {samples})")
     p.add_argument("--fps", type=float, default=None, help="forecast frame rate (default: the history's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=seed, help=f"seed of the ensemble (default: {seed})")
     add_json_flag(p)
     p.set_defaults(func=run_predict)
 

@@ -8,7 +8,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from ._common import CommandResult, add_json_flag
+from ..export import ExportConfig
+from ._common import CommandResult, add_json_flag, config_default
 
 __all__ = ["register"]
 
@@ -31,11 +32,15 @@ def register(subparsers: Any) -> None:
                    help="output directory: created, or replaced if it is empty or an earlier export holding only "
                         "the files its manifest lists (any other file, the model file or the working directory "
                         "in it is refused); a failed or interrupted export leaves it as it was")
-    p.add_argument("--horizon", type=int, default=50, help="forecast/rollout steps N (default 50)")
-    p.add_argument("--dt", type=float, default=0.005, help="integrator step [s] (default 0.005)")
-    p.add_argument("--grid", type=int, default=20, help="grid nodes M, fixed ends included (default 20)")
-    p.add_argument("--samples", type=int, default=16, help="sample Hamiltonians in the forecast ensemble (default 16)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sample draw (default 0)")
+    for name, typ, text in (
+        ("horizon", int, "forecast/rollout steps N"),
+        ("dt", float, "integrator step [s]"),
+        ("grid", int, "grid nodes M, fixed ends included"),
+        ("samples", int, "sample Hamiltonians in the forecast ensemble"),
+        ("seed", int, "seed of the sample draw"),
+    ):  # each option is the ExportConfig field of the same name
+        default = config_default(ExportConfig, name)
+        p.add_argument(f"--{name}", type=typ, default=default, help=f"{text} (default {default:g})")
     p.add_argument("--exact-samples", action="store_true",
                    help="integrate the exact closed-form samples instead of their Chebyshev fits (much slower)")
     p.add_argument("--parametric", action="store_true",
@@ -48,7 +53,7 @@ def register(subparsers: Any) -> None:
 
 def run(args: argparse.Namespace) -> CommandResult:
     """Check the options and the output, load the model, build the functions, write them; return the summary."""
-    from ..export import ExportConfig, check_export_target, export_functions, write_export
+    from ..export import check_export_target, export_functions, write_export
     from ..gp import load_model
 
     cfg = ExportConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, samples=args.samples, seed=args.seed,

@@ -9,7 +9,8 @@ from typing import Any
 
 from .._errors import ConfigError
 from .._io import check_output, same_file
-from ._common import CommandResult, add_json_flag, parse_int_list
+from ..vision import ColourRange, ExtractConfig
+from ._common import CommandResult, add_json_flag, config_default, parse_int_list
 
 __all__ = ["register"]
 
@@ -31,13 +32,16 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("video", help="input video (.mp4, .avi or another format OpenCV decodes)")
     p.add_argument("-o", "--output", required=True, metavar="FIELD.npz", help="output deflection field")
-    p.add_argument("--points", type=int, default=20, help="positions along the chord, ends included (default 20)")
+    points = config_default(ExtractConfig, "n_points")
+    p.add_argument("--points", type=int, default=points,
+                   help=f"positions along the chord, ends included (default {points})")
     scale = p.add_mutually_exclusive_group()
     scale.add_argument("--length-m", type=float, default=None, help="known distance between the fixed ends [m]")
     scale.add_argument("--px-per-m", type=float, default=None, help="image scale [pixels per metre]")
     p.add_argument("--ends", default=None, metavar="X1,Y1,X2,Y2", help="fixed ends in pixels (default: detected)")
-    p.add_argument("--hsv-lower", default=None, metavar="H,S,V", help="lower HSV bound (default 170,90,40)")
-    p.add_argument("--hsv-upper", default=None, metavar="H,S,V", help="upper HSV bound (default 10,255,255)")
+    for bound in ("lower", "upper"):
+        hsv = ",".join(map(str, config_default(ColourRange, bound)))
+        p.add_argument(f"--hsv-{bound}", default=None, metavar="H,S,V", help=f"{bound} HSV bound (default {hsv})")
     p.add_argument("--roi", default=None, metavar="X,Y,W,H", help="search only this rectangle of the frame")
     p.add_argument("--smooth", action="store_true", help="Kalman/RTS smoothing over time, noise by max. likelihood")
     p.add_argument("--fps", type=float, default=None, help="frame rate [1/s] (default: read from the file)")
@@ -59,7 +63,7 @@ def _floats(spec: str, name: str, n: int) -> tuple[float, ...]:
 
 def build_config(args: argparse.Namespace) -> Any:
     """The :class:`~piml_casadi.vision.ExtractConfig` the options describe (validated)."""
-    from ..vision import DEFAULT_RED, ColourRange, ExtractConfig
+    from ..vision import DEFAULT_RED
 
     if args.length_m is None and args.px_per_m is None:
         raise ConfigError("Give the scale: `--length-m` (distance between the fixed ends) or `--px-per-m`.")

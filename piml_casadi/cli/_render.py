@@ -7,7 +7,8 @@ from typing import Any
 
 from .._errors import ConfigError
 from .._io import check_output
-from ._common import CommandResult, add_json_flag, parse_frames
+from ..vision import RenderConfig
+from ._common import CommandResult, add_json_flag, config_default, parse_frames
 
 __all__ = ["register"]
 
@@ -26,14 +27,19 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("field", metavar="FIELD.npz", help="complete deflection field (no masked entries)")
     p.add_argument("-o", "--output", required=True, metavar="VIDEO.mp4", help="output video (.mp4 or .avi)")
-    p.add_argument("--width", type=int, default=1280, help="frame width in pixels (default 1280)")
-    p.add_argument("--height", type=int, default=720, help="frame height in pixels (default 720)")
-    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA", help="sensor noise std, 8-bit levels (default 0)")
+    d = {name: config_default(RenderConfig, name) for name in ("width", "height", "noise_sigma", "tilt_deg", "seed")}
+    lo, hi = config_default(RenderConfig, "occluder_span")
+    p.add_argument("--width", type=int, default=d["width"], help=f"frame width in pixels (default {d['width']})")
+    p.add_argument("--height", type=int, default=d["height"], help=f"frame height in pixels (default {d['height']})")
+    p.add_argument("--noise", type=float, default=d["noise_sigma"], metavar="SIGMA",
+                   help=f"sensor noise std, 8-bit levels (default {d['noise_sigma']:g})")
     p.add_argument("--occlude", default=None, metavar="T0:T1", help="frames [T0, T1) in which an occluder hides part")
     p.add_argument("--occlude-span", default=None, metavar="A:B",
-                   help="part of the chord the occluder covers, fractions (default 0.35:0.55; 0:1 hides all)")
-    p.add_argument("--tilt", type=float, default=0.0, help="chord angle in degrees, counter-clockwise (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the background and the noise (default 0)")
+                   help=f"part of the chord the occluder covers, fractions (default {lo:g}:{hi:g}; 0:1 hides all)")
+    p.add_argument("--tilt", type=float, default=d["tilt_deg"],
+                   help=f"chord angle in degrees, counter-clockwise (default {d['tilt_deg']:g})")
+    p.add_argument("--seed", type=int, default=d["seed"],
+                   help=f"seed of the background and the noise (default {d['seed']})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -42,7 +48,7 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> CommandResult:
     """Render the video and summarise the geometry (the ground truth for extraction)."""
     from ..field import DeflectionField
-    from ..vision import VIDEO_SUFFIXES, RenderConfig, render_video
+    from ..vision import VIDEO_SUFFIXES, render_video
 
     check_output(args.output, inputs=(args.field,), suffixes=VIDEO_SUFFIXES)
     occlude = None

@@ -13,7 +13,7 @@ from .._io import check_output
 from .._validate import check_int
 from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
 from ..plots import save_figure
-from ._common import CommandResult, add_json_flag, load_input, parse_frames
+from ._common import CommandResult, add_json_flag, add_monitor_options, config_default, load_input, parse_frames
 
 __all__ = ["register", "plot_pnp", "result_json"]
 
@@ -36,14 +36,18 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("input", metavar="REC.mat|FIELD.npz", help="tracked-points recording (.mat) or deflection field (.npz)")
     p.add_argument("--frames", default=None, metavar="A:B", help="half-open frame range in the input's own numbering")
-    p.add_argument("--delta", type=float, default=0.05, help="per-window miscoverage level in (0, 1) (default 0.05)")
-    p.add_argument("--switch-delta", type=float, default=0.01, help="bound on the false-switch probability (default 0.01)")
-    p.add_argument("--run-length", type=int, default=3, help="consecutive flagged windows to declare OOD (default 3)")
-    p.add_argument("--every", type=int, default=5, help="forecast at every K-th frame (default 5)")
-    p.add_argument("--horizon", type=int, default=5, help="frames per forecast (default 5)")
-    p.add_argument("--fit-frames", type=int, default=100, help="newest frames GP-dPHS is fitted on (default 100)")
-    p.add_argument("--min-fit-frames", type=int, default=60, help="fewest frames to fit on (default 60)")
-    p.add_argument("--samples", type=int, default=8, help="sample Hamiltonians per physics forecast (default 8)")
+    add_monitor_options(p, PnPConfig)
+    for flag, name, text in (
+        ("--every", "every", "forecast at every K-th frame"),
+        ("--horizon", "horizon", "frames per forecast"),
+        ("--fit-frames", "fit_frames", "newest frames GP-dPHS is fitted on"),
+        ("--min-fit-frames", "min_fit_frames", "fewest frames to fit on"),
+    ):
+        default = config_default(PnPConfig, name)
+        p.add_argument(flag, type=int, default=default, help=f"{text} (default {default})")
+    samples = config_default(PnPConfig, "forecast").n_samples
+    p.add_argument("--samples", type=int, default=samples,
+                   help=f"sample Hamiltonians per physics forecast (default {samples})")
     p.add_argument("--points", type=int, default=20, help="points to import from a .mat recording (default 20)")
     p.add_argument(
         "--keep-repeated", action="store_true",

@@ -10,34 +10,58 @@ import numpy as np
 from .._errors import ConfigError
 from .._io import check_output
 from ..pde import DAMPING_STRUCTURES
-from ._common import CommandResult, add_json_flag
+from ..sim import DEFAULT_HALF_LIFE, DEFAULT_LENGTH, DEFAULT_TENSION, StickConfig, StringConfig, StringDensity
+from ._common import CommandResult, add_json_flag, config_default
 
 __all__ = ["register"]
 
-# (flag, config field, type, help, kinds it applies to)
+# (flag, config field, type, help, kinds it applies to). The help's default is the configs' (see _help).
 _OPTIONS: tuple[tuple[str, str, type, str, tuple[str, ...]], ...] = (
-    ("--points", "n_points", int, "observed points, ends included (string default 20, stick 100)", ("string", "stick")),
-    ("--fps", "fps", float, "frame rate [1/s] (default 226)", ("string", "stick")),
-    ("--duration", "duration", float, "time of the last frame [s] (string default 1, stick 2)", ("string", "stick")),
-    ("--length", "length", float, "length between the ends / of the stick [m] (default 0.4191)", ("string", "stick")),
-    ("--seed", "seed", int, "random seed (default 0)", ("string", "stick")),
-    ("--tension", "tension", float, "tension per unit density [m^2/s^2] (default: 4.0 Hz fundamental)", ("string",)),
-    ("--stiffening", "stiffening", float, "quartic stiffening b of the density (default 0)", ("string",)),
-    ("--c", "c", float, "damping coefficient (default: first mode halves in 1.1 s)", ("string",)),
-    ("--pluck-at", "pluck_at", float, "pluck point as a fraction of the length (default 0.7)", ("string",)),
-    ("--amplitude", "amplitude", float, "signed peak initial deflection [m] (default -0.07, pulled down)", ("string",)),
-    ("--pluck-width", "pluck_width", float, "kink smoothing, fraction of the length (default 0.05)", ("string",)),
-    ("--noise", "noise_std", float, "observation noise std [m] (default 0.001)", ("string",)),
-    ("--fine-points", "fine_points", int, "nodes of the fine simulation grid (default 101)", ("string",)),
-    ("--rtol", "rtol", float, "integrator relative tolerance (default 1e-9)", ("string",)),
-    ("--atol", "atol", float, "integrator absolute tolerance (default 1e-11)", ("string",)),
-    ("--gravity", "gravity", float, "gravitational acceleration [m/s^2] (default 9.81)", ("stick",)),
-    ("--pendulum-length", "pendulum_length", float, "equivalent pendulum length [m] (default 2/3 length)", ("stick",)),
-    ("--max-angle", "max_angle", float, "largest initial angle [rad] (default 0.17)", ("stick",)),
-    ("--omega-noise", "angular_velocity_noise", float,
-     "white-noise intensity on the angular velocity [rad s^-1.5] (default 0.05)", ("stick",)),
-    ("--substeps", "substeps", int, "integrator steps per frame (default 20)", ("stick",)),
+    ("--points", "n_points", int, "observed points, ends included", ("string", "stick")),
+    ("--fps", "fps", float, "frame rate [1/s]", ("string", "stick")),
+    ("--duration", "duration", float, "time of the last frame [s]", ("string", "stick")),
+    ("--length", "length", float, "length between the ends / of the stick [m]", ("string", "stick")),
+    ("--seed", "seed", int, "random seed", ("string", "stick")),
+    ("--tension", "tension", float, "tension per unit density [m^2/s^2]", ("string",)),
+    ("--stiffening", "stiffening", float, "quartic stiffening b of the density", ("string",)),
+    ("--c", "c", float, "damping coefficient", ("string",)),
+    ("--pluck-at", "pluck_at", float, "pluck point as a fraction of the length", ("string",)),
+    ("--amplitude", "amplitude", float, "signed peak initial deflection [m] (negative: pulled down)", ("string",)),
+    ("--pluck-width", "pluck_width", float, "kink smoothing, fraction of the length", ("string",)),
+    ("--noise", "noise_std", float, "observation noise std [m]", ("string",)),
+    ("--fine-points", "fine_points", int, "nodes of the fine simulation grid", ("string",)),
+    ("--rtol", "rtol", float, "integrator relative tolerance", ("string",)),
+    ("--atol", "atol", float, "integrator absolute tolerance", ("string",)),
+    ("--gravity", "gravity", float, "gravitational acceleration [m/s^2]", ("stick",)),
+    ("--pendulum-length", "pendulum_length", float, "equivalent pendulum length [m]", ("stick",)),
+    ("--max-angle", "max_angle", float, "largest initial angle [rad]", ("stick",)),
+    ("--omega-noise", "angular_velocity_noise", float, "white-noise intensity on the angular velocity [rad s^-1.5]",
+     ("stick",)),
+    ("--substeps", "substeps", int, "integrator steps per frame", ("stick",)),
 )
+
+_CONFIGS = {"string": StringConfig, "stick": StickConfig}
+
+# Fields whose default is computed from the others, and what it is, in words.
+_DERIVED = {
+    "tension": f"{StringDensity(tension=DEFAULT_TENSION).linear_frequency(DEFAULT_LENGTH):.1f} Hz fundamental",
+    "c": f"first mode halves in {DEFAULT_HALF_LIFE:g} s",
+    "pendulum_length": "2/3 length",
+}
+
+
+def _help(dest: str, text: str, kinds: tuple[str, ...]) -> str:
+    """``text`` with the kinds it applies to and the configs' default, such as ``(string default 20, stick 100)``."""
+    if dest in _DERIVED:
+        default = f"default: {_DERIVED[dest]}"
+    else:
+        values = [config_default(_CONFIGS[kind], dest) for kind in kinds]
+        if len(set(values)) == 1:
+            default = f"default {values[0]:g}"
+        else:
+            others = "".join(f", {kind} {value:g}" for kind, value in zip(kinds[1:], values[1:]))
+            default = f"{kinds[0]} default {values[0]:g}{others}"
+    return f"[{'/'.join(kinds)}] {text} ({default})"
 
 
 def register(subparsers: Any) -> None:
@@ -55,11 +79,10 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("kind", choices=("string", "stick"), help="what to simulate")
     p.add_argument("-o", "--output", required=True, metavar="FIELD.npz", help="output deflection field")
-    p.add_argument(
-        "--damping", choices=DAMPING_STRUCTURES, default=None, help="string damping structure (default structural)"
-    )
-    for flag, dest, typ, text, kinds in _OPTIONS:
-        p.add_argument(flag, dest=dest, type=typ, default=None, help=f"[{'/'.join(kinds)}] {text}")
+    p.add_argument("--damping", choices=DAMPING_STRUCTURES, default=None,
+                   help=f"string damping structure (default {config_default(StringConfig, 'damping')})")
+    for flag, dest, typ, text, kinds in _OPTIONS:  # None: the option was not given (see _overrides)
+        p.add_argument(flag, dest=dest, type=typ, default=None, help=_help(dest, text, kinds))
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -82,7 +105,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> CommandResult:
     """Simulate, write the field and summarise it."""
-    from ..sim import StickConfig, StringConfig, simulate_stick, simulate_string
+    from ..sim import simulate_stick, simulate_string
 
     overrides = _overrides(args)
     # Validate the output path and the configuration before any work, so bad input writes nothing.
