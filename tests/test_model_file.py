@@ -288,17 +288,17 @@ def test_an_output_that_is_an_input_or_of_another_type_is_refused(case, model_pa
 
 
 @pytest.mark.parametrize("option,value,match", [
-    ("--horizon", "inf", "`--horizon` must be a finite positive number of seconds; got inf"),
-    ("--horizon", "nan", "`--horizon` must be a finite positive number"),
-    ("--horizon", "0", "`--horizon` must be a finite positive number"),
+    ("--horizon", "inf", "`--horizon` must be a positive finite number of seconds; got inf"),
+    ("--horizon", "nan", "`--horizon` must be a positive finite number"),
+    ("--horizon", "0", "`--horizon` must be a positive finite number"),
     ("--horizon", "1e9", "more than the 100000 a forecast may have"),
     ("--horizon", "1e-4", "shorter than one frame"),
-    ("--fps", "nan", "`--fps` must be a finite positive number of frames per second; got nan"),
-    ("--fps", "0", "`--fps` must be a finite positive number"),
-    ("--fps", "-226", "`--fps` must be a finite positive number"),
+    ("--fps", "nan", "`--fps` must be a positive finite number of frames per second; got nan"),
+    ("--fps", "0", "`--fps` must be a positive finite number"),
+    ("--fps", "-226", "`--fps` must be a positive finite number"),
     ("--fps", "1e308", "more than the 100000"),
-    ("--seed", "-1", "`--seed` must be a non-negative integer"),
-    ("--samples", "1", "`--samples` must be >= 2"),
+    ("--seed", "-1", "`--seed` must be an integer >= 0; got -1"),
+    ("--samples", "1", "`--samples` must be an integer >= 2; got 1"),
 ])
 def test_predict_refuses_bad_numbers(option, value, match, model_path, field_path, tmp_path, capsys):
     args = {"--horizon": "0.03", "--samples": "3"}
