@@ -48,16 +48,13 @@ from mpc_demo import (  # noqa: E402
 )
 from mpc_demo._cli import format_band, format_table  # noqa: E402
 from mpc_demo._plots import plot_episode  # noqa: E402
-from piml_casadi._io import atomic_path, atomic_write_text  # noqa: E402
+from piml_casadi.files import atomic_write_text  # noqa: E402
 from piml_casadi.nominal import load_monitor, load_nominal  # noqa: E402
+from piml_casadi.plots import save_figure  # noqa: E402
+from piml_casadi.recordings import shared_data_dir  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RECORDINGS = ("rightdown.mat", "leftdown.mat")
-
-
-def _shared_dir() -> Path:
-    env = os.environ.get("PIML_SHARED_DIR")
-    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared"
 
 
 def _targets(summary: dict) -> dict:
@@ -121,9 +118,7 @@ def _figure(blocks: dict, path: Path) -> None:
     axes[2].axhline(20, color="tab:red", ls="--", lw=0.8)
     axes[2].axhline(50, color="tab:red", ls=":", lw=0.8)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,15 +143,15 @@ def main(argv: list[str] | None = None) -> int:
             (lambda s=s: simulated_episode(s, t_run=cfg.t_run, horizon_s=horizon_s))
             for s in range(args.seed, args.seed + args.episodes)
         ]
-    data = _shared_dir() / "data" / "pnp-piml"
+    data = shared_data_dir()
     skipped = []
     for name in RECORDINGS:
         if args.recording_episodes <= 0:
             break
-        path = data / name
-        if not path.is_file():
-            skipped.append(str(path))
-            print(f"skipping recording {path}: not found (set PIML_SHARED_DIR)", file=sys.stderr)
+        path = data / name if data else None
+        if path is None or not path.is_file():
+            skipped.append(str(path or name))
+            print(f"skipping recording {path or name}: not found (set PIML_SHARED_DIR)", file=sys.stderr)
             continue
         rec = recording_windows(path)
         sources[name] = [

@@ -33,14 +33,13 @@ import casadi as ca
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from piml_casadi._io import atomic_write_text
 from piml_casadi.export import export_functions, write_export
+from piml_casadi.files import atomic_write_text
 from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig
-from piml_casadi.recordings import import_points
+from piml_casadi.recordings import import_points, shared_data_dir
 from piml_casadi.sim import StringConfig, simulate_string
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 GRID, HORIZON, DT, SAMPLES = 20, 50, 0.005, 16
 
 
@@ -58,13 +57,14 @@ def _median_time(fn, repeats: int, warm_up: bool = True) -> float:
 def _training_fields(which: str) -> list:
     """(field, label) pairs: the real recording (if present) and/or a simulated string."""
     out = []
-    rec = SHARED / "data" / "pnp-piml" / "rightdown.mat"
+    data = shared_data_dir()
+    rec = data / "rightdown.mat" if data else None
     if which in ("both", "real"):
-        if rec.is_file():
+        if rec is not None and rec.is_file():
             train, _ = import_points(rec, frames=(102, 301), mask_repeated=True, ends="fit").split(0.8)
             out.append((train, "rightdown frames 102-300 (fitted clamps), first 80%"))
         else:
-            print(f"shared recording {rec} not found: skipping the real-data model")
+            print(f"shared recording {rec or 'rightdown.mat'} not found (set PIML_SHARED_DIR): skipping the real-data model")
     if which in ("both", "sim") or not out:
         sim = simulate_string(StringConfig(n_points=20, duration=160 / 226, noise_std=0.001, seed=1))
         out.append((sim.field, "simulated string (160 frames at 226 fps)"))

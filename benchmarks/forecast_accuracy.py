@@ -20,34 +20,32 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from piml_casadi._io import atomic_write_text
 from piml_casadi.evaluate import evaluate
+from piml_casadi.files import atomic_write_text
 from piml_casadi.forecast import ForecastConfig
 from piml_casadi.plots import plot_evaluation
-from piml_casadi.recordings import import_points
+from piml_casadi.recordings import import_points, shared_data_dir
 from piml_casadi.sim import StringConfig, simulate_string
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 METHODS = ("gp-dphs", "gp-dphs-mean", "linear-wave", "vanilla-gp", "dmd")
 BASELINES = ("linear-wave", "vanilla-gp", "dmd")
 
 
 def cases() -> dict:
     out = {}
-    data = SHARED / "data" / "pnp-piml"
+    data = shared_data_dir()
     for name in ("rightdown", "leftdown"):
-        path = data / f"{name}.mat"
-        if path.is_file():
+        path = data / f"{name}.mat" if data else None
+        if path is not None and path.is_file():
             out[name] = import_points(path, frames=(102, 301), n_points=20, mask_repeated=True, ends="fit")
             out[f"{name}-recording-ends"] = import_points(path, frames=(102, 301), n_points=20,
                                                           mask_repeated=True, ends="recording")
         else:
-            print(f"skipping {name}: {path} not found (set PIML_SHARED_DIR)", file=sys.stderr)
+            print(f"skipping {name}: {path or name + '.mat'} not found (set PIML_SHARED_DIR)", file=sys.stderr)
     out["sim-string"] = simulate_string(StringConfig(n_points=20, duration=199 / 226, noise_std=0.002, seed=0)).field
     return out
 

@@ -20,21 +20,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from piml_casadi._io import atomic_path, atomic_write_text
 from piml_casadi.conformal import MonitorConfig, MonitorResult
+from piml_casadi.files import atomic_write_text
 from piml_casadi.nominal import load_monitor
-from piml_casadi.recordings import import_points
+from piml_casadi.plots import save_figure
+from piml_casadi.recordings import import_points, shared_data_dir
 from piml_casadi.sim import simulate_string, stick_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("PIML_SHARED_DIR", ROOT.parent / "shared"))
 DELTAS = (0.01, 0.05, 0.1)
 START = 102
 MAX_LATENCY = 20
@@ -93,10 +92,11 @@ def main() -> None:
 
     # ---- out of distribution
     ood_rows, curves = [], {}
+    data = shared_data_dir()
     for name in ("rightdown", "leftdown"):
-        path = SHARED / "data" / "pnp-piml" / f"{name}.mat"
-        if not path.is_file():
-            ood_rows.append({"name": name, "skipped": f"{path} not found"})
+        path = data / f"{name}.mat" if data else None
+        if path is None or not path.is_file():
+            ood_rows.append({"name": name, "skipped": f"{path or name + '.mat'} not found (set PIML_SHARED_DIR)"})
             continue
         field = import_points(path, frames=(START, None), n_points=base.predictor.n_points)
         sc = base.score(field)
@@ -163,9 +163,7 @@ def _plot(curves: dict, mon, path: Path) -> None:
         ax.legend(fontsize=7, loc="best")
     np.atleast_1d(axes)[-1].set_xlabel("frame (last observed frame of the window)")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from piml_casadi.nominal import TrainConfig, train_nominal
-from piml_casadi.nominal._shipped import shipped_model_dir
+
+from piml_casadi.nominal import TrainConfig, shipped_model_dir, train_nominal
 
 
 def main() -> None:

@@ -29,7 +29,12 @@ from .gp import (
 )
 from .pde import StringPDE as StringPDE
 from .pnp import PlugAndPlay as PlugAndPlay, PnPConfig as PnPConfig, PnPResult as PnPResult, run_pnp as run_pnp
-from .recordings import TrackedPoints as TrackedPoints, import_points as import_points, read_points as read_points
+from .recordings import (
+    TrackedPoints as TrackedPoints,
+    import_points as import_points,
+    read_points as read_points,
+    shared_data_dir as shared_data_dir,
+)
 from .sim import (
     StickConfig as StickConfig,
     StringConfig as StringConfig,
@@ -84,6 +89,7 @@ __all__ = [
     "run_pnp",
     "RenderConfig",
     "save_model",
+    "shared_data_dir",
     "simulate_stick",
     "simulate_string",
     "stick_dataset",

@@ -34,16 +34,49 @@ from ._errors import ConfigError, RecordingError
 from ._validate import check_fraction, check_int, check_positive
 from .field import DeflectionField
 
-__all__ = ["TrackedPoints", "read_points", "import_points", "DEFAULT_FPS", "DEFAULT_LENGTH_M"]
+__all__ = [
+    "TrackedPoints", "read_points", "import_points", "shared_data_dir", "DEFAULT_FPS", "DEFAULT_LENGTH_M",
+    "SHARED_DIR_ENV",
+]
 
 #: Frame rate of the shared recordings [1/s] (Blackfly S camera at 226 fps).
 DEFAULT_FPS = 226.0
 #: Length of the spring between its fixed ends [m] (41.91 cm).
 DEFAULT_LENGTH_M = 0.4191
+#: Environment variable naming the shared folder that holds ``data/pnp-piml`` (see :func:`shared_data_dir`).
+SHARED_DIR_ENV = "PIML_SHARED_DIR"
 # Largest image coordinate a recording may hold [px]: a million pixels is beyond any camera's frame.
 _MAX_COORDINATE_PX = 1e6
 
 EndsMode = Literal["recording", "frame", "fit"]
+
+
+def shared_data_dir() -> Path | None:
+    """The folder of the shared real recordings, ``<shared>/data/pnp-piml``, if it exists.
+
+    It holds ``rightdown.mat`` and ``leftdown.mat`` (tracked points, see :func:`import_points`) and the
+    paper's reference CSVs. The data are never copied into the repository or the package; tests and
+    benchmarks that need them find them here, and skip them when this returns None.
+
+    Returns
+    -------
+    pathlib.Path or None
+        ``<shared>/data/pnp-piml``, where ``<shared>`` is the value of the environment variable
+        ``PIML_SHARED_DIR`` (:data:`SHARED_DIR_ENV`) if it is set and not empty, else the folder
+        ``shared`` beside the checkout when the package is imported from a checkout (a folder holding
+        ``pyproject.toml`` and this package); None if that folder does not exist, or if the variable is
+        unset and the package is installed rather than imported from a checkout.
+    """
+    env = os.environ.get(SHARED_DIR_ENV)
+    if env:
+        shared = Path(env)
+    else:
+        checkout = Path(__file__).resolve().parents[1]
+        if not (checkout / "pyproject.toml").is_file():
+            return None
+        shared = checkout.parent / "shared"
+    data = shared / "data" / "pnp-piml"
+    return data if data.is_dir() else None
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -14,8 +13,6 @@ from piml_casadi import DeflectionField
 from piml_casadi.cli import main
 from piml_casadi.sim import simulate_stick, simulate_string
 
-SHARED = Path(os.environ.get("PIML_SHARED_DIR", Path(__file__).parents[1].parent / "shared"))
-DATA = SHARED / "data" / "pnp-piml"
 KEYS = {"delta", "threshold", "calibration_size", "windows", "flags", "ood", "first_ood_frame"}
 
 
@@ -80,10 +77,9 @@ def test_detect_text_output(string_npz: Path, capsys: pytest.CaptureFixture[str]
     assert code == 0 and "OOD declared at frame" in out
 
 
-@pytest.mark.skipif(not (DATA / "rightdown.mat").is_file(), reason=f"shared recordings not found under {DATA}")
 @pytest.mark.parametrize("name", ["rightdown", "leftdown"])
-def test_detect_recording_from_frame_102(name: str, capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = _run(["detect", str(DATA / f"{name}.mat"), "--frames", "102:400", "--json"], capsys)
+def test_detect_recording_from_frame_102(name: str, shared_data_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = _run(["detect", str(shared_data_dir / f"{name}.mat"), "--frames", "102:400", "--json"], capsys)
     assert code == 0
     data = json.loads(out)
     assert data["ood"] is True and 102 + 14 <= data["first_ood_frame"] <= 102 + 20

@@ -2,7 +2,8 @@
 
 Public names: :class:`NominalLSTM` (the predictor, a :class:`~piml_casadi.conformal.WindowPredictor`),
 :class:`LSTMConfig`, :class:`TrainConfig` and :func:`train_nominal` (training), :func:`load_nominal` and
-:func:`load_monitor` (the shipped model and its conformal monitor), and the forecasting baselines
+:func:`load_monitor` (the shipped model and its conformal monitor; :func:`default_model_dir` and
+:func:`shipped_model_dir` say where they are), and the forecasting baselines
 :class:`NominalLSTMForecaster` (``nominal-lstm``) and :class:`RetrainedLSTMForecaster` (``lstm-retrained``).
 """
 
@@ -16,7 +17,12 @@ from ._baselines import (
     make_baseline as make_baseline,
 )
 from ._model import LSTMConfig as LSTMConfig, NominalLSTM as NominalLSTM
-from ._shipped import default_model_dir as default_model_dir, load_monitor as load_monitor, load_nominal as load_nominal
+from ._shipped import (
+    default_model_dir as default_model_dir,
+    load_monitor as load_monitor,
+    load_nominal as load_nominal,
+    shipped_model_dir as shipped_model_dir,
+)
 from ._train import TrainConfig as TrainConfig, TrainResult as TrainResult, heldout_error as heldout_error, train_nominal as train_nominal
 
 __all__ = [
@@ -33,5 +39,6 @@ __all__ = [
     "load_monitor",
     "load_nominal",
     "make_baseline",
+    "shipped_model_dir",
     "train_nominal",
 ]
