@@ -3,7 +3,7 @@
 Each check returns the value as a plain Python ``int`` or ``float`` (so that configurations hold
 JSON-serialisable numbers) or raises :class:`~piml_casadi.ConfigError` with a one-line message that
 names the option in backticks, says what it must be, and shows the value given, for example
-``` `n_points` must be an integer >= 3; got 2.```. ``bool`` is never accepted as a number, although
+``"`n_points` must be an integer >= 3; got 2."``. ``bool`` is never accepted as a number, although
 Python counts it as one: ``True`` given for a count is a mistake, not the count 1.
 """
 
@@ -108,33 +108,35 @@ def check_number(value: object, name: str, *, low: float | None = None, high: fl
 
 
 def check_positive(value: object, name: str, *, unit: str = "") -> float:
-    """Check that ``value`` is a finite number > 0; see :func:`check_number`.
+    """Check that ``value`` is a finite number > 0 and return it as a float; see :func:`check_number`.
 
     Raises
     ------
     ConfigError
-        ``` `name` must be a positive finite number[ of unit]; got value.```
+        ``"`name` must be a positive finite number[ of unit]; got value."``
     """
     return check_number(value, name, low=0.0, unit=unit)
 
 
 def check_nonnegative(value: object, name: str, *, unit: str = "") -> float:
-    """Check that ``value`` is a finite number >= 0; see :func:`check_number`.
+    """Check that ``value`` is a finite number >= 0 and return it as a float; see :func:`check_number`.
 
     Raises
     ------
     ConfigError
-        ``` `name` must be a non-negative finite number[ of unit]; got value.```
+        ``"`name` must be a non-negative finite number[ of unit]; got value."``
     """
     return check_number(value, name, low=0.0, closed="low", unit=unit)
 
 
 def check_fraction(value: object, name: str, *, closed: str = "") -> float:
-    """Check that ``value`` lies in the open interval (0, 1), or the one ``closed`` closes; see :func:`check_number`.
+    """Check that ``value`` lies in (0, 1) and return it as a float; see :func:`check_number`.
+
+    ``closed`` (``"low"``, ``"high"``, ``"lowhigh"``) includes 0, 1 or both.
 
     Raises
     ------
     ConfigError
-        ``` `name` must be a number in (0, 1); got value.```
+        ``"`name` must be a number in (0, 1); got value."``
     """
     return check_number(value, name, low=0.0, high=1.0, closed=closed)
