@@ -217,6 +217,19 @@ class DeflectionField:
         args.update(changes)
         return DeflectionField(**args)
 
+    def last_complete_frame(self) -> np.ndarray:
+        """The deflection of the last frame with every position observed, shape ``(N,)`` (a copy).
+
+        Raises
+        ------
+        DataError
+            If no frame is complete.
+        """
+        ok = np.flatnonzero(self.mask.all(axis=1))
+        if ok.size == 0:
+            raise DataError("No complete frame observed yet; a frame with every position unmasked is needed.")
+        return np.array(self.s[ok[-1]], dtype=float)
+
     def select_frames(self, start: int | None = None, stop: int | None = None, step: int = 1) -> DeflectionField:
         """Frames ``start:stop:step`` by position (0-based, Python slice semantics).
 

@@ -27,6 +27,9 @@ from piml_casadi.forecast import (
 )
 from piml_casadi.gp import GPdPHSConfig
 
+# The tiny GP-dPHS fits stop at 30 optimiser iterations on purpose (speed), which the package reports.
+pytestmark = pytest.mark.filterwarnings("ignore::piml_casadi.gp.ConvergenceWarning")
+
 TINY = GPdPHSConfig(damping="structural", n_slices=8, n_opt_slices=4, n_nodes=10, max_iter=30, n_features=50)
 HORIZON, DT, NODES = 8, 0.005, 10
 

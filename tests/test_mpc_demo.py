@@ -37,6 +37,9 @@ from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibra
 from piml_casadi.gp import GPdPHSConfig
 from piml_casadi.motion import denoised, observed_motion_bounds
 
+# The tiny GP-dPHS fits stop at 30 optimiser iterations on purpose (speed), which the package reports.
+pytestmark = pytest.mark.filterwarnings("ignore::piml_casadi.gp.ConvergenceWarning")
+
 R = 0.03  # robot radius used in the hand-made cases
 
 

@@ -1,24 +1,27 @@
 """CasADi functions from a fitted GP-dPHS: energy, dynamics, integrator, rollout, forecast, query.
 
-Layout of the exported graphs (DESIGN.md section 6, issue 8):
+Layout of the exported graphs:
 
 - The posterior-mean density is exported **exactly**: ``h`` is one SX expression (a sum over the
   kernel centres), its gradient comes from CasADi's AD of it, and the grid functions (``energy``,
   ``rhs``) are small MX graphs that call that SX function once per cell side through ``map`` -- so the
   graph size is that of one point (a few thousand SX instructions for a few hundred centres), not of
-  the whole grid, and the values equal :class:`~piml_casadi.pde.StringPDE` to rounding.
-- ``step`` is one classical RK4 step (documented choice: explicit, fixed step, fourth order; it does not
-  conserve the energy exactly, its drift with ``c = 0`` is ``O(dt^4)`` per unit time), ``rollout``
-  iterates it with ``mapaccum``.
-- ``forecast`` integrates an ensemble of pathwise sample densities (``model.sample``, seeded at export
-  time, so no sampling happens inside a solver). Each exact sample costs thousands of operations per
+  the whole grid, and the values equal :class:`~piml_casadi.pde.StringPDE` to rounding (both are built
+  on :func:`~piml_casadi.pde.staggered_rhs`).
+- ``step`` is one classical RK4 step (:func:`~piml_casadi.forecast.rk4_step`: explicit, fixed step,
+  fourth order; it does not conserve the energy exactly, its drift with ``c = 0`` is ``O(dt^4)`` per
+  unit time), ``rollout`` iterates it with ``mapaccum``.
+- ``forecast`` integrates an ensemble: the posterior-mean density, whose trajectory is the forecast
+  mean, and pathwise sample densities (``model.sample``, seeded at export time, so no sampling happens
+  inside a solver), whose spread is the std -- the definition of
+  :func:`~piml_casadi.forecast.ensemble_statistics`. Each exact member costs thousands of operations per
   point (random Fourier features plus the kernel correction); the default **compact form** replaces
   each by a Chebyshev polynomial fitted to its gradient on the region the data visit, with the degree
   chosen by a documented rule (the smallest degree whose relative RMS gradient error is below
-  ``ExportConfig.cheb_tol`` for every sample), measured against the exact samples and reported in the
-  manifest. Outside that region a member's gradient is held at its value on the region's boundary
-  (a polynomial would explode there); the forecast is only as good as the data coverage anyway. All samples share one SX step function whose coefficients are inputs, mapped over the
-  ensemble.
+  ``ExportConfig.cheb_tol`` for every member), measured against the exact densities and reported in
+  the manifest. Outside that region a member's gradient is held at its value on the region's boundary
+  (a polynomial would explode there); the forecast is only as good as the data coverage anyway. All
+  members share one SX step function whose coefficients are inputs, mapped over the ensemble.
 - ``deflection_at`` interpolates the forecast arrays at a continuous position with the discrete sine
   basis of the grid (exact at the nodes, zero at the fixed ends, smooth in ``z``) and linearly in the
   horizon step.
@@ -46,9 +49,10 @@ from scipy.linalg import solve_triangular
 
 from .._errors import ConfigError
 from .._io import check_parent
+from ..forecast import ensemble_variance, equilibrium_and_jacobian, rk4_step
 from .._validate import check_fraction, check_int, check_positive
 from ..gp import GPdPHS
-from ..pde import StringPDE
+from ..pde import StringPDE, staggered_rhs
 from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
 
 __all__ = ["ExportConfig", "ExportedModel", "export_functions", "write_export", "check_export_target", "model_hash",
@@ -144,18 +148,22 @@ class ExportedModel:
     manifest : dict
         JSON-serialisable description: inputs, outputs, shapes, units, grid, model hash, graph sizes,
         measured approximation errors (what :func:`write_export` writes as ``manifest.json``).
+    mean_density : object
+        The density of ``forecast``'s mean member (the posterior mean, as a :class:`ChebyshevDensity` or
+        exactly), for reference computations.
     samples : list
-        The densities integrated by ``forecast`` (:class:`ChebyshevDensity` or the exact samples), for
-        reference computations.
+        The sample densities whose spread gives ``forecast``'s std (:class:`ChebyshevDensity` or the
+        exact samples).
     exact_samples : list
         The exact pathwise samples they stand for.
     state_draws : ndarray (n_state, K)
-        Fixed standard-normal draws ``xi_k``: member ``k`` of ``forecast`` starts from
-        ``x0 + x0_chol xi_k``.
+        Fixed standard-normal draws ``xi_k``: sample ``k`` of ``forecast`` starts from
+        ``x0 + x0_chol xi_k``, the mean member from ``x0``.
     """
 
     functions: dict[str, ca.Function]
     manifest: dict[str, Any]
+    mean_density: Any = None
     samples: list = field(default_factory=list)
     exact_samples: list = field(default_factory=list)
     state_draws: np.ndarray | None = None
@@ -205,18 +213,18 @@ def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
 
 
 def _rhs_from_grad(x: ca.MX, grad_map: ca.Function, pde: StringPDE, extra: list) -> ca.MX:
-    """``(J - R) grad H / dz + force`` with the gradient evaluated by ``grad_map`` on ``2 (N-1)`` points."""
+    """``(J - R) grad H / dz + force`` (:func:`~piml_casadi.pde.staggered_rhs`) with the gradient evaluated by
+    ``grad_map`` on the ``2 (N-1)`` half cells."""
     n = pde.n_points
     pl, pr, q = _pairs(x, n)
     e_p_all, e_q_all = grad_map(ca.horzcat(pl, pr), ca.horzcat(q, q), *extra)
-    hp_l, hp_r = e_p_all[:, : n - 1], e_p_all[:, n - 1 :]
-    hq_l, hq_r = e_q_all[:, : n - 1], e_q_all[:, n - 1 :]
-    e_p = 0.5 * (hp_r[:, : n - 2] + hp_l[:, 1:]).T
-    e_q = 0.5 * (hq_l + hq_r).T
+    return _staggered_column(e_p_all[:, : n - 1], e_q_all[:, : n - 1], e_p_all[:, n - 1 :], e_q_all[:, n - 1 :], pde)
+
+
+def _staggered_column(hp_l, hq_l, hp_r, hq_r, pde: StringPDE):  # noqa: ANN001, ANN202 - CasADi rows
+    """The package's staggered dynamics on CasADi rows, as the column CasADi functions return."""
     G, R = ca.sparsify(ca.DM(pde.G)), ca.sparsify(ca.DM(pde.R))
-    dp = -ca.mtimes(G.T, e_q) - ca.mtimes(R, e_p) + pde.force
-    dq = ca.mtimes(G, e_p)
-    return ca.vertcat(dp, dq)
+    return staggered_rhs(hp_l, hq_l, hp_r, hq_r, G, R, pde.force).T
 
 
 def _deflection(x: ca.MX | ca.SX, n: int, dz: float) -> ca.MX | ca.SX:
@@ -224,14 +232,6 @@ def _deflection(x: ca.MX | ca.SX, n: int, dz: float) -> ca.MX | ca.SX:
     S = np.zeros((n, n - 1))
     S[1:, :] = np.tril(np.ones((n - 1, n - 1))) * dz
     return ca.mtimes(ca.DM(S), x[n - 2 :, :])
-
-
-def _rk4(f, x, dt):
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def _rk4_growth(lam: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -270,9 +270,7 @@ def _check_stable_dt(model: GPdPHS, cfg: ExportConfig) -> float:
     Returns the largest stable step for the eigenvalues of the Jacobian of ``rhs`` at the equilibrium
     on the export's grid (:func:`_rk4_stable_dt`).
     """
-    from ..forecast import _equilibrium_and_jacobian  # the linearisation the moving-horizon estimator uses
-
-    _, jac = _equilibrium_and_jacobian(model.pde(cfg.grid))
+    _, jac = equilibrium_and_jacobian(model.pde(cfg.grid))  # the moving-horizon estimator's linearisation
     lam = np.linalg.eigvals(jac)
     dt_max = _rk4_stable_dt(lam)
     if cfg.dt > dt_max:
@@ -292,7 +290,8 @@ def _region(model: GPdPHS, margin: float) -> np.ndarray:
 
 
 def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple[list[ChebyshevDensity], dict]:
-    """Fit every sample at the smallest degree meeting ``cheb_tol`` for all of them (or the maximum degree)."""
+    """Fit the posterior mean and every sample (``exact``, the mean first) at the smallest degree meeting
+    ``cheb_tol`` for all of them (or the maximum degree)."""
     rng = np.random.default_rng(12345)  # fixed validation points, independent of the fit nodes
     P = rng.uniform(box[0, 0], box[0, 1], 1000)
     Q = rng.uniform(box[1, 0], box[1, 1], 1000)
@@ -317,10 +316,12 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple
     info = {
         "form": "chebyshev", "degree": degree, "tolerance": cfg.cheb_tol, "met": bool(tried[degree] <= cfg.cheb_tol),
         "rule": "smallest total degree d <= cheb_max_degree whose relative RMS gradient error (each component, "
-                "1000 uniform points of the region) is <= tolerance for every sample",
+                "1000 uniform points of the region) is <= tolerance for the posterior mean and every sample",
         "rel_rms_grad_error_by_degree": {str(k): v for k, v in tried.items()},
-        "rel_rms_grad_error_per_sample": errs,
-        "max_abs_grad_error_per_sample": max_abs,
+        "rel_rms_grad_error_mean": errs[0],
+        "max_abs_grad_error_mean": max_abs[0],
+        "rel_rms_grad_error_per_sample": errs[1:],
+        "max_abs_grad_error_per_sample": max_abs[1:],
         "region": {"p": box[0].tolist(), "q": box[1].tolist()},
         "outside_region": "gradient held at its value on the nearest boundary point (bounded, not energy-consistent)",
     }
@@ -408,7 +409,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     f_rhs = ca.Function("rhs", [x, *w_mx], [rhs_expr], ["x", *w_names], ["dxdt"])
     fns["rhs"] = f_rhs
     dt = ca.MX.sym("dt")
-    f_step = ca.Function("step", [x, dt, *w_mx], [_rk4(lambda y: f_rhs(y, *w_mx), x, dt)],
+    f_step = ca.Function("step", [x, dt, *w_mx], [rk4_step(lambda y: f_rhs(y, *w_mx), x, dt)],
                          ["x", "dt", *w_names], ["x_next"])
     fns["step"] = f_step
     # rollout: x0 -> deflections at N future times (mapaccum over a fixed-dt step)
@@ -418,23 +419,24 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     S_def = _deflection(traj, M, pde.dz)
     fns["rollout"] = ca.Function("rollout", [x, *w_mx], [S_def], ["x0", *w_names], ["s"])
 
-    # --- forecast: ensemble of sample densities ---------------------------------------------------
-    # Initial-state uncertainty: member k starts from x0 + x0_chol xi_k with draws fixed at export time
+    # --- forecast: the posterior-mean member for the mean, sample densities for the std ---------
+    # Initial-state uncertainty: sample k starts from x0 + x0_chol xi_k with draws fixed at export time
     # (seeded), so nothing is sampled inside a solver; x0_chol = 0 (the default input) gives a known x0.
+    # The mean member starts from x0 itself, so a nonzero x0_chol widens the band without moving its centre.
     xi = np.random.default_rng([cfg.seed, 1]).standard_normal((n_state, K))
     x0_chol = ca.MX.sym("x0_chol", n_state, n_state)
-    starts = ca.repmat(x, 1, K) + ca.mtimes(x0_chol, ca.DM(xi))  # (n_state, K)
+    starts = ca.horzcat(x, ca.repmat(x, 1, K) + ca.mtimes(x0_chol, ca.DM(xi)))  # (n_state, 1 + K)
     exact = model.sample(K, seed=cfg.seed)
     box = _region(model, cfg.region_margin)
     if cfg.sample_form == "chebyshev":
-        dens, approx_info = _chebyshev_samples(exact, box, cfg)
+        dens, approx_info = _chebyshev_samples([model.mean_, *exact], box, cfg)
         deg = dens[0].degree
         n_g = dens[0].grad_coef.shape[1]
         cp, cq = ca.SX.sym("cp", n_g), ca.SX.sym("cq", n_g)
         # One flat SX step per member (a few dozen operations per point), coefficients as inputs.
         xs = ca.SX.sym("x", n_state)
         rhs_s = ca.Function("rhs_sample", [xs, cp, cq], [_rhs_cheb_sx(xs, pde, box, deg, cp, cq)])
-        step_s = ca.Function("step_sample", [xs, cp, cq], [_rk4(lambda y: rhs_s(y, cp, cq), xs, cfg.dt)],
+        step_s = ca.Function("step_sample", [xs, cp, cq], [rk4_step(lambda y: rhs_s(y, cp, cq), xs, cfg.dt)],
                              ["x", "cp", "cq"], ["x_next"])
         Cp = np.stack([d.grad_coef[0] for d in dens], axis=1)
         Cq = np.stack([d.grad_coef[1] for d in dens], axis=1)
@@ -442,26 +444,25 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
         x0m, cpm, cqm = ca.MX.sym("x0", n_state), ca.MX.sym("cp", n_g), ca.MX.sym("cq", n_g)
         member = ca.Function("member", [x0m, cpm, cqm],
                              [_deflection(roll_acc(x0m, ca.repmat(cpm, 1, N), ca.repmat(cqm, 1, N)), M, pde.dz)])
-        ens = member.map(K)
-        S_all = ens(starts, ca.DM(Cp), ca.DM(Cq))  # (M, N K)
-        members = [S_all[:, k * N : (k + 1) * N] for k in range(K)]
+        S_all = member.map(K + 1)(starts, ca.DM(Cp), ca.DM(Cq))  # (M, N (1 + K))
+        members = [S_all[:, k * N : (k + 1) * N] for k in range(K + 1)]
         inner_sizes = {"step_sample": _graph_size(step_s), "rhs_sample": _graph_size(rhs_s)}
     else:
-        dens, approx_info = exact, {"form": "exact"}
+        dens, approx_info = [model.mean_, *exact], {"form": "exact"}
         members = []
         inner_sizes = {}
-        for k, s in enumerate(exact):
+        for k, d in enumerate(dens):
             ps, qs = ca.SX.sym("p"), ca.SX.sym("q")
-            hk = rff_h(ps, qs, s.prior.omega, s.prior.phase, s.prior.coef, s.prior.amplitude) + expansion_h(
-                ps, qs, s.correction.centres, s.correction.weights, s.correction.lengthscales, s.correction.sigma_f2,
-                s.correction.quadratic)
-            gk = ca.Function(f"sample_grad_{k}", [ps, qs], [ca.gradient(hk, ps), ca.gradient(hk, qs)]).map(n_pts)
+            e = getattr(d, "correction", d)  # a sample: prior draw plus correction; the mean: the expansion
+            hk = expansion_h(ps, qs, e.centres, e.weights, e.lengthscales, e.sigma_f2, e.quadratic)
+            if hasattr(d, "prior"):
+                hk = hk + rff_h(ps, qs, d.prior.omega, d.prior.phase, d.prior.coef, d.prior.amplitude)
+            gk = ca.Function(f"member_grad_{k}", [ps, qs], [ca.gradient(hk, ps), ca.gradient(hk, qs)]).map(n_pts)
             xk = ca.MX.sym("x", n_state)
             rk = ca.Function(f"rhs_{k}", [xk], [_rhs_from_grad(xk, gk, pde, [])])
-            sk = ca.Function(f"step_{k}", [xk], [_rk4(rk, xk, cfg.dt)]).mapaccum(f"acc_{k}", N)
+            sk = ca.Function(f"step_{k}", [xk], [rk4_step(rk, xk, cfg.dt)]).mapaccum(f"acc_{k}", N)
             members.append(_deflection(sk(starts[:, k]), M, pde.dz))
-    mean = sum(members[1:], members[0]) / K
-    var = sum(((mk - mean) ** 2 for mk in members[1:]), (members[0] - mean) ** 2) / K
+    mean, var = members[0], ensemble_variance(members[1:])  # the package's one definition of mean and std
     # The left end is fixed (deflection exactly 0): its std is 0, and sqrt is kept away from it so that
     # Jacobians of the forecast stay finite.
     std = ca.vertcat(ca.MX.zeros(1, N), ca.sqrt(var[1:, :]))
@@ -485,7 +486,8 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
     # Also the bound for the dt given to `step`; null for a model without dynamics (JSON has no infinity).
     manifest["horizon"]["dt_max_stable"] = dt_max if math.isfinite(dt_max) else None
-    return ExportedModel(functions=fns, manifest=manifest, samples=list(dens), exact_samples=exact, state_draws=xi)
+    return ExportedModel(functions=fns, manifest=manifest, mean_density=dens[0], samples=list(dens[1:]),
+                         exact_samples=exact, state_draws=xi)
 
 
 def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
@@ -494,10 +496,8 @@ def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.
     p_nodes = [0.0] + [x[i] for i in range(n - 2)] + [0.0]
     q = [x[n - 2 + k] for k in range(n - 1)]
     gl, gr = chebyshev_grid_grads(p_nodes, q, box, degree, cp, cq)
-    e_p = ca.vertcat(*[0.5 * (gr[i][0] + gl[i + 1][0]) for i in range(n - 2)])
-    e_q = ca.vertcat(*[0.5 * (gl[k][1] + gr[k][1]) for k in range(n - 1)])
-    G, R = ca.sparsify(ca.DM(pde.G)), ca.sparsify(ca.DM(pde.R))
-    return ca.vertcat(-ca.mtimes(G.T, e_q) - ca.mtimes(R, e_p) + pde.force, ca.mtimes(G, e_p))
+    row = lambda grads, i: ca.horzcat(*[g[i] for g in grads])  # noqa: E731 - one component on every cell
+    return _staggered_column(row(gl, 0), row(gl, 1), row(gr, 0), row(gr, 1), pde)
 
 
 def _io_spec(f: ca.Function) -> dict:

@@ -44,8 +44,9 @@ class GPdPHSForecastConfig:
     ----------
     model : GPdPHSConfig
         Options of the GP-dPHS fit. The default keeps the library's 30 time slices, 15 of them for the
-        evidence, and 20 nodes, and trims the random features and optimiser iterations: about 6 s on
-        0.4 s of frames.
+        evidence, and 20 nodes, fits the structural damping only and trims the random features: about 6 s
+        on 0.4 s of frames. Its 100 optimiser iterations are above the 40 to 64 that fits of 90 to 1182
+        frames of the shared recordings took (a fit that stops at the limit warns).
     n_samples : int
         Pathwise sample Hamiltonians in the ensemble (the std).
     state_window : int
@@ -64,7 +65,7 @@ class GPdPHSForecastConfig:
     """
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
-                                       max_iter=60, n_features=100)
+                                       max_iter=100, n_features=100)
     n_samples: int = 4
     state_window: int = 30
     mhe_modes: int = 6
