@@ -16,7 +16,7 @@ training frame. Timed side by side in one run, median over ``--repeats``:
 - the time CasADi takes to build the Jacobian of ``rollout`` (``jacobian`` + ``Function``) and to
   evaluate it once.
 
-Targets (issue 8): C forecast >= 20x faster than the package's forecast and < 5 ms; ``rhs`` graph below
+Targets: C forecast >= 20x faster than the package's forecast and < 5 ms; ``rhs`` graph below
 20000 SX instructions. Writes ``benchmarks/results/export_speed.json`` and prints a table.
 """
 

@@ -1,4 +1,4 @@
-"""Forecast accuracy of GP-dPHS against its baselines on the paper's protocol (DESIGN.md section 8).
+"""Forecast accuracy of GP-dPHS against its baselines on the paper's protocol.
 
 Run: ``.venv/bin/python benchmarks/forecast_accuracy.py`` (a few minutes on 2 cores).
 

@@ -36,10 +36,13 @@ class LinearDensity:
     tension: float
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-        return 0.5 * np.asarray(p) ** 2 + 0.5 * self.tension * np.asarray(q) ** 2
+        """Energy density at each ``(p, q)`` (broadcasting)."""
+        return 0.5 * np.asarray(p, dtype=float) ** 2 + 0.5 * self.tension * np.asarray(q, dtype=float) ** 2
 
     def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return np.asarray(p, dtype=float), self.tension * np.asarray(q, dtype=float)
+        """``(dh/dp, dh/dq) = (p, T q)``: new arrays of the broadcast shape of ``p`` and ``q``."""
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        return p.copy(), self.tension * q
 
 
 def _linear_flow(pde: StringPDE) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Forecast evaluation on the paper's protocol (DESIGN.md section 8).
+"""Forecast evaluation on the paper's protocol.
 
 Each method is fitted on the first ``train_frac`` of the frames and forecasts the rest causally (only
 frames up to the last training frame are read). Reported per method: the test NMSE against the raw

@@ -371,7 +371,7 @@ def nmse(
     """Normalised mean squared error ``mean((forecast - observed)^2) / var(observed)``.
 
     Over the valid entries (finite observations, i.e. the field's mask, and ``mask`` when given) of the
-    test frames and points, against the raw observations (DESIGN.md section 8). ``var`` is the population
+    test frames and points, against the raw observations (the paper's protocol). ``var`` is the population
     variance over the same entries, so forecasting the observations' mean gives exactly 1.
 
     Raises

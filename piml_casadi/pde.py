@@ -1,6 +1,6 @@
 """Method-of-lines discretization of the string as a distributed port-Hamiltonian system.
 
-The continuous model (DESIGN.md section 3) on ``z in [0, L]`` with fixed ends is
+The continuous model on ``z in [0, L]`` with fixed ends is
 
     p_t = d/dz e_q - (R e)_p,    q_t = d/dz e_p,    e = grad h(p, q),
 
@@ -40,6 +40,7 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 
 from ._errors import ConfigError, DataError
+from ._validate import check_int, check_number, check_positive
 from .field import DeflectionField
 
 __all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "staggered_rhs"]
@@ -159,10 +160,8 @@ class StringPDE:
         c: float = 0.0,
         force: float = 0.0,
     ) -> None:
-        if int(n_points) < 3:
-            raise ConfigError(f"`n_points` must be >= 3 (two fixed ends and an interior node); got {n_points}.")
-        if not (np.isfinite(length) and length > 0):
-            raise ConfigError(f"`length` must be a positive number of metres; got {length}.")
+        n_points = check_int(n_points, "n_points", minimum=3, reason="(two fixed ends and an interior node)")
+        length = check_positive(length, "length", unit="metres")
         if damping not in DAMPING_STRUCTURES:
             raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {damping!r}.")
         if not (np.isfinite(c) and c >= 0):
@@ -173,9 +172,7 @@ class StringPDE:
         self.length = float(length)
         self.damping: Damping = damping
         self.c = float(c)
-        if not np.isfinite(force):
-            raise ConfigError(f"`force` must be finite; got {force}.")
-        self.force = float(force)
+        self.force = check_number(force, "force")
         self.dz = self.length / (self.n_points - 1)
         self.z = np.linspace(0.0, self.length, self.n_points)
         n = self.n_points

@@ -31,6 +31,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from ._errors import ConfigError, DataError, PimlError
+from ._validate import check_int
 from .conformal import ConformalMonitor, MonitorConfig
 from .field import DeflectionField
 from .forecast import ForecastConfig, forecast_model
@@ -57,11 +58,6 @@ def _one_torch_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ConfigError(f"`{name}` must be an integer >= {minimum}; got {value!r}.")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,14 +113,14 @@ class PnPConfig:
 
     def __post_init__(self) -> None:
         MonitorConfig(delta=self.delta, switch_delta=self.switch_delta, run_length=self.run_length)  # validates
-        _check_int("min_fit_frames", self.min_fit_frames, 5)  # the causal state estimator needs 5 frames
-        _check_int("fit_frames", self.fit_frames, 5)
+        check_int(self.min_fit_frames, "min_fit_frames", minimum=5)  # the causal state estimator needs 5 frames
+        check_int(self.fit_frames, "fit_frames", minimum=5)
         if self.min_fit_frames > self.fit_frames:
             raise ConfigError(
                 f"`min_fit_frames` ({self.min_fit_frames}) must not exceed `fit_frames` ({self.fit_frames})."
             )
-        _check_int("horizon", self.horizon, 1)
-        _check_int("every", self.every, 1)
+        check_int(self.horizon, "horizon", minimum=1)
+        check_int(self.every, "every", minimum=1)
         if not isinstance(self.gp, GPdPHSConfig):
             raise ConfigError(f"`gp` must be a GPdPHSConfig; got {type(self.gp).__name__}.")
         if not isinstance(self.forecast, ForecastConfig):

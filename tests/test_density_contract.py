@@ -9,9 +9,6 @@ tests, written against two factory hooks, :meth:`~DensityContract.create_density
 :meth:`~DensityContract.create_points`; each density's ``Test*`` class inherits it and supplies the
 hooks (the mixin's name does not start with ``Test``, so it is not collected by itself). Tests of one
 class's own behaviour stay in that class's test module.
-
-A check a class does not pass yet is marked strict xfail in that class with the reason, so that the
-marker has to go when the class is fixed.
 """
 
 from __future__ import annotations
@@ -43,14 +40,10 @@ class DensityContract:
         Tolerance of the finite-difference check, relative to the gradient (and, as ``atol``, to its
         largest magnitude: components near zero have no relative accuracy). Three orders above the
         errors just stated; a wrong coefficient or sign in a gradient is off by far more.
-    broadcast_defect, alias_defect : str or None
-        Reason why the class fails the broadcasting or the no-alias check (None: it passes).
     """
 
     fd_step = 1e-5
     fd_rtol = 1e-6
-    broadcast_defect: str | None = None
-    alias_defect: str | None = None
 
     # ------------------------------------------------------------------ hooks
     def create_density(self):
@@ -106,9 +99,7 @@ class DensityContract:
         flat = d.h(p.ravel(), q.ravel())
         np.testing.assert_array_equal(np.reshape(h, -1), flat)
 
-    def test_p_and_q_broadcast_against_each_other(self, request):
-        if self.broadcast_defect:
-            request.applymarker(pytest.mark.xfail(reason=self.broadcast_defect, strict=True))
+    def test_p_and_q_broadcast_against_each_other(self):
         d = self.create_density()
         sp, sq, shape = _BROADCAST
         p, _ = self._points_of_shape(sp)
@@ -131,10 +122,8 @@ class DensityContract:
         np.testing.assert_array_equal(p, before[0])
         np.testing.assert_array_equal(q, before[1])
 
-    def test_outputs_are_not_views_of_the_inputs(self, request):
+    def test_outputs_are_not_views_of_the_inputs(self):
         # A caller may modify an effort in place (a boundary condition, say); that must not change the state.
-        if self.alias_defect:
-            request.applymarker(pytest.mark.xfail(reason=self.alias_defect, strict=True))
         d = self.create_density()
         p, q = self._points_of_shape((7,))
         for out in (d.h(p, q), *d.grad(p, q)):
@@ -191,9 +180,6 @@ class TestSampleDensity(DensityContract):
 
 
 class TestStringDensity(DensityContract):
-    broadcast_defect = ("grad returns p.copy() for dh/dp and an array of q's shape for dh/dq, so with p and q "
-                        "of different shapes neither has the broadcast shape that h has")
-
     def create_density(self):
         return StringDensity(tension=11.24, stiffening=40.0)
 
@@ -202,10 +188,6 @@ class TestStringDensity(DensityContract):
 
 
 class TestLinearDensity(DensityContract):
-    broadcast_defect = ("grad returns p itself for dh/dp and T q for dh/dq, so with p and q of different "
-                        "shapes neither has the broadcast shape that h has")
-    alias_defect = "grad returns np.asarray(p, dtype=float) as dh/dp, which is p itself for a float array"
-
     def create_density(self):
         return LinearDensity(11.24)
 
@@ -214,7 +196,6 @@ class TestLinearDensity(DensityContract):
 
 
 class TestChebyshevDensity(DensityContract):
-    broadcast_defect = "chebval2d refuses p and q of different shapes (ValueError: x, y are incompatible)"
     _BOX = np.array([[-1.5, 1.5], [-0.4, 0.4]])
 
     def create_density(self):

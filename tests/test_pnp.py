@@ -299,7 +299,7 @@ def test_monitor_must_be_a_monitor() -> None:
 
 
 def test_real_recording_switches_early(pp: PlugAndPlay, shared_data_dir: Path) -> None:
-    """On the paper's window of a real spring recording the switch comes within 20 frames (issue 4)."""
+    """On the paper's window of a real spring recording the switch comes within 20 frames."""
     from piml_casadi import import_points
 
     fld = import_points(shared_data_dir / "rightdown.mat", frames=(102, 201), n_points=20)

@@ -318,7 +318,7 @@ def test_paper_window(shared_data_dir, name, sign):
     peak = f.s[0, np.argmax(np.abs(f.s[0]))]
     assert np.sign(peak) == np.sign(peak_raw) == sign  # rightdown is down at frame 102, leftdown up
     assert abs(peak - peak_raw) < 1e-3
-    # DESIGN.md section 8 says 60 to 80 mm; with the ends at the recording's median extreme points and the
+    # The spring's documented swing is 60 to 80 mm; with the ends at the recording's median extreme points and the
     # 0.4191 m scale the data give 99 mm (rightdown) and 96 mm (leftdown); 85 and 83 mm with each frame's own
     # ends. The test pins the measured range, see the import's documentation for the choice of ends.
     assert 0.09 < abs(peak) < 0.105

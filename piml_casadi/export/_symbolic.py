@@ -121,8 +121,10 @@ class ChebyshevDensity:
     grad_coef: np.ndarray
 
     def _uv(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box coordinates in [-1, 1] of ``(p, q)``, broadcast to one shape (chebval2d needs equal shapes)."""
         (p0, p1), (q0, q1) = self.box
-        return (2 * np.asarray(p, float) - (p0 + p1)) / (p1 - p0), (2 * np.asarray(q, float) - (q0 + q1)) / (q1 - q0)
+        p, q = np.broadcast_arrays(np.asarray(p, float), np.asarray(q, float))
+        return (2 * p - (p0 + p1)) / (p1 - p0), (2 * q - (q0 + q1)) / (q1 - q0)
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Polynomial energy density at each ``(p, q)``."""

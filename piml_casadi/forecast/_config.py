@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .._errors import ConfigError
+from .._validate import check_fraction, check_int, check_positive
 
 __all__ = ["ForecastConfig"]
 
@@ -51,15 +52,12 @@ class ForecastConfig:
     progress: bool = False
 
     def __post_init__(self) -> None:
-        if self.grid < 3:
-            raise ConfigError(f"`grid` must be >= 3; got {self.grid}.")
-        if self.n_samples < 2:
-            raise ConfigError(f"`n_samples` must be >= 2 for a standard deviation; got {self.n_samples}.")
+        check_int(self.grid, "grid", minimum=3)
+        check_int(self.n_samples, "n_samples", minimum=2, reason="(for a standard deviation)")
         if self.estimator not in ("mhe", "field-gp"):
             raise ConfigError(f"`estimator` must be 'mhe' or 'field-gp'; got {self.estimator!r}.")
-        if self.mhe_modes < 1:
-            raise ConfigError(f"`mhe_modes` must be >= 1; got {self.mhe_modes}.")
-        if self.state_window < 5:
-            raise ConfigError(f"`state_window` must be >= 5 frames; got {self.state_window}.")
-        if not (0 < self.rtol < 1 and self.atol > 0):
-            raise ConfigError("`rtol` must be in (0, 1) and `atol` positive.")
+        check_int(self.mhe_modes, "mhe_modes", minimum=1)
+        check_int(self.state_window, "state_window", minimum=5, reason="frames")
+        check_fraction(self.rtol, "rtol")
+        check_positive(self.atol, "atol")
+        check_int(self.seed, "seed", minimum=0)

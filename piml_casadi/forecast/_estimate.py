@@ -6,6 +6,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from .._errors import ConfigError, DataError
+from .._validate import check_int
 from ..field import DeflectionField
 from ..gp import FieldGP, FieldGPConfig
 from ..pde import StringPDE
@@ -101,11 +102,9 @@ class MovingHorizonEstimator:
     """
 
     def __init__(self, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0) -> None:
-        if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 5:
-            raise ConfigError(f"`window` must be an integer >= 5 frames; got {window!r}.")
-        if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)) or n_modes < 1:
-            raise ConfigError(f"`n_modes` must be an integer >= 1; got {n_modes!r}.")
-        self.pde, self.window, self.n_modes, self.z0 = pde, int(window), int(n_modes), float(z0)
+        window = check_int(window, "window", minimum=5, reason="frames")
+        n_modes = check_int(n_modes, "n_modes", minimum=1)
+        self.pde, self.window, self.n_modes, self.z0 = pde, window, n_modes, float(z0)
         self.nodes = pde.z + self.z0
         self.x_eq_, A = equilibrium_and_jacobian(pde)
         self._w, V = np.linalg.eig(A)

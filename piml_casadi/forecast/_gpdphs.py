@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._errors import ConfigError, DataError
+from .._validate import check_int, check_positive
 from ..field import DeflectionField
 from ..gp import GPdPHS, GPdPHSConfig
 from ._ensemble import EnsembleGrad, ensemble_statistics, rk4_ensemble
@@ -77,14 +78,11 @@ class GPdPHSForecastConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
             raise ConfigError(f"`model` must be a GPdPHSConfig; got {type(self.model).__name__}.")
-        if self.n_samples < 2:
-            raise ConfigError(f"`n_samples` must be >= 2 for a standard deviation; got {self.n_samples}.")
-        if self.state_window < 5:
-            raise ConfigError(f"`state_window` must be >= 5 frames; got {self.state_window}.")
-        if self.mhe_modes < 1:
-            raise ConfigError(f"`mhe_modes` must be >= 1; got {self.mhe_modes}.")
-        if not (math.isfinite(self.max_step) and self.max_step > 0):
-            raise ConfigError(f"`max_step` must be a positive number of seconds; got {self.max_step}.")
+        check_int(self.n_samples, "n_samples", minimum=2, reason="(for a standard deviation)")
+        check_int(self.state_window, "state_window", minimum=5, reason="frames")
+        check_int(self.mhe_modes, "mhe_modes", minimum=1)
+        check_positive(self.max_step, "max_step", unit="seconds")
+        check_int(self.seed, "seed", minimum=0)
         if self.backend not in BACKENDS:
             raise ConfigError(f"`backend` must be one of {', '.join(BACKENDS)}; got {self.backend!r}.")
         if self.sample_form not in ("chebyshev", "exact"):

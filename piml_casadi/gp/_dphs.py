@@ -1,6 +1,6 @@
 """GP-dPHS: one Gaussian process on the energy density h(p, q), constrained by the string's dPHS.
 
-Form used: the **discrete operator form** (DESIGN.md section 4). Derivative data come from a
+Form used: the **discrete operator form**. Derivative data come from a
 :class:`FieldGP` on s(t, z): at ``n_slices`` times and ``n_nodes`` evenly spaced positions (the
 paper's augmentation ``N_e >> N_z``) we take the closed-form posterior means
 

@@ -1,7 +1,7 @@
 """Forecasting baselines built on the nominal LSTM: ``nominal-lstm`` and ``lstm-retrained``.
 
 Both are plain forecasting objects with the scikit-learn shape used by the evaluation protocol
-(DESIGN.md section 8): ``fit(train_field)`` returns self, ``predict(n_steps)`` forecasts the ``n_steps``
+(the paper's protocol): ``fit(train_field)`` returns self, ``predict(n_steps)`` forecasts the ``n_steps``
 frames that follow the last training frame (causal: only training frames are used), in metres, on the
 training field's own positions ``z``. The LSTM forecasts 5 frames at a time and is rolled out
 autoregressively for longer horizons.

@@ -1,4 +1,4 @@
-"""Ground-truth simulator of the nonlinear damped string (DESIGN.md section 3).
+"""Ground-truth simulator of the nonlinear damped string.
 
 The string has unit mass density, fixed ends at ``z = 0`` and ``z = L`` and the energy density
 
@@ -38,7 +38,7 @@ __all__ = [
     "DEFAULT_HALF_LIFE",
 ]
 
-#: Distance between the fixed ends of the recorded spring [m] (DESIGN.md section 8).
+#: Distance between the fixed ends of the recorded spring [m] (the shared recordings' spring).
 DEFAULT_LENGTH = 0.4191
 #: Tension per unit density [m^2/s^2] giving the recorded spring's fundamental of 4.0 Hz:
 #: the linear wave speed is sqrt(T), so f1 = sqrt(T) / (2 L) and T = (2 L f1)^2.
@@ -119,9 +119,8 @@ class StringDensity:
         return 0.5 * p**2 + self.tension * q**2 / (np.sqrt(1.0 + q**2) + 1.0) + 0.25 * self.stiffening * q**4
 
     def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Partial derivatives ``(dh/dp, dh/dq) = (p, T q / sqrt(1+q^2) + b q^3)``."""
-        p = np.asarray(p, dtype=float)
-        q = np.asarray(q, dtype=float)
+        """Partial derivatives ``(dh/dp, dh/dq) = (p, T q / sqrt(1+q^2) + b q^3)``, each of the broadcast shape."""
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
         return p.copy(), self.tension * q / np.sqrt(1.0 + q**2) + self.stiffening * q**3
 
     def hessian(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,7 +158,7 @@ class StringConfig:
         Parameters of the true :class:`StringDensity`. The default tension gives a 4.0 Hz fundamental on
         the default length, like the recorded spring.
     damping : {"structural", "viscous"}
-        Damping structure (DESIGN.md section 3); the recordings favour structural damping.
+        Damping structure; the recordings favour structural damping.
     c : float or None
         Damping coefficient (>= 0; 0 conserves energy). None picks :func:`default_damping` for the
         damping structure and length: the first mode's amplitude halves in ``DEFAULT_HALF_LIFE`` = 1.1 s,
