@@ -24,6 +24,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as npcheb
 
 from .._errors import ConfigError
+from ..gp import se_expansion_terms
 
 __all__ = ["expansion_h", "expansion_grad", "rff_h", "ChebyshevDensity", "fit_chebyshev", "fit_nodes",
            "chebyshev_grid_grads", "total_degree_terms"]
@@ -64,10 +65,9 @@ def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray 
                    quadratic: np.ndarray | None = None) -> tuple[ca.SX, ca.SX]:
     """Closed-form SX gradient ``(dh/dp, dh/dq)`` of :func:`expansion_h`, about 19 operations per centre.
 
-    In length-scale units ``u = p / l_p``, ``v = q / l_q`` the expansion is
-    ``sigma_f2 sum_i k_i (r_u w~_p + r_v w~_q)`` with ``k_i = exp(-(r_u^2 + r_v^2) / 2)`` and
-    ``w~ = w / l``, so ``dh/du = sigma_f2 sum_i k_i (w~_p - r_u rw_i)``, ``rw_i = r_u w~_p + r_v w~_q``;
-    half the graph of CasADi's reverse-mode AD of the same sum (which the tests compare it with).
+    The formula is the package's one (:func:`piml_casadi.gp.se_expansion_terms`, which the numpy densities
+    use too) on CasADi columns; half the graph of CasADi's reverse-mode AD of the same sum (which the tests
+    compare it with).
     """
     lp, lq = (float(v) for v in np.asarray(lengthscales, dtype=float))
     c = np.asarray(centres, dtype=float)
@@ -78,11 +78,9 @@ def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray 
         wp, wq = ca.DM(w[:, 0] / lp), ca.DM(w[:, 1] / lq)
     ru = p / lp - ca.DM(c[:, 0] / lp)
     rv = q / lq - ca.DM(c[:, 1] / lq)
-    k = ca.exp(-0.5 * (ru * ru + rv * rv))
-    krw = k * (ru * wp + rv * wq)
+    _, g_p, g_q = se_expansion_terms(ru, rv, wp, wq, sigma_f2, (lp, lq), exp=ca.exp, total=ca.sum1)
     a_p, a_q = _curvatures(quadratic)
-    return ((sigma_f2 / lp) * (ca.dot(k, wp) - ca.dot(krw, ru)) + a_p * p,
-            (sigma_f2 / lq) * (ca.dot(k, wq) - ca.dot(krw, rv)) + a_q * q)
+    return g_p + a_p * p, g_q + a_q * q
 
 
 def rff_h(p: ca.SX, q: ca.SX, omega: np.ndarray, phase: np.ndarray, coef: np.ndarray, amplitude: float) -> ca.SX:

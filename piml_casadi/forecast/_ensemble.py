@@ -15,6 +15,7 @@ from typing import TypeVar
 import numpy as np
 
 from .._errors import ConfigError, DataError
+from ..gp import se_expansion_terms
 from ..pde import StringPDE
 
 __all__ = ["EnsembleGrad", "ensemble_statistics", "ensemble_variance", "rk4_ensemble", "rk4_step"]
@@ -109,10 +110,10 @@ class EnsembleGrad:
             ):
                 raise ConfigError("EnsembleGrad needs densities of one model (shared centres and length scales).")
         self.n_members = len(densities)
-        self.centres = np.asarray(ref.centres, dtype=float)
-        self.inv_l2 = 1.0 / np.asarray(ref.lengthscales, dtype=float) ** 2
+        self.lengthscales = np.asarray(ref.lengthscales, dtype=float)
+        self.centres = np.asarray(ref.centres, dtype=float) / self.lengthscales  # length-scale units
         self.sigma_f2 = float(ref.sigma_f2)
-        self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) * self.inv_l2  # (M, C, 2)
+        self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) / self.lengthscales  # (M, C, 2)
         self.quadratic = np.stack([np.asarray(e.quadratic, dtype=float) for e in exps])  # (M, 2) prior means
         F = max((pr.omega.shape[0] for pr in priors if pr is not None), default=0)
         self.omega = np.zeros((self.n_members, F, 2))
@@ -133,14 +134,9 @@ class EnsembleGrad:
         M = self.n_members
         x0 = p.reshape(M, -1, 1)
         x1 = q.reshape(M, -1, 1)
-        c, il, w = self.centres, self.inv_l2, self.w_scaled
-        r0 = x0 - c[None, None, :, 0]  # (M, P, C)
-        r1 = x1 - c[None, None, :, 1]
-        k = self.sigma_f2 * np.exp(-0.5 * (r0 * r0 * il[0] + r1 * r1 * il[1]))
-        w0, w1 = w[:, None, :, 0], w[:, None, :, 1]
-        krw = k * (r0 * w0 + r1 * w1)
-        g0 = np.sum(k * w0 - il[0] * krw * r0, axis=-1)
-        g1 = np.sum(k * w1 - il[1] * krw * r1, axis=-1)
+        c, w, ls = self.centres, self.w_scaled, self.lengthscales
+        _, g0, g1 = se_expansion_terms(x0 / ls[0] - c[None, None, :, 0], x1 / ls[1] - c[None, None, :, 1],
+                                       w[:, None, :, 0], w[:, None, :, 1], self.sigma_f2, ls)  # (M, P)
         g0 = g0 + self.quadratic[:, None, 0] * x0[..., 0]
         g1 = g1 + self.quadratic[:, None, 1] * x1[..., 0]
         if self.omega.shape[1]:

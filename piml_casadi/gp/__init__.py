@@ -6,6 +6,7 @@ from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,
     SEGradientExpansion as SEGradientExpansion,
+    se_expansion_terms as se_expansion_terms,
 )
 from ._field_gp import FieldGP as FieldGP, FieldGPConfig as FieldGPConfig
 from ._model_file import (
@@ -27,6 +28,7 @@ __all__ = [
     "RandomFourierFunction",
     "SEGradientExpansion",
     "SampleDensity",
+    "se_expansion_terms",
     "load_model",
     "save_model",
 ]

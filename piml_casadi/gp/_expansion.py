@@ -21,7 +21,40 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SEGradientExpansion", "RandomFourierFunction", "SampleDensity"]
+__all__ = ["SEGradientExpansion", "RandomFourierFunction", "SampleDensity", "se_expansion_terms"]
+
+
+def se_expansion_terms(ru, rv, wu, wv, sigma_f2: float, lengthscales, *, exp=np.exp, total=None):  # noqa: ANN001, ANN201
+    """Value and closed-form gradient of the SE gradient-kernel expansion: the one formula for numpy and CasADi.
+
+    In length-scale units ``r_u = (p - c_p) / l_p``, ``r_v = (q - c_q) / l_q`` and ``w~ = w / l`` the
+    expansion is ``sigma_f2 sum_i k_i (r_u w~_p + r_v w~_q)`` with ``k_i = exp(-(r_u^2 + r_v^2) / 2)``,
+    so ``dh/dp = (sigma_f2 / l_p) sum_i k_i (w~_p - r_u rw_i)``, ``rw_i = r_u w~_p + r_v w~_q`` (and
+    likewise for ``q``): about 19 operations per centre, half the graph of an AD of the sum.
+
+    Parameters
+    ----------
+    ru, rv : arrays or CasADi expressions
+        Scaled offsets from the centres, the centres along the axis ``total`` sums over.
+    wu, wv : arrays or CasADi expressions
+        Scaled weights ``w / l``, broadcasting against ``ru``.
+    sigma_f2 : float
+    lengthscales : pair of float
+    exp, total : callables
+        Exponential and the sum over the centres: numpy's (default, the last axis) or CasADi's
+        (``casadi.exp``, ``casadi.sum1`` for centres along a column).
+
+    Returns
+    -------
+    value, dh_dp, dh_dq
+        Without the quadratic prior mean (the caller adds it).
+    """
+    total = (lambda a: a.sum(axis=-1)) if total is None else total
+    lp, lq = (float(v) for v in np.asarray(lengthscales, dtype=float))
+    k = exp(-0.5 * (ru * ru + rv * rv))
+    krw = k * (ru * wu + rv * wv)
+    return (sigma_f2 * total(krw), (sigma_f2 / lp) * (total(k * wu) - total(krw * ru)),
+            (sigma_f2 / lq) * (total(k * wv) - total(krw * rv)))
 
 
 def _as_points(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -57,18 +90,15 @@ class SEGradientExpansion:
     quadratic: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2))
 
     def _terms(self, x: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-        inv_l2 = 1.0 / np.asarray(self.lengthscales, dtype=float) ** 2
-        w_scaled = self.weights * inv_l2  # Lambda^-1 w_i
+        ls = np.asarray(self.lengthscales, dtype=float)
+        c = np.asarray(self.centres, dtype=float) / ls  # (n, 2), in length-scale units
+        w = np.asarray(self.weights, dtype=float) / ls
         val = np.empty(x.shape[0])
         grad = np.empty_like(x)
-        for a in range(0, x.shape[0], chunk):
-            xa = x[a : a + chunk]
-            r = xa[:, None, :] - self.centres[None, :, :]  # (m, n, 2)
-            k = self.sigma_f2 * np.exp(-0.5 * np.einsum("mnd,d->mn", r * r, inv_l2))
-            rw = np.einsum("mnd,nd->mn", r, w_scaled)  # r^T Lambda^-1 w
-            val[a : a + chunk] = np.einsum("mn,mn->m", k, rw)
-            # d/dx [k r^T L^-1 w] = k (L^-1 w - L^-1 r (r^T L^-1 w))
-            grad[a : a + chunk] = np.einsum("mn,nd->md", k, w_scaled) - inv_l2 * np.einsum("mn,mnd->md", k * rw, r)
+        for a in range(0, x.shape[0], chunk):  # chunks bound the (points x centres) work arrays
+            u = x[a : a + chunk] / ls
+            val[a : a + chunk], grad[a : a + chunk, 0], grad[a : a + chunk, 1] = se_expansion_terms(
+                u[:, 0:1] - c[:, 0], u[:, 1:2] - c[:, 1], w[:, 0], w[:, 1], self.sigma_f2, ls)
         quad = np.asarray(self.quadratic, dtype=float)
         return val + 0.5 * (x * x) @ quad, grad + x * quad
 
