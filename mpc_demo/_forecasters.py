@@ -13,10 +13,7 @@ horizon times; ``mean`` and ``std`` have shape ``(len(times), n_nodes)`` at the 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-import torch
 
 from piml_casadi import DeflectionField
 from piml_casadi.forecast import Forecast, at_positions
@@ -44,7 +41,7 @@ class OracleForecaster:
 
 
 class LSTMForecaster:
-    """The nominal LSTM (10 frames in, 5 out, rolled out), interpolated to the horizon times; std 0.
+    """The nominal LSTM (:class:`piml_casadi.nominal.NominalLSTMForecaster`) at the planner's nodes; std 0.
 
     Parameters
     ----------
@@ -58,25 +55,10 @@ class LSTMForecaster:
 
     def __init__(self, z_nodes: np.ndarray, model: NominalLSTM | None = None) -> None:
         self.z_nodes = np.asarray(z_nodes, dtype=float)
-        self.model = model if model is not None else load_nominal()
+        self.lstm = NominalLSTMForecaster(model if model is not None else load_nominal())
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
-        """Forecast the frames up to the last horizon time, linear in time between frames."""
-        times = np.asarray(times, dtype=float)
-        fps = history.fps or 1.0 / float(np.median(np.diff(history.t)))
-        t_last = float(history.t[-1])
-        n_steps = max(1, int(math.ceil((times.max() - t_last) * fps - 1e-9)))
-        window = history.select_frames(max(0, history.n_frames - self.model.n_history))
-        threads = torch.get_num_threads()
-        # One thread: these are tiny batches, and torch's thread pool spin-waits against the numpy work
-        # of the other forecasters on shared cores (measured 45 ms per LSTM call instead of 0.7 ms).
-        torch.set_num_threads(1)
-        try:
-            frames = NominalLSTMForecaster(self.model).fit(window).predict(n_steps)  # (n_steps, N)
-        finally:
-            torch.set_num_threads(threads)
-        t_frames = t_last + np.arange(0, n_steps + 1) / fps
-        all_frames = np.vstack([history.last_complete_frame()[None], frames])
-        s = np.stack([np.interp(times, t_frames, all_frames[:, j]) for j in range(history.n_points)], axis=1)
-        mean = at_positions(history.z, s, self.z_nodes)
-        return Forecast(t=times, z=self.z_nodes, mean=mean, std=np.zeros_like(mean), method=self.name)
+        """The LSTM's forecast of ``times`` (frames rolled out, linear in time between them) at the nodes."""
+        f = self.lstm.fit(history).forecast(history, times)
+        mean = at_positions(f.z, f.mean, self.z_nodes)
+        return Forecast(t=f.t, z=self.z_nodes, mean=mean, std=np.zeros_like(mean), method=self.name)

@@ -113,18 +113,10 @@ def _fitted(make: Callable[[], Any], details: Callable[[Any], dict] = lambda m: 
     return run
 
 
-def _lstm(name: str) -> Callable:
-    def run(train: DeflectionField, test: DeflectionField) -> tuple[Forecast, float, float, dict]:
-        from .nominal import make_baseline
+def _lstm(name: str) -> Any:
+    from .nominal import make_baseline  # torch only when an LSTM method is asked for
 
-        t0 = time.perf_counter()
-        m = make_baseline(name).fit(train)
-        t1 = time.perf_counter()
-        mean = m.predict(test.n_frames)
-        fc = Forecast(t=test.t.copy(), z=test.z.copy(), mean=mean, std=None, method=name)
-        return fc, t1 - t0, time.perf_counter() - t1, {}
-
-    return run
+    return make_baseline(name)
 
 
 def evaluate(
@@ -188,8 +180,8 @@ def evaluate(
                                           "force": m.force_}),
         "vanilla-gp": _fitted(VanillaGP),
         "dmd": _fitted(HankelDMDForecaster),
-        "nominal-lstm": _lstm("nominal-lstm"),
-        "lstm-retrained": _lstm("lstm-retrained"),
+        "nominal-lstm": _fitted(lambda: _lstm("nominal-lstm")),
+        "lstm-retrained": _fitted(lambda: _lstm("lstm-retrained")),
     }
     results = {}
     for name in methods:

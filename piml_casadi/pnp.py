@@ -22,8 +22,6 @@ origin ``i`` and the fit at frame ``i`` use frames ``<= i`` only.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,23 +39,6 @@ __all__ = ["BRANCHES", "PnPConfig", "PnPResult", "PlugAndPlay", "run_pnp"]
 
 #: Branch labels of a forecast: the nominal predictor, the physics model, or none (could not forecast).
 BRANCHES = ("nominal", "physics", "none")
-
-
-@contextmanager
-def _one_torch_thread() -> Iterator[None]:
-    """Run single-window LSTM calls on one torch thread (restored after).
-
-    One window is far too small to split: on a shared two-core machine the default thread pool made
-    each call about 25 times slower (measured 21 ms against 0.8 ms), and the GP fit keeps its threads.
-    """
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -289,6 +270,8 @@ class PlugAndPlay:
             If ``fld`` is not a field, has fewer than 3 points or fewer frames than one monitor window, or
             ``physics_field`` has other times or positions.
         """
+        from .nominal._baselines import one_torch_thread  # torch only when a stream is run
+
         cfg = self.config
         fld = self._check_field(fld)
         if physics_field is None:
@@ -322,7 +305,7 @@ class PlugAndPlay:
         first_origin = mon.predictor.n_history - 1
 
         for i in tqdm(range(n), desc="run-pnp", unit="frame", disable=not cfg.progress):
-            with _one_torch_thread():
+            with one_torch_thread():
                 step = stream.push(prepared[i])
             if step is not None:
                 ends.append(int(nums[i]))
@@ -351,7 +334,7 @@ class PlugAndPlay:
                 except PimlError as exc:  # recorded as "none", with the reason
                     failures[int(nums[i])] = str(exc)
             else:
-                with _one_torch_thread():
+                with one_torch_thread():
                     nom = self._nominal(fld, i)
                 if nom is not None:
                     mean, branch = nom, "nominal"

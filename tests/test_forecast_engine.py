@@ -137,6 +137,9 @@ def _every_forecaster(train, numpy_fc):
     yield VanillaGP().fit(train)
     yield HankelDMDForecaster(delays=10, svd_rank=4).fit(train)
     yield HoldLast()
+    from piml_casadi.nominal import NominalLSTMForecaster
+
+    yield NominalLSTMForecaster().fit(train)
 
 
 def test_every_forecaster_has_the_one_interface(train, history, numpy_fc):
@@ -161,3 +164,16 @@ def test_evaluate_seed_reaches_the_gp_dphs_ensemble_with_a_forecast_config(sim):
     assert not np.allclose(std[0], std[1])  # another seed, other samples
     again = evaluate(field, methods=["gp-dphs"], gp_config=TINY, forecast_config=cfg).methods["gp-dphs"].forecast.std
     assert np.array_equal(again, std[0])  # no seed given: the config's
+
+
+def test_nominal_lstm_forecast_is_its_rollout_at_the_frame_times(train):
+    from piml_casadi.nominal import NominalLSTMForecaster
+
+    fc = NominalLSTMForecaster().fit(train)
+    times = float(train.t[-1]) + np.arange(1, 8) / train.fps
+    f = fc.forecast(train, times)
+    assert isinstance(fc, Forecaster) and f.std is None and f.mean.shape == (7, train.n_points)
+    # At the frame times the linear interpolation between rolled-out frames is exact; forecast feeds the
+    # network its last 10 frames, predict the whole field, which changes the rounding of the resampling to
+    # the model's grid (measured 2e-9 m on a 40 mm swing): 1e-8 m.
+    np.testing.assert_allclose(f.mean, fc.predict(7), rtol=0, atol=1e-8)

@@ -14,7 +14,10 @@ autoregressively for longer horizons.
 
 from __future__ import annotations
 
+import math
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,10 +27,27 @@ from .._errors import ConfigError, DataError
 from .._validate import check_fraction, check_int
 from ..conformal import sliding_windows
 from ..field import DeflectionField
+from ..forecast import Forecast
 from ._model import NominalLSTM
 from ._shipped import load_nominal
 
 __all__ = ["NominalLSTMForecaster", "RetrainConfig", "RetrainedLSTMForecaster", "BASELINES", "make_baseline"]
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run single-window LSTM calls on one torch thread (restored after).
+
+    One window is far too small to split: on a shared two-core machine the default thread pool made
+    each call about 25 times slower (measured 21 ms against 0.8 ms), and spin-waited against the numpy
+    work of other forecasters in a planner's loop.
+    """
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 class NominalLSTMForecaster:
@@ -79,6 +99,35 @@ class NominalLSTMForecaster:
         if not hasattr(self, "model_"):
             raise DataError(f"Call fit(train_field) before predict() on {type(self).__name__}.")
         return self.model_.forecast(self.train_, n_steps)
+
+    def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
+        """Forecast at ``times`` after the last frame of ``history`` (the package's Forecaster interface).
+
+        The network rolls out the frames from the last ``n_history`` frames of ``history`` up to the last
+        of ``times`` (at the field's frame rate); between frames the forecast is linear in time, starting
+        from the last observed frame. A point forecast: ``std`` is None.
+
+        Raises
+        ------
+        DataError
+            If :meth:`fit` was not called, ``times`` do not lie after the last frame, or the recent frames
+            are masked.
+        """
+        if not hasattr(self, "model_"):
+            raise DataError(f"Call fit(train_field) before forecast() on {type(self).__name__}.")
+        times = np.asarray(times, dtype=float)
+        t_last = float(history.t[-1])
+        if times.ndim != 1 or times.size == 0 or times[0] <= t_last or np.any(np.diff(times) <= 0):
+            raise DataError("Forecast `times` must be increasing and after the last frame of `history`.")
+        fps = history.fps or 1.0 / float(np.median(np.diff(history.t)))
+        n_steps = max(1, int(math.ceil((times[-1] - t_last) * fps - 1e-9)))
+        window = history.select_frames(max(0, history.n_frames - self.model_.n_history))
+        with one_torch_thread():
+            frames = self.model_.forecast(window, n_steps)  # (n_steps, N)
+        t_frames = t_last + np.arange(0, n_steps + 1) / fps
+        all_frames = np.vstack([history.last_complete_frame()[None], frames])
+        mean = np.stack([np.interp(times, t_frames, all_frames[:, j]) for j in range(history.n_points)], axis=1)
+        return Forecast(t=times, z=history.z.copy(), mean=mean, std=None, method=self.name)
 
 
 def _check_train(model: NominalLSTM, train: DeflectionField) -> None:
