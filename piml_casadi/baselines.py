@@ -22,7 +22,7 @@ from scipy.optimize import least_squares
 
 from ._errors import ConfigError, DataError
 from .field import DeflectionField
-from .forecast import Forecast, ForecastConfig, at_positions, estimate_state, forecast_density
+from .forecast import Forecast, ForecastConfig, at_positions, forecast_density
 from .gp import FieldGP
 from .pde import DAMPING_STRUCTURES, StringPDE
 

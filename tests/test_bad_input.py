@@ -194,7 +194,7 @@ CASES = {
     "export/foreign-file-in-earlier-export": Case(P, ("export", "model.npz", "-o", "prev_notes", "--horizon", "5"),
                                                   "notes.txt"),
     "export/interrupted-over-earlier-export": Case(P, ("export", "model.npz", "-o", "prev", "--horizon", "5"),
-                                                   "interrupted", interrupt="piml_casadi.export._export:_permissions"),
+                                                   "interrupted", interrupt="piml_casadi.export._write:_permissions"),
     "export/target-is-file": Case(P, ("export", "model.npz", "-o", "afile"), "afile"),
     "export/unstable-dt": Case(P, ("export", "model.npz", "-o", "out", "--dt", "10"), "dt"),
     "export/out-of-range": Case(P, ("export", "model.npz", "-o", "out", "--horizon", "0"), "horizon"),

@@ -24,7 +24,7 @@ import piml_casadi.export
 from piml_casadi import ConfigError
 from piml_casadi.cli import main
 from piml_casadi.export import ExportConfig, export_functions
-from piml_casadi.export._export import check_export_target
+from piml_casadi.export import check_export_target
 from piml_casadi.forecast import equilibrium_and_jacobian
 from piml_casadi.gp import GPdPHS, GPdPHSConfig, save_model
 from piml_casadi.sim import StringConfig, simulate_string
@@ -202,7 +202,7 @@ def test_interrupted_compile_keeps_an_earlier_export_and_no_temporaries(model_fi
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(piml_casadi.export._export.subprocess, "run", interrupted)
+    monkeypatch.setattr(piml_casadi.export._write.subprocess, "run", interrupted)
     before = _tree(tmp_path)
     assert _export(model_file, earlier, "--codegen", "--compiler", "false") == 130
     assert "interrupted" in capsys.readouterr().err

@@ -13,7 +13,6 @@ from .._errors import DataError
 from .._io import check_output
 from .._validate import check_int
 from ..conformal import MonitorConfig, MonitorResult
-from ..field import DeflectionField
 from ..plots import save_figure
 from ._common import CommandResult, add_json_flag, add_monitor_options, load_input, parse_frames
 

@@ -7,19 +7,22 @@
 whether a directory may receive an export: a new or empty one, or an earlier export and nothing else.
 """
 
-from ._export import (
+from ._config import (
     FUNCTION_NAMES as FUNCTION_NAMES,
+    MANIFEST_SCHEMA as MANIFEST_SCHEMA,
+    MANIFEST_VERSION as MANIFEST_VERSION,
     ExportConfig as ExportConfig,
     ExportedModel as ExportedModel,
-    check_export_target as check_export_target,
-    export_functions as export_functions,
-    model_hash as model_hash,
-    write_export as write_export,
 )
+from ._functions import export_functions as export_functions
+from ._manifest import model_hash as model_hash
+from ._write import check_export_target as check_export_target, write_export as write_export
 from ._symbolic import ChebyshevDensity as ChebyshevDensity, fit_chebyshev as fit_chebyshev
 
 __all__ = [
     "FUNCTION_NAMES",
+    "MANIFEST_SCHEMA",
+    "MANIFEST_VERSION",
     "ChebyshevDensity",
     "ExportConfig",
     "ExportedModel",

@@ -219,8 +219,8 @@ def _evidence(value: object, model: GPdPHS, path: Path) -> dict:
                   "c": _number(entry["c"], f"evidence.{s}.c", path, low=0.0)}
     best = out[model.damping_]
     if best != {"nll": model.nll_, "c": model.c_} or any(e["nll"] < best["nll"] for e in out.values()):
-        raise _invalid(path, f"`evidence` contradicts `damping`, `nll` or `c` (the selected structure has the "
-                             f"lowest `nll`, and its entry repeats `nll` and `c`)")
+        raise _invalid(path, "`evidence` contradicts `damping`, `nll` or `c` (the selected structure has the "
+                             "lowest `nll`, and its entry repeats `nll` and `c`)")
     return out
 
 

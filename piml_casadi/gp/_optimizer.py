@@ -75,8 +75,8 @@ def warn_if_not_converged(status: OptimizerStatus, fit: str, option: str, max_it
     else:
         # A line search that cannot make progress is not cured by more iterations: the objective is
         # flat or inaccurate at the precision asked for; the last iterate is often usable.
-        advice = (f"more iterations do not help here; check that the fitted hyperparameters are plausible, "
-                  f"and if they are not, the data (scaling, masked or repeated frames)")
+        advice = ("more iterations do not help here; check that the fitted hyperparameters are plausible, "
+                  "and if they are not, the data (scaling, masked or repeated frames)")
     warnings.warn(ConvergenceWarning(
         f"{fit} did not converge in {status.iterations} L-BFGS iterations ({status.message}); the model uses "
         f"the last iterate, which may fall short of the evidence optimum: {advice}."

@@ -1,0 +1,361 @@
+"""Building the CasADi functions of a fitted GP-dPHS: energy, dynamics, integrator, rollout, forecast, query.
+
+Layout of the exported graphs:
+
+- The posterior-mean density is exported **exactly**: ``h`` is one SX expression (a sum over the
+  kernel centres), its gradient comes from CasADi's AD of it, and the grid functions (``energy``,
+  ``rhs``) are small MX graphs that call that SX function once per cell side through ``map`` -- so the
+  graph size is that of one point (a few thousand SX instructions for a few hundred centres), not of
+  the whole grid, and the values equal :class:`~piml_casadi.pde.StringPDE` to rounding (both are built
+  on :func:`~piml_casadi.pde.staggered_rhs`).
+- ``step`` is one classical RK4 step (:func:`~piml_casadi.forecast.rk4_step`: explicit, fixed step,
+  fourth order; it does not conserve the energy exactly, its drift with ``c = 0`` is ``O(dt^4)`` per
+  unit time), ``rollout`` iterates it with ``mapaccum``.
+- ``forecast`` integrates an ensemble: the posterior-mean density, whose trajectory is the forecast
+  mean, and pathwise sample densities (``model.sample``, seeded at export time, so no sampling happens
+  inside a solver), whose spread is the std -- the definition of
+  :func:`~piml_casadi.forecast.ensemble_statistics`. Each exact member costs thousands of operations per
+  point (random Fourier features plus the kernel correction); the default **compact form** replaces
+  each by a Chebyshev polynomial fitted to its gradient on the region the data visit, with the degree
+  chosen by a documented rule (the smallest degree whose relative RMS gradient error is below
+  ``ExportConfig.cheb_tol`` for every member), measured against the exact densities and reported in
+  the manifest. Outside that region a member's gradient is held at its value on the region's boundary
+  (a polynomial would explode there); the forecast is only as good as the data coverage anyway. All
+  members share one SX step function whose coefficients are inputs, mapped over the ensemble.
+- ``deflection_at`` interpolates the forecast arrays at a continuous position with the discrete sine
+  basis of the grid (exact at the nodes, zero at the fixed ends, smooth in ``z``) and linearly in the
+  horizon step.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import solve_triangular
+
+from .._errors import ConfigError
+from ..forecast import ensemble_variance, equilibrium_and_jacobian, rk4_step
+from ..gp import GPdPHS
+from ..pde import StringPDE, staggered_rhs
+from ._config import ExportConfig, ExportedModel
+from ._manifest import _graph_size, _manifest
+from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
+
+__all__ = ["export_functions"]
+
+
+def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """SX functions of the posterior mean at one point.
+
+    ``hamiltonian`` gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (as the issue
+    asks); ``mean_grad`` is the closed-form gradient (:func:`expansion_grad`, half the instructions of
+    the AD graph), which ``rhs`` calls at every grid point; ``mean_h`` is ``h`` alone for ``energy``.
+    """
+    p, q = ca.SX.sym("p"), ca.SX.sym("q")
+    e = model.mean_
+    weights = w_sym if w_sym is not None else e.weights
+    h = expansion_h(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
+    ins, names = ([p, q], ["p", "q"]) if w_sym is None else ([p, q, w_sym], ["p", "q", "w"])
+    f_h = ca.Function("hamiltonian", ins, [h, ca.gradient(h, p), ca.gradient(h, q)], names, ["h", "e_p", "e_q"])
+    g_p, g_q = expansion_grad(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
+    f_g = ca.Function("mean_grad", ins, [g_p, g_q], names, ["e_p", "e_q"])
+    return f_h, f_g, ca.Function("mean_h", ins, [h], names, ["h"])
+
+
+def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
+    """Rows (1, N-1): momentum at the left and right node of each cell, and the cell strain."""
+    p, q = x[: n - 2], x[n - 2 :]
+    zero = ca.MX.zeros(1, 1)
+    p_nodes = ca.vertcat(zero, p, zero)
+    return p_nodes[: n - 1].T, p_nodes[1:].T, q.T
+
+
+def _rhs_from_grad(x: ca.MX, grad_map: ca.Function, pde: StringPDE, extra: list) -> ca.MX:
+    """``(J - R) grad H / dz + force`` (:func:`~piml_casadi.pde.staggered_rhs`) with the gradient evaluated by
+    ``grad_map`` on the ``2 (N-1)`` half cells."""
+    n = pde.n_points
+    pl, pr, q = _pairs(x, n)
+    e_p_all, e_q_all = grad_map(ca.horzcat(pl, pr), ca.horzcat(q, q), *extra)
+    return _staggered_column(e_p_all[:, : n - 1], e_q_all[:, : n - 1], e_p_all[:, n - 1 :], e_q_all[:, n - 1 :], pde)
+
+
+def _staggered_column(hp_l, hq_l, hp_r, hq_r, pde: StringPDE):  # noqa: ANN001, ANN202 - CasADi rows
+    """The package's staggered dynamics on CasADi rows, as the column CasADi functions return."""
+    G, R = ca.sparsify(ca.DM(pde.G)), ca.sparsify(ca.DM(pde.R))
+    return staggered_rhs(hp_l, hq_l, hp_r, hq_r, G, R, pde.force).T
+
+
+def _deflection(x: ca.MX | ca.SX, n: int, dz: float) -> ca.MX | ca.SX:
+    """Deflection at the N nodes, ``[0, cumsum(q) dz]``, as a lower-triangular product."""
+    S = np.zeros((n, n - 1))
+    S[1:, :] = np.tril(np.ones((n - 1, n - 1))) * dz
+    return ca.mtimes(ca.DM(S), x[n - 2 :, :])
+
+
+def _rk4_growth(lam: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """Largest ``|R(lambda dt)|`` over the eigenvalues, for each step; ``R`` is RK4's amplification polynomial."""
+    z = np.multiply.outer(dt, lam)
+    return np.abs(1 + z * (1 + z / 2 * (1 + z / 3 * (1 + z / 4)))).max(axis=-1)
+
+
+def _rk4_stable_dt(lam: np.ndarray) -> float:
+    """Largest step for which RK4 is stable on every eigenvalue in ``lam`` (and at every smaller step).
+
+    RK4's region reaches ``|lambda dt| = 2 sqrt(2)`` on the imaginary axis but less elsewhere (2.785 on
+    the real axis, about 2.66 at 116 degrees, where a damped string's fastest modes lie), so the bound
+    is found from the amplification itself: a scan up to ``|lambda dt| = 4`` (the region lies within
+    2.96), refined by bisection.
+    """
+    lam = lam[np.abs(lam) > 0]
+    if lam.size == 0:
+        return math.inf
+    # A rounding error right of the imaginary axis counts as on it: that mode does not grow, and RK4
+    # would otherwise look unstable at every step.
+    lam = np.minimum(lam.real, 0.0) + 1j * lam.imag
+    tol = 1 + 1e-12
+    grid = np.linspace(0.0, 4.0 / np.abs(lam).max(), 4001)
+    k = int(np.argmax(_rk4_growth(lam, grid) > tol))  # grid[0] = 0 is stable, grid[-1] is not
+    lo, hi = grid[k - 1], grid[k]
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _rk4_growth(lam, np.array([mid]))[0] <= tol else (lo, mid)
+    return float(lo)
+
+
+def _check_stable_dt(model: GPdPHS, cfg: ExportConfig) -> float:
+    """Refuse a ``dt`` for which RK4 is unstable on the model's dynamics linearised about their equilibrium.
+
+    Returns the largest stable step for the eigenvalues of the Jacobian of ``rhs`` at the equilibrium
+    on the export's grid (:func:`_rk4_stable_dt`).
+    """
+    _, jac = equilibrium_and_jacobian(model.pde(cfg.grid))  # the moving-horizon estimator's linearisation
+    lam = np.linalg.eigvals(jac)
+    dt_max = _rk4_stable_dt(lam)
+    if cfg.dt > dt_max:
+        digits = 10.0 ** (math.floor(math.log10(dt_max)) - 2)
+        shown = math.floor(dt_max / digits) * digits  # rounded down: the bound shown is itself stable
+        raise ConfigError(f"`dt` = {cfg.dt:g} s is too large for the export's RK4 integrator: the model linearised "
+                          f"on {cfg.grid} grid nodes has eigenvalues up to |lambda| = {np.abs(lam).max():.4g} 1/s, "
+                          f"so RK4 is stable only for dt <= {shown:.3g} s; choose a smaller dt (or fewer grid nodes).")
+    return dt_max
+
+
+def _region(model: GPdPHS, margin: float) -> np.ndarray:
+    X = np.asarray(model.mean_.centres, dtype=float)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    span = np.maximum(hi - lo, 1e-6 * np.maximum(1.0, np.abs(hi)))
+    return np.stack([lo - margin * span, hi + margin * span], axis=1)
+
+
+def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple[list[ChebyshevDensity], dict]:
+    """Fit the posterior mean and every sample (``exact``, the mean first) at the smallest degree meeting
+    ``cheb_tol`` for all of them (or the maximum degree)."""
+    rng = np.random.default_rng(12345)  # fixed validation points, independent of the fit nodes
+    P = rng.uniform(box[0, 0], box[0, 1], 1000)
+    Q = rng.uniform(box[1, 0], box[1, 1], 1000)
+    val = [s.grad(P, Q) for s in exact]  # the exact samples are costly: evaluate each point set once
+    n_fit = max(3 * (cfg.cheb_max_degree + 1), 24)  # one node set, enough for every degree tried
+    at_nodes = [s.grad(*fit_nodes(box, cfg.cheb_max_degree, n_fit)) for s in exact]
+    tried = {}
+    for degree in range(2, cfg.cheb_max_degree + 1):
+        fits = [fit_chebyshev(s, box, degree, n_fit=n_fit, grads=g) for s, g in zip(exact, at_nodes)]
+        errs = []
+        for f, (gp, gq) in zip(fits, val):
+            ap, aq = f.grad(P, Q)
+            errs.append(float(max(np.sqrt(np.mean((ap - gp) ** 2) / np.mean(gp**2)),
+                                  np.sqrt(np.mean((aq - gq) ** 2) / np.mean(gq**2)))))
+        tried[degree] = max(errs)
+        if max(errs) <= cfg.cheb_tol:
+            break
+    max_abs = []
+    for f, (gp, gq) in zip(fits, val):
+        ap, aq = f.grad(P, Q)
+        max_abs.append([float(np.max(np.abs(ap - gp))), float(np.max(np.abs(aq - gq)))])
+    info = {
+        "form": "chebyshev", "degree": degree, "tolerance": cfg.cheb_tol, "met": bool(tried[degree] <= cfg.cheb_tol),
+        "rule": "smallest total degree d <= cheb_max_degree whose relative RMS gradient error (each component, "
+                "1000 uniform points of the region) is <= tolerance for the posterior mean and every sample",
+        "rel_rms_grad_error_by_degree": {str(k): v for k, v in tried.items()},
+        "rel_rms_grad_error_mean": errs[0],
+        "max_abs_grad_error_mean": max_abs[0],
+        "rel_rms_grad_error_per_sample": errs[1:],
+        "max_abs_grad_error_per_sample": max_abs[1:],
+        "region": {"p": box[0].tolist(), "q": box[1].tolist()},
+        "outside_region": "gradient held at its value on the nearest boundary point (bounded, not energy-consistent)",
+    }
+    return fits, info
+
+
+def _sine_basis(n: int, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """Interior-node values -> sine-series coefficients (DST-I), and the mode wavenumbers."""
+    j = np.arange(1, n - 1)
+    k = np.arange(1, n - 1)
+    Phi = np.sin(np.pi * np.outer(j, k) / (n - 1))  # node j, mode k
+    return np.linalg.inv(Phi), np.pi * k / length
+
+
+# ---------------------------------------------------------------------- main entry
+def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overrides: Any) -> ExportedModel:
+    """Build every exported CasADi function from a fitted model.
+
+    Parameters
+    ----------
+    model : GPdPHS
+        A fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`).
+    config : ExportConfig, optional
+        Export options; keyword ``overrides`` (``horizon=``, ``dt=``, ``grid=``, ``samples=``, ``seed=``,
+        ...) replace its fields.
+
+    Returns
+    -------
+    ExportedModel
+        ``functions`` (hamiltonian, hamiltonian_var, energy, rhs, step, rollout, forecast,
+        deflection_at), ``manifest``, ``samples`` (forecast densities) and ``exact_samples``.
+
+    Raises
+    ------
+    ConfigError
+        If the model is not fitted, an option is out of range, or ``dt`` exceeds the largest step for which
+        RK4 is stable on the model's dynamics linearised about their equilibrium (written to the manifest
+        as ``horizon.dt_max_stable``).
+    """
+    if not isinstance(model, GPdPHS) or not hasattr(model, "mean_"):
+        raise ConfigError("`model` must be a fitted GPdPHS (call `fit` or `load_model` first).")
+    cfg = config or ExportConfig()
+    if overrides:
+        try:
+            cfg = ExportConfig(**{**{k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, **overrides})
+        except TypeError as exc:
+            raise ConfigError(f"Unknown export option ({exc}).") from None
+    dt_max = _check_stable_dt(model, cfg)
+    M, N, K = cfg.grid, cfg.horizon, cfg.samples
+    pde = model.pde(M)
+    n_state, n_cent = pde.n_state, model.mean_.centres.shape[0]
+    n_pts = 2 * (M - 1)
+    fns: dict[str, ca.Function] = {}
+
+    # --- posterior mean: point functions (SX) ---------------------------------------------------
+    w_sym = ca.SX.sym("w", 2 * n_cent) if cfg.parametric else None
+    f_h, f_g, f_h_only = _point_functions(model, w_sym)
+    fns["hamiltonian"] = f_h
+    w_mx = [ca.MX.sym("w", 2 * n_cent)] if cfg.parametric else []
+    w_names = ["w"] if cfg.parametric else []
+
+    # --- hamiltonian_var: sigma_f2 - |R_qr k_hg(x)|^2 with W = L^-1 M = Q R (exact, triangular R) ----
+    p, q = ca.SX.sym("p"), ca.SX.sym("q")
+    il2 = 1.0 / np.asarray(model.lengthscales_, dtype=float) ** 2
+    X = np.asarray(model._X, dtype=float)
+    rp, rq = p - ca.DM(X[:, 0]), q - ca.DM(X[:, 1])
+    kk = model.sigma_f2_ * ca.exp(-0.5 * (il2[0] * rp * rp + il2[1] * rq * rq))
+    k_hg = ca.vec(ca.horzcat(il2[0] * rp * kk, il2[1] * rq * kk).T)  # (x_i - c)... interleaved p, q per centre
+    f_khg = ca.Function("k_hg", [p, q], [k_hg], ["p", "q"], ["k"])
+    W = solve_triangular(model._L, model._M, lower=True)
+    Rq = np.linalg.qr(W, mode="r")
+    pm, qm = ca.MX.sym("p"), ca.MX.sym("q")
+    v = ca.mtimes(ca.DM(Rq), f_khg(pm, qm))
+    fns["hamiltonian_var"] = ca.Function("hamiltonian_var", [pm, qm], [model.sigma_f2_ - ca.sumsqr(v)],
+                                         ["p", "q"], ["var"])
+
+    # --- grid functions (MX calling the SX point functions through map) -------------------------
+    h_map = f_h_only.map(n_pts)
+    g_map = f_g.map(n_pts)
+    x = ca.MX.sym("x", n_state)
+    pl, pr, qq = _pairs(x, M)
+    hs = h_map(ca.horzcat(pl, pr), ca.horzcat(qq, qq), *w_mx)
+    fns["energy"] = ca.Function("energy", [x, *w_mx], [0.5 * pde.dz * ca.sum2(hs)], ["x", *w_names], ["H"])
+    rhs_expr = _rhs_from_grad(x, g_map, pde, w_mx)
+    f_rhs = ca.Function("rhs", [x, *w_mx], [rhs_expr], ["x", *w_names], ["dxdt"])
+    fns["rhs"] = f_rhs
+    dt = ca.MX.sym("dt")
+    f_step = ca.Function("step", [x, dt, *w_mx], [rk4_step(lambda y: f_rhs(y, *w_mx), x, dt)],
+                         ["x", "dt", *w_names], ["x_next"])
+    fns["step"] = f_step
+    # rollout: x0 -> deflections at N future times (mapaccum over a fixed-dt step)
+    step_dt = ca.Function("step_fixed", [x, *w_mx], [f_step(x, cfg.dt, *w_mx)], ["x", *w_names], ["x_next"])
+    acc = step_dt.mapaccum("rollout_acc", N, [0], [0])  # accumulates x; other inputs are given per step
+    traj = acc(x, ca.repmat(w_mx[0], 1, N)) if cfg.parametric else acc(x)
+    S_def = _deflection(traj, M, pde.dz)
+    fns["rollout"] = ca.Function("rollout", [x, *w_mx], [S_def], ["x0", *w_names], ["s"])
+
+    # --- forecast: the posterior-mean member for the mean, sample densities for the std ---------
+    # Initial-state uncertainty: sample k starts from x0 + x0_chol xi_k with draws fixed at export time
+    # (seeded), so nothing is sampled inside a solver; x0_chol = 0 (the default input) gives a known x0.
+    # The mean member starts from x0 itself, so a nonzero x0_chol widens the band without moving its centre.
+    xi = np.random.default_rng([cfg.seed, 1]).standard_normal((n_state, K))
+    x0_chol = ca.MX.sym("x0_chol", n_state, n_state)
+    starts = ca.horzcat(x, ca.repmat(x, 1, K) + ca.mtimes(x0_chol, ca.DM(xi)))  # (n_state, 1 + K)
+    exact = model.sample(K, seed=cfg.seed)
+    box = _region(model, cfg.region_margin)
+    if cfg.sample_form == "chebyshev":
+        dens, approx_info = _chebyshev_samples([model.mean_, *exact], box, cfg)
+        deg = dens[0].degree
+        n_g = dens[0].grad_coef.shape[1]
+        cp, cq = ca.SX.sym("cp", n_g), ca.SX.sym("cq", n_g)
+        # One flat SX step per member (a few dozen operations per point), coefficients as inputs.
+        xs = ca.SX.sym("x", n_state)
+        rhs_s = ca.Function("rhs_sample", [xs, cp, cq], [_rhs_cheb_sx(xs, pde, box, deg, cp, cq)])
+        step_s = ca.Function("step_sample", [xs, cp, cq], [rk4_step(lambda y: rhs_s(y, cp, cq), xs, cfg.dt)],
+                             ["x", "cp", "cq"], ["x_next"])
+        Cp = np.stack([d.grad_coef[0] for d in dens], axis=1)
+        Cq = np.stack([d.grad_coef[1] for d in dens], axis=1)
+        roll_acc = step_s.mapaccum("member_acc", N, [0], [0])
+        x0m, cpm, cqm = ca.MX.sym("x0", n_state), ca.MX.sym("cp", n_g), ca.MX.sym("cq", n_g)
+        member = ca.Function("member", [x0m, cpm, cqm],
+                             [_deflection(roll_acc(x0m, ca.repmat(cpm, 1, N), ca.repmat(cqm, 1, N)), M, pde.dz)])
+        S_all = member.map(K + 1)(starts, ca.DM(Cp), ca.DM(Cq))  # (M, N (1 + K))
+        members = [S_all[:, k * N : (k + 1) * N] for k in range(K + 1)]
+        inner_sizes = {"step_sample": _graph_size(step_s), "rhs_sample": _graph_size(rhs_s)}
+    else:
+        dens, approx_info = [model.mean_, *exact], {"form": "exact"}
+        members = []
+        inner_sizes = {}
+        for k, d in enumerate(dens):
+            ps, qs = ca.SX.sym("p"), ca.SX.sym("q")
+            e = getattr(d, "correction", d)  # a sample: prior draw plus correction; the mean: the expansion
+            hk = expansion_h(ps, qs, e.centres, e.weights, e.lengthscales, e.sigma_f2, e.quadratic)
+            if hasattr(d, "prior"):
+                hk = hk + rff_h(ps, qs, d.prior.omega, d.prior.phase, d.prior.coef, d.prior.amplitude)
+            gk = ca.Function(f"member_grad_{k}", [ps, qs], [ca.gradient(hk, ps), ca.gradient(hk, qs)]).map(n_pts)
+            xk = ca.MX.sym("x", n_state)
+            rk = ca.Function(f"rhs_{k}", [xk], [_rhs_from_grad(xk, gk, pde, [])])
+            sk = ca.Function(f"step_{k}", [xk], [rk4_step(rk, xk, cfg.dt)]).mapaccum(f"acc_{k}", N)
+            members.append(_deflection(sk(starts[:, k]), M, pde.dz))
+    mean, var = members[0], ensemble_variance(members[1:])  # the package's one definition of mean and std
+    # The left end is fixed (deflection exactly 0): its std is 0, and sqrt is kept away from it so that
+    # Jacobians of the forecast stay finite.
+    std = ca.vertcat(ca.MX.zeros(1, N), ca.sqrt(var[1:, :]))
+    fns["forecast"] = ca.Function("forecast", [x, x0_chol], [mean, std], ["x0", "x0_chol"], ["mean", "std"])
+
+    # --- deflection_at: sine interpolation in z, linear in the horizon step ----------------------
+    Dst, kn = _sine_basis(M, pde.length)
+    z, kstep = ca.MX.sym("z"), ca.MX.sym("k")
+    A, B = ca.MX.sym("mean", M, N), ca.MX.sym("std", M, N)
+    hat = ca.fmax(0, 1 - ca.fabs(ca.DM(np.arange(1, N + 1)) - kstep))  # (N, 1) weights of the steps
+    phi = ca.sin(ca.DM(kn) * z)  # (M-2, 1)
+    basis = ca.mtimes(ca.DM(Dst).T, phi)  # weights of the interior nodes at z
+    s_mean = ca.mtimes(basis.T, ca.mtimes(A[1 : M - 1, :], hat))
+    s_std = ca.mtimes(basis.T, ca.mtimes(B[1 : M - 1, :], hat))
+    a = cfg.angle
+    tangent, normal = ca.DM([math.cos(a), math.sin(a)]), ca.DM([-math.sin(a), math.cos(a)])
+    point = ca.DM(list(cfg.anchor)) + z * tangent + s_mean * normal
+    fns["deflection_at"] = ca.Function("deflection_at", [z, kstep, A, B], [s_mean, s_std, point],
+                                       ["z", "k", "mean", "std"], ["s_mean", "s_std", "point"])
+
+    manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
+    # Also the bound for the dt given to `step`; null for a model without dynamics (JSON has no infinity).
+    manifest["horizon"]["dt_max_stable"] = dt_max if math.isfinite(dt_max) else None
+    return ExportedModel(functions=fns, manifest=manifest, mean_density=dens[0], samples=list(dens[1:]),
+                         exact_samples=exact, state_draws=xi)
+
+
+def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
+    """Flat SX right-hand side of one ensemble member with a Chebyshev density (coefficients symbolic)."""
+    n = pde.n_points
+    p_nodes = [0.0] + [x[i] for i in range(n - 2)] + [0.0]
+    q = [x[n - 2 + k] for k in range(n - 1)]
+    gl, gr = chebyshev_grid_grads(p_nodes, q, box, degree, cp, cq)
+    row = lambda grads, i: ca.horzcat(*[g[i] for g in grads])  # noqa: E731 - one component on every cell
+    return _staggered_column(row(gl, 0), row(gl, 1), row(gr, 0), row(gr, 1), pde)

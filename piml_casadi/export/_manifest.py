@@ -1,0 +1,76 @@
+"""The manifest of an export: inputs, outputs, shapes, units, grid, model hash, graph sizes, approximation."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import casadi as ca
+import numpy as np
+
+from ..gp import GPdPHS
+from ._config import MANIFEST_SCHEMA, MANIFEST_VERSION
+
+__all__ = ["model_hash"]
+
+
+def model_hash(model: GPdPHS) -> str:
+    """SHA-256 of what defines the exported functions: centres, weights, hyperparameters, damping, force."""
+    h = hashlib.sha256()
+    for a in (model.mean_.centres, model.mean_.weights, np.asarray(model.lengthscales_), model.mean_.quadratic):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(json.dumps([model.sigma_f2_, model.c_, model.force_, model.length_, model.damping_]).encode())
+    return h.hexdigest()
+
+
+def _graph_size(f: ca.Function) -> dict[str, int]:
+    return {"n_nodes": int(f.n_nodes()), "n_instructions": int(f.n_instructions())}
+
+
+def _io_spec(f: ca.Function) -> dict:
+    return {
+        "inputs": [{"name": f.name_in(i), "shape": list(f.size_in(i))} for i in range(f.n_in())],
+        "outputs": [{"name": f.name_out(i), "shape": list(f.size_out(i))} for i in range(f.n_out())],
+    }
+
+
+_UNITS = {
+    "p": "m/s (momentum density per unit mass density = velocity)", "q": "1 (strain ds/dz)",
+    "h": "m^2/s^2 (energy density per unit mass density)", "var": "m^4/s^4", "H": "m^3/s^2",
+    "x": "state (p at the N-2 interior nodes [m/s], then q on the N-1 cells [1])", "dt": "s", "z": "m",
+    "s": "m", "mean": "m", "std": "m", "s_mean": "m", "s_std": "m", "point": "m (world coordinates)",
+    "k": "horizon step (1..N; fractional values interpolate linearly in time)", "w": "model weights",
+    "x0_chol": "lower Cholesky factor of the covariance of x0 (units of x; zero: x0 known)",
+}
+
+
+def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) -> dict:
+    sizes = {name: _graph_size(f) for name, f in fns.items()}
+    sizes["mean_grad_point (SX, called per point by rhs)"] = _graph_size(f_g)
+    sizes.update({f"{k} (SX, per ensemble member)": v for k, v in inner_sizes.items()})
+    n_pts = 2 * (pde.n_points - 1)
+    sizes["rhs_sx_instructions_per_call"] = int(f_g.n_instructions()) * n_pts + int(fns["rhs"].n_instructions())
+    functions = {name: _io_spec(f) for name, f in fns.items()}
+    out = {
+        "schema": MANIFEST_SCHEMA, "version": MANIFEST_VERSION,
+        "model_hash": model_hash(model),
+        "model": {"damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
+                  "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
+                  "n_centres": int(model.mean_.centres.shape[0])},
+        "grid": {"n_points": pde.n_points, "length": pde.length, "dz": pde.dz, "z": pde.z.tolist(),
+                 "state_layout": "x = (p at interior nodes 1..N-2, q on cells 0..N-2); s = [0, cumsum(q) dz]"},
+        "horizon": {"steps": cfg.horizon, "dt": cfg.dt, "times": (cfg.dt * np.arange(1, cfg.horizon + 1)).tolist()},
+        "integrator": "classical RK4, fixed step (step: dt given; rollout/forecast: horizon.dt)",
+        "forecast": {"samples": cfg.samples, "seed": cfg.seed, "std": "population std over the ensemble (ddof=0)",
+                     "columns": "column j is time (j+1) dt", "approximation": approx_info},
+        "deflection_at": {"interpolation": "discrete sine series through the interior nodes (zero at the ends) "
+                                           "in z, linear in the horizon step k",
+                          "anchor": list(cfg.anchor), "angle": cfg.angle},
+        "functions": functions, "units": _UNITS, "graph_sizes": sizes,
+        "hamiltonian_var": {"form": "sigma_f2 - |R k_hg(p, q)|^2, R the triangular QR factor of L^-1 M",
+                            "rank": int(rank)},
+        "parametric": cfg.parametric,
+    }
+    if cfg.parametric:
+        out["parameters"] = {"w": np.asarray(model.mean_.weights, float).ravel().tolist()}
+    return out
