@@ -24,7 +24,7 @@ from ._errors import ConfigError, DataError
 from .field import DeflectionField
 from .forecast import Forecast, ForecastConfig, at_positions, forecast_density
 from .gp import FieldGP
-from .pde import DAMPING_STRUCTURES, StringPDE
+from .pde import DAMPING_STRUCTURES, StringPDE, sine_modes
 
 __all__ = ["HankelDMDForecaster", "HoldLast", "LinearDensity", "LinearWave", "VanillaGP"]
 
@@ -90,7 +90,7 @@ class LinearWave:
         gp = FieldGP().fit(first)
         s0 = gp.predict_grid([train.t[0]], nodes + z0)[0]
         v0 = gp.predict_grid([train.t[0]], nodes + z0, dt=1)[0]
-        modes = np.sin(np.pi * np.outer(np.arange(1, self.n_modes + 1), nodes / L))  # (K, grid)
+        modes = sine_modes(nodes, (0.0, L), self.n_modes)  # (K, grid)
         interp = CubicSpline(nodes + z0, np.eye(self.grid), axis=0)(train.z)  # (N_obs, grid)
         t = train.t - train.t[0]
         obs, mask = train.s, train.mask

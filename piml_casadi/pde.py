@@ -43,7 +43,7 @@ from ._errors import ConfigError, DataError
 from ._validate import check_int, check_number, check_positive
 from .field import DeflectionField
 
-__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "staggered_rhs"]
+__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "sine_modes", "staggered_rhs"]
 
 DAMPING_STRUCTURES = ("viscous", "structural")
 Damping = Literal["viscous", "structural"]
@@ -60,6 +60,36 @@ class EnergyDensity(Protocol):
 
 
 GradFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def sine_modes(z: np.ndarray, span: tuple[float, float], n_modes: int, *, derivative: int = 0) -> np.ndarray:
+    """The fixed-end span's sine modes ``sin(n pi (z - a) / (b - a))``, ``n = 1 .. n_modes``, at ``z``.
+
+    The one modal basis of the package: the moving-horizon estimate, the linear-wave baseline, the GP-dPHS
+    derivative data and the export's sine interpolation all use it.
+
+    Parameters
+    ----------
+    z : array_like (Z,)
+        Positions [m].
+    span : (a, b)
+        The fixed ends [m].
+    n_modes : int
+    derivative : {0, 1}
+        The modes themselves, or their derivatives along ``z``.
+
+    Returns
+    -------
+    ndarray (n_modes, Z)
+    """
+    a, b = (float(v) for v in span)
+    k = np.arange(1, int(n_modes) + 1) * np.pi / (b - a)
+    arg = np.outer(k, np.asarray(z, dtype=float) - a)
+    if derivative == 0:
+        return np.sin(arg)
+    if derivative == 1:
+        return np.cos(arg) * k[:, None]
+    raise ConfigError(f"`derivative` must be 0 or 1; got {derivative!r}.")
 
 
 def _half_cell_efforts(hp_left, hq_left, hp_right, hq_right):  # noqa: ANN001, ANN202 - numpy or CasADi rows

@@ -227,3 +227,22 @@ def test_solve_input_errors() -> None:
         pde.state_from_deflection(np.zeros(4))
     with pytest.raises(ConfigError, match="energy"):
         StringPDE(StringDensity(tension=TENSION).grad, n_points=10, length=LENGTH).energy(np.zeros(pde.n_state))
+
+
+def test_sine_modes_are_the_fixed_end_modes_and_their_derivatives():
+    from piml_casadi.pde import sine_modes
+
+    z = np.linspace(0.1, 0.5, 41)
+    phi, dphi = sine_modes(z, (0.1, 0.5), 3), sine_modes(z, (0.1, 0.5), 3, derivative=1)
+    assert phi.shape == dphi.shape == (3, 41)
+    np.testing.assert_allclose(phi[:, [0, -1]], 0.0, atol=1e-15)  # zero at both fixed ends
+    np.testing.assert_allclose(phi[1], np.sin(2 * np.pi * (z - 0.1) / 0.4), rtol=0, atol=1e-15)
+    # The derivative against central differences (step 1e-6 m: truncation ~1e-12 relative to k^3).
+    h = 1e-6
+    fd = (sine_modes(z + h, (0.1, 0.5), 3) - sine_modes(z - h, (0.1, 0.5), 3)) / (2 * h)
+    np.testing.assert_allclose(dphi, fd, rtol=0, atol=1e-6 * np.abs(dphi).max())
+    # orthogonal on a fine grid (trapezoid rule of sin(m x) sin(n x) over the span)
+    zz = np.linspace(0.1, 0.5, 4001)
+    f = sine_modes(zz, (0.1, 0.5), 3)[:, None] * sine_modes(zz, (0.1, 0.5), 3)[None]
+    G = (zz[1] - zz[0]) * (f.sum(axis=-1) - 0.5 * (f[..., 0] + f[..., -1]))
+    np.testing.assert_allclose(G, 0.2 * np.eye(3), atol=1e-6)

@@ -39,7 +39,7 @@ from scipy.linalg import solve_triangular
 from .._errors import ConfigError
 from ..forecast import ensemble_variance, equilibrium_and_jacobian, rk4_step
 from ..gp import GPdPHS
-from ..pde import StringPDE, staggered_rhs
+from ..pde import StringPDE, sine_modes, staggered_rhs
 from ._config import ExportConfig, ExportedModel
 from ._manifest import _graph_size, _manifest
 from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
@@ -191,10 +191,9 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple
 
 def _sine_basis(n: int, length: float) -> tuple[np.ndarray, np.ndarray]:
     """Interior-node values -> sine-series coefficients (DST-I), and the mode wavenumbers."""
-    j = np.arange(1, n - 1)
-    k = np.arange(1, n - 1)
-    Phi = np.sin(np.pi * np.outer(j, k) / (n - 1))  # node j, mode k
-    return np.linalg.inv(Phi), np.pi * k / length
+    nodes = np.linspace(0.0, length, n)[1:-1]
+    Phi = sine_modes(nodes, (0.0, length), n - 2).T  # node j, mode k
+    return np.linalg.inv(Phi), np.pi * np.arange(1, n - 1) / length
 
 
 # ---------------------------------------------------------------------- main entry

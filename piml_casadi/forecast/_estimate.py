@@ -9,7 +9,7 @@ from .._errors import ConfigError, DataError
 from .._validate import check_int
 from ..field import DeflectionField
 from ..gp import FieldGP, FieldGPConfig
-from ..pde import StringPDE
+from ..pde import StringPDE, sine_modes
 from ._result import StateEstimate
 
 __all__ = ["MovingHorizonEstimator", "equilibrium_and_jacobian", "estimate_state", "estimate_state_mhe"]
@@ -109,7 +109,7 @@ class MovingHorizonEstimator:
         self.x_eq_, A = equilibrium_and_jacobian(pde)
         self._w, V = np.linalg.eig(A)
         self._V, self._Vinv = V, np.linalg.inv(V)
-        modes = np.sin(np.pi * np.outer(np.arange(1, n_modes + 1), pde.z / pde.length))
+        modes = sine_modes(pde.z, (0.0, pde.length), n_modes)
         self.basis_ = np.concatenate([pde.state_from_deflection(modes, np.zeros_like(modes)),
                                       pde.state_from_deflection(np.zeros_like(modes), modes)])  # (2K, n_state)
         self._D = _deflection_matrix(pde)  # deflection at the nodes from the state (cumulative strain)

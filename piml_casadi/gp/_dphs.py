@@ -49,7 +49,7 @@ from threadpoolctl import threadpool_limits
 
 from .._errors import ConfigError, DataError
 from ..field import DeflectionField
-from ..pde import DAMPING_STRUCTURES, StringPDE
+from ..pde import DAMPING_STRUCTURES, StringPDE, sine_modes
 from ._expansion import RandomFourierFunction, SampleDensity, SEGradientExpansion
 from ._field_gp import FieldGP, FieldGPConfig
 from ._optimizer import OptimizerStatus, warn_if_not_converged
@@ -183,15 +183,12 @@ class DerivativeData:
         if modal_share >= 1.0 or span is None:
             q = gp.predict_grid(t, z, dz=1)
             return cls(t=t, z=z, p=p, q=q, p_t=p_t, q_t=q_t, var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p)
-        a, b = span
         z_fit = np.linspace(z[0], z[-1], 4 * z.size)  # where the field GP interpolates
-        k = np.arange(1, z.size // 2 + 1) * np.pi / (b - a)
-        pinv = np.linalg.pinv(np.sin(np.outer(z_fit - a, k)))
+        pinv = np.linalg.pinv(sine_modes(z_fit, span, z.size // 2).T)
         coef = {o: gp.predict_grid(t, z_fit, dt=o) @ pinv.T for o in (0, 1, 2)}  # (slices, modes)
         share = np.cumsum(np.sum(coef[0] ** 2, axis=0)) / np.sum(coef[0] ** 2)
         n = int(np.searchsorted(share, modal_share) + 1)
-        phi = np.sin(np.outer(z - a, k[:n]))
-        dphi = np.cos(np.outer(z - a, k[:n])) * k[:n]
+        phi, dphi = sine_modes(z, span, n).T, sine_modes(z, span, n, derivative=1).T
         c0, c1, c2 = (coef[o][:, :n] for o in (0, 1, 2))
         return cls(t=t, z=z, p=c1 @ phi.T, q=c0 @ dphi.T, p_t=c2 @ phi.T, q_t=c1 @ dphi.T,
                    var_p_t=var_p_t, var_q_t=var_q_t, var_p=var_p, n_modes=n)
