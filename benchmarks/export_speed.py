@@ -9,8 +9,8 @@ training frame. Timed side by side in one run, median over ``--repeats``:
 
 - ``forecast`` evaluated by CasADi's virtual machine (the MX/SX function as exported);
 - ``forecast`` as generated C (``write_export(codegen=True)``, gcc -O2, loaded with ``casadi.external``);
-- the package's own forecast: the same 16 exact sample densities, each integrated with
-  ``StringPDE.solve`` (scipy DOP853, rtol 1e-8), mean and std at the grid nodes;
+- the package's own forecast: the same ensemble (the posterior mean and the 16 exact sample densities),
+  each integrated with ``StringPDE.solve`` (scipy DOP853, rtol 1e-8), mean and std at the grid nodes;
 - the same ensemble with a numpy fixed-step RK4 over ``StringPDE.rhs`` (batched over samples is not
   possible with per-sample densities, so a loop), the exact reference of the exported scheme;
 - the time CasADi takes to build the Jacobian of ``rollout`` (``jacobian`` + ``Function``) and to
@@ -34,6 +34,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from piml_casadi.export import export_functions, write_export
+from piml_casadi.forecast import ensemble_statistics, rk4_step
 from piml_casadi.files import atomic_write_text
 from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig
 from piml_casadi.recordings import import_points, shared_data_dir
@@ -72,24 +73,23 @@ def _training_fields(which: str) -> list:
 
 
 def _package_forecast(model, samples, x0, method: str):
+    """The package's forecast of the same ensemble: the posterior-mean member and the exact samples, each
+    integrated with the adaptive solver (``scipy``) or the package's RK4 step (``rk4``), combined by the one
+    definition of mean and std (:func:`piml_casadi.forecast.ensemble_statistics`)."""
     times = DT * np.arange(HORIZON + 1)
     S = []
-    for d in samples:
+    for d in [model.mean_, *samples]:
         pde = model.pde(GRID, density=d)
         if method == "scipy":
             S.append(pde.solve(x0, times).s[1:].T)
         else:
             x, out = x0.copy(), []
             for _ in range(HORIZON):
-                k1 = pde.rhs(0, x)
-                k2 = pde.rhs(0, x + 0.5 * DT * k1)
-                k3 = pde.rhs(0, x + 0.5 * DT * k2)
-                k4 = pde.rhs(0, x + DT * k3)
-                x = x + DT / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                x = rk4_step(lambda y: pde.rhs(0, y), x, DT)
                 out.append(pde.deflection(x))
             S.append(np.array(out).T)
     S = np.stack(S)
-    return S.mean(axis=0), S.std(axis=0)
+    return ensemble_statistics(S[0], S[1:])
 
 
 def main() -> None:
@@ -170,7 +170,8 @@ def _run(field, source: str, args) -> dict:
     "speedup_c_vs_numpy_rk4": times["forecast_numpy_rk4"] / times["forecast_c"],
     "jacobian_rollout_build_s": t_jac_build, "jacobian_rollout_first_eval_s": t_jac_eval,
     "graph_sizes": sizes,
-    "chebyshev": {k: approx[k] for k in ("degree", "tolerance", "met", "rel_rms_grad_error_per_sample")},
+    "chebyshev": {k: approx[k] for k in ("degree", "tolerance", "met", "rel_rms_grad_error_mean",
+                                         "rel_rms_grad_error_per_sample")},
     "c_vs_casadi_vm_max_abs_diff": float(max(np.abs(mean_c - mean_sx).max(), np.abs(std_c - std_sx).max())),
     "forecast_vs_package_max_abs_diff_rel": {
         "mean": float(np.abs(mean_c - ref_mean).max()) / scale,
