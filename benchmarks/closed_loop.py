@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         "scenario": {"robot_radius_m": scenario.robot.radius, "v_max": scenario.robot.v_max,
                      "a_max": scenario.robot.a_max, "box_lower": scenario.box_lower, "box_upper": scenario.box_upper,
                      "start": scenario.start, "goal": scenario.goal},
-        "planner": {"horizon": cfg.planner.horizon, "dt": cfg.planner.dt, "n_nodes": cfg.planner.n_nodes,
+        "planner": {"horizon": cfg.planner.horizon, "dt": cfg.planner.dt, "grid": cfg.planner.grid,
                     "subdivide": cfg.planner.subdivide},
         "skipped_recordings": skipped,
         "sources": blocks,

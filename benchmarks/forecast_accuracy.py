@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, field in cases().items():
         res = evaluate(field, train_frac=0.8, methods=METHODS, seed=args.seed,
-                       forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
+                       forecast_config=ForecastConfig(samples=args.samples, seed=args.seed),
                        progress=lambda m, name=name: print(f"{name}: {m} ...", file=sys.stderr, flush=True))
         js = res.to_json()
         g = js["methods"].get("gp-dphs")

@@ -66,7 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t-run", type=float, default=2.0, help="longest flight [s] (default 2.0)")
     p.add_argument("--horizon", type=int, default=20, help="MPC horizon steps (default 20)")
     p.add_argument("--dt", type=float, default=0.01, help="MPC and control step [s] (default 0.01)")
-    p.add_argument("--nodes", type=int, default=12, help="obstacle nodes of the forecast (default 12)")
+    p.add_argument("--grid", "--nodes", dest="grid", type=int, default=PlannerConfig().grid,
+                   help=f"grid nodes of the obstacle forecast, fixed ends included (default {PlannerConfig().grid}; "
+                        "--nodes is the same option)")
     p.add_argument("--subdivide", type=int, default=2,
                    help="collision points per segment near the corridor (default 2; 1: the nodes alone)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -107,7 +109,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"`--{name.replace('_', '-')}` must be a positive number; got {v}.")
     scenario = ScenarioConfig()
-    pc = PlannerConfig(horizon=args.horizon, dt=args.dt, n_nodes=args.nodes, subdivide=args.subdivide)
+    pc = PlannerConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, subdivide=args.subdivide)
     cfg = ClosedLoopConfig(planners=tuple(args.planners), t_run=args.t_run, planner=pc, forecast=GPdPHSForecastConfig())
     planner = MPCPlanner(scenario, pc)  # built once for all episodes
     horizon_s = pc.horizon * pc.dt

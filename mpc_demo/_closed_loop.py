@@ -175,7 +175,7 @@ class EpisodeResult:
         Calibrated kappa of ``gp-dphs`` (None if not run).
     n_calibration : int
         Calibration forecasts kappa rests on.
-    obstacle_speed : ndarray (n_nodes,)
+    obstacle_speed : ndarray (grid,)
         Speed bounds per node used by the planners' padding [m/s].
     obstacle_slope : float
         Slope bound ``|ds/dz|`` used by the padding.
@@ -321,7 +321,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     cache: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
 
     def forecast(name: str, k: int, t_now: float) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, std) in the planner's layout, (n_nodes, horizon), computed once per forecaster and step."""
+        """(mean, std) in the planner's layout, (grid, horizon), computed once per forecaster and step."""
         fc = forecasters[name]
         per = cache.setdefault(id(fc), {})
         if k not in per:

@@ -2,7 +2,7 @@
 
 Every forecaster has the package's interface, :class:`piml_casadi.forecast.Forecaster`:
 ``forecast(history, times) -> Forecast`` with ``history`` the frames observed so far and ``times`` the
-horizon times; ``mean`` and ``std`` have shape ``(len(times), n_nodes)`` at the planner's nodes.
+horizon times; ``mean`` and ``std`` have shape ``(len(times), grid)`` at the planner's nodes.
 
 - ``oracle``: the true future (std 0), this module's, since only the demo knows the truth;
 - ``gp-dphs``: :class:`piml_casadi.forecast.GPdPHSForecaster` learned from the observation window, kappa

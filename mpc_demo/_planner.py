@@ -53,8 +53,8 @@ class PlannerConfig:
         Number of horizon steps N.
     dt : float
         Step length of the horizon and of the control loop [s].
-    n_nodes : int
-        Obstacle nodes of the forecast (evenly spaced, ends included).
+    grid : int
+        Grid nodes of the obstacle forecast (evenly spaced, ends included; the GP-dPHS forecast's grid).
     subdivide : int
         Collision points per segment between nodes: the constraints hold at the nodes and at
         ``subdivide - 1`` evenly spaced points between each pair, where the forecast is interpolated
@@ -92,7 +92,7 @@ class PlannerConfig:
 
     horizon: int = 20
     dt: float = 0.01
-    n_nodes: int = 12
+    grid: int = 12
     subdivide: int = 2
     obstacle_speed: float = 1.5
     shape_margin: float = 0.003
@@ -106,8 +106,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise ConfigError(f"`horizon` must be an integer >= 1; got {self.horizon!r}.")
-        if isinstance(self.n_nodes, bool) or not isinstance(self.n_nodes, int) or self.n_nodes < 2:
-            raise ConfigError(f"`n_nodes` must be an integer >= 2 (the two ends); got {self.n_nodes!r}.")
+        if isinstance(self.grid, bool) or not isinstance(self.grid, int) or self.grid < 2:
+            raise ConfigError(f"`grid` must be an integer >= 2 (the two ends); got {self.grid!r}.")
         if isinstance(self.subdivide, bool) or not isinstance(self.subdivide, int) or self.subdivide < 1:
             raise ConfigError(f"`subdivide` must be an integer >= 1 (1: the nodes alone); got {self.subdivide!r}.")
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -180,7 +180,7 @@ class MPCPlanner:
     -----
     Decision variables: states ``X`` (6, N+1), accelerations ``U`` (3, N), corridor slacks ``E`` (N,).
     Speed ``|v| <= v_max`` and acceleration ``|u_i| <= a_max`` are hard constraints. Parameters: the current state,
-    the forecast ``mean`` and ``std`` (n_nodes, N) at the horizon steps ``t_1 .. t_N``, and ``kappa``.
+    the forecast ``mean`` and ``std`` (grid, N) at the horizon steps ``t_1 .. t_N``, and ``kappa``.
     IPOPT runs with ``print_level 0``, ``sb yes``; the symbolic problem is expanded to SX once.
     """
 
@@ -195,7 +195,7 @@ class MPCPlanner:
             raise ConfigError(
                 f"`retreat_speed` ({cfg.retreat_speed} m/s) must not exceed the robot's v_max ({rob.v_max} m/s)."
             )
-        N, J, dt = cfg.horizon, cfg.n_nodes, cfg.dt
+        N, J, dt = cfg.horizon, cfg.grid, cfg.dt
         self.z_nodes = np.linspace(0.0, scenario.length, J)
         self._seg, frac, self._spacing = self._collision_points(scenario, cfg)
         P = self._seg.size
@@ -273,7 +273,7 @@ class MPCPlanner:
         the shape margin and one node spacing) get ``subdivide`` sub-segments; elsewhere the nodes alone,
         whose padding stays that of the whole segment, so a robot outside the corridor is still kept clear.
         """
-        J, S = cfg.n_nodes, cfg.subdivide
+        J, S = cfg.grid, cfg.subdivide
         H = scenario.length / (J - 1)
         corners = np.array(np.meshgrid(*zip(scenario.box_lower, scenario.box_upper))).reshape(3, -1).T
         along = (corners - scenario.end0) @ scenario.chord_dir
@@ -295,7 +295,7 @@ class MPCPlanner:
 
         Parameters
         ----------
-        speed : float or array_like (n_nodes,)
+        speed : float or array_like (grid,)
             Bound on the obstacle's speed, one for all nodes or one per node (for node ``j`` it must bound
             the speed of the curve between its neighbours ``j - 1`` and ``j + 1``).
         slope : float
@@ -306,7 +306,7 @@ class MPCPlanner:
         ConfigError
             If a bound is negative or not finite, or ``speed`` has the wrong length.
         """
-        J = self.config.n_nodes
+        J = self.config.grid
         v = np.asarray(speed, dtype=float)
         v = np.full(J, float(v)) if v.ndim == 0 else v
         if v.shape != (J,) or not (np.all(np.isfinite(v)) and np.all(v >= 0)):
@@ -358,7 +358,7 @@ class MPCPlanner:
         ----------
         x0 : array_like (6,)
             Robot position and velocity.
-        mean, std : array_like (n_nodes, N)
+        mean, std : array_like (grid, N)
             Forecast deflection mean and std [m] of the planner's nodes at the horizon steps.
         kappa : float
             Band multiplier (>= 0).
@@ -376,11 +376,11 @@ class MPCPlanner:
         x0 = np.asarray(x0, dtype=float)
         mean = np.asarray(mean, dtype=float)
         std = np.asarray(std, dtype=float)
-        shape = (cfg.n_nodes, cfg.horizon)
+        shape = (cfg.grid, cfg.horizon)
         if x0.shape != (6,) or not np.all(np.isfinite(x0)):
             raise DataError(f"`x0` must be 6 finite numbers (position, velocity); got shape {x0.shape}.")
         if mean.shape != shape or std.shape != shape:
-            raise DataError(f"`mean` and `std` must have shape (n_nodes, horizon) = {shape}; got {mean.shape}, {std.shape}.")
+            raise DataError(f"`mean` and `std` must have shape (grid, horizon) = {shape}; got {mean.shape}, {std.shape}.")
         if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std >= 0)):
             raise DataError("`mean` and `std` must be finite and `std` non-negative.")
         if not (math.isfinite(kappa) and kappa >= 0):

@@ -88,7 +88,7 @@ class PnPConfig:
     horizon: int = 5
     every: int = 5
     gp: GPdPHSConfig = GPdPHSConfig()
-    forecast: ForecastConfig = ForecastConfig(n_samples=8)
+    forecast: ForecastConfig = ForecastConfig(samples=8)
     model_dir: str | None = None
     progress: bool = False
 

@@ -50,12 +50,12 @@ DEFAULTS = [
     ("run-pnp", "--horizon", PnPConfig().horizon),
     ("run-pnp", "--fit-frames", PnPConfig().fit_frames),
     ("run-pnp", "--min-fit-frames", PnPConfig().min_fit_frames),
-    ("run-pnp", "--samples", PnPConfig().forecast.n_samples),
-    ("evaluate", "--samples", ForecastConfig().n_samples),
+    ("run-pnp", "--samples", PnPConfig().forecast.samples),
+    ("evaluate", "--samples", ForecastConfig().samples),
     ("evaluate", "--slices", GPdPHSConfig().n_slices),
     ("evaluate", "--seed", ForecastConfig().seed),
     ("fit", "--damping", GPdPHSConfig().damping),
-    ("predict", "--samples", ForecastConfig().n_samples),
+    ("predict", "--samples", ForecastConfig().samples),
     ("predict", "--seed", ForecastConfig().seed),
 ]
 

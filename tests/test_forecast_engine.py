@@ -50,7 +50,7 @@ def history(sim) -> DeflectionField:
 
 
 def _forecaster(train, backend, sample_form="chebyshev", model=None):
-    cfg = GPdPHSForecastConfig(model=TINY, n_samples=3, max_step=DT, backend=backend, sample_form=sample_form)
+    cfg = GPdPHSForecastConfig(model=TINY, samples=3, max_step=DT, backend=backend, sample_form=sample_form)
     fc = GPdPHSForecaster(np.linspace(0.0, train.length, NODES), cfg, horizon=HORIZON, dt=DT)
     return fc.fit(train) if model is None else fc.from_model(model, z0=float(train.z[0]))
 
@@ -123,7 +123,7 @@ def test_ensemble_statistics_is_the_posterior_mean_and_the_samples_unbiased_spre
 
 
 def test_forecast_model_mean_is_the_posterior_mean_model(numpy_fc, history, grid_times):
-    cfg = ForecastConfig(grid=NODES, n_samples=3, state_uncertainty=False)
+    cfg = ForecastConfig(grid=NODES, samples=3, state_uncertainty=False)
     ens = forecast_model(numpy_fc.model_, history, grid_times, config=cfg)
     mean_only = forecast_model(numpy_fc.model_, history, grid_times, config=cfg, mean_only=True)
     assert ens.backend == mean_only.backend == "adaptive"
@@ -158,7 +158,7 @@ def test_evaluate_seed_reaches_the_gp_dphs_ensemble_with_a_forecast_config(sim):
     from piml_casadi.evaluate import evaluate
 
     field = sim.field.select_frames(0, 110)
-    cfg = ForecastConfig(grid=NODES, n_samples=3, seed=0)
+    cfg = ForecastConfig(grid=NODES, samples=3, seed=0)
     std = {seed: evaluate(field, methods=["gp-dphs"], seed=seed, gp_config=TINY,
                           forecast_config=cfg).methods["gp-dphs"].forecast.std for seed in (0, 1)}
     assert not np.allclose(std[0], std[1])  # another seed, other samples

@@ -102,7 +102,7 @@ def test_predict_from_the_file_equals_the_in_memory_forecast(model, model_path, 
                          "--seed", 4, "-o", out], capsys)
     assert code == 0, err
     history = DeflectionField.load(field_path)
-    fc = forecast_model(model, history, DeflectionField.load(out).t, config=ForecastConfig(n_samples=3, seed=4))
+    fc = forecast_model(model, history, DeflectionField.load(out).t, config=ForecastConfig(samples=3, seed=4))
     with np.load(out) as d:
         np.testing.assert_allclose(d["s"], fc.mean, rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(d["std"], fc.std, rtol=1e-5, atol=1e-9)
@@ -288,11 +288,11 @@ def test_an_output_that_is_an_input_or_of_another_type_is_refused(case, model_pa
 
 
 @pytest.mark.parametrize("option,value,match", [
-    ("--horizon", "inf", "`--horizon` must be a positive finite number of seconds; got inf"),
-    ("--horizon", "nan", "`--horizon` must be a positive finite number"),
-    ("--horizon", "0", "`--horizon` must be a positive finite number"),
-    ("--horizon", "1e9", "more than the 100000 a forecast may have"),
-    ("--horizon", "1e-4", "shorter than one frame"),
+    ("--duration", "inf", "`--duration` must be a positive finite number of seconds; got inf"),
+    ("--duration", "nan", "`--duration` must be a positive finite number"),
+    ("--duration", "0", "`--duration` must be a positive finite number"),
+    ("--duration", "1e9", "more than the 100000 a forecast may have"),
+    ("--duration", "1e-4", "shorter than one frame"),
     ("--fps", "nan", "`--fps` must be a positive finite number of frames per second; got nan"),
     ("--fps", "0", "`--fps` must be a positive finite number"),
     ("--fps", "-226", "`--fps` must be a positive finite number"),
@@ -301,7 +301,7 @@ def test_an_output_that_is_an_input_or_of_another_type_is_refused(case, model_pa
     ("--samples", "1", "`--samples` must be an integer >= 2; got 1"),
 ])
 def test_predict_refuses_bad_numbers(option, value, match, model_path, field_path, tmp_path, capsys):
-    args = {"--horizon": "0.03", "--samples": "3"}
+    args = {"--duration": "0.03", "--samples": "3"}
     args[option] = value
     out = tmp_path / "fc.npz"
     code, _, err = _run(["predict", model_path, "--from", field_path, "-o", out,

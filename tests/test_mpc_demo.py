@@ -166,7 +166,7 @@ def _fly(planner: MPCPlanner, scenario: ScenarioConfig, mean_fn, n_steps: int = 
 
 def test_planner_reaches_goal_without_obstacle():
     sc = ScenarioConfig()
-    planner = MPCPlanner(sc, PlannerConfig(horizon=15, n_nodes=6))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=15, grid=6))
     planner.set_obstacle_speed(0.0)
     # The string pulled 1 m up and held there: far outside the corridor, so no constraint is active.
     states, results = _fly(planner, sc, lambda t: np.ones((6, t.size)))
@@ -184,7 +184,7 @@ def test_planner_reaches_goal_without_obstacle():
 
 def test_planner_keeps_clearance_from_static_obstacle():
     sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
-    planner = MPCPlanner(sc, PlannerConfig(horizon=15, n_nodes=12))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=15, grid=12))
     planner.set_obstacle_speed(0.0)
     z = planner.z_nodes
     shape = 0.01 * np.sin(np.pi * z / sc.length)
@@ -207,7 +207,7 @@ def test_planner_keeps_clearance_from_static_obstacle():
 
 def test_planner_reports_infeasible_and_falls_back():
     sc = ScenarioConfig()
-    planner = MPCPlanner(sc, PlannerConfig(horizon=10, n_nodes=6, max_iter=30))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=10, grid=6, max_iter=30))
     x = np.concatenate([np.array(sc.start), np.zeros(3)])
     ok = planner.solve(x, np.ones((6, 10)), np.zeros((6, 10)), 0.0)
     assert ok.success and ok.fallback == "none"
@@ -278,7 +278,7 @@ def test_infeasibility_check_agrees_with_ipopt():
 
 def test_planner_rejects_bad_forecast_shapes():
     sc = ScenarioConfig()
-    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=4))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, grid=4))
     x = np.zeros(6)
     with pytest.raises(DataError, match="shape"):
         planner.solve(x, np.zeros((5, 4)), np.zeros((5, 4)), 0.0)
@@ -291,7 +291,7 @@ def test_planner_rejects_bad_forecast_shapes():
 # ----------------------------------------------------------------------------- forecasters
 TINY_GP = GPdPHSForecastConfig(
     model=GPdPHSConfig(damping="structural", n_slices=8, n_opt_slices=4, n_nodes=10, max_iter=30, n_features=50),
-    n_samples=3,
+    samples=3,
 )
 
 
@@ -369,7 +369,7 @@ def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
 def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     sc = ScenarioConfig(start=(0.08, -0.12, 0.0), goal=(0.08, 0.12, 0.0))  # a 0.3 s trip: short test
     cfg = ClosedLoopConfig(planners=("gp-dphs", "gp-dphs-mean", "hold-last"), t_run=0.5,
-                           planner=PlannerConfig(horizon=10, n_nodes=12), forecast=TINY_GP)
+                           planner=PlannerConfig(horizon=10, grid=12), forecast=TINY_GP)
     res = run_episode(sim_episode, sc, cfg)
     assert res.kappa is not None and 0 < res.kappa < math.inf and res.n_calibration >= 19
     gp = res.runs["gp-dphs"]
@@ -414,7 +414,7 @@ def test_closed_loop_on_static_obstacle_keeps_clearance():
     field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
     ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
     sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
-    cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8, planner=PlannerConfig(horizon=10, n_nodes=8))
+    cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8, planner=PlannerConfig(horizon=10, grid=8))
     res = run_episode(ep, sc, cfg)
     # The denoised static field moves by the field GP's rounding only (2e-6 m/s measured; 1e-4 m/s would pad by
     # half a micrometre); the slope bound is that of the 5 mm sine times the speed factor.
@@ -444,7 +444,7 @@ def test_planner_padding_of_subdivided_segments():
     # A corridor as wide as the string: every segment is within reach, so every one is subdivided.
     sc = ScenarioConfig(box_lower=(-0.25, -0.3, -0.04), box_upper=(0.25, 0.3, 0.04))
     J, S = 6, 3
-    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=J, subdivide=S))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, grid=J, subdivide=S))
     v = np.array([0.1, 0.5, 0.9, 0.9, 0.4, 0.2])
     planner.set_obstacle_speed(v, slope=0.75)
     h = sc.length / (J - 1) / S
@@ -460,7 +460,7 @@ def test_planner_padding_of_subdivided_segments():
 def test_planner_subdivides_only_near_the_corridor():
     sc = ScenarioConfig()  # corridor x in [0, 0.16]: the string's right part (x from -0.21 to 0.21)
     J, S = 12, 2
-    planner = MPCPlanner(sc, PlannerConfig(horizon=5, n_nodes=J, subdivide=S))
+    planner = MPCPlanner(sc, PlannerConfig(horizon=5, grid=J, subdivide=S))
     H = sc.length / (J - 1)
     x = sc.end0[0] + planner.z_points
     assert set(np.round(planner.z_nodes, 12)) <= set(np.round(planner.z_points, 12))  # every node stays
@@ -498,7 +498,7 @@ def test_recording_episode_replays_shared_data(shared_data_dir):
     assert bool(ep.truth.field.mask.all())
     assert ep.observed.n_frames >= int(0.8 * 226)
     res = run_episode(ep, ScenarioConfig(), ClosedLoopConfig(planners=("oracle",), t_run=0.3,
-                                                             planner=PlannerConfig(horizon=10, n_nodes=8)))
+                                                             planner=PlannerConfig(horizon=10, grid=8)))
     assert res.runs["oracle"].solve_ms.size >= 1
 
 

@@ -21,7 +21,7 @@ TINY = PnPConfig(
     min_fit_frames=20,
     every=15,
     gp=GPdPHSConfig(n_slices=10, n_opt_slices=5, n_nodes=14, n_features=200),
-    forecast=ForecastConfig(n_samples=4, state_window=20),
+    forecast=ForecastConfig(samples=4, state_window=20),
 )
 JSON_KEYS = {
     "switch_frame", "fit_frame", "fit_range", "fit_message", "branches", "nmse", "delta", "threshold",

@@ -21,7 +21,7 @@ __all__ = ["register"]
 DEFAULT_POINTS = 20
 # Every ensemble member is integrated over all forecast frames and kept as a (frames x points) array;
 # 100000 frames (over seven minutes at 226 fps) is far beyond any horizon a forecast of a vibrating
-# obstacle means anything for, and bounds what a mistyped --horizon or --fps can allocate.
+# obstacle means anything for, and bounds what a mistyped --duration or --fps can allocate.
 MAX_FORECAST_FRAMES = 100_000
 
 
@@ -63,7 +63,7 @@ def _read(args: argparse.Namespace) -> DeflectionField:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``evaluate``, ``fit`` and ``predict``."""
-    samples, seed = config_default(ForecastConfig, "n_samples"), config_default(ForecastConfig, "seed")
+    samples, seed = config_default(ForecastConfig, "samples"), config_default(ForecastConfig, "seed")
     p = sub.add_parser(
         "evaluate", help="fit GP-dPHS and baselines on the training frames and score their forecasts",
         description=("Fit each method on the first --train-frac of the frames, forecast the rest causally "
@@ -99,7 +99,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("model", metavar="MODEL.npz")
     p.add_argument("--from", dest="history", required=True, metavar="FIELD.npz",
                    help="observed frames; the forecast starts after its last frame")
-    p.add_argument("--horizon", type=float, required=True, metavar="SECONDS")
+    p.add_argument("--duration", "--horizon", dest="duration", type=float, required=True, metavar="SECONDS",
+                   help="how far to forecast [s] (every other command's --horizon counts steps; --horizon is kept "
+                        "here as another name of this option)")
     p.add_argument("-o", "--output", required=True, metavar="FORECAST.npz",
                    help="a deflection field holding the mean, plus an array `std`")
     p.add_argument("--samples", type=int, default=samples, help=f"ensemble size (default: {samples})")
@@ -123,7 +125,7 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
     field = _read(args)
     gp_cfg = GPdPHSConfig(n_slices=args.slices, n_opt_slices=max(2, min(args.slices, GPdPHSConfig().n_opt_slices)))
     result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed, gp_config=gp_cfg,
-                      forecast_config=ForecastConfig(n_samples=args.samples, seed=args.seed),
+                      forecast_config=ForecastConfig(samples=args.samples, seed=args.seed),
                       progress=lambda name: print(f"evaluate: {name} ...", file=sys.stderr, flush=True))
     data = result.to_json()
     files = []
@@ -155,7 +157,7 @@ def run_fit(args: argparse.Namespace) -> CommandResult:
 
 
 def run_predict(args: argparse.Namespace) -> CommandResult:
-    check_positive(args.horizon, "--horizon", unit="seconds")
+    check_positive(args.duration, "--duration", unit="seconds")
     if args.fps is not None:
         check_positive(args.fps, "--fps", unit="frames per second")
     check_int(args.samples, "--samples", minimum=2)
@@ -166,16 +168,16 @@ def run_predict(args: argparse.Namespace) -> CommandResult:
     fps = history.fps if args.fps is None else args.fps
     if fps is None:
         raise ConfigError(f"`--from {args.history}` records no fps; give `--fps`.")
-    frames = args.horizon * fps  # both finite, but the product may still overflow to inf
+    frames = args.duration * fps  # both finite, but the product may still overflow to inf
     if not frames < MAX_FORECAST_FRAMES + 0.5:
-        raise ConfigError(f"`--horizon {args.horizon}` at {fps:g} fps is {frames:.3g} frames, more than the "
-                          f"{MAX_FORECAST_FRAMES} a forecast may have; give a shorter horizon or a lower `--fps`.")
+        raise ConfigError(f"`--duration {args.duration}` at {fps:g} fps is {frames:.3g} frames, more than the "
+                          f"{MAX_FORECAST_FRAMES} a forecast may have; give a shorter duration or a lower `--fps`.")
     n = round(frames)
     if n < 1:
-        raise ConfigError(f"`--horizon {args.horizon}` is shorter than one frame at {fps:g} fps "
-                          f"({1 / fps:.3g} s); give a longer horizon.")
+        raise ConfigError(f"`--duration {args.duration}` is shorter than one frame at {fps:g} fps "
+                          f"({1 / fps:.3g} s); give a longer duration.")
     times = history.t[-1] + np.arange(1, n + 1) / fps
-    fc = forecast_model(model, history, times, config=ForecastConfig(n_samples=args.samples, seed=args.seed))
+    fc = forecast_model(model, history, times, config=ForecastConfig(samples=args.samples, seed=args.seed))
     fc.save(out, meta={"fps": fps, "source": f"predict:{args.model}",
                        "provenance": {"history": str(args.history), "samples": args.samples}})
     data = {"output": str(out), "frames": int(times.size), "points": int(fc.z.size), "horizon_s": float(n / fps),

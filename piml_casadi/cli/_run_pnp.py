@@ -45,7 +45,7 @@ def register(subparsers: Any) -> None:
     ):
         default = config_default(PnPConfig, name)
         p.add_argument(flag, type=int, default=default, help=f"{text} (default {default})")
-    samples = config_default(PnPConfig, "forecast").n_samples
+    samples = config_default(PnPConfig, "forecast").samples
     p.add_argument("--samples", type=int, default=samples,
                    help=f"sample Hamiltonians per physics forecast (default {samples})")
     p.add_argument("--points", type=int, default=20, help="points to import from a .mat recording (default 20)")
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     cfg = PnPConfig(
         delta=args.delta, switch_delta=args.switch_delta, run_length=args.run_length, fit_frames=args.fit_frames,
         min_fit_frames=args.min_fit_frames, horizon=args.horizon, every=args.every,
-        forecast=ForecastConfig(n_samples=args.samples), model_dir=args.model, progress=True,
+        forecast=ForecastConfig(samples=args.samples), model_dir=args.model, progress=True,
     )
     frames = parse_frames(args.frames)
     field = load_input(args.input, frames, args.points)

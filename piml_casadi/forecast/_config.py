@@ -19,7 +19,7 @@ class ForecastConfig:
     grid : int
         Nodes of the method-of-lines grid (including the fixed ends). The discrete dispersion error of
         mode n is ``(n pi / (grid - 1))^2 / 24``: 0.07 % for mode 1 and 0.3 % for mode 2 at 25 nodes.
-    n_samples : int
+    samples : int
         Ensemble size (sample Hamiltonians, each with its own initial-state draw).
     state_window : int
         Frames (the most recent ones) the causal state estimator sees.
@@ -41,7 +41,7 @@ class ForecastConfig:
     """
 
     grid: int = 25
-    n_samples: int = 16
+    samples: int = 16
     state_window: int = 40
     estimator: str = "mhe"
     mhe_modes: int = 6
@@ -53,7 +53,7 @@ class ForecastConfig:
 
     def __post_init__(self) -> None:
         check_int(self.grid, "grid", minimum=3)
-        check_int(self.n_samples, "n_samples", minimum=2, reason="(for a standard deviation)")
+        check_int(self.samples, "samples", minimum=2, reason="(for a standard deviation)")
         if self.estimator not in ("mhe", "field-gp"):
             raise ConfigError(f"`estimator` must be 'mhe' or 'field-gp'; got {self.estimator!r}.")
         check_int(self.mhe_modes, "mhe_modes", minimum=1)

@@ -48,7 +48,7 @@ class GPdPHSForecastConfig:
         evidence, and 20 nodes, fits the structural damping only and trims the random features: about 6 s
         on 0.4 s of frames. Its 100 optimiser iterations are above the 40 to 64 that fits of 90 to 1182
         frames of the shared recordings took (a fit that stops at the limit warns).
-    n_samples : int
+    samples : int
         Pathwise sample Hamiltonians in the ensemble (the std).
     state_window : int
         Most recent frames the moving-horizon state estimate fits.
@@ -67,7 +67,7 @@ class GPdPHSForecastConfig:
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
                                        max_iter=100, n_features=100)
-    n_samples: int = 4
+    samples: int = 4
     state_window: int = 30
     mhe_modes: int = 6
     max_step: float = 0.01
@@ -78,7 +78,7 @@ class GPdPHSForecastConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
             raise ConfigError(f"`model` must be a GPdPHSConfig; got {type(self.model).__name__}.")
-        check_int(self.n_samples, "n_samples", minimum=2, reason="(for a standard deviation)")
+        check_int(self.samples, "samples", minimum=2, reason="(for a standard deviation)")
         check_int(self.state_window, "state_window", minimum=5, reason="frames")
         check_int(self.mhe_modes, "mhe_modes", minimum=1)
         check_positive(self.max_step, "max_step", unit="seconds")
@@ -157,7 +157,7 @@ class GPdPHSForecaster:
         cfg, n = self.config, self.z_nodes.size
         self.model_ = model
         self.mhe_ = MovingHorizonEstimator(model.pde(n), window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
-        members = [model.mean_] + list(model.sample(cfg.n_samples, seed=cfg.seed))
+        members = [model.mean_] + list(model.sample(cfg.samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = model.pde(n, density=self.grad_)
         self.export_, self.export_info_ = None, None
@@ -165,7 +165,7 @@ class GPdPHSForecaster:
             from ..export import ExportConfig, export_functions
 
             ex = export_functions(model, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n,
-                                                      samples=cfg.n_samples, seed=cfg.seed,
+                                                      samples=cfg.samples, seed=cfg.seed,
                                                       sample_form=cfg.sample_form))
             self.export_ = ex["forecast"]
             self.export_info_ = ex.manifest["forecast"]["approximation"]

@@ -119,7 +119,7 @@ def forecast_model(
     mean_only: bool = False,
 ) -> Forecast:
     """Forecast a fitted :class:`GPdPHS` with the adaptive integrator: the posterior-mean model's trajectory
-    and the spread of ``n_samples`` sample Hamiltonians, or the posterior mean only.
+    and the spread of ``samples`` sample Hamiltonians, or the posterior mean only.
 
     Returns
     -------
@@ -134,6 +134,6 @@ def forecast_model(
             f"The history spans {history.length:.6g} m but the model was fitted on {model.length_:.6g} m; "
             "forecast a recording of the same obstacle."
         )
-    densities = [model.mean_] if mean_only else [model.mean_, *model.sample(cfg.n_samples, seed=cfg.seed)]
+    densities = [model.mean_] if mean_only else [model.mean_, *model.sample(cfg.samples, seed=cfg.seed)]
     return forecast_density(densities, history, times, damping=model.damping_, c=model.c_, force=model.force_,
                             z_out=z_out, config=cfg, method="gp-dphs-mean" if mean_only else "gp-dphs")
