@@ -105,7 +105,7 @@ class LinearWave:
 
             def resid(th: np.ndarray, damping: str = damping) -> np.ndarray:
                 T, c, force = np.exp(th[0]), np.exp(th[1]), th[2]
-                pde = StringPDE(LinearDensity(T), n_points=self.grid, length=L, damping=damping, c=c, force=force)
+                pde = StringPDE(LinearDensity(T), grid=self.grid, length=L, damping=damping, c=c, force=force)
                 A, b = _linear_flow(pde)
                 s_init = s0 + th[3 : 3 + self.n_modes] @ modes
                 v_init = v0 + th[3 + self.n_modes :] @ modes

@@ -166,7 +166,7 @@ class StringPDE:
     grad : callable or EnergyDensity
         ``grad(p, q) -> (e_p, e_q)``, vectorised; or an object with ``.grad`` (and optionally ``.h``,
         needed by :meth:`energy`).
-    n_points : int
+    grid : int
         Number of grid nodes N (>= 3), including the two fixed ends.
     length : float
         Distance L between the fixed ends [m].
@@ -184,13 +184,13 @@ class StringPDE:
         self,
         grad: GradFn | EnergyDensity,
         *,
-        n_points: int,
+        grid: int,
         length: float,
         damping: Damping = "structural",
         c: float = 0.0,
         force: float = 0.0,
     ) -> None:
-        n_points = check_int(n_points, "n_points", minimum=3, reason="(two fixed ends and an interior node)")
+        grid = check_int(grid, "grid", minimum=3, reason="(two fixed ends and an interior node)")
         length = check_positive(length, "length", unit="metres")
         if damping not in DAMPING_STRUCTURES:
             raise ConfigError(f"`damping` must be one of {DAMPING_STRUCTURES}; got {damping!r}.")
@@ -198,14 +198,14 @@ class StringPDE:
             raise ConfigError(f"`c` must be >= 0 (passivity); got {c}.")
         self.density = None if callable(grad) else grad
         self._grad: GradFn = grad if callable(grad) else grad.grad
-        self.n_points = int(n_points)
+        self.grid = int(grid)
         self.length = float(length)
         self.damping: Damping = damping
         self.c = float(c)
         self.force = check_number(force, "force")
-        self.dz = self.length / (self.n_points - 1)
-        self.z = np.linspace(0.0, self.length, self.n_points)
-        n = self.n_points
+        self.dz = self.length / (self.grid - 1)
+        self.z = np.linspace(0.0, self.length, self.grid)
+        n = self.grid
         # G maps interior-node values (ends are zero) to cell differences: (G e)_k = (e_{k+1} - e_k) / dz.
         G = np.zeros((n - 1, n - 2))
         idx = np.arange(n - 2)
@@ -218,11 +218,11 @@ class StringPDE:
     @property
     def n_state(self) -> int:
         """Dimension of the state ``(p interior, q cells)``: 2N - 3."""
-        return 2 * self.n_points - 3
+        return 2 * self.grid - 3
 
     def split_state(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Split states ``x[..., 2N-3]`` into ``p[..., N-2]`` and ``q[..., N-1]``."""
-        return x[..., : self.n_points - 2], x[..., self.n_points - 2 :]
+        return x[..., : self.grid - 2], x[..., self.grid - 2 :]
 
     def node_values(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Momentum (zero at the ends) and node-averaged strain at every node, shape ``[..., N]``."""
@@ -239,8 +239,8 @@ class StringPDE:
         differences and ``p`` is zero at the ends by construction.
         """
         s = np.asarray(s, dtype=float)
-        if s.shape[-1] != self.n_points:
-            raise DataError(f"Deflection must have {self.n_points} node values; got shape {s.shape}.")
+        if s.shape[-1] != self.grid:
+            raise DataError(f"Deflection must have {self.grid} node values; got shape {s.shape}.")
         v = np.zeros_like(s) if v is None else np.asarray(v, dtype=float)
         q = np.diff(s, axis=-1) / self.dz
         # Remove any net end-to-end offset so that the right end is fixed (sum q dz = 0).
@@ -271,14 +271,14 @@ class StringPDE:
         """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
         grads = self._half_cell_grads(x)
         batch = grads[0].shape[:-1]
-        e_p, e_q = _half_cell_efforts(*(g.reshape(-1, self.n_points - 1) for g in grads))
+        e_p, e_q = _half_cell_efforts(*(g.reshape(-1, self.grid - 1) for g in grads))
         return e_p.reshape(batch + (-1,)), e_q.reshape(batch + (-1,))
 
     def rhs(self, t: float, x: np.ndarray) -> np.ndarray:
         """Right-hand side ``dx/dt = (J - R) e`` for one state or a batch ``x[..., 2N-3]`` (:func:`staggered_rhs`)."""
         grads = self._half_cell_grads(x)
         batch = grads[0].shape[:-1]
-        rows = [g.reshape(-1, self.n_points - 1) for g in grads]
+        rows = [g.reshape(-1, self.grid - 1) for g in grads]
         return staggered_rhs(*rows, self.G, self.R, self.force).reshape(batch + (self.n_state,))
 
     def energy(self, x: np.ndarray) -> np.ndarray:

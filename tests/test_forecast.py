@@ -24,7 +24,7 @@ FPS = 226.0
 
 @pytest.fixture(scope="module")
 def pde() -> StringPDE:
-    return StringPDE(LinearDensity(TENSION), n_points=12, length=LENGTH, damping="structural", c=0.03)
+    return StringPDE(LinearDensity(TENSION), grid=12, length=LENGTH, damping="structural", c=0.03)
 
 
 @pytest.fixture(scope="module")
@@ -103,11 +103,11 @@ def test_deflection_std_is_the_exact_linear_propagation(pde, estimator):
     cols = [pde.solve(eye[i], np.r_[0.0, lead[1:]], rtol=1e-11, atol=1e-14).s for i in range(pde.n_state)]
     M = np.stack(cols, axis=-1)  # (T, n_points, n_state): deflection at the nodes per unit initial state
     ref = np.sqrt(np.einsum("tij,jk,tik->it", M, est.state_cov, M))
-    assert got.shape == (pde.n_points, lead.size)
+    assert got.shape == (pde.grid, lead.size)
     # rtol: the integrator's 1e-11 against the eigendecomposition's rounding; atol 1 nm: at the fixed ends
     # the reference is exactly 0 while the complex eigenvectors leave rounding of order 1e-10 m.
     assert_allclose(got, ref, rtol=1e-6, atol=1e-9)
-    assert_allclose(got[:, 0], np.sqrt(np.diag(est.cov)[: pde.n_points]), rtol=1e-8, atol=1e-9)
+    assert_allclose(got[:, 0], np.sqrt(np.diag(est.cov)[: pde.grid]), rtol=1e-8, atol=1e-9)
 
 
 def test_bad_input(pde, estimator):

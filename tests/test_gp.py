@@ -190,7 +190,7 @@ def test_passivity_and_conservation_of_the_learned_model(small_model):
     X = small_model.data_
     s0 = 0.7 * X.q.std() * small_model.length_ / np.pi * np.sin(np.pi * np.linspace(0, 1, 21))
     for c in (0.0, 0.05):
-        pde = StringPDE(small_model.mean_, n_points=21, length=small_model.length_,
+        pde = StringPDE(small_model.mean_, grid=21, length=small_model.length_,
                         damping=small_model.damping_, c=c)
         sol = pde.solve(pde.state_from_deflection(s0), np.linspace(0, 0.5, 101), rtol=1e-10, atol=1e-12)
         E = pde.energy(sol.x)

@@ -40,8 +40,8 @@ def _crossing_times(t: np.ndarray, y: np.ndarray) -> np.ndarray:
 def test_port_hamiltonian_structure(damping: str) -> None:
     """rhs = (J - R) e with J skew, R symmetric PSD, and e = grad H / dz (finite differences)."""
     density = StringDensity(tension=TENSION, stiffening=30.0)
-    pde = StringPDE(density, n_points=12, length=LENGTH, damping=damping, c=0.02)
-    n, m = pde.n_points - 2, pde.n_points - 1
+    pde = StringPDE(density, grid=12, length=LENGTH, damping=damping, c=0.02)
+    n, m = pde.grid - 2, pde.grid - 1
     J = np.block([[np.zeros((n, n)), -pde.G.T], [pde.G, np.zeros((m, m))]])
     R = np.zeros_like(J)
     R[:n, :n] = pde.R
@@ -64,14 +64,14 @@ def test_port_hamiltonian_structure(damping: str) -> None:
 
 
 def test_batched_rhs_matches_single() -> None:
-    pde = StringPDE(StringDensity(tension=TENSION), n_points=9, length=LENGTH, c=0.01)
+    pde = StringPDE(StringDensity(tension=TENSION), grid=9, length=LENGTH, c=0.01)
     xs = np.stack([_random_state(pde, s) for s in range(4)])
     assert_allclose(pde.rhs(0.0, xs), np.stack([pde.rhs(0.0, x) for x in xs]), rtol=1e-14)
     assert_allclose(pde.energy(xs), [pde.energy(x) for x in xs], rtol=1e-14)
 
 
 def test_state_deflection_round_trip() -> None:
-    pde = StringPDE(StringDensity(tension=TENSION), n_points=15, length=LENGTH)
+    pde = StringPDE(StringDensity(tension=TENSION), grid=15, length=LENGTH)
     s = 0.05 * np.sin(np.pi * pde.z / LENGTH) + 0.01 * np.sin(3 * np.pi * pde.z / LENGTH)
     x = pde.state_from_deflection(s)
     assert_allclose(pde.deflection(x), s, atol=1e-15)
@@ -88,7 +88,7 @@ def test_linear_mode_frequencies(n_points: int) -> None:
     second-order Laplacian), so the relative dispersion error is 1 - sin(x)/x with x = k_n dz / 2, which
     lies in [x^2/6 - x^4/120, x^2/6] = about (k_n dz)^2 / 24.
     """
-    pde = StringPDE(LinearDensity(TENSION), n_points=n_points, length=LENGTH, c=0.0)
+    pde = StringPDE(LinearDensity(TENSION), grid=n_points, length=LENGTH, c=0.0)
     lam = np.linalg.eigvals(_jacobian(pde))
     assert np.abs(lam.real).max() < 1e-8 * np.abs(lam).max()  # conservative: purely imaginary spectrum
     omega = np.sort(lam.imag[lam.imag > 1e-9])
@@ -107,7 +107,7 @@ def test_linear_mode_frequencies(n_points: int) -> None:
 
 def test_linear_mode_time_domain() -> None:
     """A discrete mode shape released from rest oscillates as A cos(omega_1 t) sin(k_1 z) with fixed ends."""
-    pde = StringPDE(LinearDensity(TENSION), n_points=31, length=LENGTH, c=0.0)
+    pde = StringPDE(LinearDensity(TENSION), grid=31, length=LENGTH, c=0.0)
     k = np.pi / LENGTH
     omega = 2 * np.sqrt(TENSION) / pde.dz * np.sin(k * pde.dz / 2)
     amp = 0.05
@@ -130,7 +130,7 @@ def test_energy_conserved_without_damping() -> None:
     the drift is bounded by 2 n_steps rtol H, typically far less because the errors are not aligned.
     """
     density = StringDensity(tension=TENSION, stiffening=20.0)
-    pde = StringPDE(density, n_points=21, length=LENGTH, c=0.0)
+    pde = StringPDE(density, grid=21, length=LENGTH, c=0.0)
     z = pde.z / LENGTH
     s0 = -0.07 * np.where(z <= 0.7, z / 0.7, (1 - z) / 0.3)  # sharp pluck: all modes excited
     x0 = pde.state_from_deflection(s0)
@@ -150,7 +150,7 @@ def test_energy_conserved_without_damping() -> None:
 @pytest.mark.parametrize("damping,c", [("viscous", 0.8), ("structural", 0.02)])
 def test_energy_decays_with_damping(damping: str, c: float) -> None:
     """With c > 0, H never increases and H(0) - H(t) equals the integrated dissipation."""
-    pde = StringPDE(StringDensity(tension=TENSION), n_points=21, length=LENGTH, damping=damping, c=c)
+    pde = StringPDE(StringDensity(tension=TENSION), grid=21, length=LENGTH, damping=damping, c=c)
     z = pde.z / LENGTH
     x0 = pde.state_from_deflection(-0.07 * np.where(z <= 0.7, z / 0.7, (1 - z) / 0.3))
     t = np.linspace(0.0, 0.5, 2001)
@@ -169,11 +169,11 @@ def test_energy_decays_with_damping(damping: str, c: float) -> None:
 
 # ---------------------------------------------------------------------------------------------- nonlinearity
 def _fundamental_period(density, amplitude: float) -> float:
-    pde = StringPDE(density, n_points=41, length=LENGTH, c=0.0)
+    pde = StringPDE(density, grid=41, length=LENGTH, c=0.0)
     x0 = pde.state_from_deflection(amplitude * np.sin(np.pi * pde.z / LENGTH))
     t = np.linspace(0.0, 1.0, 2001)
     sol = pde.solve(x0, t, rtol=1e-10, atol=1e-13)
-    mid = sol.s[:, pde.n_points // 2]
+    mid = sol.s[:, pde.grid // 2]
     tc = _crossing_times(t, mid)
     return 2 * (tc[-1] - tc[0]) / (tc.size - 1)
 
@@ -204,7 +204,7 @@ def test_nonlinear_frequency_shift(stiffening_over_t: float) -> None:
 @pytest.mark.parametrize(
     "kwargs,match",
     [
-        ({"n_points": 2}, "n_points"),
+        ({"grid": 2}, "grid"),
         ({"length": 0.0}, "length"),
         ({"length": float("nan")}, "length"),
         ({"damping": "coulomb"}, "damping"),
@@ -212,13 +212,13 @@ def test_nonlinear_frequency_shift(stiffening_over_t: float) -> None:
     ],
 )
 def test_pde_config_errors(kwargs: dict, match: str) -> None:
-    args = {"n_points": 10, "length": LENGTH, "damping": "structural", "c": 0.0} | kwargs
+    args = {"grid": 10, "length": LENGTH, "damping": "structural", "c": 0.0} | kwargs
     with pytest.raises(ConfigError, match=match):
         StringPDE(StringDensity(tension=TENSION), **args)
 
 
 def test_solve_input_errors() -> None:
-    pde = StringPDE(StringDensity(tension=TENSION), n_points=10, length=LENGTH)
+    pde = StringPDE(StringDensity(tension=TENSION), grid=10, length=LENGTH)
     with pytest.raises(DataError, match="x0"):
         pde.solve(np.zeros(3), np.linspace(0, 1, 5))
     with pytest.raises(DataError, match="t_eval"):
@@ -226,7 +226,7 @@ def test_solve_input_errors() -> None:
     with pytest.raises(DataError, match="node values"):
         pde.state_from_deflection(np.zeros(4))
     with pytest.raises(ConfigError, match="energy"):
-        StringPDE(StringDensity(tension=TENSION).grad, n_points=10, length=LENGTH).energy(np.zeros(pde.n_state))
+        StringPDE(StringDensity(tension=TENSION).grad, grid=10, length=LENGTH).energy(np.zeros(pde.n_state))
 
 
 def test_sine_modes_are_the_fixed_end_modes_and_their_derivatives():

@@ -79,7 +79,7 @@ def test_default_damping_matches_half_life(damping: str) -> None:
     """
     c = default_damping(damping)
     assert StringConfig(damping=damping).c == c
-    pde = StringPDE(StringDensity(tension=11.24), n_points=41, length=DEFAULT_LENGTH, damping=damping, c=c)
+    pde = StringPDE(StringDensity(tension=11.24), grid=41, length=DEFAULT_LENGTH, damping=damping, c=c)
     eps = 1e-7
     eye = np.eye(pde.n_state)
     A = np.stack([(pde.rhs(0, eps * eye[i]) - pde.rhs(0, -eps * eye[i])) / (2 * eps) for i in range(pde.n_state)], 1)

@@ -76,7 +76,7 @@ def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
 def _rhs_from_grad(x: ca.MX, grad_map: ca.Function, pde: StringPDE, extra: list) -> ca.MX:
     """``(J - R) grad H / dz + force`` (:func:`~piml_casadi.pde.staggered_rhs`) with the gradient evaluated by
     ``grad_map`` on the ``2 (N-1)`` half cells."""
-    n = pde.n_points
+    n = pde.grid
     pl, pr, q = _pairs(x, n)
     e_p_all, e_q_all = grad_map(ca.horzcat(pl, pr), ca.horzcat(q, q), *extra)
     return _staggered_column(e_p_all[:, : n - 1], e_q_all[:, : n - 1], e_p_all[:, n - 1 :], e_q_all[:, n - 1 :], pde)
@@ -352,7 +352,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
 
 def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
     """Flat SX right-hand side of one ensemble member with a Chebyshev density (coefficients symbolic)."""
-    n = pde.n_points
+    n = pde.grid
     p_nodes = [0.0] + [x[i] for i in range(n - 2)] + [0.0]
     q = [x[n - 2 + k] for k in range(n - 1)]
     gl, gr = chebyshev_grid_grads(p_nodes, q, box, degree, cp, cq)

@@ -48,7 +48,7 @@ def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) 
     sizes = {name: _graph_size(f) for name, f in fns.items()}
     sizes["mean_grad_point (SX, called per point by rhs)"] = _graph_size(f_g)
     sizes.update({f"{k} (SX, per ensemble member)": v for k, v in inner_sizes.items()})
-    n_pts = 2 * (pde.n_points - 1)
+    n_pts = 2 * (pde.grid - 1)
     sizes["rhs_sx_instructions_per_call"] = int(f_g.n_instructions()) * n_pts + int(fns["rhs"].n_instructions())
     functions = {name: _io_spec(f) for name, f in fns.items()}
     out = {
@@ -57,7 +57,7 @@ def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) 
         "model": {"damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
                   "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
                   "n_centres": int(model.mean_.centres.shape[0])},
-        "grid": {"n_points": pde.n_points, "length": pde.length, "dz": pde.dz, "z": pde.z.tolist(),
+        "grid": {"n_points": pde.grid, "length": pde.length, "dz": pde.dz, "z": pde.z.tolist(),
                  "state_layout": "x = (p at interior nodes 1..N-2, q on cells 0..N-2); s = [0, cumsum(q) dz]"},
         "horizon": {"steps": cfg.horizon, "dt": cfg.dt, "times": (cfg.dt * np.arange(1, cfg.horizon + 1)).tolist()},
         "integrator": "classical RK4, fixed step (step: dt given; rollout/forecast: horizon.dt)",

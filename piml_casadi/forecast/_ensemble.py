@@ -178,7 +178,7 @@ def rk4_ensemble(pde: StringPDE, x0: np.ndarray, t0: float, times: np.ndarray, m
     """
     times = np.asarray(times, dtype=float)
     x = np.array(x0, dtype=float)
-    out = np.empty(x.shape[:-1] + (times.size, pde.n_points))
+    out = np.empty(x.shape[:-1] + (times.size, pde.grid))
     t = float(t0)
     for i, t_next in enumerate(times):
         span = float(t_next) - t

@@ -113,8 +113,8 @@ class MovingHorizonEstimator:
         self.basis_ = np.concatenate([pde.state_from_deflection(modes, np.zeros_like(modes)),
                                       pde.state_from_deflection(np.zeros_like(modes), modes)])  # (2K, n_state)
         self._D = _deflection_matrix(pde)  # deflection at the nodes from the state (cumulative strain)
-        self._P = np.zeros((pde.n_points, pde.n_state))  # velocity at the nodes (= e_p = p)
-        self._P[1:-1, : pde.n_points - 2] = np.eye(pde.n_points - 2)
+        self._P = np.zeros((pde.grid, pde.n_state))  # velocity at the nodes (= e_p = p)
+        self._P[1:-1, : pde.grid - 2] = np.eye(pde.grid - 2)
         self._obs_map: tuple[bytes, np.ndarray] | None = None
 
     def _flow_matrices(self, taus: np.ndarray) -> np.ndarray:

@@ -77,7 +77,7 @@ def forecast_density(
     if cfg.estimator == "mhe":
         # The estimator linearises the model being evaluated: the ensemble's first member (the mean
         # density for a point forecast).
-        pde0 = StringPDE(densities[0], n_points=cfg.grid, length=length, damping=damping, c=c, force=force)
+        pde0 = StringPDE(densities[0], grid=cfg.grid, length=length, damping=damping, c=c, force=force)
         state = estimate_state_mhe(history, pde0, window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
     else:
         state = estimate_state(history, nodes + z0, window=cfg.state_window)
@@ -90,7 +90,7 @@ def forecast_density(
         s0s[1:], v0s[1:] = state.draw(n - 1, rng)
     members, failed = [], 0
     for i in tqdm(range(n), desc=f"forecast {method}", disable=not cfg.progress or n == 1, leave=False):
-        pde = StringPDE(densities[i], n_points=cfg.grid, length=length, damping=damping, c=c, force=force)
+        pde = StringPDE(densities[i], grid=cfg.grid, length=length, damping=damping, c=c, force=force)
         s, ok = _integrate(pde, s0s[i], v0s[i], state.t, times, cfg)
         if ok and np.all(np.isfinite(s)):
             members.append(s)

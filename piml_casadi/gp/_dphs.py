@@ -702,8 +702,8 @@ class GPdPHS:
             out.append(SampleDensity(prior=prior, correction=corr))
         return out
 
-    def pde(self, n_points: int, density: object | None = None) -> StringPDE:
+    def pde(self, grid: int, density: object | None = None) -> StringPDE:
         """The method-of-lines model driven by the posterior mean (or another ``density``)."""
         self._check_fitted()
-        return StringPDE(density if density is not None else self.mean_, n_points=n_points,
+        return StringPDE(density if density is not None else self.mean_, grid=grid,
                          length=self.length_, damping=self.damping_, c=self.c_, force=self.force_)

@@ -373,7 +373,7 @@ def simulate_string(config: StringConfig | None = None, **overrides: object) -> 
         raise ConfigError(f"`config` must be a StringConfig; got {type(config).__name__}.")
 
     density = config.density
-    pde = StringPDE(density, n_points=config.fine_points, length=config.length, damping=config.damping, c=config.c)
+    pde = StringPDE(density, grid=config.fine_points, length=config.length, damping=config.damping, c=config.c)
     s0 = pluck_shape(
         pde.z, length=config.length, pluck_at=config.pluck_at, amplitude=config.amplitude, width=config.pluck_width
     )
