@@ -24,7 +24,7 @@ import numpy as np
 from numpy.polynomial import chebyshev as npcheb
 
 from .._errors import ConfigError
-from ..gp import se_expansion_terms
+from ..gp import rff_terms, se_expansion_terms
 
 __all__ = ["expansion_h", "expansion_grad", "rff_h", "ChebyshevDensity", "fit_chebyshev", "fit_nodes",
            "chebyshev_grid_grads", "total_degree_terms"]
@@ -86,8 +86,9 @@ def expansion_grad(p: ca.SX, q: ca.SX, centres: np.ndarray, weights: np.ndarray 
 def rff_h(p: ca.SX, q: ca.SX, omega: np.ndarray, phase: np.ndarray, coef: np.ndarray, amplitude: float) -> ca.SX:
     """SX expression of the random-Fourier-feature function ``amplitude * sum_f coef_f cos(omega_f . x + b_f)``."""
     omega = np.asarray(omega, dtype=float)
-    arg = ca.DM(omega[:, 0]) * p + ca.DM(omega[:, 1]) * q + ca.DM(np.asarray(phase, dtype=float))
-    return amplitude * ca.dot(ca.DM(np.asarray(coef, dtype=float)), ca.cos(arg))
+    value, _, _ = rff_terms(p, q, ca.DM(omega[:, 0]), ca.DM(omega[:, 1]), ca.DM(np.asarray(phase, dtype=float)),
+                            ca.DM(amplitude * np.asarray(coef, dtype=float)), cos=ca.cos, sin=ca.sin, total=ca.sum1)
+    return value
 
 
 def total_degree_terms(degree: int) -> list[tuple[int, int]]:

@@ -15,7 +15,7 @@ from typing import TypeVar
 import numpy as np
 
 from .._errors import ConfigError, DataError
-from ..gp import se_expansion_terms
+from ..gp import rff_terms, se_expansion_terms
 from ..pde import StringPDE
 
 __all__ = ["EnsembleGrad", "ensemble_statistics", "ensemble_variance", "rk4_ensemble", "rk4_step"]
@@ -140,10 +140,9 @@ class EnsembleGrad:
         g0 = g0 + self.quadratic[:, None, 0] * x0[..., 0]
         g1 = g1 + self.quadratic[:, None, 1] * x1[..., 0]
         if self.omega.shape[1]:
-            om0, om1 = self.omega[:, None, :, 0], self.omega[:, None, :, 1]
-            sn = np.sin(x0 * om0 + x1 * om1 + self.phase[:, None, :]) * self.coef[:, None, :]
-            g0 = g0 - np.sum(sn * om0, axis=-1)
-            g1 = g1 - np.sum(sn * om1, axis=-1)
+            _, r0, r1 = rff_terms(x0, x1, self.omega[:, None, :, 0], self.omega[:, None, :, 1],
+                                  self.phase[:, None, :], self.coef[:, None, :])
+            g0, g1 = g0 + r0, g1 + r1
         return g0.reshape(shape), g1.reshape(shape)
 
 

@@ -6,6 +6,7 @@ from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,
     SEGradientExpansion as SEGradientExpansion,
+    rff_terms as rff_terms,
     se_expansion_terms as se_expansion_terms,
 )
 from ._field_gp import FieldGP as FieldGP, FieldGPConfig as FieldGPConfig
@@ -28,6 +29,7 @@ __all__ = [
     "RandomFourierFunction",
     "SEGradientExpansion",
     "SampleDensity",
+    "rff_terms",
     "se_expansion_terms",
     "load_model",
     "save_model",

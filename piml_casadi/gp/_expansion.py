@@ -21,7 +21,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SEGradientExpansion", "RandomFourierFunction", "SampleDensity", "se_expansion_terms"]
+__all__ = ["SEGradientExpansion", "RandomFourierFunction", "SampleDensity", "rff_terms", "se_expansion_terms"]
+
+
+def rff_terms(p, q, omega_p, omega_q, phase, coef, *, cos=np.cos, sin=np.sin, total=None):  # noqa: ANN001, ANN201
+    """Value and gradient of a random-Fourier-feature function ``sum_f coef_f cos(omega_f . x + b_f)``.
+
+    The one formula for numpy and CasADi (as :func:`se_expansion_terms`): ``p, q`` broadcast against the
+    features, which lie along the axis ``total`` sums over; the amplitude is folded into ``coef``.
+
+    Returns
+    -------
+    value, dh_dp, dh_dq
+    """
+    total = (lambda a: a.sum(axis=-1)) if total is None else total
+    arg = p * omega_p + q * omega_q + phase
+    s = coef * sin(arg)
+    return total(coef * cos(arg)), -total(s * omega_p), -total(s * omega_q)
 
 
 def se_expansion_terms(ru, rv, wu, wv, sigma_f2: float, lengthscales, *, exp=np.exp, total=None):  # noqa: ANN001, ANN201
@@ -128,10 +144,10 @@ class RandomFourierFunction:
     amplitude: float
 
     def values_and_grads(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        arg = x @ self.omega.T + self.phase
-        val = self.amplitude * (np.cos(arg) @ self.coef)
-        grad = -self.amplitude * (np.sin(arg) * self.coef) @ self.omega
-        return val, grad
+        """Values (m,) and gradients (m, 2) at the points ``x`` (m, 2) (:func:`rff_terms`)."""
+        om = np.asarray(self.omega, dtype=float)
+        val, gp, gq = rff_terms(x[:, 0:1], x[:, 1:2], om[:, 0], om[:, 1], self.phase, self.amplitude * self.coef)
+        return val, np.stack([gp, gq], axis=1)
 
     def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         x, shape = _as_points(p, q)
