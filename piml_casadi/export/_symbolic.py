@@ -137,10 +137,10 @@ class ChebyshevDensity:
         would diverge); holding the gradient at the box boundary keeps every member bounded. Inside
         the box this is the exact gradient of :meth:`h`; outside it is not a gradient field any more.
         """
-        u, v = (np.clip(a, -1.0, 1.0) for a in self._uv(p, q))
-        d = self.degree - 1
-        return (npcheb.chebval2d(u, v, _square(self.grad_coef[0], d)),
-                npcheb.chebval2d(u, v, _square(self.grad_coef[1], d)))
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        # The grid function on one cell whose two nodes are the same point: the symbolic export's formula.
+        (left,), _ = chebyshev_grid_grads([p, p], [q], self.box, self.degree, self.grad_coef[0], self.grad_coef[1])
+        return tuple(np.array(np.broadcast_to(g, p.shape), dtype=float) for g in left)
 
 
 def _square(vec: np.ndarray, degree: int) -> np.ndarray:
@@ -229,6 +229,9 @@ def chebyshev_grid_grads(p_nodes: list, q_cells: list, box: np.ndarray, degree: 
                          cp: ca.SX, cq: ca.SX) -> tuple[list, list]:
     """Gradients of a Chebyshev density at every (node, adjacent cell) pair of a staggered grid.
 
+    The one evaluation of a Chebyshev gradient: the export calls it on SX symbols and
+    :meth:`ChebyshevDensity.grad` on numpy arrays (one cell, its two nodes at the same point).
+
     Returns ``(left, right)``: for each cell ``k`` the pairs ``(e_p, e_q)`` at ``(p_k, q_k)`` and at
     ``(p_{k+1}, q_k)``. The work is factorised: ``T_a(u)`` once per node, ``A_a(v) = sum_b C_ab T_b(v)``
     once per cell (shared by its two nodes), then ``sum_a T_a(u) A_a(v)`` per pair -- about half the
@@ -246,6 +249,8 @@ def chebyshev_grid_grads(p_nodes: list, q_cells: list, box: np.ndarray, degree: 
         return T[: d + 1]
 
     def clamp(x):
+        if isinstance(x, (np.ndarray, np.generic, float)):
+            return np.clip(x, -1.0, 1.0)
         return ca.fmin(ca.fmax(x, -1.0), 1.0)
 
     Tu = [cheb(clamp((2 * p - (p0 + p1)) / (p1 - p0))) for p in p_nodes]
