@@ -4,7 +4,7 @@ Simulated nonlinear string (``--episodes``, default 100) and replays of each sha
 (``--recording-episodes`` per recording, default 20; skipped with a message when the shared folder is
 absent). Prints a table per source, writes ``benchmarks/results/closed_loop.json`` and
 ``benchmarks/results/closed_loop.png`` (collisions, clearances, solve times) plus the figure of the first
-episode run (simulated unless ``--episodes 0``), and checks the issue's targets:
+episode run (simulated unless ``--episodes 0``), and checks the targets:
 
 - zero collisions for ``gp-dphs`` and ``oracle``;
 - ``gp-dphs`` median time to goal within 15 % of the oracle's;

@@ -12,7 +12,7 @@ of the frames and forecasts the remaining 20 % causally; NMSE is against the raw
 is the fraction of test observations inside the 2-sigma predictive band.
 
 Writes ``benchmarks/results/forecast_accuracy.json`` and one PNG per case, and prints a table with the
-issue's targets (GP-dPHS NMSE <= 0.02 and below every baseline, coverage in [0.90, 0.99], fit plus
+targets (GP-dPHS NMSE <= 0.02 and below every baseline, coverage in [0.90, 0.99], fit plus
 forecast under 60 s).
 """
 

@@ -59,10 +59,9 @@ class PlannerConfig:
         Collision points per segment between nodes: the constraints hold at the nodes and at
         ``subdivide - 1`` evenly spaced points between each pair, where the forecast is interpolated
         linearly, on the segments within reach of the corridor. Shorter segments shrink the
-        continuous-motion padding (module notes); 1 constrains the nodes alone. 2 by default: on the 20
-        rightdown windows, with 1 three flights never reached the goal and the median time to goal was
-        0.70 s against the oracle's 0.59; with 2, 19 reached, 0.63 s against 0.59 (scratch side-by-side
-        run, same episodes).
+        continuous-motion padding (module notes); 1 constrains the nodes alone. 2 by default: it halves
+        the segment term of the padding near the corridor, which lets the planner through openings of the
+        swing that the nodes alone close, at a few more constraints per step.
     obstacle_speed : float
         Initial bound on the obstacle's speed used for the temporal padding [m/s]; the closed loop sets
         per-node bounds from each observation window with :meth:`MPCPlanner.set_obstacle_speed`.

@@ -50,8 +50,8 @@ __all__ = ["export_functions"]
 def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
     """SX functions of the posterior mean at one point.
 
-    ``hamiltonian`` gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (as the issue
-    asks); ``mean_grad`` is the closed-form gradient (:func:`expansion_grad`, half the instructions of
+    ``hamiltonian`` gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (the exact
+    derivative of the exported ``h``); ``mean_grad`` is the closed-form gradient (:func:`expansion_grad`, half the instructions of
     the AD graph), which ``rhs`` calls at every grid point; ``mean_h`` is ``h`` alone for ``energy``.
     """
     p, q = ca.SX.sym("p"), ca.SX.sym("q")
