@@ -1,7 +1,8 @@
 """Gaussian processes of the package: the field GP on s(t, z) and the GP-dPHS on the energy density."""
 
 from .._errors import ConvergenceWarning as ConvergenceWarning
-from ._dphs import DerivativeData as DerivativeData, GPdPHS as GPdPHS, GPdPHSConfig as GPdPHSConfig
+from ._data import DerivativeData as DerivativeData
+from ._dphs import GPdPHS as GPdPHS, GPdPHSConfig as GPdPHSConfig
 from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,
