@@ -49,10 +49,9 @@ def _public_modules() -> list[str]:
     return sorted(names)
 
 
-@pytest.mark.parametrize("name", _public_modules())
+# The command line is reached through `piml-casadi`, not imported, so its modules have no API to list.
+@pytest.mark.parametrize("name", [n for n in _public_modules() if not n.startswith("piml_casadi.cli")])
 def test_every_public_module_lists_its_api_and_it_exists(name):
-    if name.startswith("piml_casadi.cli"):
-        pytest.skip("the command line is reached through `piml-casadi`, not imported")
     module = importlib.import_module(name)
     assert isinstance(getattr(module, "__all__", None), list), f"{name} has no __all__ list"
     missing = [n for n in module.__all__ if not hasattr(module, n)]
