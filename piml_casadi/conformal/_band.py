@@ -38,6 +38,30 @@ class BandCalibration:
         return int(self.scores.size)
 
 
+def _max_scores(s: np.ndarray, mu: np.ndarray, sd: np.ndarray, *, n_keep: int) -> np.ndarray:
+    """``max |s - mu| / sd`` over all axes after the first ``n_keep``; NaN where no entry is finite.
+
+    The one definition of the band score, used by :func:`calibrate_band` (one score per sample) and by
+    the online per-lead calibration (one score per sample and lead). ``s``, ``mu`` and ``sd`` are float
+    arrays of one shape; NaN in ``s`` marks a missing entry.
+
+    Raises
+    ------
+    DataError
+        If ``mu`` is not finite or ``sd`` is not finite and strictly positive.
+    """
+    if not np.all(np.isfinite(mu)):
+        raise DataError("`mean` has NaN or infinite values.")
+    if not np.all(np.isfinite(sd)) or np.any(sd <= 0):
+        raise DataError("`std` must be finite and strictly positive everywhere; add a noise floor to it.")
+    z = np.abs(s - mu) / sd
+    flat = z.reshape(z.shape[:n_keep] + (-1,))
+    valid = np.isfinite(flat).any(axis=-1)
+    # NaN entries are missing observations; an infinite entry still counts, as np.nanmax counts it.
+    top = np.max(np.where(np.isnan(flat), -np.inf, flat), axis=-1, initial=-np.inf)
+    return np.where(valid, top, np.nan)
+
+
 def calibrate_band(observed: Any, mean: Any, std: Any, *, delta: float) -> BandCalibration:
     """Calibrate the multiplier ``kappa`` of a ``mean +- kappa * std`` band with a coverage guarantee.
 
@@ -71,14 +95,8 @@ def calibrate_band(observed: Any, mean: Any, std: Any, *, delta: float) -> BandC
         raise DataError(
             f"`observed` {s.shape}, `mean` {mu.shape} and `std` {sd.shape} must share a shape (K, ...) with K >= 1."
         )
-    if not np.all(np.isfinite(mu)):
-        raise DataError("`mean` has NaN or infinite values.")
-    if not np.all(np.isfinite(sd)) or np.any(sd <= 0):
-        raise DataError("`std` must be finite and strictly positive everywhere; add a noise floor to it.")
-    z = np.abs(s - mu) / sd
-    flat = z.reshape(z.shape[0], -1)
-    if np.any(~np.isfinite(flat).any(axis=1)):
+    scores = _max_scores(s, mu, sd, n_keep=1)
+    if np.any(np.isnan(scores)):
         raise DataError("A calibration sample has no valid observation; drop it.")
-    scores = np.nanmax(flat, axis=1)
     cal = ConformalCalibration.from_scores(scores, delta)
     return BandCalibration(kappa=cal.threshold, delta=cal.delta, scores=cal.scores, rank=cal.rank)
