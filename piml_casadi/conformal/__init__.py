@@ -40,6 +40,19 @@ Bands for the physics branch
 :func:`calibrate_band` uses the same rule on the scores ``max |s - mu| / sigma`` of exchangeable
 calibration samples and returns the multiplier ``kappa`` such that ``|s - mu| <= kappa * sigma`` holds at
 every point of a new exchangeable sample with probability at least ``1 - delta``.
+
+Online calibration of a forecast band
+-------------------------------------
+In flight the forecasts are neither exchangeable with the calibration forecasts nor with each other, and
+an offline ``kappa`` need not hold. :class:`AdaptiveConformal` adapts one threshold from the scores as
+they arrive: adaptive conformal inference (``rule="aci"``, Gibbs and Candes 2021) moves the conformal
+level, quantile tracking (``rule="quantile"``, Angelopoulos, Candes and Tibshirani 2023) the threshold
+itself. Both guarantee, for every score sequence, a long-run miss rate within ``O(1/(gamma T))`` of the
+target ``alpha`` (ACI: ``(max(alpha, 1 - alpha) + gamma) / (gamma T)``), and nothing about one step.
+:class:`HorizonConformal` keeps one rule per lead time ``tau = 1..H`` of a forecast (Dixit et al. 2023),
+records the forecasts and scores each against the truth ``tau`` steps later, judged against the band it was
+flown with; :func:`choose_level` picks the per-lead level whose bands miss at most ``delta`` of the
+calibration forecasts anywhere in the horizon (an empirical statement on the calibration set).
 """
 
 from ._band import BandCalibration as BandCalibration, calibrate_band as calibrate_band
@@ -48,6 +61,15 @@ from ._monitor import (
     ConformalMonitor as ConformalMonitor,
     MonitorConfig as MonitorConfig,
     MonitorResult as MonitorResult,
+)
+from ._online import (
+    AdaptiveConformal as AdaptiveConformal,
+    ForecastOutcome as ForecastOutcome,
+    HorizonConformal as HorizonConformal,
+    HorizonStep as HorizonStep,
+    LevelChoice as LevelChoice,
+    choose_level as choose_level,
+    horizon_scores as horizon_scores,
 )
 from ._predictor import WindowPredictor as WindowPredictor
 from ._rules import (
@@ -83,4 +105,11 @@ __all__ = [
     "ConformalMonitor",
     "sliding_windows",
     "calibration_scores",
+    "AdaptiveConformal",
+    "HorizonConformal",
+    "HorizonStep",
+    "ForecastOutcome",
+    "LevelChoice",
+    "horizon_scores",
+    "choose_level",
 ]

@@ -1,0 +1,726 @@
+"""Online (adaptive) conformal calibration of a band multiplier, one rule per forecast lead time."""
+
+from __future__ import annotations
+
+import bisect
+import math
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+
+from .._errors import ConfigError, DataError
+from .._validate import check_fraction, check_int, check_number, check_positive
+from ._band import _max_scores
+from ._misc import _ro
+from ._rules import ConformalWarning, _as_scores, _check_delta
+
+_RULES = ("aci", "quantile")
+_POOLS = ("offline", "growing")
+_STEPS = ("constant", "scale")
+
+
+def _rank(n: int, level: float) -> int:
+    """``ceil((n + 1)(1 - level))`` for ``level`` in (0, 1), exactly as :func:`conformal_rank` computes it.
+
+    Float arithmetic is exact enough except next to an integer; there the decimal value of ``level`` is
+    used in rational arithmetic (as :func:`conformal_rank` does), so that ``n = 19, level = 0.05`` gives 19.
+    """
+    x = (n + 1) * (1.0 - level)
+    if abs(x - round(x)) <= 1e-9 * max(1.0, x):
+        return int(math.ceil((n + 1) * (1 - Fraction(repr(float(level))))))
+    return int(math.ceil(x))
+
+
+def _level_threshold(sorted_scores: Any, level: float) -> float:
+    """The conformal threshold of a sorted pool at ``level``: ``-inf`` (empty set) at ``level >= 1``,
+    ``+inf`` at ``level <= 0`` or when the rank exceeds the pool."""
+    if level >= 1.0:
+        return -math.inf
+    if level <= 0.0:
+        return math.inf
+    k = _rank(len(sorted_scores), level)
+    return math.inf if k > len(sorted_scores) else float(sorted_scores[k - 1])
+
+
+def _check_score(score: object, name: str = "score") -> float:
+    try:
+        x = float(score)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise DataError(f"`{name}` must be a number; got {score!r}.") from None
+    if not math.isfinite(x) or x < 0:
+        raise DataError(
+            f"`{name}` must be a finite non-negative score (such as max |s - mu| / sigma); got {score!r}. "
+            "Skip a step whose score could not be computed instead of passing NaN."
+        )
+    return x
+
+
+class AdaptiveConformal:
+    """A conformal threshold that adapts online so that its long-run miss rate is ``alpha``.
+
+    At each step the caller reads :attr:`threshold`, then, once the step's score is known, calls
+    :meth:`update`; the miss ``err_t = score_t > threshold_t`` drives the next threshold. Two rules:
+
+    ``rule="aci"`` (adaptive conformal inference, Gibbs and Candes 2021)
+        A working level ``alpha_t`` (``alpha_1 = alpha``) is updated as
+        ``alpha_{t+1} = alpha_t + gamma (alpha - err_t)``, and the threshold is the conformal quantile of
+        the pool of ``n`` scores at level ``alpha_t``: the ``k``-th smallest, ``k = ceil((n + 1)(1 - alpha_t))``
+        (the rank of :func:`conformal_rank`); ``+inf`` when ``alpha_t <= 0`` or ``k > n``; ``-inf`` when
+        ``alpha_t >= 1``, the empty set, so that every score is a miss there (a band multiplier is then
+        ``max(threshold, 0) = 0``). The pool holds the offline calibration scores (``pool="offline"``) or
+        those plus every score seen online (``pool="growing"``).
+    ``rule="quantile"`` (quantile tracking, the P part of Angelopoulos, Candes and Tibshirani 2023)
+        The threshold itself is updated, ``q_{t+1} = q_t + eta_t (err_t - alpha)``, from ``q_1`` the offline
+        conformal threshold at level ``alpha`` (the largest offline score when that is ``+inf``). The step
+        is ``eta_t = gamma`` (``step="constant"``) or ``eta_t = gamma * max`` of the last ``window`` scores
+        (``step="scale"``, the scale-adaptive step, with the largest offline score before any online one).
+        ``q_t`` can fall slightly below 0 (down to ``-alpha eta``), which makes every score a miss.
+
+    Parameters
+    ----------
+    offline_scores : array_like, shape (K,)
+        Offline calibration scores, finite and non-negative (for example ``max |s - mu| / sigma``).
+    alpha : float
+        Target long-run miss rate, in (0, 1).
+    gamma : float
+        Step: of the level for ``"aci"`` (in (0, 1]; Gibbs and Candes use 0.005 to 0.05), of the threshold
+        in score units for ``"quantile"`` with ``step="constant"``, of the threshold relative to the recent
+        largest score for ``step="scale"`` (both > 0).
+    rule : {"aci", "quantile"}
+    pool : {"offline", "growing"}, optional
+        The scores the ``"aci"`` quantile is taken over; default ``"offline"``. Not used by ``"quantile"``.
+    step : {"constant", "scale"}
+        The step of ``"quantile"``; only ``"constant"`` with ``"aci"``.
+    window : int
+        Number of recent scores whose maximum scales the step of ``step="scale"``.
+
+    Raises
+    ------
+    ConfigError
+        On an option out of range or not applicable to the rule.
+    DataError
+        If ``offline_scores`` is empty, not 1-D, not finite or negative.
+
+    Notes
+    -----
+    Guarantees (deterministic, for every score sequence, with no exchangeability; ``T`` = number of
+    updates, each judged against the current threshold):
+
+    * ACI: ``alpha_t`` stays in ``(-gamma, 1 + gamma)`` because ``alpha_t <= 0`` forces ``err_t = 0`` and
+      ``alpha_t >= 1`` forces ``err_t = 1``; summing the update gives
+      ``|(1/T) sum err_t - alpha| <= (max(alpha_1, 1 - alpha_1) + gamma) / (gamma T)``.
+    * Quantile tracking with scores in ``[0, B]``: ``q_t`` stays in ``[-alpha eta, B + (1 - alpha) eta]``, so
+      ``|(1/T) sum err_t - alpha| <= (B + eta) / (eta T)``; with a varying step (``step="scale"``) the bound
+      is ``(B + max_t eta_t) ||D||_1 / T`` with ``||D||_1 = 1/eta_1 + sum_{t>=2} |1/eta_t - 1/eta_{t-1}|``.
+
+    When the miss is judged against a threshold from ``l`` updates earlier (delayed feedback: the lead-``tau``
+    error of a forecast becomes known ``tau`` steps after its band was used, see :class:`HorizonConformal`),
+    the same arguments give the bounds with ``gamma`` (``eta``) in the numerator replaced by
+    ``(l + 1) gamma`` (``(l + 1) eta``); :meth:`bound` takes ``lag=l``.
+
+    Neither rule says anything about the probability of a miss at a single step; these are long-run
+    frequencies. The offline split-conformal statement ``P(miss) <= alpha`` for one new sample needs the
+    sample to be exchangeable with the calibration samples, which overlapping windows of one trajectory
+    and a decaying swing violate.
+    """
+
+    def __init__(self, offline_scores: Any, *, alpha: float, gamma: float, rule: str = "aci",
+                 pool: str | None = None, step: str = "constant", window: int = 50) -> None:
+        a = _as_scores(offline_scores, "offline_scores")
+        if np.any(a < 0):
+            raise DataError("`offline_scores` must be non-negative (scores such as max |s - mu| / sigma).")
+        self.alpha = check_fraction(alpha, "alpha")
+        if rule not in _RULES:
+            raise ConfigError(f"`rule` must be one of {_RULES}; got {rule!r}.")
+        if step not in _STEPS:
+            raise ConfigError(f"`step` must be one of {_STEPS}; got {step!r}.")
+        if rule == "aci":
+            self.gamma = check_number(gamma, "gamma", low=0.0, high=1.0, closed="high")
+            if pool is None:
+                pool = "offline"
+            if pool not in _POOLS:
+                raise ConfigError(f"`pool` must be one of {_POOLS}; got {pool!r}.")
+            if step != "constant":
+                raise ConfigError("`step` applies to rule='quantile' only; leave it at 'constant' for 'aci'.")
+        else:
+            self.gamma = check_positive(gamma, "gamma")
+            if pool is not None:
+                raise ConfigError("`pool` applies to rule='aci' only; the quantile rule tracks the threshold itself.")
+        self.rule = rule
+        self.pool = pool
+        self.step = step
+        self.window = check_int(window, "window", minimum=1)
+        self._offline = _ro(np.sort(a))
+        self._pool: list[float] = self._offline.tolist()
+        self._level = self.alpha
+        self._n = 0
+        self._misses = 0
+        self._max_seen = 0.0
+        self._recent: deque[float] = deque(maxlen=self.window)
+        q1 = _level_threshold(self._pool, self.alpha)
+        self._q = float(self._offline[-1]) if math.isinf(q1) else q1
+        self._eta_max = 0.0
+        self._inv_tv = 0.0  # ||D||_1 of the steps used so far
+        self._last_inv = math.nan
+
+    # --------------------------------------------------------------------------------- state
+    @property
+    def threshold(self) -> float:
+        """The current threshold (``+inf``: no finite threshold; ``-inf`` or negative: every score misses)."""
+        if self.rule == "quantile":
+            return self._q
+        return _level_threshold(self._pool, self._level)
+
+    @property
+    def alpha_t(self) -> float:
+        """The current working level of ``"aci"`` (for ``"quantile"``, which has none, the target ``alpha``)."""
+        return self._level if self.rule == "aci" else self.alpha
+
+    @property
+    def offline_scores(self) -> np.ndarray:
+        """The offline calibration scores, sorted (read-only)."""
+        return self._offline
+
+    @property
+    def n_updates(self) -> int:
+        """Number ``T`` of updates so far."""
+        return self._n
+
+    @property
+    def n_misses(self) -> int:
+        """Number of updates whose score exceeded the threshold it was judged against."""
+        return self._misses
+
+    @property
+    def miss_rate(self) -> float:
+        """``n_misses / n_updates`` (NaN before the first update)."""
+        return self._misses / self._n if self._n else math.nan
+
+    # -------------------------------------------------------------------------------- update
+    def update(self, score: float, *, threshold: float | None = None) -> bool:
+        """Record the score of the step and adapt; returns the miss ``err_t = score > threshold``.
+
+        Parameters
+        ----------
+        score : float
+            The step's score, finite and non-negative.
+        threshold : float, optional
+            The threshold the miss is judged against: by default the current :attr:`threshold`. Pass the
+            threshold that was in force when the prediction was made when its score arrives with a delay
+            (the guarantee then holds with the lag term of :meth:`bound`).
+
+        Returns
+        -------
+        bool
+            ``err_t``.
+
+        Raises
+        ------
+        DataError
+            If ``score`` is not finite and non-negative, or ``threshold`` is NaN.
+        """
+        x = _check_score(score)
+        if threshold is None:
+            thr = self.threshold
+        else:
+            thr = float(threshold)
+            if math.isnan(thr):
+                raise DataError("`threshold` is NaN; pass the threshold that was used, or None for the current one.")
+        err = x > thr
+        self._n += 1
+        self._misses += int(err)
+        self._max_seen = max(self._max_seen, x)
+        self._recent.append(x)
+        if self.rule == "aci":
+            self._level += self.gamma * (self.alpha - float(err))
+            if self.pool == "growing":
+                bisect.insort(self._pool, x)
+        else:
+            eta = self.gamma if self.step == "constant" else self.gamma * max(self._recent)
+            self._eta_max = max(self._eta_max, eta)
+            inv = 1.0 / eta if eta > 0 else math.inf
+            self._inv_tv += inv if self._n == 1 else abs(inv - self._last_inv)
+            self._last_inv = inv
+            self._q += eta * (float(err) - self.alpha)
+        return bool(err)
+
+    def bound(self, *, lag: int = 0, score_bound: float | None = None) -> float:
+        """The proven bound on ``|miss_rate - alpha|`` after the updates so far (``+inf`` before any).
+
+        Parameters
+        ----------
+        lag : int
+            The largest number of updates between the threshold a miss was judged against and that miss's
+            update (0 when every update used the current threshold).
+        score_bound : float, optional
+            ``B`` for ``"quantile"``; by default the largest score seen, offline or online (the bound only
+            needs the realised scores to lie in ``[0, B]``).
+
+        Returns
+        -------
+        float
+            ``(max(alpha, 1 - alpha) + (lag + 1) gamma) / (gamma T)`` for ``"aci"``;
+            ``(B + (lag + 1) max_t eta_t) ||D||_1 / T`` for ``"quantile"`` (``(B + (lag + 1) eta) / (eta T)``
+            with a constant step).
+        """
+        lag = check_int(lag, "lag", minimum=0)
+        if self._n == 0:
+            return math.inf
+        if self.rule == "aci":
+            return (max(self.alpha, 1.0 - self.alpha) + (lag + 1) * self.gamma) / (self.gamma * self._n)
+        top = max(float(self._offline[-1]), self._max_seen)
+        if score_bound is None:
+            b = top
+        else:
+            b = check_number(score_bound, "score_bound", low=0.0, closed="low")
+            if b < top:
+                raise ConfigError(
+                    f"`score_bound` = {b:g} is below a score seen ({top:g}); the bound needs every score <= B."
+                )
+        return (b + (lag + 1) * self._eta_max) * self._inv_tv / self._n
+
+
+def _check_lead_array(a: Any, h: int, name: str, check: Any) -> np.ndarray:
+    v = np.asarray(a, dtype=object)
+    if v.ndim == 0:
+        return np.full(h, check(a, name))
+    if v.shape != (h,):
+        raise ConfigError(f"`{name}` must be a number or one per lead, shape ({h},); got shape {v.shape}.")
+    return np.array([check(x, f"{name}[{i}]") for i, x in enumerate(v.tolist())])
+
+
+def horizon_scores(observed: Any, mean: Any, std: Any) -> np.ndarray:
+    """Per-forecast, per-lead band scores ``max over the points of |s - mu| / sigma``.
+
+    Parameters
+    ----------
+    observed, mean, std : array_like, shape (K, H, N)
+        For ``K`` calibration forecasts, ``H`` lead times and ``N`` points: the observations (NaN =
+        missing), the predicted means and the predicted standard deviations.
+
+    Returns
+    -------
+    numpy.ndarray, shape (K, H)
+        The scores; NaN where a forecast has no valid observation at a lead.
+
+    Raises
+    ------
+    DataError
+        On shapes that differ or are not 3-D, a non-finite ``mean``, or a ``std`` that is not finite and
+        strictly positive.
+    """
+    s = np.asarray(observed, dtype=float)
+    mu = np.asarray(mean, dtype=float)
+    sd = np.asarray(std, dtype=float)
+    if s.ndim != 3 or s.shape != mu.shape or s.shape != sd.shape or min(s.shape) < 1:
+        raise DataError(
+            f"`observed` {s.shape}, `mean` {mu.shape} and `std` {sd.shape} must share a shape (K, H, N), "
+            "all at least 1."
+        )
+    return _max_scores(s, mu, sd, n_keep=2)
+
+
+def _check_offline(offline_scores: Any) -> np.ndarray:
+    a = np.asarray(offline_scores, dtype=float)
+    if a.ndim != 2 or min(a.shape) < 1:
+        raise DataError(f"`offline_scores` must have shape (K, H), one row per calibration forecast; got {a.shape}.")
+    if np.any(np.isinf(a)) or np.any(a < 0):
+        raise DataError("`offline_scores` must be non-negative and finite, NaN where a lead was not scored.")
+    empty = np.flatnonzero(np.isnan(a).all(axis=0))
+    if empty.size:
+        raise DataError(f"`offline_scores` has no score at lead(s) {(empty + 1).tolist()}; every lead needs one.")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class ForecastOutcome:
+    """How one recorded forecast fared once every lead's time has been observed.
+
+    Attributes
+    ----------
+    t_index : int
+        The step the forecast was made at.
+    kappa : numpy.ndarray, shape (H,)
+        The band multipliers in force when it was recorded (the band the planner used).
+    scores : numpy.ndarray, shape (H,)
+        ``max |truth - mu| / sigma`` per lead; NaN where the truth was missing or not observed.
+    misses : numpy.ndarray of bool, shape (H,)
+        Per lead, the truth left the band (False where not scored).
+    missed : bool
+        The truth left the band at some scored lead: the forecast-level event.
+    """
+
+    t_index: int
+    kappa: np.ndarray
+    scores: np.ndarray
+    misses: np.ndarray
+    missed: bool
+
+    @property
+    def n_scored(self) -> int:
+        """Number of leads that were scored."""
+        return int(np.isfinite(self.scores).sum())
+
+
+@dataclass(frozen=True, eq=False)
+class HorizonStep:
+    """What :meth:`HorizonConformal.observe` did at one step.
+
+    Attributes
+    ----------
+    t_index : int
+    scores : numpy.ndarray, shape (H,)
+        At lead ``tau``, the score of the forecast made at ``t_index - tau``; NaN where there is none or the
+        truth has no valid point.
+    misses : numpy.ndarray of bool, shape (H,)
+        At lead ``tau``, the truth left that forecast's band (its ``kappa`` at recording).
+    completed : tuple of ForecastOutcome
+        The forecasts whose last lead this step observed.
+    """
+
+    t_index: int
+    scores: np.ndarray
+    misses: np.ndarray
+    completed: tuple[ForecastOutcome, ...]
+
+
+class HorizonConformal:
+    """Online conformal band multipliers ``kappa_tau``, one adaptive rule per lead ``tau = 1..H``.
+
+    The per-horizon form for receding-horizon planning (Dixit, Lindemann, Wei, Cleaveland, Pappas and
+    Burdick 2023): the planner's band at lead ``tau`` is ``mu_t(tau) +- kappa_tau sigma_t(tau)``, and lead
+    ``tau``'s :class:`AdaptiveConformal` rule is fed the ``tau``-step error of the forecast made ``tau``
+    steps earlier, judged against the ``kappa_tau`` that forecast was flown with. Its loop::
+
+        hc = HorizonConformal(offline_scores, alpha=level, gamma=0.01)
+        for t in steps:
+            hc.observe(t, truth_t)          # scores the forecasts made at t - 1, ..., t - H
+            kappa = hc.kappa                # (H,), for the band of the forecast made now
+            hc.record(t, mean_t, std_t)     # (H, N) each: this forecast, flown with kappa
+
+    (the first ``observe`` comes after the first ``record``).
+
+    Parameters
+    ----------
+    offline_scores : array_like, shape (K, H)
+        Per calibration forecast and lead, ``max`` over the points of ``|s - mu| / sigma`` (NaN where not
+        scored); :func:`horizon_scores` computes them, :meth:`from_forecasts` in one call.
+    alpha : float or array_like, shape (H,)
+        Target long-run miss rate of each lead (see :func:`choose_level`).
+    gamma : float
+        Step of every lead's rule.
+    rule, pool, step, window
+        As for :class:`AdaptiveConformal`.
+
+    Raises
+    ------
+    DataError
+        If ``offline_scores`` is not (K, H), has an infinite or negative score or a lead with no score.
+    ConfigError
+        As :class:`AdaptiveConformal`.
+
+    Notes
+    -----
+    Guarantee: lead ``tau``'s misses (truth outside the band that was flown) satisfy, over its ``T_tau``
+    updates and for any sequence of forecasts and truths, ``|miss_rate_tau - alpha_tau| <= bound_tau``
+    (:meth:`bounds`): the :class:`AdaptiveConformal` bound with ``lag`` the largest number of updates of
+    that lead between a forecast's recording and its scoring, ``tau - 1`` in the loop above (so lead 1 has
+    exactly the Gibbs-Candes bound). A forecast misses when some lead misses, so the long-run
+    forecast-level miss rate is at most the sum over leads of the per-lead ones (a union bound, up to the
+    few forecasts at the ends of the stream). Nothing is claimed about one step.
+
+    When the updated band makes the planner's problem infeasible (a larger or infinite ``kappa``), the
+    planner must not lower ``kappa`` to regain feasibility: that voids the guarantee. It flies its safe
+    fallback for that step, counts the step as a failed solve, and keeps recording and observing, so the
+    rules go on adapting. An infinite ``kappa`` (``alpha_t <= 0``, or too few pooled scores for the level)
+    means that no finite band carries the guarantee at that step.
+    """
+
+    def __init__(self, offline_scores: Any, *, alpha: Any, gamma: float, rule: str = "aci",
+                 pool: str | None = None, step: str = "constant", window: int = 50) -> None:
+        a = _check_offline(offline_scores)
+        h = a.shape[1]
+        alphas = _check_lead_array(alpha, h, "alpha", check_fraction)
+        self.rules = tuple(
+            AdaptiveConformal(col[np.isfinite(col)], alpha=float(al), gamma=gamma, rule=rule, pool=pool,
+                              step=step, window=window)
+            for col, al in zip(a.T, alphas)
+        )
+        self.n_horizon = h
+        self.alpha = _ro(alphas)
+        self._n_points: int | None = None
+        self._pending: dict[int, dict[str, Any]] = {}
+        self._last_record: int | None = None
+        self._last_observe: int | None = None
+        self._max_lag = np.zeros(h, dtype=int)
+        self._outcomes: list[ForecastOutcome] = []
+
+    @classmethod
+    def from_forecasts(cls, observed: Any, mean: Any, std: Any, **options: Any) -> HorizonConformal:
+        """Build from calibration forecasts of shape (K, H, N) (see :func:`horizon_scores`); ``options``
+        are those of the constructor."""
+        return cls(horizon_scores(observed, mean, std), **options)
+
+    # --------------------------------------------------------------------------------- state
+    @property
+    def kappa(self) -> np.ndarray:
+        """Current band multipliers, shape (H,): ``max(threshold, 0)`` per lead, ``inf`` where infinite."""
+        return np.array([max(r.threshold, 0.0) for r in self.rules])
+
+    @property
+    def alpha_t(self) -> np.ndarray:
+        """Current working level of each lead's rule, shape (H,)."""
+        return np.array([r.alpha_t for r in self.rules])
+
+    @property
+    def n_updates(self) -> np.ndarray:
+        """Updates per lead, shape (H,)."""
+        return np.array([r.n_updates for r in self.rules])
+
+    @property
+    def n_misses(self) -> np.ndarray:
+        """Misses per lead, shape (H,)."""
+        return np.array([r.n_misses for r in self.rules])
+
+    @property
+    def miss_rates(self) -> np.ndarray:
+        """Long-run miss rate per lead, shape (H,) (NaN before a lead's first update)."""
+        return np.array([r.miss_rate for r in self.rules])
+
+    def bounds(self, *, score_bound: float | None = None) -> np.ndarray:
+        """Per lead, the proven bound on ``|miss_rate_tau - alpha_tau|`` so far, shape (H,); see the Notes."""
+        return np.array([r.bound(lag=int(lag), score_bound=score_bound)
+                         for r, lag in zip(self.rules, self._max_lag)])
+
+    @property
+    def outcomes(self) -> tuple[ForecastOutcome, ...]:
+        """The forecasts whose every lead time has been observed, in order."""
+        return tuple(self._outcomes)
+
+    @property
+    def forecast_miss_rate(self) -> float:
+        """Fraction of completed forecasts with at least one scored lead that missed at some lead."""
+        scored = [o for o in self._outcomes if o.n_scored]
+        return sum(o.missed for o in scored) / len(scored) if scored else math.nan
+
+    # -------------------------------------------------------------------------------- stream
+    def record(self, t_index: int, mean: Any, std: Any) -> None:
+        """Record the forecast made at step ``t_index``, to be flown with the current :attr:`kappa`.
+
+        Parameters
+        ----------
+        t_index : int
+            Its step; strictly after the previous forecast's and not before the last observed step.
+        mean, std : array_like, shape (H, N)
+            Mean and standard deviation at leads ``1..H`` and the ``N`` points (``N`` fixed by the first call).
+
+        Raises
+        ------
+        DataError
+            On a wrong shape, a non-finite mean, a std not finite and positive, or a step out of order.
+        """
+        t = check_int(t_index, "t_index")
+        mu = np.asarray(mean, dtype=float)
+        sd = np.asarray(std, dtype=float)
+        h = self.n_horizon
+        if mu.ndim != 2 or mu.shape[0] != h or mu.shape != sd.shape or mu.shape[1] < 1:
+            raise DataError(f"`mean` {mu.shape} and `std` {sd.shape} must both have shape (H, N) with H = {h}.")
+        if self._n_points is not None and mu.shape[1] != self._n_points:
+            raise DataError(f"`mean` has {mu.shape[1]} points; earlier forecasts had {self._n_points}.")
+        _max_scores(np.zeros_like(mu), mu, sd, n_keep=1)  # the score's checks of mean and std
+        if self._last_record is not None and t <= self._last_record:
+            raise DataError(f"`t_index` = {t} is not after the last recorded forecast ({self._last_record}).")
+        if self._last_observe is not None and t < self._last_observe:
+            raise DataError(
+                f"`t_index` = {t} is before the last observed step ({self._last_observe}); its first leads could "
+                "never be scored. Record each forecast at the step it was made, before observing later steps."
+            )
+        self._n_points = mu.shape[1]
+        self._last_record = t
+        self._pending[t] = {
+            "mean": _ro(mu), "std": _ro(sd),
+            "threshold": np.array([r.threshold for r in self.rules]),
+            "n_updates": self.n_updates,
+            "scores": np.full(h, np.nan), "misses": np.zeros(h, dtype=bool),
+        }
+
+    def observe(self, t_index: int, truth: Any) -> HorizonStep:
+        """Score the forecasts made at ``t_index - tau`` (``tau = 1..H``) against the truth at ``t_index``.
+
+        Each lead ``tau`` that has such a forecast and a valid point gets the score
+        ``max |truth - mean[tau - 1]| / std[tau - 1]`` and one update of its rule, judged against the
+        threshold that forecast was recorded with.
+
+        Parameters
+        ----------
+        t_index : int
+            The step; strictly after the previous observed step.
+        truth : array_like, shape (N,)
+            The observation at the ``N`` points; NaN marks a missing point.
+
+        Returns
+        -------
+        HorizonStep
+            The per-lead scores and misses, and the forecasts completed at this step.
+
+        Raises
+        ------
+        DataError
+            Before any :meth:`record`, on a wrong shape or an infinite value, or a step out of order.
+        """
+        t = check_int(t_index, "t_index")
+        if self._n_points is None:
+            raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
+        y = np.asarray(truth, dtype=float)
+        if y.shape != (self._n_points,):
+            raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
+        if np.any(np.isinf(y)):
+            raise DataError("`truth` has infinite values; mark a missing point with NaN.")
+        if self._last_observe is not None and t <= self._last_observe:
+            raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
+        self._last_observe = t
+        h = self.n_horizon
+        scores = np.full(h, np.nan)
+        misses = np.zeros(h, dtype=bool)
+        for tau in range(1, h + 1):
+            rec = self._pending.get(t - tau)
+            if rec is None:
+                continue
+            i = tau - 1
+            score = float(_max_scores(y[None, :], rec["mean"][i:i + 1], rec["std"][i:i + 1], n_keep=1)[0])
+            if math.isnan(score):
+                continue
+            rule = self.rules[i]
+            self._max_lag[i] = max(self._max_lag[i], rule.n_updates - int(rec["n_updates"][i]))
+            err = rule.update(score, threshold=float(rec["threshold"][i]))
+            scores[i], misses[i] = score, err
+            rec["scores"][i], rec["misses"][i] = score, err
+        done = []
+        for s in sorted(k for k in self._pending if k + h <= t):
+            rec = self._pending.pop(s)
+            out = ForecastOutcome(
+                t_index=s, kappa=_ro(np.maximum(rec["threshold"], 0.0)), scores=_ro(rec["scores"]),
+                misses=_ro(rec["misses"], bool), missed=bool(rec["misses"].any()),
+            )
+            self._outcomes.append(out)
+            done.append(out)
+        return HorizonStep(t_index=t, scores=_ro(scores), misses=_ro(misses, bool), completed=tuple(done))
+
+
+@dataclass(frozen=True, eq=False)
+class LevelChoice:
+    """The per-lead level chosen by :func:`choose_level`.
+
+    Attributes
+    ----------
+    alpha : float
+        The level to give :class:`HorizonConformal` (just below ``alpha_sup``).
+    alpha_sup : float
+        The supremum, not attained, of the levels whose bands give the same miss fraction: at ``alpha_sup``
+        the next conformal rank of some lead starts and the calibration miss exceeds ``delta``.
+    kappa : numpy.ndarray, shape (H,)
+        The offline per-lead conformal multipliers at ``alpha``.
+    miss_rate : float
+        Fraction of calibration forecasts whose truth left these bands at some lead (``<= delta``).
+    next_miss_rate : float
+        The same at the next candidate level (``> delta``; NaN when there is none).
+    delta : float
+    """
+
+    alpha: float
+    alpha_sup: float
+    kappa: np.ndarray
+    miss_rate: float
+    next_miss_rate: float
+    delta: float
+
+
+def _kappas(cols: list[np.ndarray], level: float) -> np.ndarray:
+    return np.array([_level_threshold(c, level) for c in cols])
+
+
+def _forecast_miss(a: np.ndarray, kappa: np.ndarray, rows: np.ndarray) -> float:
+    with np.errstate(invalid="ignore"):
+        hit = np.where(np.isnan(a), False, a > kappa[None, :])
+    return float(hit[rows].any(axis=1).mean())
+
+
+def choose_level(offline_scores: Any, delta: float) -> LevelChoice:
+    """The largest per-lead level whose conformal bands miss at most ``delta`` of the calibration forecasts.
+
+    Lead ``tau``'s offline band multiplier at level ``a`` is the conformal threshold of its ``n_tau``
+    scores, rank ``ceil((n_tau + 1)(1 - a))``; it changes only at the levels ``1 - k/(n_tau + 1)``, so the
+    fraction of calibration forecasts with a score above its lead's multiplier at some lead is a
+    non-decreasing step function of ``a``. It is searched by bisection over those candidate levels.
+
+    Parameters
+    ----------
+    offline_scores : array_like, shape (K, H)
+        Per calibration forecast and lead scores (NaN where not scored), as for :class:`HorizonConformal`.
+    delta : float
+        The allowed fraction of calibration forecasts that miss somewhere in the horizon, in (0, 1).
+
+    Returns
+    -------
+    LevelChoice
+
+    Raises
+    ------
+    DataError
+        As :class:`HorizonConformal` for ``offline_scores``.
+    ConfigError
+        If ``delta`` is not in (0, 1).
+
+    Warns
+    -----
+    ConformalWarning
+        When some lead's multiplier at the chosen level is infinite (too few calibration forecasts for
+        ``delta``).
+
+    Notes
+    -----
+    The forecast-level statement is empirical, on the calibration forecasts themselves; it is not a
+    guarantee for new forecasts, and it is in-sample: at the top rank (``kappa`` the largest calibration
+    score) no calibration forecast misses, so a ``delta`` below ``1/K`` still gets finite bands. The exact statement is per lead: run online, each lead's long-run miss
+    rate stays within its ACI bound of ``alpha``, and by a union bound the long-run forecast-level miss rate
+    is at most the sum of the per-lead ones (``H alpha`` plus the bounds; ``alpha = delta / H`` would make
+    that ``delta``, at the price of much wider bands).
+    """
+    d = _check_delta(delta)
+    a = _check_offline(offline_scores)
+    cols = [np.sort(c[np.isfinite(c)]) for c in a.T]
+    rows = np.isfinite(a).any(axis=1)
+    cand = sorted({Fraction(1) - Fraction(k, c.size + 1) for c in cols for k in range(1, c.size + 1)} | {Fraction(0)})
+    cand.append(Fraction(1))  # intervals [cand[i], cand[i+1]), the bands constant on each
+
+    def miss(i: int) -> float:
+        mid = (cand[i] + cand[i + 1]) / 2
+        return _forecast_miss(a, _kappas(cols, float(mid)), rows)
+
+    lo, hi = 0, len(cand) - 1  # miss(0) = 0 <= delta (all infinite); find the last i with miss(i) <= delta
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if miss(mid) <= d:
+            lo = mid
+        else:
+            hi = mid
+    sup = cand[lo + 1]
+    # Just below the supremum, far enough that rounding cannot carry the rank to the next interval.
+    level = float(sup - min(Fraction(1, 10**9), (sup - cand[lo]) / 2))
+    kappa = _kappas(cols, level)
+    rate = _forecast_miss(a, kappa, rows)
+    nxt = miss(lo + 1) if lo + 1 < len(cand) - 1 else math.nan
+    if np.any(np.isinf(kappa)):
+        warnings.warn(
+            f"At the level chosen for delta = {delta} the band is infinite at lead(s) "
+            f"{(np.flatnonzero(np.isinf(kappa)) + 1).tolist()}: too few of the K = {int(rows.sum())} calibration "
+            "forecasts are scored there; use more calibration forecasts or a larger delta.",
+            ConformalWarning,
+            stacklevel=2,
+        )
+    return LevelChoice(alpha=level, alpha_sup=float(sup), kappa=_ro(kappa), miss_rate=rate, next_miss_rate=nxt,
+                       delta=d)
