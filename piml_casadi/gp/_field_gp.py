@@ -403,3 +403,81 @@ class FieldGP:
             blocks.append(row)
         cov = np.block(blocks)
         return np.concatenate(means), 0.5 * (cov + cov.T)
+
+    def functional_posterior(
+        self, t: np.ndarray, z: np.ndarray, A: np.ndarray, orders: list[tuple[int, int]]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Joint posterior of linear functionals of several derivatives of ``s`` at several times.
+
+        The functionals are ``c_k(t_i, m) = sum_j A[m, j] d^a/dt^a d^b/dz^b s(t_i, z_j)`` for each order
+        ``(a, b) = orders[k]``, each time ``t_i`` and each row ``m`` of ``A``: with ``A`` a least-squares
+        projection onto sine modes they are the modal coefficients of the derivative fields, with ``A``
+        the identity the pointwise values.
+
+        Parameters
+        ----------
+        t : array_like (n_t,)
+            Times [s].
+        z : array_like (n_z,)
+            Positions the functional reads [m].
+        A : array_like (n_m, n_z)
+            The spatial functional.
+        orders : list of (int, int)
+            Time and space derivative orders ``(a, b)``.
+
+        Returns
+        -------
+        mean : ndarray (len(orders), n_t, n_m)
+        cov : ndarray (len(orders) * n_t * n_m, len(orders) * n_t * n_m)
+            Joint posterior covariance, ordered ``(order, time, row of A)`` (``mean.ravel()``'s order);
+            symmetric, its eigenvalues clipped at zero (round-off leaves some of order ``-1e-16`` of the
+            largest).
+
+        Notes
+        -----
+        The prior covariance of two functionals is ``sigma_f2 k_t^(a1,a2)(t, t') (A K_z^(b1,b2) A^T)``
+        and their covariance with the observations ``k_t^(a,0)(t, T) (A k_z^(b,0)(z, Z))``, so on a complete
+        grid the reduction runs on the eigenvectors of both Kronecker factors (as :meth:`predict_grid`)
+        and costs ``n_T n_Z (n_o n_t n_m)^2`` instead of a dense solve; with masked entries the Cholesky factor
+        of the valid observations is used.
+        """
+        self._check_fitted()
+        t = np.atleast_1d(np.asarray(t, dtype=float)) - self.t0_
+        z = np.atleast_1d(np.asarray(z, dtype=float))
+        A = np.atleast_2d(np.asarray(A, dtype=float))
+        if A.shape[1] != z.size:
+            raise ConfigError(f"`A` must have one column per position in `z` ({z.size}); got shape {A.shape}.")
+        orders = [(int(a), int(b)) for a, b in orders]
+        lt, lz = self.lengthscales_
+        sf2 = self.sigma_f2_
+        n_o, n_t, n_m = len(orders), t.size, A.shape[0]
+        kts = [sf2 * se_factor(t, self._t, lt, a, 0) for a, _ in orders]  # (n_t, n_T)
+        kzs = [A @ se_factor(z, self._z, lz, b, 0) for _, b in orders]  # (n_m, n_Z)
+        cov = np.empty((n_o, n_t, n_m, n_o, n_t, n_m))
+        for i, (a1, b1) in enumerate(orders):
+            for j, (a2, b2) in enumerate(orders):
+                prior_t = sf2 * se_factor(t, t, lt, a1, a2)
+                prior_z = A @ se_factor(z, z, lz, b1, b2) @ A.T
+                cov[i, :, :, j, :, :] = prior_t[:, None, :, None] * prior_z[None, :, None, :]
+        if self.complete_:
+            mean = np.stack([kt @ self._alpha @ kz.T for kt, kz in zip(kts, kzs)])
+            # The covariance with the observations in the eigenbasis of the Gram matrix, whitened:
+            # E[(o, t, m), (a, b)] = U_o[a, t] V_o[b, m] sqrt(W[a, b]), and the reduction is E E^T.
+            U = np.stack([self._Qt.T @ kt.T for kt in kts])  # (n_o, n_T, n_t)
+            V = np.stack([self._Qz.T @ kz.T for kz in kzs])  # (n_o, n_Z, n_m)
+            E = U.transpose(0, 2, 1)[:, :, None, :, None] * V.transpose(0, 2, 1)[:, None, :, None, :]
+            E = (E * np.sqrt(self._W)).reshape(n_o * n_t * n_m, -1)
+            cov = cov.reshape(n_o * n_t * n_m, n_o * n_t * n_m) - E @ E.T
+        else:
+            ti, zi = np.nonzero(self._mask)
+            Kx = np.concatenate([(kt[:, None, ti] * kz[None, :, zi]).reshape(n_t * n_m, ti.size)
+                                 for kt, kz in zip(kts, kzs)])  # (n_o n_t n_m, n_valid)
+            mean = (Kx @ self._alpha_v).reshape(n_o, n_t, n_m)
+            v = np.linalg.solve(self._L, Kx.T)
+            cov = cov.reshape(n_o * n_t * n_m, n_o * n_t * n_m) - v.T @ v
+        cov = 0.5 * (cov + cov.T)
+        lam, Q = np.linalg.eigh(cov)
+        if lam.min() < 0:
+            cov = (Q * np.clip(lam, 0.0, None)) @ Q.T
+            cov = 0.5 * (cov + cov.T)
+        return mean, cov
