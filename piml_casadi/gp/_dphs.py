@@ -20,7 +20,8 @@ at all nodes are jointly Gaussian with the gradient-gradient kernel ``d_x d_x'^T
 ``(J - R) d_x k d_x'^T (J - R)^T`` in discrete form. Why this form: it needs only second derivatives of
 ``k`` (the local form needs fourth), it uses the same operator as the forecasting solver, and ``c``
 enters ``M`` linearly, so it is one more kernel hyperparameter learned by the marginal likelihood.
-``Sigma`` is the field GP's posterior variance of each derived value plus a learned noise per equation.
+``Sigma`` is the field GP's joint posterior covariance of the derived values (dense: they all come from
+one posterior, see ``GPdPHSConfig.data_covariance``) plus a learned noise per equation.
 
 Hyperparameters (``sigma_f2``, the two length scales, the noise levels, ``T``, the body force and
 ``c = exp(log c) >= 0``, which keeps the model passive by construction) minimise the negative log
@@ -30,8 +31,8 @@ diagonal.
 Posterior: ``alpha = C^-1 y``, ``beta = M^T alpha``; the mean density is the closed-form expansion
 ``mu_h(x) = sum_i k(x, x_i) (x - x_i)^T Lambda^-1 beta_i`` (:class:`SEGradientExpansion`), its
 variance ``sigma_f2 - k_hy C^-1 k_hy^T`` with ``k_hy = M d_x' k(x, X)``. Pathwise samples
-``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` a random-Fourier-feature prior draw are again
-closed form (:class:`SampleDensity`). ``h`` is identified up to an additive constant.
+``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` a random-Fourier-feature prior draw and
+``eps ~ N(0, Sigma)`` are again closed form (:class:`SampleDensity`). ``h`` is identified up to an additive constant.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ __all__ = ["GPdPHS", "GPdPHSConfig"]
 
 DampingChoice = Literal["auto", "viscous", "structural"]
 PriorMean = Literal["linear-string", "zero"]
+DataCovariance = Literal["joint", "independent"]
 _NOISE_NAMES = ("log_n_qt", "log_n_pt", "log_n_v")
 
 
@@ -106,6 +108,19 @@ class GPdPHSConfig:
         string instead of to zero stress (an SE GP reverts to its mean outside the visited region, and
         a forecast or a clamped end regularly visits strains the training data did not). ``"zero"``: the
         plain zero-mean GP.
+    data_covariance : {"joint", "independent"}
+        Covariance of the derivative data in the evidence and the posterior. ``"joint"``: the field GP's
+        dense joint posterior covariance of all derived values (across nodes, slices and the orders
+        ``p``, ``p_t``, ``q_t``; see :class:`DerivativeData`). ``"independent"``: only its marginal
+        variances, on the diagonal. Why joint: the ~1700 derived values of one field GP are strongly
+        correlated (neighbouring nodes and slices read the same few observations through a smooth
+        kernel, and the modal data of a slice are a handful of coefficients), so treating them as
+        independent counts the same information hundreds of times and makes the posterior over ``h``
+        far too narrow. The default is ``"independent"`` because with ``"joint"`` the evidence is
+        maximised at length scales on their bounds and a near-zero damping on the simulated string and
+        the shared recordings: the modal ``p_t`` data lie exactly in the kept sine modes with a
+        covariance that says so, while the discrete operator applied to a nonlinear ``e_q`` predicts
+        components outside them, which only the white noise per equation can take up.
     field_gp : FieldGPConfig
         Options of the field GP that supplies the derivative data.
     """
@@ -121,6 +136,7 @@ class GPdPHSConfig:
     n_features: int = 500
     jitter: float = 1e-8
     prior_mean: PriorMean = "linear-string"
+    data_covariance: DataCovariance = "independent"
     field_gp: FieldGPConfig = FieldGPConfig()
 
     def __post_init__(self) -> None:
@@ -144,6 +160,8 @@ class GPdPHSConfig:
             raise ConfigError(f"`n_features` must be >= 10; got {self.n_features}.")
         if self.prior_mean not in ("linear-string", "zero"):
             raise ConfigError(f"`prior_mean` must be 'linear-string' or 'zero'; got {self.prior_mean!r}.")
+        if self.data_covariance not in ("joint", "independent"):
+            raise ConfigError(f"`data_covariance` must be 'joint' or 'independent'; got {self.data_covariance!r}.")
         if not (0 <= self.jitter < 1e-2):
             raise ConfigError(f"`jitter` must be in [0, 1e-2); got {self.jitter}.")
 
@@ -174,7 +192,13 @@ class _Design:
         Data, grouped: ``q_t`` and then ``p_t`` at the interior nodes of every slice, ``p`` at every node
         of every slice, then the gauge value 0.
     var : ndarray (rows,)
-        The field GP's posterior variance of each datum (0 for the gauge).
+        Diagonal part of the data covariance: the field GP's marginal posterior variance of each datum
+        with ``data_covariance="independent"``, zero with ``"joint"`` (and for the gauge).
+    factor : ndarray (rows, r)
+        Factor of the dense part of the data covariance, ``Sigma_data = factor factor^T``: the field GP's
+        joint posterior covariance of the data with ``"joint"``, ``r = 0`` with ``"independent"``.
+    sigma_data : ndarray (rows, rows)
+        ``factor factor^T``, formed once (every evidence evaluation adds it).
     groups : ndarray of int (rows,)
         Equation group of each row (0: ``q_t``, 1: ``p_t``, 2: kinematic, 3: gauge), each with its noise.
     mp, mq : ndarray (2 n,)
@@ -195,6 +219,8 @@ class _Design:
     X: np.ndarray
     y: np.ndarray
     var: np.ndarray
+    factor: np.ndarray
+    sigma_data: np.ndarray
     groups: np.ndarray
     mp: np.ndarray
     mq: np.ndarray
@@ -250,6 +276,19 @@ def _grad_gram(X: np.ndarray, sf2: float, lengthscales: np.ndarray, parts: bool 
             B[:, cc, :, dd] = ((lam[cc] if cc == dd else 0.0) - lr[..., cc] * lr[..., dd]) * k
     K = B.reshape(2 * n, 2 * n)
     return (K, (B, k, r, lr, lam)) if parts else K
+
+
+def _grad_cross(x: np.ndarray, X: np.ndarray, sf2: float, lengthscales: np.ndarray) -> np.ndarray:
+    """``Cov(g(x_i), g(X_j))`` of the SE gradients at two point sets, (2m, 2n), interleaved (e_p, e_q).
+
+    ``d_x d_x'^T k = (Lambda - Lambda r r^T Lambda) k(x, x')`` with ``r = x - x'`` and ``Lambda = diag(1 / l^2)``.
+    """
+    lam = 1.0 / np.asarray(lengthscales, dtype=float) ** 2
+    r = x[:, None, :] - X[None, :, :]
+    k = sf2 * np.exp(-0.5 * np.einsum("ijd,d->ij", r * r, lam))
+    lr = r * lam
+    B = (np.diag(lam)[None, :, None, :] - np.einsum("ijc,ijd->icjd", lr, lr)) * k[:, None, :, None]
+    return B.reshape(2 * x.shape[0], 2 * X.shape[0])
 
 
 def _group_order(s: int, ni: int, n: int) -> np.ndarray:
@@ -320,13 +359,20 @@ class GPdPHS:
         Position of the field's first point [m].
     data_ : DerivativeData
         The derivative data the model was conditioned on. Not stored in model files.
+    field_noise_ : dict
+        The field GP's noise, for a state estimator that reads the same kind of measurements:
+        ``{"noise_var": ..., "frame_noise_var": ..., "lengthscale_z": ...}`` (floats): the white noise
+        variance per observation [m^2], the variance of the frame noise [m^2] (0 when it was not
+        learned) and the spatial length scale [m] of the field GP, which the frame noise shares
+        (``frame_noise_var exp(-dz^2 / 2 lengthscale_z^2)`` within one frame, white in time).
     provenance_ : dict
         Only on a model read by :func:`~piml_casadi.gp.load_model`: the provenance given to
         :func:`~piml_casadi.gp.save_model`.
 
     Notes
     -----
-    A model read by :func:`~piml_casadi.gp.load_model` has every attribute above but ``field_gp_`` and
+    A model read by :func:`~piml_casadi.gp.load_model` has every attribute above (``field_noise_`` too) but
+    ``field_gp_`` and
     ``data_``, which need the training field, and the ``optimizer_*`` attributes, which describe the fit
     rather than the model; it predicts, samples and exports exactly as the fitted one.
     """
@@ -384,6 +430,11 @@ class GPdPHS:
         # the forecast is most sensitive to (on the shared recordings the learned tension dropped by half).
         measured = field.without_pinned()
         self.field_gp_ = field_gp if field_gp is not None else FieldGP(cfg.field_gp).fit(measured)
+        gp = self.field_gp_
+        self.field_noise_ = {"noise_var": float(gp.noise_var_),
+                             # the 1e-300 floor of the optimiser stands for "no frame noise"
+                             "frame_noise_var": float(gp.frame_noise_var_) if gp.frame_noise_var_ > 1e-200 else 0.0,
+                             "lengthscale_z": float(gp.lengthscales_[1])}
         self.length_ = field.length
         self.z0_ = float(field.z[0])
         e = cfg.edge_frames
@@ -439,8 +490,13 @@ class GPdPHS:
         X = np.stack([d.p[slices].ravel(), d.q[slices].ravel()], axis=1)
         X = np.vstack([X, np.zeros((1, 2))])
         y = np.concatenate([d.q_t[slices, 1:-1].ravel(), d.p_t[slices, 1:-1].ravel(), d.p[slices].ravel(), [0.0]])
-        var = np.concatenate([d.var_q_t[slices, 1:-1].ravel(), d.var_p_t[slices, 1:-1].ravel(),
-                              d.var_p[slices].ravel(), [0.0]])
+        if self.config.data_covariance == "joint":
+            factor = d.data_factor(slices)
+            var = np.zeros(y.size)
+        else:
+            factor = np.zeros((y.size, 0))
+            var = np.concatenate([d.var_q_t[slices, 1:-1].ravel(), d.var_p_t[slices, 1:-1].ravel(),
+                                  d.var_p[slices].ravel(), [0.0]])
         groups = np.repeat([0, 1, 2, 3], [s * ni, s * ni, s * n, 1])
         # Prior-mean gradients at the data points, interleaved like g: (p, 0) and (0, q), so that the
         # mean gradient is mp + T mq.
@@ -449,8 +505,9 @@ class GPdPHS:
         if gauge_var is None:
             # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
             gauge_var = 1e-6 * float(np.var(d.q)) * float(np.var(y[groups == 1]) + 1e-30)
-        return _Design(damping=damping, slices=slices, M0=M0, M1=M1, X=X, y=y, var=var, groups=groups, mp=mp,
-                       mq=mq, prior=prior, gauge_var=gauge_var, jitter=jitter)
+        return _Design(damping=damping, slices=slices, M0=M0, M1=M1, X=X, y=y, var=var, factor=factor,
+                       sigma_data=factor @ factor.T, groups=groups, mp=mp, mq=mq, prior=prior,
+                       gauge_var=gauge_var, jitter=jitter)
 
     def _initial(self, des: _Design) -> np.ndarray:
         # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
@@ -473,7 +530,8 @@ class GPdPHS:
         ``theta = (log sigma_f2, log l_p, log l_q, log c, log n_qt, log n_pt, log n_v, g, log T)``; ``T``
         (the prior-mean tension) is used only with ``des.prior``. With
         ``W = C^-1 - alpha alpha^T`` every kernel derivative is ``0.5 tr(W dC)``, and since
-        ``C = M K M^T + Sigma`` that is a sum over ``G = M^T W M`` times ``dK`` elementwise.
+        ``C = M K M^T + Sigma_data + diag(noise)`` (``Sigma_data`` fixed) that is a sum over
+        ``G = M^T W M`` times ``dK`` elementwise.
         """
         sf2, lp, lq, c = np.exp(theta[:4])
         noise = np.exp(theta[4:7])
@@ -485,7 +543,7 @@ class GPdPHS:
         n = X.shape[0]
         MK = np.asarray((M @ K))
         C = np.asarray((M @ MK.T).T)
-        C = 0.5 * (C + C.T)
+        C = 0.5 * (C + C.T) + des.sigma_data
         C[np.diag_indices_from(C)] += des.var + np.append(noise, des.gauge_var)[groups] + des.jitter
         m_grad = des.mp + tension * des.mq if des.prior else np.zeros(2 * n)
         resid = des.y - np.where(groups == 1, -g, 0.0) - M @ m_grad
@@ -569,6 +627,13 @@ class GPdPHS:
         self._X = des.X
         self._y = post["resid"]  # data minus body force and prior mean: what the GP residual explains
         self._noise_diag = des.var + np.append(self.noise_var_, des.gauge_var)[des.groups]
+        self._data_factor = des.factor
+        # What rebuilds the data factor (the model file stores these rather than the factor itself).
+        d = self.data_
+        if self.config.data_covariance == "joint":
+            self._coef_cov, self._basis, self._coef_index = d.coef_cov, d.basis, tuple(d.coef_index)
+        else:
+            self._coef_cov, self._basis, self._coef_index = np.zeros((0, 0)), np.zeros((3, d.z.size, 0)), (0, 1, 0)
         self._L = post["L"]
         beta = (self._M.T @ post["alpha"]).reshape(-1, 2)
         self.mean_ = SEGradientExpansion(centres=self._X.copy(), weights=beta,
@@ -629,11 +694,70 @@ class GPdPHS:
             out[a : a + 512] = self.sigma_f2_ - np.sum(V * V, axis=0)
         return np.clip(out, 0.0, None).reshape(p.shape)
 
+    def _grad_reduction(self, x: np.ndarray) -> np.ndarray:
+        """``L^-1 M Cov(g(X), g(x))``: the whitened covariance of the data with the gradients at ``x``, (rows, 2m)."""
+        from scipy.linalg import solve_triangular
+
+        K = _grad_cross(x, self._X, self.sigma_f2_, np.asarray(self.lengthscales_))  # (2m, 2n)
+        return solve_triangular(self._L, self._M @ K.T, lower=True)
+
+    def grad_cov(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Joint posterior covariance of the gradient ``(e_p, e_q)`` of ``h`` at the points ``(p_m, q_m)``.
+
+        Parameters
+        ----------
+        p, q : array_like
+            Points (broadcast, then flattened).
+
+        Returns
+        -------
+        ndarray (2m, 2m)
+            Interleaved per point: ``e_p`` of point 0, ``e_q`` of point 0, ``e_p`` of point 1, ...
+
+        Notes
+        -----
+        ``Cov = K_gg(x, x) - K_gg(x, X) M^T C^-1 M K_gg(X, x)`` with ``K_gg`` the gradient-gradient SE kernel.
+        The prior mean (the linear string with the learned tension) is a fixed function and adds nothing.
+        """
+        self._check_fitted()
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        x = np.stack([p.ravel(), q.ravel()], axis=1)
+        prior = _grad_cross(x, x, self.sigma_f2_, np.asarray(self.lengthscales_))
+        V = self._grad_reduction(x)
+        cov = prior - V.T @ V
+        return 0.5 * (cov + cov.T)
+
+    def grad_var(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior variances of the gradient ``(e_p, e_q)`` of ``h`` at each ``(p, q)``, in closed form.
+
+        Parameters
+        ----------
+        p, q : array_like
+            Points (broadcast).
+
+        Returns
+        -------
+        var_p, var_q : ndarray
+            Of the broadcast shape of ``p`` and ``q``: the diagonal of :meth:`grad_cov`, the prior
+            ``sigma_f2 / l_p^2`` and ``sigma_f2 / l_q^2`` less the reduction by the data.
+        """
+        self._check_fitted()
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        x = np.stack([p.ravel(), q.ravel()], axis=1)
+        prior = self.sigma_f2_ / np.asarray(self.lengthscales_) ** 2
+        out = np.empty((x.shape[0], 2))
+        for a in range(0, x.shape[0], 256):
+            V = self._grad_reduction(x[a : a + 256])
+            out[a : a + 256] = prior - np.sum(V * V, axis=0).reshape(-1, 2)
+        out = np.clip(out, 0.0, None)
+        return out[:, 0].reshape(p.shape), out[:, 1].reshape(p.shape)
+
     def sample(self, n: int, *, seed: int = 0) -> list[SampleDensity]:
         """``n`` deterministic sample densities by pathwise conditioning (seeded).
 
         Each sample is ``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` an RFF prior draw and
-        ``eps ~ N(0, Sigma)``; every sample is a closed-form function, and their mean converges to the
+        ``eps ~ N(0, Sigma_data + diag(noise))`` drawn as ``F xi_1 + sqrt(diag(noise)) xi_2`` with ``F`` the
+        factor of the data covariance; every sample is a closed-form function, and their mean converges to the
         posterior mean at the Monte Carlo rate ``1 / sqrt(n)``.
         """
         self._check_fitted()
@@ -649,7 +773,8 @@ class GPdPHS:
                 coef=rng.standard_normal(F), amplitude=math.sqrt(2 * self.sigma_f2_ / F),
             )
             _, g0 = prior.values_and_grads(self._X)
-            eps = rng.standard_normal(self._y.size) * np.sqrt(self._noise_diag)
+            eps = (self._data_factor @ rng.standard_normal(self._data_factor.shape[1])
+                   + rng.standard_normal(self._y.size) * np.sqrt(self._noise_diag))
             w = self._M.T @ self._solve(self._y - eps - self._M @ g0.ravel())
             corr = SEGradientExpansion(centres=self._X.copy(), weights=w.reshape(-1, 2),
                                        lengthscales=ls.copy(), sigma_f2=self.sigma_f2_, quadratic=self._quadratic())
