@@ -23,18 +23,24 @@ from threadpoolctl import threadpool_limits
 from .._errors import ConfigError, ModelFileError
 from .._io import atomic_write_with
 from ..pde import DAMPING_STRUCTURES
+from ._data import covariance_root, data_factor
 from ._dphs import GPdPHS, GPdPHSConfig, _grad_gram
 from ._expansion import SEGradientExpansion
 
 __all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
 
 MODEL_SCHEMA = "piml-casadi/gp-dphs"
-MODEL_VERSION = 3
+MODEL_VERSION = 4
 
 # The arrays of a model file besides `meta`, with the dtype kinds they may have (float, integer).
-_ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f"}
+# `coef_cov`, `basis` and `coef_index` rebuild the dense data covariance (see DerivativeData): the joint
+# covariance of a few hundred modal coefficients and the map to the data rows, a fraction of the size of
+# the factor of the data rows itself. Empty (no columns) with `data_covariance="independent"`.
+_ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f",
+                "coef_cov": "f", "basis": "f", "coef_index": "iu"}
 _HEADER_FIELDS = ("damping", "c", "force", "length", "z0", "prior_tension", "sigma_f2", "lengthscales",
-                  "noise_var", "nll", "evidence", "jitter", "config", "provenance")
+                  "noise_var", "nll", "evidence", "jitter", "field_noise", "config", "provenance")
+_FIELD_NOISE_KEYS = ("frame_noise_var", "lengthscale_z", "noise_var")
 # A header is a few kB (the provenance lists the training frames); a megabyte of JSON is no model file.
 _MAX_META_CHARS = 1_000_000
 # Loading rebuilds the dense Gram matrix and its Cholesky factor for the header's design, so a forged
@@ -65,17 +71,19 @@ def _design_sizes(n_slices: int, n_nodes: int) -> tuple[int, int, int]:
     return n_slices * (2 * ni + n_nodes) + 1, n_slices * n_nodes + 1, n_slices * (7 * ni + n_nodes) + 1
 
 
-def _load_bytes(rows: int, points: int) -> int:
+def _load_bytes(rows: int, points: int, n_coef: int) -> int:
     """Approximate memory :func:`load_model` needs for a design: the gradient Gram matrix with its
-    intermediates (about ``11 n^2`` doubles for ``n`` points), the dense ``M`` and ``M K``, ``C`` and ``L``."""
-    return 8 * (11 * points**2 + 4 * rows * points + 2 * rows**2)
+    intermediates (about ``11 n^2`` doubles for ``n`` points), the dense ``M`` and ``M K``, ``C``, ``L`` and
+    the data covariance, and the coefficient covariance (at most ``n_coef`` square) with its eigenvectors."""
+    return 8 * (11 * points**2 + 4 * rows * points + 3 * rows**2 + 3 * n_coef**2 + rows * n_coef)
 
 
 def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict | None = None) -> Path:
     """Write a fitted :class:`GPdPHS` to ``path`` (``.npz`` arrays plus a JSON header; no pickle).
 
     The file holds what prediction needs: the expansion (centres, weights), the operator ``M`` as
-    sparse triplets, the data and noise, the hyperparameters, damping, ``c``, body force, the full
+    sparse triplets, the data and noise, the data covariance in modal coordinates (the coefficients' joint
+    covariance and the map to the data rows), the hyperparameters, the field GP's noise, damping, ``c``, body force, the full
     configuration (the field GP's options included) and ``provenance``. The Cholesky factor is rebuilt
     on load (deterministically), which keeps the file small. Not stored: ``field_gp_`` and ``data_``,
     which need the training field (``provenance`` is where to name it), and the optimiser's status
@@ -89,14 +97,15 @@ def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict 
         "prior_tension": model.prior_tension_,
         "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
         "noise_var": list(model.noise_var_), "nll": model.nll_, "evidence": model.evidence_,
-        "jitter": model.jitter_,
+        "jitter": model.jitter_, "field_noise": dict(model.field_noise_),
         "config": dataclasses.asdict(model.config),
         "provenance": provenance or {},
     }
     arrays = {
         "centres": model.mean_.centres, "weights": model.mean_.weights,
         "M": _triplets(sparse.csr_matrix(model._M)), "M_shape": np.array(model._M.shape),
-        "y": model._y, "noise_diag": model._noise_diag, "meta": np.array(json.dumps(meta)),
+        "y": model._y, "noise_diag": model._noise_diag, "coef_cov": model._coef_cov, "basis": model._basis,
+        "coef_index": np.asarray(model._coef_index, dtype=np.int64), "meta": np.array(json.dumps(meta)),
     }
     return atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
 
@@ -200,6 +209,13 @@ def _model_from_header(meta: object, path: Path) -> GPdPHS:
     model.nll_ = _number(meta["nll"], "nll", path)
     model.jitter_ = _number(meta["jitter"], "jitter", path, low=0.0)
     model.evidence_ = _evidence(meta["evidence"], model, path)
+    noise = meta["field_noise"]
+    if not isinstance(noise, dict) or sorted(noise) != list(_FIELD_NOISE_KEYS):
+        raise _invalid(path, f"`field_noise` must be an object with {list(_FIELD_NOISE_KEYS)}; got {_show(noise)}")
+    model.field_noise_ = {
+        "noise_var": _number(noise["noise_var"], "field_noise.noise_var", path, low=0.0, strict=True),
+        "frame_noise_var": _number(noise["frame_noise_var"], "field_noise.frame_noise_var", path, low=0.0),
+        "lengthscale_z": _number(noise["lengthscale_z"], "field_noise.lengthscale_z", path, low=0.0, strict=True)}
     if not isinstance(meta["provenance"], dict):
         raise _invalid(path, f"`provenance` must be an object; got {_show(meta['provenance'])}")
     model.provenance_ = meta["provenance"]
@@ -264,12 +280,25 @@ def _read_arrays(zf: zipfile.ZipFile, members: dict, model: GPdPHS, path: Path) 
     s, n = model.config.n_slices, model.config.n_nodes
     rows, points, max_nnz = _design_sizes(s, n)
     design = f"{s} slices x {n} nodes"
-    need = _load_bytes(rows, points)
+    n_coef = 3 * s * n  # the most coefficients a design has: three orders of a full nodal basis
+    need = _load_bytes(rows, points, n_coef)
     if need > _MAX_LOAD_BYTES:
         raise _invalid(path, f"its design ({design}) would need {need / 2**30:.3g} GiB to load, more than the "
                              f"{_MAX_LOAD_BYTES / 2**30:g} GiB a model file may ask for")
     expected = {"centres": (points, 2), "weights": (points, 2), "M": (3, max_nnz), "M_shape": (2,),
-                "y": (rows,), "noise_diag": (rows,)}
+                "y": (rows,), "noise_diag": (rows,), "coef_index": (3,)}
+    # The basis fixes the size of the coefficient covariance: its header is read first.
+    b_shape, b_dtype = _member_header(zf, members["basis"], path)
+    if len(b_shape) != 3 or b_shape[:2] != (3, n) or not b_shape[2] <= n or b_dtype.kind != "f":
+        raise _invalid(path, f"`basis` has shape {b_shape} and dtype {b_dtype}, but its design ({design}) implies "
+                             f"(3, {n}, at most {n}) floats")
+    n_b = b_shape[2]
+    c_shape, c_dtype = _member_header(zf, members["coef_cov"], path)
+    n_o = c_shape[0] // (s * n_b) if len(c_shape) == 2 and n_b > 0 else 0
+    if (len(c_shape) != 2 or c_shape[0] != c_shape[1] or c_shape[0] != n_o * s * n_b or not n_o <= 3
+            or (n_b > 0 and n_o == 0) or c_dtype.kind != "f"):
+        raise _invalid(path, f"`coef_cov` has shape {c_shape} and dtype {c_dtype}, but `basis` and its design "
+                             f"({design}) imply a square of 1, 2 or 3 times {s * n_b} floats")
     for name, want in expected.items():
         shape, dtype = _member_header(zf, members[name], path)
         fits = len(shape) == len(want) and (shape[0] == 3 and shape[1] <= max_nnz if name == "M" else shape == want)
@@ -278,13 +307,21 @@ def _read_arrays(zf: zipfile.ZipFile, members: dict, model: GPdPHS, path: Path) 
             size = f"(3, at most {max_nnz})" if name == "M" else str(want)
             raise _invalid(path, f"`{name}` has shape {shape} and dtype {dtype}, but its design ({design}) "
                                  f"implies {size} {kind}")
-    arrays = {name: _member_data(zf, members[name], path) for name in expected}
-    for name in ("centres", "weights", "M", "y", "noise_diag"):
+    arrays = {name: _member_data(zf, members[name], path) for name in (*expected, "basis", "coef_cov")}
+    for name in ("centres", "weights", "M", "y", "noise_diag", "basis", "coef_cov"):
         arrays[name] = arrays[name].astype(float)
         if not np.all(np.isfinite(arrays[name])):
             raise _invalid(path, f"`{name}` holds NaN or infinite values")
     if not np.all(arrays["noise_diag"] > 0):
         raise _invalid(path, "`noise_diag` must be positive (field-GP variance plus a learned noise)")
+    cov = arrays["coef_cov"]
+    if not np.array_equal(cov, cov.T):
+        raise _invalid(path, "`coef_cov` is not symmetric")
+    if cov.size and np.linalg.eigvalsh(cov).min() < -1e-9 * max(float(np.abs(cov).max()), 1e-300):
+        raise _invalid(path, "`coef_cov` is not positive semi-definite")
+    if n_b and (np.any(arrays["coef_index"] < 0) or np.any(arrays["coef_index"] >= n_o)):
+        raise _invalid(path, f"`coef_index` must hold coefficient orders below {n_o}; got "
+                             f"{_show(arrays['coef_index'].tolist())}")
     shape = tuple(int(v) for v in arrays["M_shape"])
     if shape != (rows, 2 * points):
         raise _invalid(path, f"`M_shape` is {shape}, but `y` and `centres` of its design ({design}) imply "
@@ -301,7 +338,8 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
 
     Every header field is checked for its type and range, every array for its dtype and for the
     shape the header's design (``n_slices`` x ``n_nodes``) implies before it is read, then for finite
-    values and indices within the operator. The Cholesky factor is rebuilt, and the stored weights
+    values and indices within the operator, the coefficient covariance for symmetry and positive
+    semi-definiteness. The data covariance and the Cholesky factor are rebuilt, and the stored weights
     must equal the posterior mean it gives (``M^T C^-1 y``) to round-off: the loaded model's mean,
     variance and samples then all come from the same posterior, and an edited file is refused.
     ``field_gp_`` and ``data_`` are not stored (see :func:`save_model`); ``provenance_`` is set.
@@ -334,10 +372,18 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
     model._X = arrays["centres"]
     model._y = arrays["y"]
     model._noise_diag = arrays["noise_diag"]
+    model._coef_cov, model._basis = arrays["coef_cov"], arrays["basis"]
+    model._coef_index = tuple(int(v) for v in arrays["coef_index"])
+    s = model.config.n_slices
     with threadpool_limits(1):
+        if model._basis.shape[2]:
+            model._data_factor = data_factor(covariance_root(model._coef_cov), model._basis, model._coef_index, s,
+                                             np.arange(s))
+        else:
+            model._data_factor = np.zeros((model._y.size, 0))
         K = _grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
         C = model._M @ K @ model._M.T
-        C = 0.5 * (C + C.T)
+        C = 0.5 * (C + C.T) + model._data_factor @ model._data_factor.T
         C[np.diag_indices_from(C)] += model._noise_diag + model.jitter_
         try:
             model._L = np.linalg.cholesky(C)
