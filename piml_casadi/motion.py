@@ -1,6 +1,8 @@
 """What the observed frames say about an obstacle's motion, for a planner that must clear it.
 
 :func:`denoised` is the motion without the camera's noise (the field GP's posterior mean at the frames);
+:func:`recent_motion` is the same, causal and cheap, at one time from the last few frames (what a planner
+scores its earlier forecasts against in flight);
 :func:`observed_motion_bounds` bounds its speed near each node and its slope, which a planner's padding for
 motion between its collision points needs.
 """
@@ -13,7 +15,7 @@ from ._errors import DataError
 from .field import DeflectionField
 from .gp import FieldGP
 
-__all__ = ["denoised", "observed_motion_bounds"]
+__all__ = ["denoised", "observed_motion_bounds", "recent_motion"]
 
 
 def denoised(field: DeflectionField) -> DeflectionField:
@@ -26,6 +28,40 @@ def denoised(field: DeflectionField) -> DeflectionField:
     s = FieldGP().fit(field.without_pinned()).predict_grid(field.t, field.z)
     s[:, field.pinned] = 0.0
     return field.replace(s=s, mask=np.ones_like(field.mask))
+
+
+def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp: FieldGP,
+                  window: int = 20) -> np.ndarray:
+    """The motion at time ``t`` and positions ``z`` from the last ``window`` frames of ``history``.
+
+    The posterior mean of a field GP with the hyperparameters of ``field_gp`` (fitted once, on earlier
+    frames of the same obstacle), conditioned on the recent frames only: no optimisation, about a
+    millisecond, and nothing after the last frame is read. Take ``t`` a little before the last frame
+    (a control step, say): at the last frame itself the estimate is one-sided and noisier. Fixed ends
+    (columns identically zero) give 0; positions outside the observed span give NaN.
+
+    Raises
+    ------
+    DataError
+        If the recent frames are all masked, or ``t`` lies outside them.
+    """
+    recent = history.select_frames(max(0, history.n_frames - int(window)), None)
+    if not recent.mask.any():
+        raise DataError("The most recent frames are all masked; no motion can be estimated.")
+    if not (recent.t[0] - 1e-12 <= t <= recent.t[-1] + 1e-12):
+        raise DataError(f"t = {t} lies outside the recent frames [{recent.t[0]}, {recent.t[-1]}]; the estimate "
+                        "interpolates, it does not forecast.")
+    hp = {"lengthscales": field_gp.lengthscales_, "sigma_f2": field_gp.sigma_f2_,
+          "noise_var": field_gp.noise_var_, "frame_noise_var": field_gp.frame_noise_var_}
+    measured = recent.without_pinned()
+    gp = FieldGP(field_gp.config).fit(measured, hyperparameters=hp)
+    z = np.asarray(z, dtype=float)
+    out = gp.predict_grid([t], z)[0]
+    seen = recent.z[measured.mask.any(axis=0)]
+    out[(z < seen[0] - 1e-12) | (z > seen[-1] + 1e-12)] = np.nan
+    pinned_z = recent.z[recent.pinned]
+    out[np.isin(np.round(z, 12), np.round(pinned_z, 12))] = 0.0
+    return out
 
 
 def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:

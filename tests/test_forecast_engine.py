@@ -52,7 +52,11 @@ def history(sim) -> DeflectionField:
 def _forecaster(train, backend, sample_form="chebyshev", model=None):
     cfg = GPdPHSForecastConfig(model=TINY, samples=3, max_step=DT, backend=backend, sample_form=sample_form)
     fc = GPdPHSForecaster(np.linspace(0.0, train.length, NODES), cfg, horizon=HORIZON, dt=DT)
-    return fc.fit(train) if model is None else fc.from_model(model, z0=float(train.z[0]))
+    if model is None:
+        return fc.fit(train)
+    fc.from_model(model, z0=float(train.z[0]))
+    fc.learn_process_noise(train)  # as fit does: the same frames give the same model error
+    return fc
 
 
 @pytest.fixture(scope="module")

@@ -36,6 +36,13 @@ class ForecastConfig:
         Tolerances of the adaptive integrator.
     seed : int
         Seed of the samples and state draws.
+    process_noise : bool
+        Add to the std of :func:`forecast_model` the model error that grows with lead time, learned from
+        the model's residuals on the history (:meth:`GPdPHSForecaster.learn_process_noise`).
+    observation_noise : bool
+        Estimate the state with the camera's noise the model's field GP found (white plus shared by each
+        frame) rather than white noise alone (moving-horizon estimator; models that do not carry it use
+        white noise).
     progress : bool
         Show a progress bar over ensemble members on stderr.
     """
@@ -49,6 +56,8 @@ class ForecastConfig:
     rtol: float = 1e-6
     atol: float = 1e-9
     seed: int = 0
+    process_noise: bool = True
+    observation_noise: bool = True
     progress: bool = False
 
     def __post_init__(self) -> None:
@@ -61,3 +70,6 @@ class ForecastConfig:
         check_fraction(self.rtol, "rtol")
         check_positive(self.atol, "atol")
         check_int(self.seed, "seed", minimum=0)
+        for name in ("process_noise", "observation_noise", "state_uncertainty", "progress"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"`{name}` must be True or False; got {getattr(self, name)!r}.")

@@ -2,17 +2,68 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.interpolate import CubicSpline
 
 from .._errors import ConfigError, DataError
-from .._validate import check_int
+from .._validate import check_int, check_nonnegative, check_positive
 from ..field import DeflectionField
 from ..gp import FieldGP, FieldGPConfig
 from ..pde import StringPDE, sine_modes
 from ._result import StateEstimate
 
-__all__ = ["MovingHorizonEstimator", "equilibrium_and_jacobian", "estimate_state", "estimate_state_mhe"]
+__all__ = ["MovingHorizonEstimator", "ObservationNoise", "equilibrium_and_jacobian", "estimate_state",
+           "estimate_state_mhe"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObservationNoise:
+    """The camera's noise on a frame of tracked points, as the field GP models it.
+
+    A point at ``z_i`` of a frame carries ``white_var`` of its own and shares ``frame_var`` with the
+    other points of the frame, correlated as ``exp(-(z_i - z_j)^2 / 2 l^2)``, ``l = frame_lengthscale``;
+    frames are independent. Camera shake and a whole-curve tracking offset look like this: averaging the
+    points of one frame does not remove it, so a white-noise model that treats the 20 points of a frame
+    as 20 independent looks understates how little a few frames say about the state.
+
+    Parameters
+    ----------
+    white_var, frame_var : float
+        Variances [m^2], ``white_var > 0``, ``frame_var >= 0``.
+    frame_lengthscale : float
+        Correlation length of the frame noise along the obstacle [m].
+    """
+
+    white_var: float
+    frame_var: float = 0.0
+    frame_lengthscale: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_positive(self.white_var, "white_var", unit="m^2")
+        check_nonnegative(self.frame_var, "frame_var", unit="m^2")
+        check_positive(self.frame_lengthscale, "frame_lengthscale", unit="m")
+
+    @classmethod
+    def from_model(cls, model: object) -> ObservationNoise | None:
+        """The noise of the field GP a fitted GP-dPHS learned from (None if the model does not carry it)."""
+        fn = getattr(model, "field_noise_", None)
+        if not fn:
+            return None
+        return cls(white_var=float(fn["noise_var"]), frame_var=float(fn["frame_noise_var"]),
+                   frame_lengthscale=float(fn["lengthscale_z"]))
+
+    @property
+    def point_var(self) -> float:
+        """Variance of one point's noise: ``white_var + frame_var`` [m^2]."""
+        return self.white_var + self.frame_var
+
+    def covariance(self, z: np.ndarray) -> np.ndarray:
+        """Covariance of the noise of one frame's points at ``z``."""
+        z = np.asarray(z, dtype=float)
+        d2 = (z[:, None] - z[None, :]) ** 2
+        return self.frame_var * np.exp(-0.5 * d2 / self.frame_lengthscale**2) + self.white_var * np.eye(z.size)
 
 
 def estimate_state(
@@ -90,21 +141,35 @@ class MovingHorizonEstimator:
         Sine modes of deflection and of velocity the estimate corrects.
     z0 : float
         Position of the model's first node in the observations' coordinates [m].
+    noise : ObservationNoise, optional
+        The camera's noise (white plus shared by each frame); default: white noise of a variance the fit
+        estimates from its residuals.
 
     Notes
     -----
     The trajectory over the window is ``x(t) = x_eq + exp(A (t - t_a)) (x_a0 + B theta)``, ``t_a`` the
     window's first frame, ``A`` the Jacobian at the equilibrium ``x_eq``, ``B`` the sine modes of
     deflection and velocity, ``x_a0`` an initial guess (the field GP's estimate at ``t_a``, or zero).
-    ``theta`` is the linear least-squares fit to the valid observations; its covariance is the
-    least-squares one (residual variance times ``(H^T H)^-1``), carried to any later time by the same
-    linear flow (:meth:`deflection_std`).
+    ``theta`` is the linear least-squares fit to the valid observations. With ``noise``, its covariance is
+    the least-squares estimate's true one under that noise, ``(H^T H)^-1 H^T R H (H^T H)^-1`` with ``R``
+    block diagonal, one block per frame (:meth:`ObservationNoise.covariance`), times
+    ``s = max(1, chi^2 / dof)`` of the residuals whitened by ``R``, so a window the model explains worse
+    than the noise allows widens the estimate instead of being ignored. (The estimate itself stays the
+    ordinary least-squares one: weighting by ``R^-1`` made the forecasts of the shared recordings
+    worse.) Without ``noise`` the covariance is
+    the residual variance times ``(H^T H)^-1``, as for white noise. The covariance is carried to any later time
+    by the same linear flow (:meth:`deflection_std`).
     """
 
-    def __init__(self, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0) -> None:
+    def __init__(self, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0,
+                 noise: ObservationNoise | None = None) -> None:
         window = check_int(window, "window", minimum=5, reason="frames")
         n_modes = check_int(n_modes, "n_modes", minimum=1)
+        if noise is not None and not isinstance(noise, ObservationNoise):
+            raise ConfigError(f"`noise` must be an ObservationNoise or None; got {type(noise).__name__}.")
         self.pde, self.window, self.n_modes, self.z0 = pde, window, n_modes, float(z0)
+        self.noise = noise
+        self._noise_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.nodes = pde.z + self.z0
         self.x_eq_, A = equilibrium_and_jacobian(pde)
         self._w, V = np.linalg.eig(A)
@@ -179,12 +244,29 @@ class MovingHorizonEstimator:
         # Points at the fixed ends (a zero row of C) say nothing about the state; counting them would
         # shrink the residual variance's degrees of freedom estimate.
         m = recent.mask & (np.abs(C).sum(axis=1) > 0)[None, :]
-        H = (CF @ self.basis_.T)[m]  # valid observations x 2K
-        r = (recent.s - C @ self.x_eq_ - CF @ x_a0)[m]
+        H_all = CF @ self.basis_.T  # (W, N_obs, 2K)
+        r_all = recent.s - C @ self.x_eq_ - CF @ x_a0
+        H, r = H_all[m], r_all[m]
         theta, *_ = np.linalg.lstsq(H, r, rcond=None)
         dof = max(1, r.size - theta.size)
-        sigma2 = float(np.sum((r - H @ theta) ** 2) / dof)
-        cov_theta = sigma2 * np.linalg.pinv(H.T @ H)
+        HtH_inv = np.linalg.pinv(H.T @ H)
+        if self.noise is None:
+            sigma2 = float(np.sum((r - H @ theta) ** 2) / dof)
+            cov_theta = sigma2 * HtH_inv
+        else:
+            # The least-squares estimate's covariance under noise shared by the points of a frame (the
+            # frames independent): (H^T H)^-1 (sum_f H_f^T R_f H_f) (H^T H)^-1, scaled up when the
+            # whitened residuals exceed what that noise allows.
+            meat = np.zeros((theta.size, theta.size))
+            chi2 = 0.0
+            for f in range(recent.n_frames):
+                if m[f].any():
+                    R, Li = self._frame_noise(recent.z, m[f])
+                    Hf = H_all[f][m[f]]
+                    meat += Hf.T @ R @ Hf
+                    chi2 += float(np.sum((Li @ (r_all[f][m[f]] - Hf @ theta)) ** 2))
+            cov_theta = max(1.0, chi2 / dof) * (HtH_inv @ meat @ HtH_inv)
+            sigma2 = self.noise.point_var
         x_b = self.x_eq_ + F[-1] @ (x_a0 + theta @ self.basis_)
         Phi_b = F[-1] @ self.basis_.T  # (n_state, 2K)
         state_cov = Phi_b @ cov_theta @ Phi_b.T
@@ -192,6 +274,43 @@ class MovingHorizonEstimator:
         cov = G @ state_cov @ G.T
         return StateEstimate(t=t_b, z=self.nodes, s=self._D @ x_b, v=self._P @ x_b, cov=0.5 * (cov + cov.T),
                              noise_var=sigma2, state_cov=0.5 * (state_cov + state_cov.T), x=x_b)
+
+    def _frame_noise(self, z_obs: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The noise covariance ``R`` of one frame's valid points and ``L^-1`` (``L L^T = R``), cached per mask."""
+        key = np.asarray(z_obs, dtype=float).tobytes() + np.asarray(valid).tobytes()
+        if key not in self._noise_cache:
+            R = self.noise.covariance(np.asarray(z_obs, dtype=float)[valid])
+            self._noise_cache[key] = (R, np.linalg.inv(np.linalg.cholesky(R)))
+        return self._noise_cache[key]
+
+    def process_response(self, lead_times: np.ndarray) -> np.ndarray:
+        """Deflection variance at the nodes from a unit white force on the string, ``lead_times`` on.
+
+        The force acts on the momentum of every interior node, independently, with unit intensity
+        [1 / s per unit of momentum squared]; the deflection variance after ``tau`` under the linear flow
+        is ``diag(D P(tau) D^T)`` with ``P(tau) = int_0^tau exp(A u) G G^T exp(A u)^T du``, in closed form
+        on the eigenvectors of ``A``: ``[V^-1 G G^T V^-H]_ij (exp(l_ij tau) - 1) / l_ij``,
+        ``l_ij = w_i + conj(w_j)`` (``tau`` where ``l_ij = 0``). It grows like ``tau^3`` at first (a
+        force moves the string through its velocity) and then about linearly (a random walk of the
+        modes' amplitudes and phases), which is how a forecast's error from unmodelled forces grows.
+
+        Returns
+        -------
+        ndarray (n_points, len(lead_times))
+        """
+        lead = np.asarray(lead_times, dtype=float)
+        if np.any(lead < 0):
+            raise DataError("Lead times must be >= 0 (after the estimate).")
+        ni = self.pde.grid - 2
+        Vg = self._Vinv[:, :ni]  # V^-1 G, G the momentum rows
+        B = Vg @ Vg.conj().T
+        lam = self._w[:, None] + self._w[None, :].conj()
+        small = np.abs(lam) < 1e-12
+        safe = np.where(small, 1.0, lam)
+        Phi = np.where(small[None], lead[:, None, None], np.expm1(safe[None] * lead[:, None, None]) / safe[None])
+        DV = self._D @ self._V  # (n_points, n)
+        var = np.einsum("ai,tij,aj->at", DV, B[None] * Phi, DV.conj()).real
+        return np.maximum(var, 0.0)
 
     def deflection_std(self, estimate: StateEstimate, lead_times: np.ndarray) -> np.ndarray:
         """Std of the deflection at the nodes ``lead_times`` after the estimate, carried by the linear flow.
@@ -212,14 +331,15 @@ class MovingHorizonEstimator:
 
 
 def estimate_state_mhe(
-    history: DeflectionField, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0
+    history: DeflectionField, pde: StringPDE, *, window: int = 40, n_modes: int = 6, z0: float = 0.0,
+    noise: ObservationNoise | None = None,
 ) -> StateEstimate:
     """Moving-horizon estimate of ``(s, s_t)`` at the last frame with the model ``pde``, linearised.
 
     One call of :class:`MovingHorizonEstimator` with the field GP's initial guess (see there); build the
     estimator once instead when estimating repeatedly with the same model.
     """
-    return MovingHorizonEstimator(pde, window=window, n_modes=n_modes, z0=z0).estimate(history)
+    return MovingHorizonEstimator(pde, window=window, n_modes=n_modes, z0=z0, noise=noise).estimate(history)
 
 
 def _deflection_matrix(pde: StringPDE) -> np.ndarray:

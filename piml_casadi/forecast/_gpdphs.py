@@ -28,7 +28,9 @@ from .._validate import check_int, check_positive
 from ..field import DeflectionField
 from ..gp import GPdPHS, GPdPHSConfig
 from ._ensemble import EnsembleGrad, ensemble_statistics, rk4_ensemble
-from ._estimate import MovingHorizonEstimator
+from ._discrepancy import ProcessNoise, fit_process_noise
+from ._estimate import MovingHorizonEstimator, ObservationNoise
+from ._protocol import at_positions
 from ._result import Forecast, StateEstimate
 
 __all__ = ["BACKENDS", "GPdPHSForecastConfig", "GPdPHSForecaster"]
@@ -63,6 +65,16 @@ class GPdPHSForecastConfig:
     sample_form : {"chebyshev", "exact"}
         The CasADi back end's densities: compact Chebyshev fits (fast; their error is measured and in
         :attr:`export_info_`) or the exact closed forms, as the numpy back end integrates (slow: for checks).
+    process_noise : bool
+        Learn, in :meth:`GPdPHSForecaster.fit`, the model error that grows with lead time (a white force
+        on the string, :mod:`piml_casadi.forecast` ``fit_process_noise``) from the model's own residuals
+        on the training frames, and add it to the std.
+    observation_noise : bool
+        Estimate the state with the camera's noise the field GP found (white plus shared by each frame,
+        :class:`ObservationNoise`) instead of white noise alone.
+    process_origins : int
+        Most forecasts within the training frames (evenly spread) the process noise is learned from: each
+        integrates the whole ensemble, so this bounds the cost (about a second per 4 forecasts of 0.1 s).
     """
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
@@ -74,6 +86,9 @@ class GPdPHSForecastConfig:
     seed: int = 0
     backend: str = "casadi"
     sample_form: str = "chebyshev"
+    process_noise: bool = True
+    observation_noise: bool = True
+    process_origins: int = 16
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
@@ -87,6 +102,10 @@ class GPdPHSForecastConfig:
             raise ConfigError(f"`backend` must be one of {', '.join(BACKENDS)}; got {self.backend!r}.")
         if self.sample_form not in ("chebyshev", "exact"):
             raise ConfigError(f"`sample_form` must be 'chebyshev' or 'exact'; got {self.sample_form!r}.")
+        for name in ("process_noise", "observation_noise"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"`{name}` must be True or False; got {getattr(self, name)!r}.")
+        check_int(self.process_origins, "process_origins", minimum=3, reason="forecasts")
 
 
 class GPdPHSForecaster:
@@ -109,6 +128,8 @@ class GPdPHSForecaster:
         The state estimator, linearised about the posterior-mean model's equilibrium.
     export_info_ : dict or None
         The CasADi back end's approximation report (the manifest's ``forecast.approximation``).
+    process_noise_ : ProcessNoise or None
+        The model error learned by :meth:`learn_process_noise` (None: not learned, no such term).
 
     Notes
     -----
@@ -116,8 +137,9 @@ class GPdPHSForecaster:
     state that best explains the last ``state_window`` frames through the model's own dynamics, a
     millisecond per call. The std at lead time ``tau`` adds, to the ensemble's spread
     (:func:`ensemble_statistics`), the estimate's uncertainty carried to ``tau`` by the same linear flow;
-    it has no observation noise (the band is for the motion). The fixed ends have std 0, floored at 1 um
-    so that derivatives of a band stay finite.
+    it has no observation noise (the band is for the motion). With a learned :attr:`process_noise_` it
+    also adds the model error that grows with the lead time, ``q b(tau, z)``. The fixed ends have std 0,
+    floored at 1 um so that derivatives of a band stay finite.
     """
 
     name = "gp-dphs"
@@ -131,14 +153,20 @@ class GPdPHSForecaster:
         self.horizon, self.dt = horizon, dt
 
     def fit(self, train: DeflectionField) -> GPdPHSForecaster:
-        """Learn the GP-dPHS from ``train`` (frames observed before the forecasts); returns self."""
+        """Learn the GP-dPHS from ``train`` (frames observed before the forecasts) and, with
+        ``config.process_noise``, its model error on the same frames; returns self."""
         self._check_nodes(train.length)
-        return self._prepare(GPdPHS(self.config.model).fit(train), z0=float(train.z[0]))
+        self._prepare(GPdPHS(self.config.model).fit(train), z0=float(train.z[0]))
+        if self.config.process_noise:
+            self.learn_process_noise(train)
+        return self
 
     def from_model(self, model: GPdPHS, *, z0: float = 0.0) -> GPdPHSForecaster:
         """Use an already fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`); returns self.
 
-        ``z0`` is the position of the model's first node in the coordinates of the histories [m].
+        ``z0`` is the position of the model's first node in the coordinates of the histories [m]. No
+        process noise is learned here (there are no frames); call :meth:`learn_process_noise` with the
+        frames the model was fitted on to add it.
         """
         if not isinstance(model, GPdPHS) or not hasattr(model, "mean_"):
             raise ConfigError("`model` must be a fitted GPdPHS (call `fit` or `load_model` first).")
@@ -156,7 +184,10 @@ class GPdPHSForecaster:
     def _prepare(self, model: GPdPHS, *, z0: float) -> GPdPHSForecaster:
         cfg, n = self.config, self.z_nodes.size
         self.model_ = model
-        self.mhe_ = MovingHorizonEstimator(model.pde(n), window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
+        self.process_noise_ = None
+        noise = ObservationNoise.from_model(model) if cfg.observation_noise else None
+        self.mhe_ = MovingHorizonEstimator(model.pde(n), window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0,
+                                           noise=noise)
         members = [model.mean_] + list(model.sample(cfg.samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = model.pde(n, density=self.grad_)
@@ -176,9 +207,77 @@ class GPdPHSForecaster:
             raise ConfigError("Call fit(train_field) or from_model(model) before forecast() on GPdPHSForecaster.")
         return self.mhe_.estimate(history, at=at, initial="zero")
 
-    def _with_state_var(self, var_ensemble: np.ndarray, state: StateEstimate, lead: np.ndarray) -> np.ndarray:
-        """Std from the ensemble's variance (T, n_nodes) plus the state estimate's, ends held at zero."""
+    def learn_process_noise(self, field: DeflectionField, *, max_lead: float | None = None,
+                            targets: DeflectionField | None = None) -> ProcessNoise:
+        """Learn the model error that grows with lead time from forecasts made within ``field``.
+
+        Up to ``config.process_origins`` frames, evenly spread over those with a full state window behind
+        them and ``max_lead`` of frames after them, are forecast origins; the forecasts (numpy back end, without process noise)
+        are compared with ``targets`` (default: ``field`` denoised by its field GP,
+        :func:`piml_casadi.motion.denoised`: the band is for the motion, not the camera's noise) at lead
+        times one frame apart up to ``max_lead``, and the intensity ``q`` of a white force is the
+        maximum-likelihood one (:func:`fit_process_noise`). Sets and returns :attr:`process_noise_`.
+
+        Parameters
+        ----------
+        field : DeflectionField
+            Frames the model was fitted on (or any earlier frames of the same obstacle).
+        max_lead : float, optional
+            Longest lead time [s]; default the CasADi grid's horizon ``horizon * dt``, or 0.12 s. It is
+            shortened when the field is too short for 3 origins.
+        targets : DeflectionField, optional
+            What the forecasts are scored against (the frames of ``field``).
+
+        Raises
+        ------
+        DataError
+            If the field is too short for 3 forecasts of at least one frame.
+        """
+        if not hasattr(self, "model_"):
+            raise ConfigError("Call fit(train_field) or from_model(model) before learn_process_noise().")
+        from ..motion import denoised  # the field GP, only when learning
+
+        tgt = denoised(field) if targets is None else targets
+        if tgt.n_frames != field.n_frames or not np.allclose(tgt.t, field.t):
+            raise DataError("`targets` must have the frames (times) of `field`.")
+        frame_dt = float(np.median(np.diff(field.t)))
+        lead_max = float(max_lead) if max_lead is not None else (self.horizon * self.dt if self.horizon else 0.12)
+        first = min(self.config.state_window, max(5, field.n_frames // 3)) - 1
+        n_lead = max(1, int(round(lead_max / frame_dt)))
+        while n_lead > 1 and field.n_frames - 1 - first - n_lead < 2:
+            n_lead -= 1
+        lead = frame_dt * np.arange(1, n_lead + 1)
+        fits = [i for i in range(first, field.n_frames) if field.t[i] + lead[-1] <= field.t[-1] + 1e-12]
+        pick = np.unique(np.linspace(0, len(fits) - 1, min(len(fits), self.config.process_origins)).round())
+        origins = [fits[int(j)] for j in pick]
+        if len(origins) < 3:
+            raise DataError(f"{field.n_frames} frames leave {len(origins)} forecasts to learn the process noise "
+                            "from; give more frames.")
+        mean, std, _ = self._batch([field.select_frames(0, i + 1) for i in origins], lead, process=False)
+        obs = at_positions(tgt.z, np.nan_to_num(tgt.s), self.mhe_.nodes)
+        obs[~tgt.mask.all(axis=1)] = np.nan
+        target = np.stack([np.stack([np.interp(field.t[i] + lead, tgt.t, obs[:, j]) for j in range(obs.shape[1])],
+                                    axis=1) for i in origins])
+        resid = target - mean
+        resid[:, :, [0, -1]] = np.nan  # the fixed ends carry no error to learn from
+        self.process_noise_ = fit_process_noise(resid, std**2, self.mhe_.process_response(lead).T,
+                                                max_lead=float(lead[-1]))
+        return self.process_noise_
+
+    def process_var(self, lead: np.ndarray) -> np.ndarray:
+        """Variance of the learned model error at the nodes, ``(len(lead), n_nodes)`` (zero if none)."""
+        lead = np.asarray(lead, dtype=float)
+        if self.process_noise_ is None or self.process_noise_.intensity == 0.0:
+            return np.zeros((lead.size, self.z_nodes.size))
+        return self.process_noise_.intensity * self.mhe_.process_response(lead).T
+
+    def _with_state_var(self, var_ensemble: np.ndarray, state: StateEstimate, lead: np.ndarray,
+                        process: bool = True) -> np.ndarray:
+        """Std from the ensemble's variance (T, n_nodes) plus the state estimate's (and the learned model
+        error's, with ``process``), ends held at zero."""
         var = var_ensemble + self.mhe_.deflection_std(state, lead).T ** 2
+        if process:
+            var = var + self.process_var(lead)
         var[:, [0, -1]] = 0.0  # the fixed ends do not move
         return np.sqrt(np.maximum(var, 1e-12))
 
@@ -191,7 +290,7 @@ class GPdPHSForecaster:
         mean, std, _ = self._batch(histories, lead_times)
         return mean, std
 
-    def _batch(self, histories: list[DeflectionField], lead_times: np.ndarray):
+    def _batch(self, histories: list[DeflectionField], lead_times: np.ndarray, process: bool = True):
         lead = np.asarray(lead_times, dtype=float)
         if np.any(lead < 0):
             raise DataError("Lead times must be >= 0 (after the last observed frame).")
@@ -200,7 +299,7 @@ class GPdPHSForecaster:
         x0m = np.repeat(np.stack([st.x for st in states])[None], M, axis=0)  # (M, B, n_state)
         traj = rk4_ensemble(self.pde_, x0m, 0.0, lead, self.config.max_step)  # (M, B, T, N)
         mean, std_ens = ensemble_statistics(traj[0], traj[1:])
-        std = np.stack([self._with_state_var(s**2, st, lead) for s, st in zip(std_ens, states)])
+        std = np.stack([self._with_state_var(s**2, st, lead, process) for s, st in zip(std_ens, states)])
         return mean, std, states
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -14,7 +15,7 @@ from ..gp import GPdPHS
 from ..pde import StringPDE
 from ._config import ForecastConfig
 from ._ensemble import ensemble_statistics
-from ._estimate import estimate_state, estimate_state_mhe
+from ._estimate import ObservationNoise, estimate_state, estimate_state_mhe
 from ._result import Forecast
 
 __all__ = ["forecast_density", "forecast_model"]
@@ -47,6 +48,7 @@ def forecast_density(
     z_out: np.ndarray | None = None,
     config: ForecastConfig | None = None,
     method: str = "physics",
+    noise: ObservationNoise | None = None,
 ) -> Forecast:
     """Forecast with one or more energy densities (an ensemble when several), from a causal state estimate.
 
@@ -68,6 +70,8 @@ def forecast_density(
     config : ForecastConfig, optional
     method : str
         Name recorded in the result.
+    noise : ObservationNoise, optional
+        The camera's noise for the moving-horizon state estimate (default: white, from its residuals).
     """
     cfg = config or ForecastConfig()
     times = _check_times(history, times)
@@ -78,7 +82,8 @@ def forecast_density(
         # The estimator linearises the model being evaluated: the ensemble's first member (the mean
         # density for a point forecast).
         pde0 = StringPDE(densities[0], grid=cfg.grid, length=length, damping=damping, c=c, force=force)
-        state = estimate_state_mhe(history, pde0, window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0)
+        state = estimate_state_mhe(history, pde0, window=cfg.state_window, n_modes=cfg.mhe_modes, z0=z0,
+                                   noise=noise)
     else:
         state = estimate_state(history, nodes + z0, window=cfg.state_window)
     rng = np.random.default_rng(cfg.seed)
@@ -121,6 +126,11 @@ def forecast_model(
     """Forecast a fitted :class:`GPdPHS` with the adaptive integrator: the posterior-mean model's trajectory
     and the spread of ``samples`` sample Hamiltonians, or the posterior mean only.
 
+    With ``config.process_noise`` (and not ``mean_only``) the std also carries the model error that
+    grows with lead time, learned from forecasts the model makes within ``history``
+    (:meth:`GPdPHSForecaster.learn_process_noise`, numpy back end, at lead times up to the last of
+    ``times``); ``info["process_noise"]`` reports it.
+
     Returns
     -------
     Forecast
@@ -135,5 +145,19 @@ def forecast_model(
             "forecast a recording of the same obstacle."
         )
     densities = [model.mean_] if mean_only else [model.mean_, *model.sample(cfg.samples, seed=cfg.seed)]
-    return forecast_density(densities, history, times, damping=model.damping_, c=model.c_, force=model.force_,
-                            z_out=z_out, config=cfg, method="gp-dphs-mean" if mean_only else "gp-dphs")
+    noise = ObservationNoise.from_model(model) if cfg.observation_noise else None
+    fc = forecast_density(densities, history, times, damping=model.damping_, c=model.c_, force=model.force_,
+                          z_out=z_out, config=cfg, method="gp-dphs-mean" if mean_only else "gp-dphs", noise=noise)
+    if mean_only or not cfg.process_noise:
+        return fc
+    from ._gpdphs import GPdPHSForecastConfig, GPdPHSForecaster  # the one learner of the model error
+
+    learner = GPdPHSForecaster(np.linspace(0.0, model.length_, cfg.grid), GPdPHSForecastConfig(
+        model=model.config, state_window=cfg.state_window, mhe_modes=cfg.mhe_modes, backend="numpy",
+        seed=cfg.seed, observation_noise=cfg.observation_noise, process_noise=False))
+    learner.from_model(model, z0=float(history.z[0]))
+    pn = learner.learn_process_noise(history, max_lead=float(fc.t[-1] - fc.info["state_t"]))
+    var_nodes = learner.process_var(fc.t - fc.info["state_t"])  # (T, grid)
+    var = CubicSpline(learner.mhe_.nodes, var_nodes, axis=1)(fc.z)
+    std = np.sqrt(fc.std**2 + np.maximum(var, 0.0))
+    return dataclasses.replace(fc, std=std, info={**fc.info, "process_noise": pn.to_dict()})

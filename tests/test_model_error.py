@@ -1,0 +1,150 @@
+"""Tests of the forecast's own uncertainty: the camera's frame noise in the state estimate, the process
+noise that makes the std grow with lead time, and the causal motion estimate the online band scores.
+
+The linear string (h = p^2/2 + T q^2/2, structural damping) is exactly its own linearisation, so on its
+trajectories every linear-Gaussian statement is exact and checkable by Monte Carlo.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.linalg import expm
+
+from piml_casadi import ConfigError, DataError, DeflectionField
+from piml_casadi.baselines import LinearDensity
+from piml_casadi.forecast import MovingHorizonEstimator, ObservationNoise, ProcessNoise, fit_process_noise
+from piml_casadi.gp import FieldGP
+from piml_casadi.motion import recent_motion
+from piml_casadi.pde import StringPDE
+
+LENGTH = 0.4191
+TENSION = 11.24
+FPS = 226.0
+
+
+@pytest.fixture(scope="module")
+def pde() -> StringPDE:
+    return StringPDE(LinearDensity(TENSION), grid=12, length=LENGTH, damping="structural", c=0.03)
+
+
+def _trajectory(pde: StringPDE, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    z = pde.z / pde.length
+    x0 = pde.state_from_deflection(0.03 * np.sin(np.pi * z) - 0.008 * np.sin(2 * np.pi * z), 0.2 * np.sin(np.pi * z))
+    t = np.arange(n_frames) / FPS
+    sol = pde.solve(x0, t, rtol=1e-11, atol=1e-14)
+    assert sol.success
+    return t, sol.s
+
+
+# ----------------------------------------------------------------------------- frame noise
+def test_frame_noise_covariance_is_the_true_sampling_covariance(pde):
+    """With noise shared by the points of a frame, the estimate's covariance under that noise is its true
+    spread over noise draws, and the white-noise covariance understates it."""
+    noise = ObservationNoise(white_var=0.0005**2, frame_var=0.002**2, frame_lengthscale=0.1)
+    t, s = _trajectory(pde, 30)
+    rng = np.random.default_rng(0)
+    L = np.linalg.cholesky(noise.covariance(pde.z[1:-1]))
+    gls = MovingHorizonEstimator(pde, window=30, n_modes=4, noise=noise)
+    ols = MovingHorizonEstimator(pde, window=30, n_modes=4)
+    j = 5
+    est_g, est_o, var_g, var_o = [], [], [], []
+    for _ in range(300):
+        noisy = s.copy()
+        noisy[:, 1:-1] += rng.standard_normal((s.shape[0], pde.grid - 2)) @ L.T
+        field = DeflectionField(t=t, z=pde.z, s=noisy)
+        g, o = gls.estimate(field, initial="zero"), ols.estimate(field, initial="zero")
+        est_g.append(g.s[j]), est_o.append(o.s[j]), var_g.append(g.cov[j, j]), var_o.append(o.cov[j, j])
+    spread_g = np.var(np.array(est_g) - s[-1, j])
+    # 300 draws: the sample variance has a relative standard error of sqrt(2/300) = 8 %; 25 % is three of it.
+    assert np.median(var_g) == pytest.approx(spread_g, rel=0.25)
+    # White noise treats the 10 interior points of a frame as 10 independent looks: the frame noise (the
+    # larger part here) then seems 10 times smaller than it is.
+    assert np.median(var_o) < 0.5 * np.var(np.array(est_o) - s[-1, j])
+    # The noise model changes the covariance only: the estimate is the same least-squares fit.
+    assert_allclose(est_g, est_o, rtol=0, atol=1e-12)
+    assert gls.estimate(DeflectionField(t=t, z=pde.z, s=s), initial="zero").noise_var == pytest.approx(noise.point_var)
+
+
+def test_observation_noise_validation():
+    with pytest.raises(ConfigError, match="white_var"):
+        ObservationNoise(white_var=0.0)
+    with pytest.raises(ConfigError, match="frame_var"):
+        ObservationNoise(white_var=1e-6, frame_var=-1.0)
+    assert ObservationNoise.from_model(object()) is None
+
+
+# ----------------------------------------------------------------------------- process noise
+def test_process_response_is_the_integrated_covariance(pde):
+    """``process_response`` against the Gramian integrated numerically with matrix exponentials."""
+    mhe = MovingHorizonEstimator(pde, window=30, n_modes=4)
+    A = mhe._V @ np.diag(mhe._w) @ mhe._Vinv
+    G = np.zeros((pde.n_state, pde.grid - 2))
+    G[: pde.grid - 2] = np.eye(pde.grid - 2)
+    D = mhe._D
+    lead = np.array([0.0, 0.01, 0.05, 0.12])
+    u = np.linspace(0.0, lead[-1], 2401)
+    Es = np.stack([expm(A.real * ui) @ G for ui in u])
+    integrand = np.einsum("uij,ukj->uik", Es, Es)
+    ref = []
+    for tau in lead:
+        m = u <= tau + 1e-15
+        P = np.trapezoid(integrand[m], u[m], axis=0) if m.sum() > 1 else np.zeros_like(integrand[0])
+        ref.append(np.diag(D @ P @ D.T))
+    ref = np.array(ref).T
+    got = mhe.process_response(lead)
+    # The trapezoid rule on 2400 steps of 50 us errs by (h^2 / 12) |f''| ~ 1e-7 relative for modes of up
+    # to 60 Hz; 1e-4 leaves room for the eigendecomposition's rounding. atol for the fixed ends (exactly 0).
+    assert_allclose(got, ref, rtol=1e-4, atol=1e-16)
+    assert np.all(np.diff(got[1:-1], axis=1) > 0)  # the error only grows with lead time
+
+
+def test_fit_process_noise_recovers_a_known_intensity():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.5, 2.0, (40, 12, 10)) * 1e-6
+    b = np.broadcast_to(np.linspace(0.1, 4.0, 12)[None, :, None] ** 2, a.shape) * 1e-6
+    for q in (0.3, 2.0):
+        r = rng.standard_normal(a.shape) * np.sqrt(a + q * b)
+        pn = fit_process_noise(r, a, b, max_lead=0.12)
+        # 4800 entries: the maximum-likelihood estimate's relative standard error is about 3 %; 12 % is four.
+        assert pn.intensity == pytest.approx(q, rel=0.12)
+        assert pn.calibrated_ratio == pytest.approx(1.0, abs=0.1) and pn.variance_ratio > pn.calibrated_ratio
+    # Residuals smaller than the carried variance need no process noise: exactly zero.
+    r = 0.5 * rng.standard_normal(a.shape) * np.sqrt(a)
+    assert fit_process_noise(r, a, b).intensity == 0.0
+
+
+def test_fit_process_noise_bad_input():
+    a = np.ones((2, 3, 4))
+    with pytest.raises(DataError, match="share a shape"):
+        fit_process_noise(np.ones((2, 3)), a, a[0])
+    with pytest.raises(DataError, match="No finite"):
+        fit_process_noise(np.full_like(a, np.nan), a, a[0])
+    with pytest.raises(DataError, match="carried_var"):
+        fit_process_noise(a, 0 * a, a[0])
+    with pytest.raises(ConfigError, match="intensity"):
+        ProcessNoise(intensity=-1.0)
+
+
+# ----------------------------------------------------------------------------- causal motion
+def test_recent_motion_removes_the_noise_causally(pde):
+    t, s = _trajectory(pde, 80)
+    rng = np.random.default_rng(5)
+    noisy = s + 0.002 * rng.standard_normal(s.shape)
+    noisy[:, [0, -1]] = 0.0
+    field = DeflectionField(t=t, z=pde.z, s=noisy)
+    gp = FieldGP().fit(field.select_frames(0, 60))
+    hist = field.select_frames(0, 75)
+    t_q = float(t[72])
+    got = recent_motion(hist, t_q, pde.z, field_gp=gp)
+    # Conditioned on 20 frames of 2 mm noise, the posterior std of the motion is well under 1 mm; the raw
+    # frame errs by 2 mm per point.
+    err = np.abs(got - s[72])
+    assert np.sqrt(np.mean(err[1:-1] ** 2)) < 0.5 * 0.002
+    assert got[0] == 0.0 and got[-1] == 0.0  # the fixed ends
+    # Causal: frames after the history do not change it.
+    future = field.replace(s=np.where(t[:, None] > t[74], 1.0, field.s))
+    assert_allclose(recent_motion(future.select_frames(0, 75), t_q, pde.z, field_gp=gp), got, rtol=0, atol=0)
+    with pytest.raises(DataError, match="outside the recent frames"):
+        recent_motion(hist, float(t[76]), pde.z, field_gp=gp)
