@@ -93,9 +93,12 @@ def format_table(summary: dict, extra: dict | None = None) -> str:
 
 def format_band(band: dict, delta: float) -> str:
     """One line on the GP-dPHS band's coverage of the true motion during the flights (:func:`band_coverage`)."""
+    rolling = band.get("rolling_coverage_min")
     return (f"gp-dphs band during the flights: the truth left it in {band['missed']} of {band['forecasts']} "
-            f"forecasts ({band['miss_rate']:.1%}, conformal level delta {delta}) and at {band['entry_miss_rate']:.2%} "
-            f"of their entries; largest |truth - mean| / std {band['max_score']:.0f}")
+            f"forecasts ({band['forecast_miss_rate']:.1%}, conformal level delta {delta}) and at "
+            f"{band['entry_miss_rate']:.2%} of their entries; longest run of missed forecasts "
+            f"{band['longest_miss_run']}, lowest coverage over 50 forecasts "
+            f"{'-' if rolling is None else f'{rolling:.0%}'}, median kappa flown {band['kappa_median']:.2f}")
 
 
 def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:

@@ -1,8 +1,14 @@
 """Closed-loop runner: every planner flies the same episode against the obstacle's true motion.
 
 Per episode: the frames before ``t_start`` are the observation window. The GP-dPHS is learned from its
-first ``fit_fraction`` and its band multiplier kappa calibrated (conformal, :func:`calibrate_kappa`) on
-forecasts whose targets lie in the rest of the window. The bounds on the obstacle's speed (per node) and
+first ``fit_fraction`` (with its model error, :meth:`GPdPHSForecaster.learn_process_noise`), and its band
+multipliers calibrated (split conformal) on forecasts whose targets lie in the rest of the window: one
+kappa for the whole horizon (:func:`calibrate_band`, reported) and, with ``online``, one per lead time
+that then adapts in flight (:func:`online_band`): before each control step the robot scores the forecasts
+made up to ``horizon`` steps earlier against the motion one step ago (:func:`recent_motion`, from the
+frames it has seen), each lead's rule updates its kappa, and the new forecast is flown with the updated
+kappas. A step whose band is infinite flies the fallback (the band is never lowered to regain
+feasibility) and counts as failed. The bounds on the obstacle's speed (per node) and
 slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each
 control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its
 first acceleration applied for ``dt`` (exact double integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
@@ -14,6 +20,7 @@ per forecaster and control step and shared by the planners that use the same for
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,8 +30,9 @@ from threadpoolctl import threadpool_limits
 
 from piml_casadi import ConfigError, DataError
 from piml_casadi.baselines import HoldLast
-from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibrate_kappa
-from piml_casadi.motion import denoised, observed_motion_bounds
+from piml_casadi.conformal import calibrate_band
+from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibration_forecasts, online_band
+from piml_casadi.motion import denoised, observed_motion_bounds, recent_motion
 
 from ._collision import path_clearance
 from ._forecasters import LSTMForecaster, OracleForecaster
@@ -64,6 +72,16 @@ class ClosedLoopConfig:
         Miscoverage level of the conformal band.
     calibration_stride : int
         Frames between calibration forecast origins.
+    online : bool
+        Adapt the GP-dPHS band's per-lead multipliers in flight (see the module notes); False flies the
+        offline split-conformal kappa throughout.
+    online_gamma : float
+        Step of the online rule (:func:`piml_casadi.forecast.calibrate_online`).
+    online_rule : {"quantile", "aci"}
+        The online rule.
+    online_form : {"forecast", "lead"}
+        One multiplier for the whole horizon, adapted on missed forecasts, or one per lead time
+        (:func:`piml_casadi.forecast.online_band`).
     speed_factor : float
         Safety factor on the largest obstacle speeds and slope seen in the (denoised) observation window.
     planner : PlannerConfig
@@ -78,6 +96,10 @@ class ClosedLoopConfig:
     fit_fraction: float = 0.5
     delta: float = 0.05
     calibration_stride: int = 1
+    online: bool = True
+    online_gamma: float = 0.05
+    online_rule: str = "quantile"
+    online_form: str = "forecast"
     speed_factor: float = 1.2
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
@@ -98,6 +120,14 @@ class ClosedLoopConfig:
             raise ConfigError(f"`fit_fraction` must be in [0.1, 0.9]; got {self.fit_fraction}.")
         if not (0 < self.delta < 1):
             raise ConfigError(f"`delta` must be in (0, 1); got {self.delta}.")
+        if not isinstance(self.online, bool):
+            raise ConfigError(f"`online` must be True or False; got {self.online!r}.")
+        if not (isinstance(self.online_gamma, (int, float)) and 0 < self.online_gamma <= 1):
+            raise ConfigError(f"`online_gamma` must be in (0, 1]; got {self.online_gamma!r}.")
+        if self.online_rule not in ("quantile", "aci"):
+            raise ConfigError(f"`online_rule` must be 'quantile' or 'aci'; got {self.online_rule!r}.")
+        if self.online_form not in ("forecast", "lead"):
+            raise ConfigError(f"`online_form` must be 'forecast' or 'lead'; got {self.online_form!r}.")
         if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
             raise ConfigError(f"`calibration_stride` must be an integer >= 1; got {self.calibration_stride!r}.")
         if self.fine_dt > self.planner.dt:
@@ -137,12 +167,14 @@ class PlannerRun:
     collided : bool
     first_collision_time : float or None
     kappa : float
-        Band multiplier used.
+        Band multiplier before the flight (the offline one).
     plans : list of ndarray
         Planned positions (N + 1, 3) per control step.
     infeasible : int
         Failed steps whose problem was shown infeasible before solving (no reachable position clears the
         band; :meth:`MPCPlanner.solve`).
+    kappas : ndarray (K, horizon) or None
+        The per-lead band multipliers each step's forecast was flown with (None: ``kappa`` throughout).
     """
 
     name: str
@@ -161,6 +193,11 @@ class PlannerRun:
     kappa: float
     plans: list
     infeasible: int = 0
+    kappas: np.ndarray | None = None
+
+    def kappa_at(self, step: int, horizon: int) -> np.ndarray:
+        """The per-lead multipliers (horizon,) the forecast of control step ``step`` was flown with."""
+        return np.full(horizon, self.kappa) if self.kappas is None else self.kappas[step]
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,6 +226,11 @@ class EpisodeResult:
         the product would use); None when no monitor was given.
     dt : float
         Control step [s] (the step between forecasts and between their horizon steps).
+    delta : float
+        Miscoverage level of the band.
+    level : float or None
+        Target miss rate of the online rules: ``delta`` for the forecast form, the per-lead level for the
+        per-lead form (None without an online band).
     """
 
     episode: Episode
@@ -201,6 +243,8 @@ class EpisodeResult:
     z_nodes: np.ndarray
     ood: bool | None = None
     dt: float = math.nan
+    delta: float = math.nan
+    level: float | None = None
 
     def forecast_times(self, step: int, horizon: int) -> np.ndarray:
         """Times [s] of the horizon steps of the forecast made at control step ``step``."""
@@ -293,6 +337,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     forecasters: dict[str, object] = {}
     kappas: dict[str, float] = {}
     kappa_gp, n_cal = None, 0
+    online = None  # the gp-dphs band's online rules
     names = cfg.planners
     if "oracle" in names:
         forecasters["oracle"] = OracleForecaster(episode.truth, z_nodes)
@@ -301,9 +346,12 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         gp = GPdPHSForecaster(z_nodes, cfg.forecast, horizon=pc.horizon, dt=pc.dt).fit(obs.select_frames(0, n_fit))
         forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
         if "gp-dphs" in names:
-            kappa_gp, n_cal = calibrate_kappa(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
-                                              dt=pc.dt, delta=cfg.delta, stride=cfg.calibration_stride,
-                                              targets=pre_clean)
+            cal = calibration_forecasts(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
+                                        dt=pc.dt, stride=cfg.calibration_stride, targets=pre_clean)
+            kappa_gp, n_cal = float(calibrate_band(*cal, delta=cfg.delta).kappa), cal[0].shape[0]
+            if cfg.online:
+                online = online_band(*cal, delta=cfg.delta, gamma=cfg.online_gamma, rule=cfg.online_rule,
+                                     form=cfg.online_form)
             if not math.isfinite(kappa_gp):
                 raise DataError(
                     f"{n_cal} calibration forecasts are too few for delta = {cfg.delta}; lengthen the observation "
@@ -338,11 +386,26 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         x = np.concatenate([np.array(scenario.start), np.zeros(3)])
         times, states, controls, solve_ms, plans = [episode.t_start], [x.copy()], [], [], []
         failed, infeasible, fallbacks, reached_at = 0, 0, {"shifted": 0, "retreat": 0}, math.nan
+        adapt = online if name == "gp-dphs" else None
+        rules = copy.deepcopy(adapt)  # every flight starts from the offline rules
+        flown = []
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
             mean, std = forecast(name, k, t_now)
-            if np.all(np.isfinite(mean)) and np.all(np.isfinite(std)):
-                res = planner.solve(x, mean, std, kappas[name])
+            finite = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
+            band = np.full(pc.horizon, kappas[name])
+            if rules is not None:
+                if k > 0:  # the motion one step ago, from the frames seen: scores the earlier forecasts
+                    seen = obs.select_frames(0, int(np.searchsorted(obs.t, t_now + 1e-9, side="right")))
+                    rules.observe(k - 1, recent_motion(seen, t_now - pc.dt, z_nodes, field_gp=gp.model_.field_gp_))
+                band = rules.kappa
+                if finite:
+                    rules.record(k, mean.T, std.T)
+            flown.append(band)
+            if finite and not np.all(np.isfinite(band)):
+                res = planner.fallback(x, "band infinite")
+            elif finite:  # the per-lead multipliers scale the std; kappa 1 then is the same constraint
+                res = planner.solve(x, mean, std * band[None, :], 1.0)
                 if res.solved:
                     solve_ms.append(res.solve_ms)
                 else:
@@ -371,13 +434,15 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
             path_length=float(np.linalg.norm(np.diff(pf, axis=0), axis=1).sum()),
             min_clearance=clr.min_clearance, collided=clr.collided, first_collision_time=clr.first_collision_time,
             kappa=kappas[name], plans=plans, infeasible=infeasible,
+            kappas=np.array(flown) if rules is not None else None,
         )
         if progress is not None:
             progress(name)
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
     return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal,
                          obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
-                         forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt)
+                         forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt, delta=cfg.delta,
+                         level=None if online is None else float(np.max(online.alpha)))
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -390,7 +455,10 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     Per planner: ``collisions`` (episodes with a collision), ``min_clearance_m`` (smallest over all
     episodes), ``time_to_goal_s`` (median over the episodes that reached the goal; None if none did),
     ``solve_ms_median`` and ``solve_ms_p95`` (over all IPOPT solves), ``failed_solves`` (total failed
-    steps, those shown infeasible before solving included).
+    steps, those shown infeasible before solving included). ``gp-dphs`` also has ``band``: ``delta``,
+    ``forecasts``, ``forecast_miss_rate``, ``entry_miss_rate``, ``kappa_median``, ``longest_miss_run`` and
+    ``rolling_coverage_min`` of :func:`band_coverage` and ``kappa_offline_median`` (the episodes'
+    split-conformal kappas before the flights); None if no finite forecast was flown.
     """
     if not results:
         raise DataError("No episode results to summarise.")
@@ -408,17 +476,40 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
             "solve_ms_p95": float(np.nanpercentile(ms, 95)),
             "failed_solves": int(sum(r.failed for r in runs)),
         }
+        if name == "gp-dphs":
+            out["planners"][name]["band"] = _band_summary(results)
     return out
 
 
-def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> dict:
-    """How often the true motion left a planner's band ``mean +- kappa std`` in its forecaster's forecasts.
+def _band_summary(results: Sequence[EpisodeResult]) -> dict | None:
+    try:
+        band = band_coverage(results)
+    except DataError:  # no finite forecast was flown: nothing to report
+        return None
+    keys = ("forecasts", "forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run",
+            "rolling_coverage_min")
+    offline = [r.kappa for r in results if r.kappa is not None]
+    return {"delta": float(results[0].delta), **{k: band[k] for k in keys},
+            "kappa_offline_median": float(np.median(offline)) if offline else None}
 
-    Each forecast the forecaster made during the flights (one per control step, all horizon steps and
-    planner nodes) is checked against the episode's truth. Returns ``{"forecasts", "missed", "miss_rate",
-    "entry_miss_rate", "max_score"}``: a forecast is missed if the truth leaves the band at any of its
-    entries (the event the conformal level ``delta`` bounds), ``entry_miss_rate`` is the fraction of single
-    entries outside, and ``max_score`` the largest ``|truth - mean| / std`` seen (compare with kappa).
+
+def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs", *, window: int = 50) -> dict:
+    """How often the true motion left a planner's band in its forecaster's forecasts, as flown.
+
+    Each forecast flown (one per control step, every horizon step and planner node) is checked against the
+    episode's truth with the per-lead multipliers it was flown with (:meth:`PlannerRun.kappa_at`). A
+    forecast is missed if the truth leaves its band ``mean +- kappa_tau std`` at any entry: the event the
+    level ``delta`` bounds.
+
+    Returns
+    -------
+    dict
+        ``forecasts``, ``missed``, ``forecast_miss_rate``, ``entry_miss_rate`` (single entries outside),
+        ``kappa_median`` (over the flown forecasts and lead times; infinite bands count as infinite),
+        ``longest_miss_run`` (most consecutive missed forecasts in one flight), ``rolling_coverage_min``
+        (the lowest coverage over ``window`` consecutive forecasts of one flight, None if no flight is that
+        long), ``max_score`` (the largest ``|truth - mean| / std``), and per episode the misses in flight
+        order (``per_episode_misses``, for plots).
 
     Raises
     ------
@@ -426,27 +517,43 @@ def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> di
         If no result flew ``name`` or it made no forecast.
     """
     n_fc = n_miss = n_entries = n_entry_miss = 0
-    max_score = 0.0
+    max_score, longest, rolling_min = 0.0, 0, math.inf
+    flown_kappas, per_episode = [], []
     for r in results:
         run = r.runs.get(name)
         if run is None:
             continue
-        for k, (mean, std) in r.forecasts.get(name, {}).items():
-            if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
-                continue
+        misses = []
+        for k, (mean, std) in sorted(r.forecasts.get(name, {}).items()):
+            if k >= len(run.plans) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std))):
+                continue  # not flown (the robot had arrived), or diverged
+            kappa = run.kappa_at(k, mean.shape[1])
             times = r.forecast_times(k, mean.shape[1])
             err = np.abs(r.episode.truth.at(times, r.z_nodes).T - mean)
-            out = err > run.kappa * std
+            with np.errstate(invalid="ignore"):  # inf * 0 at the fixed ends: an infinite band holds
+                out = err > np.nan_to_num(kappa[None, :] * std, nan=np.inf)
             n_fc += 1
-            n_miss += int(out.any())
+            misses.append(bool(out.any()))
             n_entries += out.size
             n_entry_miss += int(out.sum())
+            flown_kappas.append(kappa)
             with np.errstate(divide="ignore", invalid="ignore"):
                 max_score = max(max_score, float(np.nanmax(np.where(std > 0, err / std, np.inf))))
+        per_episode.append(misses)
+        n_miss += sum(misses)
+        run_len = 0
+        for m in misses:
+            run_len = run_len + 1 if m else 0
+            longest = max(longest, run_len)
+        if len(misses) >= window:
+            rolling = 1.0 - np.convolve(np.array(misses, dtype=float), np.ones(window) / window, mode="valid")
+            rolling_min = min(rolling_min, float(rolling.min()))
     if n_fc == 0:
         raise DataError(f"No finite `{name}` forecast was flown; nothing to check the band on.")
-    return {"forecasts": n_fc, "missed": n_miss, "miss_rate": n_miss / n_fc,
-            "entry_miss_rate": n_entry_miss / n_entries, "max_score": max_score}
+    return {"forecasts": n_fc, "missed": n_miss, "forecast_miss_rate": n_miss / n_fc,
+            "entry_miss_rate": n_entry_miss / n_entries, "kappa_median": float(np.median(np.concatenate(flown_kappas))),
+            "longest_miss_run": longest, "rolling_coverage_min": None if math.isinf(rolling_min) else rolling_min,
+            "max_score": max_score, "per_episode_misses": per_episode}
 
 
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:

@@ -18,10 +18,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib import animation  # noqa: E402
 
+from piml_casadi import DataError  # noqa: E402
 from piml_casadi.files import atomic_path  # noqa: E402
 from piml_casadi.plots import save_figure  # noqa: E402
 
-from ._closed_loop import EpisodeResult  # noqa: E402
+from ._closed_loop import EpisodeResult, band_coverage  # noqa: E402
 from ._scenario import ScenarioConfig  # noqa: E402
 
 __all__ = ["plot_episode", "animate_episode", "animation_suffix"]
@@ -35,12 +36,42 @@ def _crossing_step(run) -> int:
     return int(np.argmin(np.abs(run.states[:, 1])))
 
 
+def _plot_band(ax, result: EpisodeResult) -> None:
+    """The GP-dPHS band in flight: per-lead multipliers over the flight and the forecasts the truth left."""
+    run = result.runs.get("gp-dphs")
+    if run is None or not result.forecasts.get("gp-dphs"):
+        ax.set_axis_off()
+        return
+    try:
+        band = band_coverage([result])
+    except DataError:
+        ax.set_axis_off()
+        return
+    n = band["forecasts"]
+    h = next(iter(result.forecasts["gp-dphs"].values()))[0].shape[1]
+    steps = np.arange(n)
+    t = steps * result.dt
+    kap = np.array([run.kappa_at(int(k), h) for k in steps])
+    for lead in sorted({1, (h + 1) // 2, h}):
+        ax.plot(t, kap[:, lead - 1], label=f"kappa, lead {lead}")
+    ax.axhline(run.kappa, color="0.5", ls="--", lw=1, label=f"offline kappa {run.kappa:.2f}")
+    missed = np.array(band["per_episode_misses"][0], dtype=bool)
+    ax.plot(t[missed], np.zeros(missed.sum()), "x", color="tab:red", label="truth left the band")
+    rolling = band["rolling_coverage_min"]
+    ax.set(xlabel="time since start [s]", ylabel="band multiplier",
+           title=f"Band in flight: {band['forecast_miss_rate']:.0%} of {n} forecasts missed (delta "
+                 f"{result.delta:g}), longest run {band['longest_miss_run']}"
+                 + ("" if rolling is None else f", lowest 50-forecast coverage {rolling:.0%}"))
+    ax.title.set_fontsize(8)
+    ax.legend(fontsize=7)
+
+
 def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os.PathLike[str]) -> Path:
     """Write a PNG of one episode (robot paths, obstacle snapshots with the GP-dPHS band) atomically."""
     ep = result.episode
     truth = ep.truth
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.8))
-    ax_y, ax_t, ax_f = axes
+    fig, axes = plt.subplots(1, 4, figsize=(21, 4.8))
+    ax_y, ax_t, ax_f, ax_b = axes
     for name, run in result.runs.items():
         c = _COLOURS.get(name, None)
         label = f"{name}{' (collision)' if run.collided else ''}"
@@ -63,9 +94,9 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
             mean, std = fc[k]
             j = int(np.argmin(np.abs(result.z_nodes - z_r)))
             th = result.forecast_times(k, mean.shape[1])
-            kap = ref.kappa
+            kap = ref.kappa_at(k, mean.shape[1])
             ax_t.fill_between(th - ep.t_start, mean[j] - kap * std[j], mean[j] + kap * std[j], color="tab:blue",
-                              alpha=0.3, label=f"GP-dPHS band (kappa {kap:.2f})")
+                              alpha=0.3, label=f"GP-dPHS band (kappa {kap.min():.2f} to {kap.max():.2f})")
             ax_t.plot(th - ep.t_start, mean[j], color="tab:blue", lw=1)
     for name, run in result.runs.items():
         near = np.abs(run.states[:, 1]) < r + 0.02
@@ -84,7 +115,8 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
     if fc and max(0, k - 1) in fc:
         mean, std = fc[max(0, k - 1)]
         xs = scenario.end0[0] + result.z_nodes
-        ax_f.fill_between(xs, mean[:, 0] - ref.kappa * std[:, 0], mean[:, 0] + ref.kappa * std[:, 0], color="tab:blue",
+        kap = ref.kappa_at(max(0, k - 1), mean.shape[1])[0]
+        ax_f.fill_between(xs, mean[:, 0] - kap * std[:, 0], mean[:, 0] + kap * std[:, 0], color="tab:blue",
                           alpha=0.3, label="GP-dPHS mean +- kappa std")
     for name, run in result.runs.items():
         kk = _crossing_step(run)
@@ -93,6 +125,7 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
     ax_f.add_patch(plt.Rectangle((lo[0], lo[2]), hi[0] - lo[0], hi[2] - lo[2], fill=False, ls="--", color="0.5"))
     ax_f.set(xlabel="x [m]", ylabel="z [m]", title="Front view at the crossing", aspect="equal")
     ax_f.legend(fontsize=7, loc="lower left")
+    _plot_band(ax_b, result)
     fig.suptitle(ep.label)
     fig.tight_layout()
     path = Path(path)

@@ -386,16 +386,22 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     # The band's coverage during the flight: every flown forecast is checked; with kappa just above the
     # largest score nothing is missed, with kappa 0 every forecast is (the interior never matches exactly).
     band = band_coverage([res])
-    assert band["forecasts"] == len(res.forecasts["gp-dphs"])
+    assert band["forecasts"] == len(gp.plans)
     assert band["max_score"] > 0
-    with_kappa = lambda k: replace(res, runs={**res.runs, "gp-dphs": replace(gp, kappa=k)})  # noqa: E731
+    with_kappa = lambda k: replace(res, runs={**res.runs, "gp-dphs": replace(gp, kappa=k, kappas=None)})  # noqa: E731
     wide = band_coverage([with_kappa(1.0001 * band["max_score"])])
     assert wide["missed"] == 0 and wide["entry_miss_rate"] == 0.0
     # With kappa 0 the band is the mean itself: every interior entry misses (10 of the 12 nodes; the
     # fixed ends may match exactly), so both rates are known independently of the flight.
     zero = band_coverage([with_kappa(0.0)])
     assert zero["missed"] == band["forecasts"] and zero["entry_miss_rate"] >= 10 / 12
-    assert (band["missed"] == 0) == (gp.kappa >= band["max_score"])
+    offline = band_coverage([with_kappa(gp.kappa)])
+    assert (offline["missed"] == 0) == (gp.kappa >= offline["max_score"])
+    # In flight the per-lead multipliers start at the offline per-lead ones and then follow the online
+    # rule: each step's row is what that forecast was flown with, and the report reads those rows.
+    assert gp.kappas.shape == (len(gp.plans), 10) and np.all(gp.kappas > 0)
+    assert res.level is not None and 0 < res.level <= cfg.delta
+    assert band["kappa_median"] == float(np.median(gp.kappas[: band["forecasts"]]))
     # The per-episode figures in details() are those of the flights.
     for name, run in res.runs.items():
         per = details([res])[name]["per_episode"]

@@ -18,6 +18,7 @@ from piml_casadi import ConfigError, DataError
 from piml_casadi.conformal import (
     AdaptiveConformal,
     ConformalWarning,
+    ForecastConformal,
     HorizonConformal,
     calibrate_band,
     choose_level,
@@ -333,3 +334,65 @@ def test_score_bound_below_a_seen_score_is_rejected() -> None:
     rule.update(5.0)
     with pytest.raises(ConfigError, match="score_bound"):
         rule.bound(score_bound=3.0)
+
+
+# ------------------------------------------------------------------------------------ forecast level
+def test_forecast_form_bounds_the_rate_of_missed_forecasts() -> None:
+    """One multiplier on the forecast-level event: the rate of missed forecasts stays within the
+    quantile tracker's bound with the lag of a horizon, on drifting forecasts, for every seed."""
+    H, N, T, K, alpha, gamma = 5, 4, 400, 40, 0.1, 0.05
+    for seed in range(20):
+        rng = np.random.default_rng(500 + seed)
+        y, fc = _forecaster(rng, K, H, N, drift=False)
+        cal = [fc(t) for t in range(K)]
+        obs = np.stack([y[t + 1: t + H + 1] for t in range(K)])
+        offline = calibrate_band(obs, np.stack([c[0] for c in cal]), np.stack([c[1] for c in cal]), delta=alpha)
+        rules = ("quantile", "aci")[seed % 2]
+        fcf = ForecastConformal(offline.scores, horizon=H, alpha=alpha, gamma=gamma, rule=rules,
+                                **({"step": "scale"} if rules == "quantile" else {"pool": "growing"}))
+        np.testing.assert_array_equal(fcf.kappa, np.full(H, offline.kappa))  # it starts at the offline kappa
+        y, fc = _forecaster(rng, T, H, N, drift=True)
+        made = {0: fc(0)}
+        fcf.record(0, *made[0])
+        for t in range(1, T + 1):
+            fcf.observe(t, y[t])
+            made[t] = fc(t)
+            fcf.record(t, *made[t])
+        outs = fcf.outcomes
+        # Every forecast whose last lead was observed is decided, once; later ones only if they missed early.
+        idx = [o.t_index for o in outs]
+        assert len(set(idx)) == len(idx) and set(range(T - H + 1)) <= set(idx)
+        assert all(o.missed for o in outs if o.t_index > T - H)
+        assert fcf.rule.n_updates == len(outs) and fcf.rule.n_misses == sum(o.missed for o in outs)
+        # The event decided is the band's own: the truth outside mean +- kappa std at some observed lead.
+        for o in outs[:50]:
+            mu, sd = made[o.t_index]
+            z = np.abs(y[o.t_index + 1: o.t_index + H + 1] - mu) / sd
+            first = np.flatnonzero(z.max(axis=1) > o.kappa[0])
+            assert o.missed == bool(first.size)
+        assert abs(fcf.forecast_miss_rate - alpha) <= fcf.bound() + SLACK
+        if rules == "aci":  # (0.9 + 6 gamma) / (gamma T) = 0.06 here: the bound says something at this length
+            assert fcf.bound() < 0.07
+
+
+def test_forecast_form_decides_a_miss_at_its_first_lead_outside() -> None:
+    H, N = 4, 2
+    fcf = ForecastConformal(np.array([0.5, 1.0, 1.5]), horizon=H, alpha=0.3, gamma=0.1, rule="quantile",
+                            step="constant")
+    k0 = float(fcf.kappa[0])
+    zero, one = np.zeros((H, N)), np.ones((H, N))
+    mean = zero.copy()
+    mean[0] = 10.0  # lead 1 of the forecast made at step 0 is off by 10 sigma
+    fcf.record(0, mean, one)
+    step = fcf.observe(1, np.zeros(N))
+    assert step.misses[0] and [o.t_index for o in step.completed] == [0] and step.completed[0].missed
+    # Decided at once: the multiplier of the next forecast has already risen by one step.
+    assert fcf.kappa[0] == pytest.approx(k0 + 0.1 * (1 - 0.3))
+    fcf.record(1, zero, one)
+    for t in range(2, 2 + H):
+        step = fcf.observe(t, np.zeros(N))
+    assert [o.t_index for o in fcf.outcomes] == [0, 1] and not fcf.outcomes[1].missed
+    with pytest.raises(DataError, match="record"):
+        ForecastConformal(np.ones(3), horizon=2, alpha=0.1, gamma=0.1).observe(0, np.zeros(2))
+    with pytest.raises(ConfigError, match="horizon"):
+        ForecastConformal(np.ones(3), horizon=0, alpha=0.1, gamma=0.1)

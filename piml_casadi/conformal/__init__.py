@@ -64,6 +64,7 @@ from ._monitor import (
 )
 from ._online import (
     AdaptiveConformal as AdaptiveConformal,
+    ForecastConformal as ForecastConformal,
     ForecastOutcome as ForecastOutcome,
     HorizonConformal as HorizonConformal,
     HorizonStep as HorizonStep,
@@ -107,6 +108,7 @@ __all__ = [
     "calibration_scores",
     "AdaptiveConformal",
     "HorizonConformal",
+    "ForecastConformal",
     "HorizonStep",
     "ForecastOutcome",
     "LevelChoice",

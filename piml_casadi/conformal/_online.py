@@ -724,3 +724,142 @@ def choose_level(offline_scores: Any, delta: float) -> LevelChoice:
         )
     return LevelChoice(alpha=level, alpha_sup=float(sup), kappa=_ro(kappa), miss_rate=rate, next_miss_rate=nxt,
                        delta=d)
+
+
+class ForecastConformal:
+    """One online band multiplier for a whole forecast, adapted on the forecast-level event.
+
+    The event the conformal level bounds for a planner is that the truth leaves the band
+    ``mu_t +- kappa sigma_t`` somewhere in the horizon. This rule tracks that event directly: the
+    score of the forecast made at step ``t`` is ``max`` over its leads and points of ``|s - mu| / sigma``
+    (the score of :func:`calibrate_band`), and one :class:`AdaptiveConformal` rule, started from the
+    offline split-conformal threshold, is updated once per forecast as soon as its miss is decided: at
+    the first lead whose score exceeds the multiplier it was flown with (a miss), or when its last lead
+    has been observed (no miss). Same loop as :class:`HorizonConformal` (``observe``, read ``kappa``,
+    ``record``); :attr:`kappa` is the same multiplier for every lead.
+
+    Parameters
+    ----------
+    offline_scores : array_like, shape (K,)
+        Per calibration forecast, ``max |s - mu| / sigma`` over its horizon (:attr:`BandCalibration.scores`).
+    horizon : int
+        Lead times ``H`` per forecast.
+    alpha : float
+        Target long-run rate of missed forecasts (the conformal ``delta``).
+    gamma, rule, pool, step, window
+        As for :class:`AdaptiveConformal`; ``step`` defaults to ``"scale"`` for ``rule="quantile"``.
+
+    Notes
+    -----
+    Guarantee: a forecast's miss is decided at most ``H`` steps after it was recorded, so at most
+    ``H`` updates lie between the threshold it was judged against and its update; the
+    :class:`AdaptiveConformal` bound with ``lag = H`` then holds for the rate of missed forecasts, for
+    any sequence of forecasts and truths. Deciding a miss early (at its first lead outside the band)
+    shortens the delay after misses, which is when the rule must react. Compared with
+    :class:`HorizonConformal` at a common per-lead level, this bounds the planner's event itself rather
+    than each lead's, so it needs no assumption on how the leads' misses overlap; the price is a
+    multiplier shared by all leads (the std's own growth with the lead must be right).
+
+    When the updated band makes the planner's problem infeasible, the same holds as for
+    :class:`HorizonConformal`: fly the fallback, count the step as failed, never lower ``kappa``.
+    """
+
+    def __init__(self, offline_scores: Any, *, horizon: int, alpha: float, gamma: float, rule: str = "quantile",
+                 pool: str | None = None, step: str | None = None, window: int = 50) -> None:
+        self.n_horizon = check_int(horizon, "horizon", minimum=1)
+        if step is None:  # the scale-adaptive step for the tracker; ACI has only the constant one
+            step = "scale" if rule == "quantile" else "constant"
+        self.rule = AdaptiveConformal(offline_scores, alpha=alpha, gamma=gamma, rule=rule, pool=pool, step=step,
+                                      window=window)
+        self.alpha = self.rule.alpha
+        self._n_points: int | None = None
+        self._pending: dict[int, dict[str, Any]] = {}
+        self._last_record: int | None = None
+        self._last_observe: int | None = None
+        self._outcomes: list[ForecastOutcome] = []
+
+    @property
+    def kappa(self) -> np.ndarray:
+        """The multiplier for the forecast made now, repeated per lead, shape (H,) (``inf``: no finite band)."""
+        return np.full(self.n_horizon, max(self.rule.threshold, 0.0))
+
+    @property
+    def outcomes(self) -> tuple[ForecastOutcome, ...]:
+        """The decided forecasts, in the order they were decided."""
+        return tuple(self._outcomes)
+
+    @property
+    def forecast_miss_rate(self) -> float:
+        """Fraction of decided forecasts that missed (NaN before any)."""
+        return self.rule.miss_rate
+
+    def bound(self) -> float:
+        """The proven bound on ``|forecast_miss_rate - alpha|`` so far (:meth:`AdaptiveConformal.bound`, lag H)."""
+        return self.rule.bound(lag=self.n_horizon)
+
+    def record(self, t_index: int, mean: Any, std: Any) -> None:
+        """Record the forecast made at step ``t_index`` (``mean``, ``std`` of shape (H, N)), flown with the
+        current :attr:`kappa`; same rules as :meth:`HorizonConformal.record`."""
+        t = check_int(t_index, "t_index")
+        mu = np.asarray(mean, dtype=float)
+        sd = np.asarray(std, dtype=float)
+        h = self.n_horizon
+        if mu.ndim != 2 or mu.shape[0] != h or mu.shape != sd.shape or mu.shape[1] < 1:
+            raise DataError(f"`mean` {mu.shape} and `std` {sd.shape} must both have shape (H, N) with H = {h}.")
+        if self._n_points is not None and mu.shape[1] != self._n_points:
+            raise DataError(f"`mean` has {mu.shape[1]} points; earlier forecasts had {self._n_points}.")
+        _max_scores(np.zeros_like(mu), mu, sd, n_keep=1)  # the score's checks of mean and std
+        if self._last_record is not None and t <= self._last_record:
+            raise DataError(f"`t_index` = {t} is not after the last recorded forecast ({self._last_record}).")
+        if self._last_observe is not None and t < self._last_observe:
+            raise DataError(f"`t_index` = {t} is before the last observed step ({self._last_observe}).")
+        self._n_points = mu.shape[1]
+        self._last_record = t
+        self._pending[t] = {"mean": _ro(mu), "std": _ro(sd), "threshold": self.rule.threshold,
+                            "scores": np.full(h, np.nan)}
+
+    def observe(self, t_index: int, truth: Any) -> HorizonStep:
+        """Score the pending forecasts at step ``t_index`` against ``truth`` (N,), NaN where missing.
+
+        Returns the per-lead scores and misses of this step (lead ``tau``: the forecast made ``tau`` steps
+        earlier) and the forecasts decided at it.
+        """
+        t = check_int(t_index, "t_index")
+        if self._n_points is None:
+            raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
+        y = np.asarray(truth, dtype=float)
+        if y.shape != (self._n_points,):
+            raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
+        if np.any(np.isinf(y)):
+            raise DataError("`truth` has infinite values; mark a missing point with NaN.")
+        if self._last_observe is not None and t <= self._last_observe:
+            raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
+        self._last_observe = t
+        h = self.n_horizon
+        scores = np.full(h, np.nan)
+        misses = np.zeros(h, dtype=bool)
+        done = []
+        for s in sorted(self._pending):
+            tau = t - s
+            if not 1 <= tau <= h:
+                continue
+            rec = self._pending[s]
+            i = tau - 1
+            score = float(_max_scores(y[None, :], rec["mean"][i:i + 1], rec["std"][i:i + 1], n_keep=1)[0])
+            if not math.isnan(score):
+                scores[i] = rec["scores"][i] = score
+                misses[i] = score > rec["threshold"]
+            seen = rec["scores"][np.isfinite(rec["scores"])]
+            if misses[i] or tau == h:
+                del self._pending[s]
+                if seen.size:  # decided: a miss now, or no miss over the whole horizon
+                    self.rule.update(float(seen.max()), threshold=float(rec["threshold"]))
+                lead_miss = np.isfinite(rec["scores"]) & (np.nan_to_num(rec["scores"]) > rec["threshold"])
+                out = ForecastOutcome(t_index=s, kappa=_ro(np.full(h, max(rec["threshold"], 0.0))),
+                                      scores=_ro(rec["scores"].copy()), misses=_ro(lead_miss, bool),
+                                      missed=bool(lead_miss.any()))
+                self._outcomes.append(out)
+                done.append(out)
+        for s in [s for s in self._pending if t - s > h]:  # never scored at its last lead: drop it
+            del self._pending[s]
+        return HorizonStep(t_index=t, scores=_ro(scores), misses=_ro(misses, bool), completed=tuple(done))

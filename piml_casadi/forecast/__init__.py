@@ -11,11 +11,22 @@
   fixed-step RK4 (:func:`rk4_step`), in numpy or through the exported CasADi ``forecast`` function, and
   says which in :attr:`Forecast.backend`; :func:`forecast_model` integrates each member with the adaptive
   solver, for evaluations.
+- **Model error**: the std also carries the error that grows with lead time (a white force on the string,
+  :func:`fit_process_noise`, learned from the model's own residuals on its training frames), and the
+  state estimate uses the camera's noise as the field GP found it (:class:`ObservationNoise`).
 - **Calibration**: :func:`calibrate_kappa` scales a forecaster's band by split conformal prediction on
-  frames observed before the forecasts are used.
+  frames observed before the forecasts are used; :func:`calibrate_online` starts per-lead multipliers
+  there and adapts them in flight from the errors of earlier forecasts
+  (:class:`~piml_casadi.conformal.HorizonConformal`).
 """
 
-from ._calibrate import calibrate_kappa as calibrate_kappa
+from ._calibrate import (
+    calibrate_kappa as calibrate_kappa,
+    calibrate_online as calibrate_online,
+    calibration_forecasts as calibration_forecasts,
+    online_band as online_band,
+)
+from ._discrepancy import ProcessNoise as ProcessNoise, fit_process_noise as fit_process_noise
 from ._config import ForecastConfig as ForecastConfig
 from ._ensemble import (
     EnsembleGrad as EnsembleGrad,
@@ -26,6 +37,7 @@ from ._ensemble import (
 )
 from ._estimate import (
     MovingHorizonEstimator as MovingHorizonEstimator,
+    ObservationNoise as ObservationNoise,
     equilibrium_and_jacobian as equilibrium_and_jacobian,
     estimate_state as estimate_state,
     estimate_state_mhe as estimate_state_mhe,
@@ -48,14 +60,20 @@ __all__ = [
     "GPdPHSForecastConfig",
     "GPdPHSForecaster",
     "MovingHorizonEstimator",
+    "ObservationNoise",
+    "ProcessNoise",
     "StateEstimate",
     "at_positions",
     "calibrate_kappa",
+    "calibrate_online",
+    "calibration_forecasts",
     "ensemble_statistics",
     "ensemble_variance",
     "equilibrium_and_jacobian",
     "estimate_state",
     "estimate_state_mhe",
+    "fit_process_noise",
+    "online_band",
     "forecast_density",
     "forecast_model",
     "rk4_ensemble",

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import ConfigError, DataError
-from ..conformal import calibrate_band
+from ..conformal import ForecastConformal, HorizonConformal, calibrate_band, choose_level, horizon_scores
 from ..field import DeflectionField
 from ._protocol import Forecaster, at_positions
 
-__all__ = ["calibrate_kappa"]
+__all__ = ["calibrate_kappa", "calibrate_online", "calibration_forecasts", "online_band"]
 
 
-def calibrate_kappa(
+def calibration_forecasts(
     forecaster: Forecaster,
     observed: DeflectionField,
     *,
@@ -20,30 +20,35 @@ def calibrate_kappa(
     last_target: int,
     horizon: int,
     dt: float,
-    delta: float = 0.05,
     stride: int = 1,
     targets: DeflectionField | None = None,
-) -> tuple[float, int]:
-    """Conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A forecaster's forecasts on frames observed before the robot starts, with their targets.
 
     Each forecast origin ``i`` (every ``stride``-th frame from ``first_origin``) forecasts, from frames
     ``<= i``, the planner's horizon times ``t_i + dt * (1 .. horizon)``; the targets are ``targets``
-    (default: the observed frames; pass them denoised, :func:`piml_casadi.motion.denoised`, to score the motion
-    rather than the camera's noise) up to
-    frame ``last_target`` (exclusive), linearly interpolated to those times and resampled to the
-    forecast's positions. Returns ``(kappa, K)``, K the number of origins.
+    (default: the observed frames; pass them denoised, :func:`piml_casadi.motion.denoised`, to score the
+    motion rather than the camera's noise) up to frame ``last_target`` (exclusive), linearly
+    interpolated to those times and resampled to the forecast's positions. Forecasts that are not finite
+    (a diverged model) are left out.
+
+    Returns
+    -------
+    observed, mean, std : ndarray, each (K, horizon, n_positions)
+        Targets (NaN where not observed), forecast means and stds of the ``K`` finite forecasts.
 
     Raises
     ------
     DataError
-        If fewer than 2 origins fit in the window.
+        If fewer than 2 origins fit in the window, or fewer than 2 forecasts are finite.
+    ConfigError
+        If the forecaster gives point forecasts (no std).
 
     Notes
     -----
-    The windows of one trajectory overlap, so they are not exchangeable as :func:`calibrate_band` assumes:
-    the guarantee ``P(miss) <= delta`` is then approximate. Interpolating the targets between frames
-    (4.4 ms apart) errs by at most ``|s_tt| dt^2 / 8 = 1e-4 m`` on a 70 mm, 4 Hz swing, a tenth of the
-    observation noise; it also averages two noisy frames, so the noise part of the band is conservative.
+    Interpolating the targets between frames (4.4 ms apart) errs by at most ``|s_tt| dt^2 / 8 = 1e-4 m``
+    on a 70 mm, 4 Hz swing, a tenth of the observation noise; it also averages two noisy frames, so the
+    noise part of the band is conservative.
     """
     span = horizon * dt
     t_stop = observed.t[last_target - 1]
@@ -73,5 +78,102 @@ def calibrate_kappa(
         S.append(fc.std)
     if len(O) < 2:
         raise DataError(f"Only {len(O)} of {len(origins)} calibration forecasts are finite; the model diverges.")
-    band = calibrate_band(np.array(O), np.array(M), np.array(S), delta=delta)
+    return np.array(O), np.array(M), np.array(S)
+
+
+def calibrate_kappa(
+    forecaster: Forecaster,
+    observed: DeflectionField,
+    *,
+    first_origin: int,
+    last_target: int,
+    horizon: int,
+    dt: float,
+    delta: float = 0.05,
+    stride: int = 1,
+    targets: DeflectionField | None = None,
+) -> tuple[float, int]:
+    """Split-conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
+
+    The forecasts and targets are those of :func:`calibration_forecasts` (same arguments); the score of a
+    forecast is ``max |s - mu| / sigma`` over its horizon and positions (:func:`calibrate_band`). Returns
+    ``(kappa, K)``, K the number of finite forecasts.
+
+    Raises
+    ------
+    DataError
+        If fewer than 2 origins fit in the window.
+
+    Notes
+    -----
+    The windows of one trajectory overlap, so they are not exchangeable as :func:`calibrate_band` assumes:
+    the guarantee ``P(miss) <= delta`` is then approximate. :func:`calibrate_online` adapts the band in
+    flight with a guarantee that needs no exchangeability.
+    """
+    O, M, S = calibration_forecasts(forecaster, observed, first_origin=first_origin, last_target=last_target,
+                                    horizon=horizon, dt=dt, stride=stride, targets=targets)
+    band = calibrate_band(O, M, S, delta=delta)
     return float(band.kappa), len(O)
+
+
+def calibrate_online(
+    forecaster: Forecaster,
+    observed: DeflectionField,
+    *,
+    first_origin: int,
+    last_target: int,
+    horizon: int,
+    dt: float,
+    delta: float = 0.05,
+    gamma: float = 0.05,
+    rule: str = "quantile",
+    form: str = "forecast",
+    stride: int = 1,
+    targets: DeflectionField | None = None,
+) -> ForecastConformal | HorizonConformal:
+    """Band multipliers that adapt in flight, started from the split-conformal ones.
+
+    The calibration forecasts of :func:`calibration_forecasts` (same arguments) start the online rules of
+    :func:`online_band` (``delta``, ``gamma``, ``rule``, ``form``: see there). Loop in flight: ``observe``
+    the motion at each step (:func:`piml_casadi.motion.recent_motion`), read ``kappa`` (per lead), fly,
+    ``record`` the forecast.
+    """
+    O, M, S = calibration_forecasts(forecaster, observed, first_origin=first_origin, last_target=last_target,
+                                    horizon=horizon, dt=dt, stride=stride, targets=targets)
+    return online_band(O, M, S, delta=delta, gamma=gamma, rule=rule, form=form)
+
+
+def online_band(observed: np.ndarray, mean: np.ndarray, std: np.ndarray, *, delta: float = 0.05,
+                gamma: float = 0.05, rule: str = "quantile", form: str = "forecast") -> ForecastConformal | HorizonConformal:
+    """Online band rules from calibration forecasts already made (arrays (K, H, N), :func:`calibration_forecasts`).
+
+    ``form="forecast"`` (default): one multiplier for the whole horizon, adapted on the event the level
+    ``delta`` bounds, a forecast left anywhere (:class:`~piml_casadi.conformal.ForecastConformal`), from
+    the offline split-conformal kappa. ``form="lead"``: one multiplier per lead time
+    (:class:`~piml_casadi.conformal.HorizonConformal`, the per-horizon form of Dixit et al. 2023), each
+    at the largest common level whose offline per-lead kappas miss at most ``delta`` of the calibration
+    forecasts (:func:`~piml_casadi.conformal.choose_level`). ``rule="quantile"`` (default) tracks the
+    multiplier with a scale-adaptive step ``gamma * max`` of the recent scores (Angelopoulos et al. 2023);
+    ``rule="aci"`` moves the level (Gibbs and Candes 2021) over the growing pool of scores.
+
+    Why these defaults: the per-lead form guarantees each lead's long-run miss rate, but the planner's
+    event is the union over leads, and how the leads' misses overlap in flight is not how they overlap
+    on the calibration forecasts (overlapping less, the union is missed several times more often than
+    ``delta``); the forecast form bounds the union itself. A flight is a few hundred steps and the
+    per-lead level is small: after one miss, ACI's level falls to or below zero, an infinite band, and
+    recovers only after about ``1 / alpha`` steps, whereas the tracker raises the multiplier by one step
+    and lowers it again slowly.
+    """
+    if form not in ("forecast", "lead"):
+        raise ConfigError(f"`form` must be 'forecast' or 'lead'; got {form!r}.")
+    if rule not in ("quantile", "aci"):
+        raise ConfigError(f"`rule` must be 'quantile' or 'aci'; got {rule!r}.")
+    O = np.array(observed, dtype=float)
+    O[:, :, [0, -1]] = np.nan  # the fixed ends carry no error: their std is a floor, not a forecast
+    options = {"pool": "growing"} if rule == "aci" else {"step": "scale"}
+    if form == "forecast":
+        scores = calibrate_band(O, mean, std, delta=delta).scores
+        return ForecastConformal(scores, horizon=O.shape[1], alpha=delta, gamma=gamma, rule=rule, **options)
+    scores = horizon_scores(O, mean, std)
+    level = choose_level(scores, delta)
+    return HorizonConformal(scores, alpha=level.alpha, gamma=gamma, rule=rule, **options)
