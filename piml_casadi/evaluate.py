@@ -97,6 +97,8 @@ def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig
         extra = {"damping": model.damping_, "c": model.c_, "force": model.force_,
                  "prior_tension": model.prior_tension_,
                  "evidence": model.evidence_}
+        if "process_noise" in fc.info:  # the model error learned on the training frames
+            extra["process_noise"] = fc.info["process_noise"]
         return fc, cache["fit_s"], time.perf_counter() - t1, extra
 
     return run

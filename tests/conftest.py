@@ -13,6 +13,11 @@ from pathlib import Path
 import pytest
 
 from piml_casadi import shared_data_dir as find_shared_data_dir
+from piml_casadi.baselines import LinearDensity
+from piml_casadi.pde import StringPDE
+
+#: The shared recordings' spring: length [m] and the tension of a linear string like it [m^2/s^2].
+LENGTH, TENSION = 0.4191, 11.24
 
 _RECORDINGS = ("rightdown.mat", "leftdown.mat")
 
@@ -28,3 +33,9 @@ def shared_data_dir() -> Path:
     if missing:
         pytest.skip(f"real recordings not found: {', '.join(missing)} missing in `{data}` ({hint})")
     return data
+
+
+@pytest.fixture(scope="module")
+def linear_pde() -> StringPDE:
+    """A linear string (h = p^2/2 + T q^2/2, structural damping) on 12 nodes: exactly its own linearisation."""
+    return StringPDE(LinearDensity(TENSION), grid=12, length=LENGTH, damping="structural", c=0.03)

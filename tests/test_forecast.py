@@ -13,18 +13,15 @@ import pytest
 from numpy.testing import assert_allclose
 
 from piml_casadi import ConfigError, DataError, DeflectionField
-from piml_casadi.baselines import LinearDensity
 from piml_casadi.forecast import MovingHorizonEstimator, estimate_state_mhe
 from piml_casadi.pde import StringPDE
 
-LENGTH = 0.4191
-TENSION = 11.24
-FPS = 226.0
+FPS = 226.0  # the camera rate of the recordings [Hz]
 
 
 @pytest.fixture(scope="module")
-def pde() -> StringPDE:
-    return StringPDE(LinearDensity(TENSION), grid=12, length=LENGTH, damping="structural", c=0.03)
+def pde(linear_pde) -> StringPDE:
+    return linear_pde
 
 
 @pytest.fixture(scope="module")

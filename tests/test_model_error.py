@@ -13,20 +13,17 @@ from numpy.testing import assert_allclose
 from scipy.linalg import expm
 
 from piml_casadi import ConfigError, DataError, DeflectionField
-from piml_casadi.baselines import LinearDensity
 from piml_casadi.forecast import MovingHorizonEstimator, ObservationNoise, ProcessNoise, fit_process_noise
 from piml_casadi.gp import FieldGP
 from piml_casadi.motion import recent_motion
 from piml_casadi.pde import StringPDE
 
-LENGTH = 0.4191
-TENSION = 11.24
-FPS = 226.0
+FPS = 226.0  # the camera rate of the recordings [Hz]
 
 
 @pytest.fixture(scope="module")
-def pde() -> StringPDE:
-    return StringPDE(LinearDensity(TENSION), grid=12, length=LENGTH, damping="structural", c=0.03)
+def pde(linear_pde) -> StringPDE:
+    return linear_pde
 
 
 def _trajectory(pde: StringPDE, n_frames: int) -> tuple[np.ndarray, np.ndarray]:

@@ -127,15 +127,20 @@ def _forecaster(rng: np.random.Generator, T: int, H: int, N: int, drift: bool):
     return y, forecast
 
 
+def _calibration(rng: np.random.Generator, K: int, H: int, N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``K`` calibration forecasts of the stationary forecaster: (observed, mean, std), each (K, H, N)."""
+    y, fc = _forecaster(rng, K, H, N, drift=False)
+    cal = [fc(t) for t in range(K)]
+    obs = np.stack([y[t + 1: t + H + 1] for t in range(K)])
+    return obs, np.stack([c[0] for c in cal]), np.stack([c[1] for c in cal])
+
+
 def test_horizon_each_lead_within_its_bound_on_drifting_forecasts() -> None:
     H, N, T, K, alpha, gamma = 5, 4, 300, 40, 0.1, 0.05
     for seed in range(20):
         rng = np.random.default_rng(200 + seed)
-        y, fc = _forecaster(rng, K, H, N, drift=False)
-        cal = [fc(t) for t in range(K)]
-        obs = np.stack([y[t + 1: t + H + 1] for t in range(K)])
-        hc = HorizonConformal.from_forecasts(obs, np.stack([c[0] for c in cal]), np.stack([c[1] for c in cal]),
-                                             alpha=alpha, gamma=gamma, pool=("offline", "growing")[seed % 2])
+        hc = HorizonConformal.from_forecasts(*_calibration(rng, K, H, N), alpha=alpha, gamma=gamma,
+                                             pool=("offline", "growing")[seed % 2])
         y, fc = _forecaster(rng, T, H, N, drift=True)
         hc.record(0, *fc(0))
         for t in range(1, T + 1):
@@ -343,10 +348,7 @@ def test_forecast_form_bounds_the_rate_of_missed_forecasts() -> None:
     H, N, T, K, alpha, gamma = 5, 4, 400, 40, 0.1, 0.05
     for seed in range(20):
         rng = np.random.default_rng(500 + seed)
-        y, fc = _forecaster(rng, K, H, N, drift=False)
-        cal = [fc(t) for t in range(K)]
-        obs = np.stack([y[t + 1: t + H + 1] for t in range(K)])
-        offline = calibrate_band(obs, np.stack([c[0] for c in cal]), np.stack([c[1] for c in cal]), delta=alpha)
+        offline = calibrate_band(*_calibration(rng, K, H, N), delta=alpha)
         rules = ("quantile", "aci")[seed % 2]
         fcf = ForecastConformal(offline.scores, horizon=H, alpha=alpha, gamma=gamma, rule=rules,
                                 **({"step": "scale"} if rules == "quantile" else {"pool": "growing"}))

@@ -388,7 +388,54 @@ class HorizonStep:
     completed: tuple[ForecastOutcome, ...]
 
 
-class HorizonConformal:
+class _ForecastStream:
+    """The bookkeeping both online band rules share: forecasts recorded at increasing steps, observations
+    at increasing steps, one forecast shape; subclasses set ``n_horizon`` and call ``_init_stream``."""
+
+    n_horizon: int
+
+    def _init_stream(self) -> None:
+        self._n_points: int | None = None
+        self._last_record: int | None = None
+        self._last_observe: int | None = None
+
+    def _check_record(self, t_index: int, mean: Any, std: Any) -> tuple[int, np.ndarray, np.ndarray]:
+        t = check_int(t_index, "t_index")
+        mu = np.asarray(mean, dtype=float)
+        sd = np.asarray(std, dtype=float)
+        h = self.n_horizon
+        if mu.ndim != 2 or mu.shape[0] != h or mu.shape != sd.shape or mu.shape[1] < 1:
+            raise DataError(f"`mean` {mu.shape} and `std` {sd.shape} must both have shape (H, N) with H = {h}.")
+        if self._n_points is not None and mu.shape[1] != self._n_points:
+            raise DataError(f"`mean` has {mu.shape[1]} points; earlier forecasts had {self._n_points}.")
+        _max_scores(np.zeros_like(mu), mu, sd, n_keep=1)  # the score's checks of mean and std
+        if self._last_record is not None and t <= self._last_record:
+            raise DataError(f"`t_index` = {t} is not after the last recorded forecast ({self._last_record}).")
+        if self._last_observe is not None and t < self._last_observe:
+            raise DataError(
+                f"`t_index` = {t} is before the last observed step ({self._last_observe}); its first leads could "
+                "never be scored. Record each forecast at the step it was made, before observing later steps."
+            )
+        self._n_points = mu.shape[1]
+        self._last_record = t
+        return t, mu, sd
+
+    def _check_observe(self, t_index: int, truth: Any) -> tuple[int, np.ndarray]:
+        t = check_int(t_index, "t_index")
+        if self._n_points is None:
+            raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
+        y = np.asarray(truth, dtype=float)
+        if y.shape != (self._n_points,):
+            raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
+        if np.any(np.isinf(y)):
+            raise DataError("`truth` has infinite values; mark a missing point with NaN.")
+        if self._last_observe is not None and t <= self._last_observe:
+            raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
+        self._last_observe = t
+        return t, y
+
+
+class HorizonConformal(_ForecastStream):
     """Online conformal band multipliers ``kappa_tau``, one adaptive rule per lead ``tau = 1..H``.
 
     The per-horizon form for receding-horizon planning (Dixit, Lindemann, Wei, Cleaveland, Pappas and
@@ -452,10 +499,8 @@ class HorizonConformal:
         )
         self.n_horizon = h
         self.alpha = _ro(alphas)
-        self._n_points: int | None = None
+        self._init_stream()
         self._pending: dict[int, dict[str, Any]] = {}
-        self._last_record: int | None = None
-        self._last_observe: int | None = None
         self._max_lag = np.zeros(h, dtype=int)
         self._outcomes: list[ForecastOutcome] = []
 
@@ -523,24 +568,8 @@ class HorizonConformal:
         DataError
             On a wrong shape, a non-finite mean, a std not finite and positive, or a step out of order.
         """
-        t = check_int(t_index, "t_index")
-        mu = np.asarray(mean, dtype=float)
-        sd = np.asarray(std, dtype=float)
+        t, mu, sd = self._check_record(t_index, mean, std)
         h = self.n_horizon
-        if mu.ndim != 2 or mu.shape[0] != h or mu.shape != sd.shape or mu.shape[1] < 1:
-            raise DataError(f"`mean` {mu.shape} and `std` {sd.shape} must both have shape (H, N) with H = {h}.")
-        if self._n_points is not None and mu.shape[1] != self._n_points:
-            raise DataError(f"`mean` has {mu.shape[1]} points; earlier forecasts had {self._n_points}.")
-        _max_scores(np.zeros_like(mu), mu, sd, n_keep=1)  # the score's checks of mean and std
-        if self._last_record is not None and t <= self._last_record:
-            raise DataError(f"`t_index` = {t} is not after the last recorded forecast ({self._last_record}).")
-        if self._last_observe is not None and t < self._last_observe:
-            raise DataError(
-                f"`t_index` = {t} is before the last observed step ({self._last_observe}); its first leads could "
-                "never be scored. Record each forecast at the step it was made, before observing later steps."
-            )
-        self._n_points = mu.shape[1]
-        self._last_record = t
         self._pending[t] = {
             "mean": _ro(mu), "std": _ro(sd),
             "threshold": np.array([r.threshold for r in self.rules]),
@@ -572,17 +601,7 @@ class HorizonConformal:
         DataError
             Before any :meth:`record`, on a wrong shape or an infinite value, or a step out of order.
         """
-        t = check_int(t_index, "t_index")
-        if self._n_points is None:
-            raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
-        y = np.asarray(truth, dtype=float)
-        if y.shape != (self._n_points,):
-            raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
-        if np.any(np.isinf(y)):
-            raise DataError("`truth` has infinite values; mark a missing point with NaN.")
-        if self._last_observe is not None and t <= self._last_observe:
-            raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
-        self._last_observe = t
+        t, y = self._check_observe(t_index, truth)
         h = self.n_horizon
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
@@ -726,7 +745,7 @@ def choose_level(offline_scores: Any, delta: float) -> LevelChoice:
                        delta=d)
 
 
-class ForecastConformal:
+class ForecastConformal(_ForecastStream):
     """One online band multiplier for a whole forecast, adapted on the forecast-level event.
 
     The event the conformal level bounds for a planner is that the truth leaves the band
@@ -772,10 +791,8 @@ class ForecastConformal:
         self.rule = AdaptiveConformal(offline_scores, alpha=alpha, gamma=gamma, rule=rule, pool=pool, step=step,
                                       window=window)
         self.alpha = self.rule.alpha
-        self._n_points: int | None = None
+        self._init_stream()
         self._pending: dict[int, dict[str, Any]] = {}
-        self._last_record: int | None = None
-        self._last_observe: int | None = None
         self._outcomes: list[ForecastOutcome] = []
 
     @property
@@ -800,21 +817,8 @@ class ForecastConformal:
     def record(self, t_index: int, mean: Any, std: Any) -> None:
         """Record the forecast made at step ``t_index`` (``mean``, ``std`` of shape (H, N)), flown with the
         current :attr:`kappa`; same rules as :meth:`HorizonConformal.record`."""
-        t = check_int(t_index, "t_index")
-        mu = np.asarray(mean, dtype=float)
-        sd = np.asarray(std, dtype=float)
+        t, mu, sd = self._check_record(t_index, mean, std)
         h = self.n_horizon
-        if mu.ndim != 2 or mu.shape[0] != h or mu.shape != sd.shape or mu.shape[1] < 1:
-            raise DataError(f"`mean` {mu.shape} and `std` {sd.shape} must both have shape (H, N) with H = {h}.")
-        if self._n_points is not None and mu.shape[1] != self._n_points:
-            raise DataError(f"`mean` has {mu.shape[1]} points; earlier forecasts had {self._n_points}.")
-        _max_scores(np.zeros_like(mu), mu, sd, n_keep=1)  # the score's checks of mean and std
-        if self._last_record is not None and t <= self._last_record:
-            raise DataError(f"`t_index` = {t} is not after the last recorded forecast ({self._last_record}).")
-        if self._last_observe is not None and t < self._last_observe:
-            raise DataError(f"`t_index` = {t} is before the last observed step ({self._last_observe}).")
-        self._n_points = mu.shape[1]
-        self._last_record = t
         self._pending[t] = {"mean": _ro(mu), "std": _ro(sd), "threshold": self.rule.threshold,
                             "scores": np.full(h, np.nan)}
 
@@ -824,17 +828,7 @@ class ForecastConformal:
         Returns the per-lead scores and misses of this step (lead ``tau``: the forecast made ``tau`` steps
         earlier) and the forecasts decided at it.
         """
-        t = check_int(t_index, "t_index")
-        if self._n_points is None:
-            raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
-        y = np.asarray(truth, dtype=float)
-        if y.shape != (self._n_points,):
-            raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
-        if np.any(np.isinf(y)):
-            raise DataError("`truth` has infinite values; mark a missing point with NaN.")
-        if self._last_observe is not None and t <= self._last_observe:
-            raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
-        self._last_observe = t
+        t, y = self._check_observe(t_index, truth)
         h = self.n_horizon
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
