@@ -7,11 +7,12 @@ absent). Prints a table per source, writes ``benchmarks/results/closed_loop.json
 episode run (simulated unless ``--episodes 0``), and checks the targets:
 
 - zero collisions for ``gp-dphs`` and ``oracle``;
-- ``gp-dphs`` median time to goal within 15 % of the oracle's;
-- MPC solve time median <= 20 ms and 95th percentile <= 50 ms (20-step horizon).
-
-It also reports, per source, the ratio of the GP-dPHS planner's time to goal to the oracle's window by
-window (``time_to_goal_paired``, not a target).
+- ``gp-dphs`` median time to goal within 15 % of the oracle's, and window by window (the GP-dPHS/oracle
+  ratio over the windows both reached, ``time_to_goal_paired``) a median ratio <= 1.05;
+- MPC solve time median <= 20 ms and 95th percentile <= 50 ms (20-step horizon);
+- the GP-dPHS band as flown (``planners["gp-dphs"]["band"]``): the truth outside it anywhere in the
+  horizon in at most 7 % of the forecasts and at most 5 % of single entries for delta = 0.05, and the
+  offline split-conformal kappa (before any online update) at most 4 in the median over the episodes.
 
 Run: ``.venv/bin/python benchmarks/closed_loop.py [--episodes 100] [--recording-episodes 20]``.
 """
@@ -57,7 +58,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 RECORDINGS = ("rightdown.mat", "leftdown.mat")
 
 
-def _targets(summary: dict) -> dict:
+def _targets(summary: dict, paired: dict | None = None) -> dict:
     p = summary["planners"]
     out = {}
     for name in ("gp-dphs", "oracle"):
@@ -70,6 +71,14 @@ def _targets(summary: dict) -> dict:
     if "gp-dphs" in p:
         out["gp_dphs_solve_median_le_20ms"] = p["gp-dphs"]["solve_ms_median"] <= 20.0
         out["gp_dphs_solve_p95_le_50ms"] = p["gp-dphs"]["solve_ms_p95"] <= 50.0
+        band = p["gp-dphs"].get("band")
+        if band:
+            out["band_forecast_miss_le_0.07"] = band["forecast_miss_rate"] <= 0.07
+            out["band_entry_miss_le_0.05"] = band["entry_miss_rate"] <= 0.05
+            if band["kappa_offline_median"] is not None:
+                out["kappa_offline_median_le_4"] = band["kappa_offline_median"] <= 4.0
+    if paired:
+        out["gp_dphs_paired_time_ratio_median_le_1.05"] = paired["ratio_median"] <= 1.05
     return out
 
 
@@ -173,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
             first = results[0]
         summary = summarise(results, planners)
         extra = details(results, planners)
-        blocks[source] = {"summary": summary, "details": extra, "targets": _targets(summary),
-                          "time_to_goal_paired": _paired_time(extra)}
+        paired = _paired_time(extra)
+        blocks[source] = {"summary": summary, "details": extra, "targets": _targets(summary, paired),
+                          "time_to_goal_paired": paired}
         print(f"\n== {source} ==")
         print(format_table(summary, blocks[source]["details"]))
         band = blocks[source]["details"].get("gp-dphs", {}).get("band")
