@@ -90,24 +90,55 @@ def test_the_data_factor_gives_the_data_covariance(fits):
     joint, _ = fits
     d = joint.data_
     F = d.data_factor(np.arange(d.t.size))
-    assert F.shape[0] == joint._y.size and np.all(F[-1] == 0)  # gauge row: no data error
+    ni = d.z.size - 2
+    assert F.shape[0] == d.t.size * (2 * ni + d.z.size) + 1 and np.all(F[-1] == 0)  # gauge row: no data error
+    # the joint design holds the coordinates of those rows in the data's row bases
+    np.testing.assert_array_equal(joint._data_factor, d.data_factor(np.arange(d.t.size), project=True))
+    assert joint._data_factor.shape[0] == joint._y.size
     # the design's p rows are phi c_1: their covariance is phi Cov(c_1) phi^T, read off coef_cov directly
     n_b, s = d.basis.shape[2], d.t.size
     idx = d.coef_index[2]
     cov_c = d.coef_cov.reshape(-1, s, n_b, d.coef_cov.shape[0] // (s * n_b), s, n_b)[idx, 0, :, idx, 0, :]
-    ni = d.z.size - 2
     rows_p = 2 * s * ni + np.arange(d.z.size)  # the p rows of slice 0
     np.testing.assert_allclose((F @ F.T)[np.ix_(rows_p, rows_p)], d.basis[2] @ cov_c @ d.basis[2].T,
                                rtol=1e-8, atol=1e-12 * np.abs(cov_c).max())
 
 
 @pytest.mark.filterwarnings("ignore::piml_casadi._errors.ConvergenceWarning")
+def test_the_joint_design_observes_the_data_in_their_subspace(fits):
+    joint, indep = fits
+    d = joint.data_
+    slices = np.arange(d.t.size)
+    Qs = d.row_bases
+    assert [Q.shape[1] for Q in Qs] == [d.n_modes] * 3  # two sine modes: six coordinates per slice
+    for Q in Qs:
+        np.testing.assert_allclose(Q.T @ Q, np.eye(Q.shape[1]), atol=1e-12)
+    nodal = indep._design("structural", slices, prior=True)
+    des = joint._design("structural", slices, prior=True)
+    # The modal data lie in the row bases, so the coordinates lose none of them: Q Q^T y = y per quantity.
+    s, ni, n = slices.size, d.z.size - 2, d.z.size
+    for g, (Q, k) in enumerate(zip(Qs, (ni, ni, n))):
+        y_nodal = nodal.y[nodal.groups == g].reshape(s, k)
+        y_coord = des.y[des.groups == g].reshape(s, -1)
+        np.testing.assert_allclose(y_coord @ Q.T, y_nodal, rtol=0, atol=1e-10 * np.abs(y_nodal).max())
+        # and the operator's rows are the same projection of the nodal operator
+        for A, B in ((des.M0, nodal.M0), (des.M1, nodal.M1)):
+            Bg = B[nodal.groups == g].toarray().reshape(s, k, -1)
+            np.testing.assert_allclose(A[des.groups == g].toarray().reshape(s, Q.shape[1], -1),
+                                       np.einsum("jk,sjc->skc", Q, Bg), rtol=0, atol=1e-12 * abs(B).max())
+    assert des.groups[-1] == 3 and des.y[-1] == 0.0  # the gauge row is kept
+
+
+@pytest.mark.filterwarnings("ignore::piml_casadi._errors.ConvergenceWarning")
 @pytest.mark.xfail(strict=True, reason=(
-    "With the dense data covariance the evidence is maximised at length scales on their bounds: the modal "
-    "data of p_t lie exactly in the kept sine modes with a covariance that says so, while the discrete "
-    "operator applied to a nonlinear e_q predicts components outside them, which only the white noise "
-    "per group can take; the optimum falls back to the linear-string prior with a confident GP, and the "
-    "true gradient lies outside the 2-sigma band. See the report; not loosened."))
+    "With the rows projected onto the data's modal subspace the fit no longer collapses on the full design "
+    "(30 x 20 nodes, structural damping: c = 0.024 / 0.020 / 0.023 on seeds 0-2, true 0.0224; on seed 0 the "
+    "true gradient inside 2 sigma everywhere), but on this small design (10 slices x 12 nodes, 6 optimisation slices) "
+    "the evidence is maximised, from every start tried, with sigma_f2 and l_q on their bounds: the GP is "
+    "switched off, the posterior is the linear-string mean with a tiny spread, and the true e_q (off it by "
+    "a few per cent) lies outside the band. The nonlinear part of D e_q is no larger than the learned p_t "
+    "noise, which takes up the field GP's bias in the accelerations (the truth's p_t residual is about 35 "
+    "times the joint covariance, whitened). Seed 2 shows the same on the full design. Not loosened."))
 def test_joint_covariance_widens_the_posterior_and_covers_the_true_gradient(fits, string_sim):
     joint, indep = fits
     d = joint.data_
@@ -147,7 +178,7 @@ def test_grad_cov_diagonal_is_grad_var(fits):
 
 @pytest.mark.filterwarnings("ignore::piml_casadi._errors.ConvergenceWarning")
 @pytest.mark.parametrize("which", [0, 1])
-def test_model_file_round_trip_and_version_3_refused(fits, which, tmp_path):
+def test_model_file_round_trip_and_version_4_refused(fits, which, tmp_path):
     model = fits[which]
     path = save_model(model, tmp_path / "m.npz")
     loaded = load_model(path)
@@ -161,8 +192,8 @@ def test_model_file_round_trip_and_version_3_refused(fits, which, tmp_path):
     with np.load(path) as f:
         arrays = {k: f[k] for k in f.files}
     meta = json.loads(str(arrays["meta"]))
-    meta["version"] = 3
+    meta["version"] = 4
     arrays["meta"] = np.array(json.dumps(meta))
-    np.savez(tmp_path / "v3.npz", **arrays)
-    with pytest.raises(ModelFileError, match="version 3; this piml_casadi reads version 4, so refit"):
-        load_model(tmp_path / "v3.npz")
+    np.savez(tmp_path / "v4.npz", **arrays)
+    with pytest.raises(ModelFileError, match="version 4; this piml_casadi reads version 5, so refit"):
+        load_model(tmp_path / "v4.npz")

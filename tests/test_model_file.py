@@ -172,8 +172,8 @@ FORGED = {
                                                              "frame_noise": True})),
                               "`config.field_gp`: `max_iter` must be >= 1"),
     "huge-design": (_with(config=_config(n_slices=10**6, n_opt_slices=10**6)), "GiB to load"),
-    "version-3": (_with(version=3), "version 3; this piml_casadi reads version 4"),
-    "version-string": (_with(version="4"), "version '4'"),
+    "version-4": (_with(version=4), "version 4; this piml_casadi reads version 5"),
+    "version-string": (_with(version="5"), "version '5'"),
     "other-schema": (_with(schema="piml-casadi/field"), "schema is 'piml-casadi/field'"),
 }
 

@@ -10,7 +10,7 @@ import numpy as np
 from ..pde import sine_modes
 from ._field_gp import FieldGP
 
-__all__ = ["DerivativeData"]
+__all__ = ["DerivativeData", "row_bases"]
 
 
 def _central_difference(z: np.ndarray) -> np.ndarray:
@@ -38,21 +38,55 @@ def covariance_root(cov: np.ndarray) -> np.ndarray:
     return Q[:, keep] * np.sqrt(lam[keep])
 
 
+def _row_basis(B: np.ndarray) -> np.ndarray:
+    """A canonical orthonormal basis ``Q`` (rows, k) of the column space of ``B`` (rows, n_b).
+
+    The identity when ``B`` has full row rank (the data then fill their rows: nothing to project); the
+    QR factor with a positive diagonal of ``R`` when ``B`` has full column rank (unique, so a model file
+    rebuilds the same basis on any machine); otherwise the left singular vectors of the nonzero singular
+    values.
+    """
+    rows, cols = B.shape
+    sv = np.linalg.svd(B, compute_uv=False)
+    rank = int(np.sum(sv > 1e-10 * max(float(sv.max()), 1e-300))) if sv.size else 0
+    if rank == rows:
+        return np.eye(rows)
+    if rank == cols:
+        Q, R = np.linalg.qr(B)
+        return Q * np.where(np.diag(R) < 0, -1.0, 1.0)
+    U = np.linalg.svd(B, full_matrices=False)[0]
+    return U[:, :rank]
+
+
+def row_bases(basis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For ``q_t``, ``p_t`` and ``p``: the orthonormal basis ``Q_i`` of the node values their data can take.
+
+    ``Q_i`` (rows_i, k_i) spans the columns of ``basis[i]`` restricted to the design's rows of that
+    quantity (the interior nodes for ``q_t`` and ``p_t``, every node for ``p``). The joint design observes
+    the coordinates ``Q_i^T`` of each slice's rows (see :class:`GPdPHSConfig`, ``data_covariance``).
+    """
+    return tuple(_row_basis(basis[i] if name == "p" else basis[i][1:-1]) for i, name in enumerate(_QUANTITIES))
+
+
 def data_factor(root: np.ndarray, basis: np.ndarray, coef_index: tuple[int, int, int], n_slices: int,
-                slices: np.ndarray) -> np.ndarray:
+                slices: np.ndarray, *, project: bool = False) -> np.ndarray:
     """The factor ``F`` of the covariance of the design's data rows on the time slices ``slices``.
 
     ``root`` (n_o n_slices n_b, r) is a factor of the coefficients' covariance, ordered (order, slice,
     basis function); ``basis[i]`` (n_nodes, n_b) maps the coefficients of order ``coef_index[i]`` of a
     slice to the nodal values of the ``i``-th quantity (``q_t``, ``p_t``, ``p``). Rows as
     :meth:`GPdPHS._design` groups them: ``q_t`` at the interior nodes of every slice, ``p_t`` likewise,
-    ``p`` at every node, then a zero row for the gauge. Returns (rows, r).
+    ``p`` at every node, then a zero row for the gauge. With ``project`` the rows of each quantity and
+    slice are the coordinates ``Q_i^T`` in :func:`row_bases` instead of the node values. Returns (rows, r).
     """
     r = root.shape[1]
     R = root.reshape(-1, n_slices, basis.shape[2], r)[:, slices]  # (n_o, s, n_b, r)
+    Qs = row_bases(basis) if project else (None,) * 3
     blocks = []
     for i, name in enumerate(_QUANTITIES):
         B = basis[i] if name == "p" else basis[i][1:-1]
+        if project:
+            B = Qs[i].T @ B
         blocks.append(np.einsum("jb,sbr->sjr", B, R[coef_index[i]]).reshape(-1, r))
     blocks.append(np.zeros((1, r)))
     return np.concatenate(blocks)
@@ -159,10 +193,17 @@ class DerivativeData:
         """A factor ``R`` (n_coef, r) of ``coef_cov``, ``R R^T = coef_cov`` (see :func:`covariance_root`)."""
         return covariance_root(self.coef_cov)
 
-    def data_factor(self, slices: np.ndarray) -> np.ndarray:
+    @cached_property
+    def row_bases(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The orthonormal bases ``Q_i`` of the node values of ``q_t``, ``p_t`` and ``p`` (see :func:`row_bases`)."""
+        return row_bases(self.basis)
+
+    def data_factor(self, slices: np.ndarray, *, project: bool = False) -> np.ndarray:
         """Factor ``F`` (rows, r) of the joint covariance ``F F^T`` of the design's data on ``slices``.
 
         Rows in the order :meth:`GPdPHS._design` groups them (``q_t`` at the interior nodes of every
-        slice, ``p_t`` likewise, ``p`` at every node, the gauge), the gauge row zero.
+        slice, ``p_t`` likewise, ``p`` at every node, the gauge), the gauge row zero; with ``project`` the
+        node values of each quantity are replaced by their coordinates in :attr:`row_bases`.
         """
-        return data_factor(self.coef_root, self.basis, self.coef_index, self.t.size, np.asarray(slices))
+        return data_factor(self.coef_root, self.basis, self.coef_index, self.t.size, np.asarray(slices),
+                           project=project)

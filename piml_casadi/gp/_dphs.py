@@ -20,15 +20,32 @@ at all nodes are jointly Gaussian with the gradient-gradient kernel ``d_x d_x'^T
 ``(J - R) d_x k d_x'^T (J - R)^T`` in discrete form. Why this form: it needs only second derivatives of
 ``k`` (the local form needs fourth), it uses the same operator as the forecasting solver, and ``c``
 enters ``M`` linearly, so it is one more kernel hyperparameter learned by the marginal likelihood.
-``Sigma`` is the field GP's joint posterior covariance of the derived values (dense: they all come from
-one posterior, see ``GPdPHSConfig.data_covariance``) plus a learned noise per equation.
+``Sigma`` is the field GP's posterior covariance of the derived values (its marginal variances, or with
+``GPdPHSConfig.data_covariance="joint"`` their dense joint covariance) plus a learned noise per equation.
+
+With the joint covariance the rows are projected onto the subspace the data live in: per slice, the
+``q_t``, ``p_t`` and kinematic rows are replaced by their coordinates ``Q_i^T`` in an orthonormal basis
+``Q_i`` of the node values the modal data can take (:func:`~piml_casadi.gp._data.row_bases`; two sine
+modes give six coordinates per slice instead of 56 node values), so the data are the modal
+coefficients with their joint covariance and the model is ``Q^T M g + noise``; the gauge row is kept.
+Why: the modal data lie exactly in the kept modes and their covariance says so, while ``D e_q`` of a
+nonlinear ``e_q`` has components outside them; on the node values only the white noise per group could
+take those, and that contradiction decided the evidence (length scales on their bounds, ``c`` near
+1e-4 on the simulated string). In the coordinates those components are simply not observed, which is
+what the data say: with structural damping the fit on the simulated string (seeds 0-2, 30 x 20) gives
+``c`` = 0.024 / 0.020 / 0.023 (true 0.0224), and on seeds 0 and 1 a gradient posterior about 2.4 times
+wider than the independent one. Chosen over a correlated discrepancy on the node rows (not tried) as
+the smaller change that removes the contradiction itself; it is not the default (see
+``GPdPHSConfig.data_covariance``). With ``"independent"`` (or a nodal basis, which spans its rows) the
+projection is the identity.
 
 Hyperparameters (``sigma_f2``, the two length scales, the noise levels, ``T``, the body force and
 ``c = exp(log c) >= 0``, which keeps the model passive by construction) minimise the negative log
 marginal likelihood with L-BFGS (scipy) with the analytic gradient of the evidence, jitter on the
 diagonal.
 
-Posterior: ``alpha = C^-1 y``, ``beta = M^T alpha``; the mean density is the closed-form expansion
+Posterior (with ``M`` the design's rows, projected or not: the mean, variances, samples and model
+files all use the same design): ``alpha = C^-1 y``, ``beta = M^T alpha``; the mean density is the closed-form expansion
 ``mu_h(x) = sum_i k(x, x_i) (x - x_i)^T Lambda^-1 beta_i`` (:class:`SEGradientExpansion`), its
 variance ``sigma_f2 - k_hy C^-1 k_hy^T`` with ``k_hy = M d_x' k(x, X)``. Pathwise samples
 ``h0 + k_hy C^-1 (y - eps - M grad h0(X))`` with ``h0`` a random-Fourier-feature prior draw and
@@ -116,11 +133,14 @@ class GPdPHSConfig:
         correlated (neighbouring nodes and slices read the same few observations through a smooth
         kernel, and the modal data of a slice are a handful of coefficients), so treating them as
         independent counts the same information hundreds of times and makes the posterior over ``h``
-        far too narrow. The default is ``"independent"`` because with ``"joint"`` the evidence is
-        maximised at length scales on their bounds and a near-zero damping on the simulated string and
-        the shared recordings: the modal ``p_t`` data lie exactly in the kept sine modes with a
-        covariance that says so, while the discrete operator applied to a nonlinear ``e_q`` predicts
-        components outside them, which only the white noise per equation can take up.
+        far too narrow. With ``"joint"`` the rows are observed in the coordinates of the data's modal
+        subspace (see the module docstring). The default is ``"independent"`` because ``"joint"``, so
+        projected, still forecasts worse: NMSE 0.0179 / 0.0099 / 0.0271 against 0.0165 / 0.0067 / 0.0162 on
+        rightdown, leftdown and the simulated string (``benchmarks/forecast_accuracy.py``), and on small
+        designs (10 slices x 12 nodes) the evidence switches the GP off (``sigma_f2`` and ``l_q`` on their
+        bounds; the nonlinear part of the momentum rows is no larger than the learned noise that takes up
+        the field GP's bias in the accelerations), which leaves a confident linear string that misses
+        the true gradient.
     field_gp : FieldGPConfig
         Options of the field GP that supplies the derivative data.
     """
@@ -185,12 +205,13 @@ class _Design:
         Indices of the time slices of :class:`DerivativeData` whose data it holds.
     M0, M1 : scipy.sparse.csr_matrix (rows, 2 n)
         Operator ``M(c) = M0 + c M1``: ``M0`` the lossless balance equations, the kinematic rows and the
-        gauge row, ``M1`` the damping operator ``S`` in the momentum rows.
+        gauge row, ``M1`` the damping operator ``S`` in the momentum rows; with ``data_covariance="joint"``
+        each slice's rows of each equation in the coordinates of the data's row bases (see the module).
     X : ndarray (n, 2)
         Gradient points ``(p, q)``: every node of every slice, slice by slice, then the gauge point ``(0, 0)``.
     y : ndarray (rows,)
         Data, grouped: ``q_t`` and then ``p_t`` at the interior nodes of every slice, ``p`` at every node
-        of every slice, then the gauge value 0.
+        of every slice (or their coordinates, with ``"joint"``), then the gauge value 0.
     var : ndarray (rows,)
         Diagonal part of the data covariance: the field GP's marginal posterior variance of each datum
         with ``data_covariance="independent"``, zero with ``"joint"`` (and for the gauge).
@@ -201,6 +222,9 @@ class _Design:
         ``factor factor^T``, formed once (every evidence evaluation adds it).
     groups : ndarray of int (rows,)
         Equation group of each row (0: ``q_t``, 1: ``p_t``, 2: kinematic, 3: gauge), each with its noise.
+    force_dir : ndarray (rows,)
+        Rows the body force enters: ``y + g force_dir`` is what ``M g`` explains (1 on the nodal ``p_t``
+        rows, ``Q_pt^T 1`` on their coordinates, 0 elsewhere).
     mp, mq : ndarray (2 n,)
         Gradients of the prior mean's two terms at ``X``, interleaved like ``g``: ``(p, 0)`` and ``(0, q)``,
         so that the prior-mean gradient is ``mp + T mq``.
@@ -222,6 +246,7 @@ class _Design:
     factor: np.ndarray
     sigma_data: np.ndarray
     groups: np.ndarray
+    force_dir: np.ndarray
     mp: np.ndarray
     mq: np.ndarray
     prior: bool
@@ -291,12 +316,12 @@ def _grad_cross(x: np.ndarray, X: np.ndarray, sf2: float, lengthscales: np.ndarr
     return B.reshape(2 * x.shape[0], 2 * X.shape[0])
 
 
-def _group_order(s: int, ni: int, n: int) -> np.ndarray:
-    """Row permutation from per-slice blocks ``[q_t; p_t; v]`` to grouped ``[all q_t; all p_t; all v]``."""
-    per = 2 * ni + n
-    base = np.arange(s)[:, None] * per
-    return np.concatenate([(base + np.arange(ni)).ravel(), (base + ni + np.arange(ni)).ravel(),
-                           (base + 2 * ni + np.arange(n)).ravel()])
+def _group_order(s: int, sizes: tuple[int, int, int]) -> np.ndarray:
+    """Row permutation from per-slice blocks ``[q_t; p_t; v]`` (``sizes`` rows each) to grouped
+    ``[all q_t; all p_t; all v]``."""
+    base = np.arange(s)[:, None] * sum(sizes)
+    starts = np.cumsum((0,) + tuple(sizes[:2]))
+    return np.concatenate([(base + a + np.arange(k)).ravel() for a, k in zip(starts, sizes)])
 
 
 def _operators(n_nodes: int, dz: float, damping: str) -> tuple[np.ndarray, np.ndarray]:
@@ -460,7 +485,9 @@ class GPdPHS:
         effort of the momentum). The last pins the p-dependence of ``h``, which the balance equations
         alone leave free up to ``h + a p``, and carries the fixed-end condition ``e_p = 0`` at the ends.
         ``g`` is a constant body force (gravity, entering through the input port), which makes the
-        static sag of a hanging obstacle part of the model rather than an error.
+        static sag of a hanging obstacle part of the model rather than an error. With
+        ``data_covariance="joint"`` each slice's rows of each equation are their coordinates ``Q_i^T`` in
+        the data's row bases (:attr:`DerivativeData.row_bases`), the data likewise.
 
         ``gauge_var`` left out is set from these slices' data; the posterior design is given the one of
         the optimisation design, so that the posterior is the model whose evidence was optimised.
@@ -476,8 +503,17 @@ class GPdPHS:
         zero = sparse.csr_matrix((ni, 2 * n))
         blk0 = sparse.vstack([D @ ep, D @ eq, ep])  # per slice: [q_t; p_t; v] rows
         blk1 = sparse.vstack([zero, S @ ep, sparse.csr_matrix((n, 2 * n))])
+        joint = self.config.data_covariance == "joint"
+        # The joint design observes each slice's rows in the subspace its data live in (see GPdPHSConfig):
+        # the coordinates Q_i^T of the q_t, p_t and v rows, with Q_i the data's orthonormal row bases.
+        Qs = d.row_bases if joint else (np.eye(ni), np.eye(ni), np.eye(n))
+        proj = sparse.block_diag([Q.T for Q in Qs], format="csr")
+        sizes = tuple(Q.shape[1] for Q in Qs)
+        blk0, blk1 = proj @ blk0, proj @ blk1
+        blk0.eliminate_zeros()
+        blk1.eliminate_zeros()
         eye = sparse.identity(s, format="csr")
-        perm = _group_order(s, ni, n)
+        perm = _group_order(s, sizes)
         M0 = sparse.kron(eye, blk0, format="csr")[perm]
         M1 = sparse.kron(eye, blk1, format="csr")[perm]
         # Gauge row: zero stress at zero strain and velocity, e_q(0, 0) = 0. h + a q is invisible to the
@@ -489,25 +525,30 @@ class GPdPHS:
                             sparse.csr_matrix((1, n_g + 2))], format="csr")
         X = np.stack([d.p[slices].ravel(), d.q[slices].ravel()], axis=1)
         X = np.vstack([X, np.zeros((1, 2))])
-        y = np.concatenate([d.q_t[slices, 1:-1].ravel(), d.p_t[slices, 1:-1].ravel(), d.p[slices].ravel(), [0.0]])
-        if self.config.data_covariance == "joint":
-            factor = d.data_factor(slices)
+        y = np.concatenate([d.q_t[slices, 1:-1] @ Qs[0], d.p_t[slices, 1:-1] @ Qs[1], d.p[slices] @ Qs[2]],
+                           axis=1)  # per slice: the coordinates of [q_t; p_t; v]
+        y = np.append(y.ravel()[perm], 0.0)
+        groups = np.repeat([0, 1, 2, 3], [s * sizes[0], s * sizes[1], s * sizes[2], 1])
+        # The body force's direction in the rows: -g on every p_t node, so Q_pt^T 1 in coordinates.
+        force_dir = np.zeros(y.size)
+        force_dir[groups == 1] = np.tile(Qs[1].sum(axis=0), s)
+        if joint:
+            factor = d.data_factor(slices, project=True)
             var = np.zeros(y.size)
         else:
             factor = np.zeros((y.size, 0))
             var = np.concatenate([d.var_q_t[slices, 1:-1].ravel(), d.var_p_t[slices, 1:-1].ravel(),
                                   d.var_p[slices].ravel(), [0.0]])
-        groups = np.repeat([0, 1, 2, 3], [s * ni, s * ni, s * n, 1])
         # Prior-mean gradients at the data points, interleaved like g: (p, 0) and (0, q), so that the
         # mean gradient is mp + T mq.
         mp = np.stack([X[:, 0], np.zeros(len(X))], axis=1).ravel()
         mq = np.stack([np.zeros(len(X)), X[:, 1]], axis=1).ravel()
         if gauge_var is None:
             # The gauge is a convention, held tightly: its noise is a millionth of the stress scale squared.
-            gauge_var = 1e-6 * float(np.var(d.q)) * float(np.var(y[groups == 1]) + 1e-30)
+            gauge_var = 1e-6 * float(np.var(d.q)) * float(np.var(d.p_t[slices, 1:-1]) + 1e-30)
         return _Design(damping=damping, slices=slices, M0=M0, M1=M1, X=X, y=y, var=var, factor=factor,
-                       sigma_data=factor @ factor.T, groups=groups, mp=mp, mq=mq, prior=prior,
-                       gauge_var=gauge_var, jitter=jitter)
+                       sigma_data=factor @ factor.T, groups=groups, force_dir=force_dir, mp=mp, mq=mq,
+                       prior=prior, gauge_var=gauge_var, jitter=jitter)
 
     def _initial(self, des: _Design) -> np.ndarray:
         # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
@@ -517,10 +558,10 @@ class GPdPHS:
         sp, sq = X.std(axis=0) + 1e-12
         lp, lq = 3 * sp, 3 * sq
         noise = [math.log(1e-3 * np.var(y[groups == g]) + 1e-30) for g in range(3)]
-        # Tension to start: least squares of the momentum balance p_t = T D q + const (zero damping).
-        Dq = np.asarray(des.M0 @ des.mq)[groups == 1]
-        pt = y[groups == 1] - y[groups == 1].mean()
-        t0 = float(pt @ (Dq - Dq.mean()) / max(float((Dq - Dq.mean()) @ (Dq - Dq.mean())), 1e-30))
+        # Tension to start: least squares of the momentum balance p_t = T D q - g (zero damping).
+        rows = groups == 1
+        A = np.stack([np.asarray(des.M0 @ des.mq)[rows], des.force_dir[rows]], axis=1)
+        t0 = float(np.linalg.lstsq(A, y[rows], rcond=None)[0][0]) if np.any(A[:, 0]) else 0.0
         log_t = math.log(t0) if t0 > 0 else 0.0
         return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0, log_t])
 
@@ -546,7 +587,7 @@ class GPdPHS:
         C = 0.5 * (C + C.T) + des.sigma_data
         C[np.diag_indices_from(C)] += des.var + np.append(noise, des.gauge_var)[groups] + des.jitter
         m_grad = des.mp + tension * des.mq if des.prior else np.zeros(2 * n)
-        resid = des.y - np.where(groups == 1, -g, 0.0) - M @ m_grad
+        resid = des.y + g * des.force_dir - M @ m_grad
         try:
             L = np.linalg.cholesky(C)
         except np.linalg.LinAlgError:
@@ -577,7 +618,7 @@ class GPdPHS:
         diagW = np.diag(W)
         for gi in range(3):  # group 3 (the gauge) has a fixed noise level
             grad[4 + gi] = 0.5 * noise[gi] * diagW[groups == gi].sum()
-        grad[7] = alpha[groups == 1].sum()
+        grad[7] = alpha @ des.force_dir
         if des.prior:  # the mean enters the residual: d nll = alpha^T d resid
             grad[3] -= c * alpha @ (des.M1 @ m_grad)
             grad[8] = -tension * alpha @ (M @ des.mq)

@@ -23,19 +23,22 @@ from threadpoolctl import threadpool_limits
 from .._errors import ConfigError, ModelFileError
 from .._io import atomic_write_with
 from ..pde import DAMPING_STRUCTURES
-from ._data import covariance_root, data_factor
+from ._data import covariance_root, data_factor, row_bases
 from ._dphs import GPdPHS, GPdPHSConfig, _grad_gram
 from ._expansion import SEGradientExpansion
 
 __all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
 
 MODEL_SCHEMA = "piml-casadi/gp-dphs"
-MODEL_VERSION = 4
+MODEL_VERSION = 5
 
 # The arrays of a model file besides `meta`, with the dtype kinds they may have (float, integer).
 # `coef_cov`, `basis` and `coef_index` rebuild the dense data covariance (see DerivativeData): the joint
 # covariance of a few hundred modal coefficients and the map to the data rows, a fraction of the size of
-# the factor of the data rows itself. Empty (no columns) with `data_covariance="independent"`.
+# the factor of the data rows itself. The basis also fixes the rows of the joint design (each slice's rows
+# in the coordinates of the data's row bases, see `row_bases`). Empty (no columns) with
+# `data_covariance="independent"`. Version 5: the joint design's rows are those coordinates (version 4
+# held the node values).
 _ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f",
                 "coef_cov": "f", "basis": "f", "coef_index": "iu"}
 _HEADER_FIELDS = ("damping", "c", "force", "length", "z0", "prior_tension", "sigma_f2", "lengthscales",
@@ -60,15 +63,22 @@ def _triplets(A: sparse.spmatrix) -> np.ndarray:
     return np.stack([coo.row.astype(float), coo.col.astype(float), coo.data])
 
 
-def _design_sizes(n_slices: int, n_nodes: int) -> tuple[int, int, int]:
+def _design_sizes(n_slices: int, n_nodes: int, sizes: tuple[int, int, int] | None = None) -> tuple[int, int, int]:
     """Rows of ``M`` (the data), gradient points (the centres) and the most nonzeros of ``M`` for a design.
 
-    Per slice (see :meth:`GPdPHS._design`, which builds them): ``n_nodes - 2`` rows ``q_t = D e_p``
-    (2 nonzeros each), as many rows ``p_t = D e_q + c S e_p`` (at most 5) and ``n_nodes`` kinematic rows
-    (1); then one gauge row (1) and one gauge point.
+    Per slice (see :meth:`GPdPHS._design`, which builds them), with the node values as rows: ``n_nodes - 2``
+    rows ``q_t = D e_p`` (2 nonzeros each), as many rows ``p_t = D e_q + c S e_p`` (at most 5) and
+    ``n_nodes`` kinematic rows (1); then one gauge row (1) and one gauge point. ``sizes`` are the rows per
+    slice of ``q_t``, ``p_t`` and ``v`` of a joint design (the widths of its row bases); when they are not
+    the node counts, the rows are coordinates, each reading every node of its slice (``n_nodes`` nonzeros
+    for ``q_t`` and ``v``, ``2 n_nodes`` for ``p_t``).
     """
     ni = n_nodes - 2
-    return n_slices * (2 * ni + n_nodes) + 1, n_slices * n_nodes + 1, n_slices * (7 * ni + n_nodes) + 1
+    points = n_slices * n_nodes + 1
+    if sizes is None or tuple(sizes) == (ni, ni, n_nodes):
+        return n_slices * (2 * ni + n_nodes) + 1, points, n_slices * (7 * ni + n_nodes) + 1
+    kq, kp, kv = sizes
+    return n_slices * (kq + kp + kv) + 1, points, n_slices * n_nodes * (kq + 2 * kp + kv) + 1
 
 
 def _load_bytes(rows: int, points: int, n_coef: int) -> int:
@@ -285,14 +295,24 @@ def _read_arrays(zf: zipfile.ZipFile, members: dict, model: GPdPHS, path: Path) 
     if need > _MAX_LOAD_BYTES:
         raise _invalid(path, f"its design ({design}) would need {need / 2**30:.3g} GiB to load, more than the "
                              f"{_MAX_LOAD_BYTES / 2**30:g} GiB a model file may ask for")
-    expected = {"centres": (points, 2), "weights": (points, 2), "M": (3, max_nnz), "M_shape": (2,),
-                "y": (rows,), "noise_diag": (rows,), "coef_index": (3,)}
-    # The basis fixes the size of the coefficient covariance: its header is read first.
+    # The basis fixes the size of the coefficient covariance and the rows of a joint design: it is read
+    # first (at most 3 n^2 floats).
     b_shape, b_dtype = _member_header(zf, members["basis"], path)
     if len(b_shape) != 3 or b_shape[:2] != (3, n) or not b_shape[2] <= n or b_dtype.kind != "f":
         raise _invalid(path, f"`basis` has shape {b_shape} and dtype {b_dtype}, but its design ({design}) implies "
                              f"(3, {n}, at most {n}) floats")
     n_b = b_shape[2]
+    joint = model.config.data_covariance == "joint"
+    if joint != (n_b > 0):
+        raise _invalid(path, f"`basis` has {n_b} columns, but `config.data_covariance` "
+                             f"{model.config.data_covariance!r} implies {'some' if joint else 'none'}")
+    basis = _member_data(zf, members["basis"], path).astype(float)
+    if not np.all(np.isfinite(basis)):
+        raise _invalid(path, "`basis` holds NaN or infinite values")
+    if joint:
+        rows, points, max_nnz = _design_sizes(s, n, tuple(Q.shape[1] for Q in row_bases(basis)))
+    expected = {"centres": (points, 2), "weights": (points, 2), "M": (3, max_nnz), "M_shape": (2,),
+                "y": (rows,), "noise_diag": (rows,), "coef_index": (3,)}
     c_shape, c_dtype = _member_header(zf, members["coef_cov"], path)
     n_o = c_shape[0] // (s * n_b) if len(c_shape) == 2 and n_b > 0 else 0
     if (len(c_shape) != 2 or c_shape[0] != c_shape[1] or c_shape[0] != n_o * s * n_b or not n_o <= 3
@@ -307,8 +327,9 @@ def _read_arrays(zf: zipfile.ZipFile, members: dict, model: GPdPHS, path: Path) 
             size = f"(3, at most {max_nnz})" if name == "M" else str(want)
             raise _invalid(path, f"`{name}` has shape {shape} and dtype {dtype}, but its design ({design}) "
                                  f"implies {size} {kind}")
-    arrays = {name: _member_data(zf, members[name], path) for name in (*expected, "basis", "coef_cov")}
-    for name in ("centres", "weights", "M", "y", "noise_diag", "basis", "coef_cov"):
+    arrays = {name: _member_data(zf, members[name], path) for name in (*expected, "coef_cov")}
+    arrays["basis"] = basis
+    for name in ("centres", "weights", "M", "y", "noise_diag", "coef_cov"):
         arrays[name] = arrays[name].astype(float)
         if not np.all(np.isfinite(arrays[name])):
             raise _invalid(path, f"`{name}` holds NaN or infinite values")
@@ -378,7 +399,7 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
     with threadpool_limits(1):
         if model._basis.shape[2]:
             model._data_factor = data_factor(covariance_root(model._coef_cov), model._basis, model._coef_index, s,
-                                             np.arange(s))
+                                             np.arange(s), project=True)
         else:
             model._data_factor = np.zeros((model._y.size, 0))
         K = _grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
