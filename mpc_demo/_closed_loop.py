@@ -6,8 +6,9 @@ multipliers calibrated (split conformal) on forecasts whose targets lie in the r
 kappa for the whole horizon (:func:`calibrate_band`, reported) and, with ``online``, one per lead time
 that then adapts in flight (:func:`online_band`): before each control step the robot scores the forecasts
 made up to ``horizon`` steps earlier against the motion one step ago (:func:`recent_motion`, from the
-frames it has seen), each lead's rule updates its kappa, and the new forecast is flown with the updated
-kappas. A step whose band is infinite flies the fallback (the band is never lowered to regain
+frames it has seen), the rule updates, and the new forecast is flown with the updated kappas. Offline and
+online, a score allows for the target's own error (it is an estimate of the motion): ``|target - mean| /
+sqrt(std^2 + target variance)``. A step whose band is infinite flies the fallback (the band is never lowered to regain
 feasibility) and counts as failed. The bounds on the obstacle's speed (per node) and
 slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each
 control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its
@@ -329,7 +330,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         )
     z_nodes = planner.z_nodes
     pre = obs.select_frames(0, n_start)
-    pre_clean = denoised(pre)  # the motion without the camera's noise: speed bounds and kappa's targets
+    pre_clean, pre_var = denoised(pre, return_var=True)  # the motion without the camera's noise: speed bounds, targets
     speeds, slope = observed_motion_bounds(pre_clean, z_nodes)
     planner.set_obstacle_speed(cfg.speed_factor * speeds, slope=cfg.speed_factor * slope)
 
@@ -347,7 +348,8 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
         if "gp-dphs" in names:
             cal = calibration_forecasts(gp, pre, first_origin=n_fit, last_target=n_start, horizon=pc.horizon,
-                                        dt=pc.dt, stride=cfg.calibration_stride, targets=pre_clean)
+                                        dt=pc.dt, stride=cfg.calibration_stride, targets=pre_clean,
+                                        target_var=pre_var)
             kappa_gp, n_cal = float(calibrate_band(*cal, delta=cfg.delta).kappa), cal[0].shape[0]
             if cfg.online:
                 online = online_band(*cal, delta=cfg.delta, gamma=cfg.online_gamma, rule=cfg.online_rule,
@@ -397,7 +399,9 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
             if rules is not None:
                 if k > 0:  # the motion one step ago, from the frames seen: scores the earlier forecasts
                     seen = obs.select_frames(0, int(np.searchsorted(obs.t, t_now + 1e-9, side="right")))
-                    rules.observe(k - 1, recent_motion(seen, t_now - pc.dt, z_nodes, field_gp=gp.model_.field_gp_))
+                    motion, motion_var = recent_motion(seen, t_now - pc.dt, z_nodes, field_gp=gp.model_.field_gp_,
+                                                       return_var=True)
+                    rules.observe(k - 1, motion, motion_var)
                 band = rules.kappa
                 if finite:
                     rules.record(k, mean.T, std.T)

@@ -18,27 +18,34 @@ from .gp import FieldGP
 __all__ = ["denoised", "observed_motion_bounds", "recent_motion"]
 
 
-def denoised(field: DeflectionField) -> DeflectionField:
+def denoised(field: DeflectionField, *, return_var: bool = False
+             ) -> DeflectionField | tuple[DeflectionField, np.ndarray]:
     """The field GP's posterior mean of a field at its own frames and positions: the motion without noise.
 
     A recording's tracked points carry about 3 mm of noise shared by each frame (the field GP's frame
     noise; camera or tracker, not the spring), which no forecast can or should predict. Columns that are
-    identically zero (fixed ends) are held at zero and not fitted.
+    identically zero (fixed ends) are held at zero and not fitted. With ``return_var`` also the posterior
+    variance of the motion (frames, points) [m^2]: what is left of the estimate's own error, which a
+    score against it must allow for (zero at the fixed ends).
     """
-    s = FieldGP().fit(field.without_pinned()).predict_grid(field.t, field.z)
+    s, var = FieldGP().fit(field.without_pinned()).predict_grid(field.t, field.z, return_var=True)
     s[:, field.pinned] = 0.0
-    return field.replace(s=s, mask=np.ones_like(field.mask))
+    var[:, field.pinned] = 0.0
+    out = field.replace(s=s, mask=np.ones_like(field.mask))
+    return (out, var) if return_var else out
 
 
 def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp: FieldGP,
-                  window: int = 20) -> np.ndarray:
+                  window: int = 20, return_var: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """The motion at time ``t`` and positions ``z`` from the last ``window`` frames of ``history``.
 
     The posterior mean of a field GP with the hyperparameters of ``field_gp`` (fitted once, on earlier
     frames of the same obstacle), conditioned on the recent frames only: no optimisation, about a
     millisecond, and nothing after the last frame is read. Take ``t`` a little before the last frame
     (a control step, say): at the last frame itself the estimate is one-sided and noisier. Fixed ends
-    (columns identically zero) give 0; positions outside the observed span give NaN.
+    (columns identically zero) give 0; positions outside the observed span give NaN. With
+    ``return_var`` also the estimate's posterior variance at ``z`` [m^2] (0 at the fixed ends), which a
+    score of a forecast against it must allow for.
 
     Raises
     ------
@@ -56,12 +63,13 @@ def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp
     measured = recent.without_pinned()
     gp = FieldGP(field_gp.config).fit(measured, hyperparameters=hp)
     z = np.asarray(z, dtype=float)
-    out = gp.predict_grid([t], z)[0]
+    out, var = (a[0] for a in gp.predict_grid([t], z, return_var=True))
     seen = recent.z[measured.mask.any(axis=0)]
-    out[(z < seen[0] - 1e-12) | (z > seen[-1] + 1e-12)] = np.nan
-    pinned_z = recent.z[recent.pinned]
-    out[np.isin(np.round(z, 12), np.round(pinned_z, 12))] = 0.0
-    return out
+    outside = (z < seen[0] - 1e-12) | (z > seen[-1] + 1e-12)
+    out[outside], var[outside] = np.nan, np.nan
+    pinned = np.isin(np.round(z, 12), np.round(recent.z[recent.pinned], 12))
+    out[pinned], var[pinned] = 0.0, 0.0
+    return (out, var) if return_var else out
 
 
 def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:

@@ -145,3 +145,40 @@ def test_recent_motion_removes_the_noise_causally(pde):
     assert_allclose(recent_motion(future.select_frames(0, 75), t_q, pde.z, field_gp=gp), got, rtol=0, atol=0)
     with pytest.raises(DataError, match="outside the recent frames"):
         recent_motion(hist, float(t[76]), pde.z, field_gp=gp)
+
+
+def test_recent_motion_variance_and_calibration_target_variance(pde):
+    from piml_casadi.forecast import calibration_forecasts
+    from piml_casadi.motion import denoised
+
+    t, s = _trajectory(pde, 60)
+    rng = np.random.default_rng(6)
+    noisy = s + 0.002 * rng.standard_normal(s.shape)
+    noisy[:, [0, -1]] = 0.0
+    field = DeflectionField(t=t, z=pde.z, s=noisy)
+    gp = FieldGP().fit(field)
+    mean, var = recent_motion(field, float(t[55]), pde.z, field_gp=gp, return_var=True)
+    assert var.shape == mean.shape and var[0] == var[-1] == 0.0
+    # 20 frames of 2 mm noise: the posterior variance of the motion lies between 0 and one frame's noise.
+    assert np.all(var[1:-1] > 0) and np.all(var[1:-1] < 0.002**2)
+    clean, cvar = denoised(field, return_var=True)
+    assert cvar.shape == field.s.shape and np.all(cvar[:, [0, -1]] == 0.0)
+
+    class Flat:  # a forecaster of zero motion with a fixed std, for the scoring alone
+        def forecast(self, history, times):
+            from piml_casadi.forecast import Forecast
+
+            z = history.z
+            return Forecast(t=times, z=z, mean=np.zeros((times.size, z.size)), std=np.full((times.size, z.size), 1e-3))
+
+    kw = dict(first_origin=30, last_target=60, horizon=3, dt=1 / FPS, targets=clean)
+    _, _, s_plain = calibration_forecasts(Flat(), field, **kw)
+    _, _, s_comb = calibration_forecasts(Flat(), field, **kw, target_var=cvar)
+    assert np.all(s_plain == 1e-3) and np.all(s_comb >= s_plain)
+    # The horizon steps are frames here (dt = 1 / FPS): the added variance is the target's at that frame.
+    origins = np.arange(30, 57)
+    assert s_comb.shape[0] == origins.size
+    for k in range(1, 4):
+        assert_allclose(s_comb[:, k - 1] ** 2 - 1e-6, cvar[origins + k], rtol=1e-6, atol=1e-18)
+    with pytest.raises(DataError, match="target_var"):
+        calibration_forecasts(Flat(), field, **kw, target_var=cvar[:, :3])

@@ -398,3 +398,15 @@ def test_forecast_form_decides_a_miss_at_its_first_lead_outside() -> None:
         ForecastConformal(np.ones(3), horizon=2, alpha=0.1, gamma=0.1).observe(0, np.zeros(2))
     with pytest.raises(ConfigError, match="horizon"):
         ForecastConformal(np.ones(3), horizon=0, alpha=0.1, gamma=0.1)
+
+
+def test_truth_with_its_own_variance_is_scored_against_the_combined_std() -> None:
+    """An estimate of the motion as truth: the score is |truth - mu| / sqrt(sigma^2 + var), exactly."""
+    for make in (lambda: HorizonConformal(np.ones((5, 2)), alpha=0.2, gamma=0.01),
+                 lambda: ForecastConformal(np.ones(5), horizon=2, alpha=0.2, gamma=0.01)):
+        rules = make()
+        rules.record(0, np.zeros((2, 3)), np.ones((2, 3)))
+        step = rules.observe(1, np.array([2.0, 0.0, 0.0]), np.array([3.0, 0.0, 0.0]))
+        assert step.scores[0] == pytest.approx(1.0)  # 2 / sqrt(1 + 3)
+        with pytest.raises(DataError, match="truth_var"):
+            rules.observe(2, np.zeros(3), np.array([-1.0, 0.0, 0.0]))

@@ -420,7 +420,7 @@ class _ForecastStream:
         self._last_record = t
         return t, mu, sd
 
-    def _check_observe(self, t_index: int, truth: Any) -> tuple[int, np.ndarray]:
+    def _check_observe(self, t_index: int, truth: Any, truth_var: Any = None) -> tuple[int, np.ndarray, np.ndarray]:
         t = check_int(t_index, "t_index")
         if self._n_points is None:
             raise DataError("No forecast has been recorded yet; call `record` before `observe`.")
@@ -429,10 +429,19 @@ class _ForecastStream:
             raise DataError(f"`truth` must have shape ({self._n_points},), one value per point; got {y.shape}.")
         if np.any(np.isinf(y)):
             raise DataError("`truth` has infinite values; mark a missing point with NaN.")
+        var = np.zeros_like(y) if truth_var is None else np.asarray(truth_var, dtype=float)
+        if var.shape != y.shape or np.any(np.isinf(var)) or np.any(var < 0):
+            raise DataError(f"`truth_var` must be >= 0 and finite (NaN where missing), shape ({self._n_points},); "
+                            f"got shape {var.shape}.")
         if self._last_observe is not None and t <= self._last_observe:
             raise DataError(f"`t_index` = {t} is not after the last observed step ({self._last_observe}).")
         self._last_observe = t
-        return t, y
+        return t, y, np.nan_to_num(var)
+
+    @staticmethod
+    def _score(y: np.ndarray, var: np.ndarray, mean: np.ndarray, std: np.ndarray) -> float:
+        """``max |y - mean| / sqrt(std^2 + var)`` over the points (NaN if none is valid)."""
+        return float(_max_scores(y[None, :], mean[None, :], np.sqrt(std**2 + var)[None, :], n_keep=1)[0])
 
 
 class HorizonConformal(_ForecastStream):
@@ -577,7 +586,7 @@ class HorizonConformal(_ForecastStream):
             "scores": np.full(h, np.nan), "misses": np.zeros(h, dtype=bool),
         }
 
-    def observe(self, t_index: int, truth: Any) -> HorizonStep:
+    def observe(self, t_index: int, truth: Any, truth_var: Any = None) -> HorizonStep:
         """Score the forecasts made at ``t_index - tau`` (``tau = 1..H``) against the truth at ``t_index``.
 
         Each lead ``tau`` that has such a forecast and a valid point gets the score
@@ -590,6 +599,10 @@ class HorizonConformal(_ForecastStream):
             The step; strictly after the previous observed step.
         truth : array_like, shape (N,)
             The observation at the ``N`` points; NaN marks a missing point.
+        truth_var : array_like, shape (N,), optional
+            The variance of ``truth``'s own error, when it is an estimate of the motion (such as
+            :func:`piml_casadi.motion.recent_motion`): the score is then ``|truth - mu| / sqrt(sigma^2 +
+            truth_var)``, the normalised difference of two uncertain values. Default 0.
 
         Returns
         -------
@@ -601,7 +614,7 @@ class HorizonConformal(_ForecastStream):
         DataError
             Before any :meth:`record`, on a wrong shape or an infinite value, or a step out of order.
         """
-        t, y = self._check_observe(t_index, truth)
+        t, y, var = self._check_observe(t_index, truth, truth_var)
         h = self.n_horizon
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
@@ -610,7 +623,7 @@ class HorizonConformal(_ForecastStream):
             if rec is None:
                 continue
             i = tau - 1
-            score = float(_max_scores(y[None, :], rec["mean"][i:i + 1], rec["std"][i:i + 1], n_keep=1)[0])
+            score = self._score(y, var, rec["mean"][i], rec["std"][i])
             if math.isnan(score):
                 continue
             rule = self.rules[i]
@@ -822,13 +835,14 @@ class ForecastConformal(_ForecastStream):
         self._pending[t] = {"mean": _ro(mu), "std": _ro(sd), "threshold": self.rule.threshold,
                             "scores": np.full(h, np.nan)}
 
-    def observe(self, t_index: int, truth: Any) -> HorizonStep:
-        """Score the pending forecasts at step ``t_index`` against ``truth`` (N,), NaN where missing.
+    def observe(self, t_index: int, truth: Any, truth_var: Any = None) -> HorizonStep:
+        """Score the pending forecasts at step ``t_index`` against ``truth`` (N,), NaN where missing, with
+        ``truth_var`` its own error variance (see :meth:`HorizonConformal.observe`).
 
         Returns the per-lead scores and misses of this step (lead ``tau``: the forecast made ``tau`` steps
         earlier) and the forecasts decided at it.
         """
-        t, y = self._check_observe(t_index, truth)
+        t, y, var = self._check_observe(t_index, truth, truth_var)
         h = self.n_horizon
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
@@ -839,7 +853,7 @@ class ForecastConformal(_ForecastStream):
                 continue
             rec = self._pending[s]
             i = tau - 1
-            score = float(_max_scores(y[None, :], rec["mean"][i:i + 1], rec["std"][i:i + 1], n_keep=1)[0])
+            score = self._score(y, var, rec["mean"][i], rec["std"][i])
             if not math.isnan(score):
                 scores[i] = rec["scores"][i] = score
                 misses[i] = score > rec["threshold"]

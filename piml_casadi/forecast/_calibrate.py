@@ -22,6 +22,7 @@ def calibration_forecasts(
     dt: float,
     stride: int = 1,
     targets: DeflectionField | None = None,
+    target_var: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A forecaster's forecasts on frames observed before the robot starts, with their targets.
 
@@ -32,10 +33,17 @@ def calibration_forecasts(
     interpolated to those times and resampled to the forecast's positions. Forecasts that are not finite
     (a diverged model) are left out.
 
+    ``target_var`` (frames, points of ``targets``) is the targets' own error variance (the field GP's
+    posterior variance of denoised targets, :func:`piml_casadi.motion.denoised` with ``return_var``): a
+    target is an estimate of the motion, and over the first leads, where the forecast's std is a fraction
+    of a millimetre, its error would otherwise dominate the scores. It is interpolated like the targets
+    and combined into the returned std.
+
     Returns
     -------
     observed, mean, std : ndarray, each (K, horizon, n_positions)
-        Targets (NaN where not observed), forecast means and stds of the ``K`` finite forecasts.
+        Targets (NaN where not observed), forecast means, and the std of target minus forecast:
+        ``sqrt(forecast std^2 + target variance)`` (the forecast's std without ``target_var``).
 
     Raises
     ------
@@ -61,6 +69,11 @@ def calibration_forecasts(
     tgt = observed if targets is None else targets
     if tgt.n_frames != observed.n_frames or not np.allclose(tgt.t, observed.t):
         raise DataError("`targets` must have the frames (times) of `observed`.")
+    if target_var is not None:
+        target_var = np.asarray(target_var, dtype=float)
+        if target_var.shape != tgt.s.shape or not np.all(np.isfinite(target_var)) or np.any(target_var < 0):
+            raise DataError(f"`target_var` must be finite, >= 0 and of the targets' shape {tgt.s.shape}; got "
+                            f"shape {target_var.shape}.")
     filled = np.nan_to_num(tgt.s)
     O, M, S = [], [], []
     for i in origins:
@@ -75,7 +88,12 @@ def calibration_forecasts(
         obs[~tgt.mask.all(axis=1)] = np.nan
         O.append(np.stack([np.interp(times, tgt.t, obs[:, j]) for j in range(obs.shape[1])], axis=1))
         M.append(fc.mean)
-        S.append(fc.std)
+        if target_var is None:
+            S.append(fc.std)
+        else:
+            v = at_positions(tgt.z, target_var, fc.z)
+            v = np.stack([np.interp(times, tgt.t, v[:, j]) for j in range(v.shape[1])], axis=1)
+            S.append(np.sqrt(fc.std**2 + np.maximum(v, 0.0)))
     if len(O) < 2:
         raise DataError(f"Only {len(O)} of {len(origins)} calibration forecasts are finite; the model diverges.")
     return np.array(O), np.array(M), np.array(S)
@@ -92,6 +110,7 @@ def calibrate_kappa(
     delta: float = 0.05,
     stride: int = 1,
     targets: DeflectionField | None = None,
+    target_var: np.ndarray | None = None,
 ) -> tuple[float, int]:
     """Split-conformal ``kappa`` of a forecaster's bands on frames observed before the robot starts.
 
@@ -111,7 +130,8 @@ def calibrate_kappa(
     flight with a guarantee that needs no exchangeability.
     """
     O, M, S = calibration_forecasts(forecaster, observed, first_origin=first_origin, last_target=last_target,
-                                    horizon=horizon, dt=dt, stride=stride, targets=targets)
+                                    horizon=horizon, dt=dt, stride=stride, targets=targets,
+                                    target_var=target_var)
     band = calibrate_band(O, M, S, delta=delta)
     return float(band.kappa), len(O)
 
@@ -130,6 +150,7 @@ def calibrate_online(
     form: str = "forecast",
     stride: int = 1,
     targets: DeflectionField | None = None,
+    target_var: np.ndarray | None = None,
 ) -> ForecastConformal | HorizonConformal:
     """Band multipliers that adapt in flight, started from the split-conformal ones.
 
@@ -139,7 +160,8 @@ def calibrate_online(
     ``record`` the forecast.
     """
     O, M, S = calibration_forecasts(forecaster, observed, first_origin=first_origin, last_target=last_target,
-                                    horizon=horizon, dt=dt, stride=stride, targets=targets)
+                                    horizon=horizon, dt=dt, stride=stride, targets=targets,
+                                    target_var=target_var)
     return online_band(O, M, S, delta=delta, gamma=gamma, rule=rule, form=form)
 
 
