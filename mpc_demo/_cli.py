@@ -46,7 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
             "episodes against the true motion (simulated nonlinear string with fresh noise, or a replayed "
             "recording); collisions are checked against the truth at 1 ms. Prints a table, writes JSON "
             '{"episodes", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
-            '"solve_ms_median", "solve_ms_p95", "failed_solves"}}} and figures of the first episode.'
+            '"solve_ms_median", "solve_ms_p95", "failed_solves"}}} (gp-dphs also "band": {"delta", "forecasts", '
+            '"forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run", ...}) and figures of the '
+            'first episode.'
         ),
     )
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
