@@ -52,17 +52,20 @@ def _plot_band(ax, result: EpisodeResult) -> None:
     steps = np.arange(n)
     t = steps * result.dt
     kap = np.array([run.kappa_at(int(k), h) for k in steps])
-    for lead in sorted({1, (h + 1) // 2, h}):
-        ax.plot(t, kap[:, lead - 1], label=f"kappa, lead {lead}")
+    if np.all(kap == kap[:, :1]):  # one multiplier for the whole horizon
+        ax.plot(t, kap[:, 0], label="kappa flown (every lead)")
+    else:
+        for lead in sorted({1, (h + 1) // 2, h}):
+            ax.plot(t, kap[:, lead - 1], label=f"kappa flown, lead {lead}")
     ax.axhline(run.kappa, color="0.5", ls="--", lw=1, label=f"offline kappa {run.kappa:.2f}")
     missed = np.array(band["per_episode_misses"][0], dtype=bool)
     ax.plot(t[missed], np.zeros(missed.sum()), "x", color="tab:red", label="truth left the band")
     rolling = band["rolling_coverage_min"]
     ax.set(xlabel="time since start [s]", ylabel="band multiplier",
-           title=f"Band in flight: {band['forecast_miss_rate']:.0%} of {n} forecasts missed (delta "
-                 f"{result.delta:g}), longest run {band['longest_miss_run']}"
+           title=f"Band in flight: truth outside in {band['forecast_miss_rate']:.0%} of {n} forecasts\n"
+                 f"(delta {result.delta:g}), longest run {band['longest_miss_run']}"
                  + ("" if rolling is None else f", lowest 50-forecast coverage {rolling:.0%}"))
-    ax.title.set_fontsize(8)
+    ax.title.set_fontsize(9)
     ax.legend(fontsize=7)
 
 
@@ -96,7 +99,8 @@ def plot_episode(result: EpisodeResult, scenario: ScenarioConfig, path: str | os
             th = result.forecast_times(k, mean.shape[1])
             kap = ref.kappa_at(k, mean.shape[1])
             ax_t.fill_between(th - ep.t_start, mean[j] - kap * std[j], mean[j] + kap * std[j], color="tab:blue",
-                              alpha=0.3, label=f"GP-dPHS band (kappa {kap.min():.2f} to {kap.max():.2f})")
+                              alpha=0.3, label=f"GP-dPHS band (kappa {kap.min():.2f})" if kap.min() == kap.max()
+                              else f"GP-dPHS band (kappa {kap.min():.2f} to {kap.max():.2f})")
             ax_t.plot(th - ep.t_start, mean[j], color="tab:blue", lw=1)
     for name, run in result.runs.items():
         near = np.abs(run.states[:, 1]) < r + 0.02

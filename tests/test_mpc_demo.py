@@ -29,6 +29,7 @@ from mpc_demo import (
     simulated_episode,
 )
 from mpc_demo._cli import main
+from mpc_demo._plots import plot_episode
 from mpc_demo._planner import double_integrator_step
 from mpc_demo._scenario import _window_start
 from piml_casadi import ConfigError, DataError, DeflectionField
@@ -366,7 +367,7 @@ def test_gp_forecast_through_exported_function(sim_episode, gp_forecaster):
 
 
 # ----------------------------------------------------------------------------- closed loop
-def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
+def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode, tmp_path):
     sc = ScenarioConfig(start=(0.08, -0.12, 0.0), goal=(0.08, 0.12, 0.0))  # a 0.3 s trip: short test
     cfg = ClosedLoopConfig(planners=("gp-dphs", "gp-dphs-mean", "hold-last"), t_run=0.5,
                            planner=PlannerConfig(horizon=10, grid=12), forecast=TINY_GP)
@@ -402,6 +403,9 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode):
     assert gp.kappas.shape == (len(gp.plans), 10) and np.all(gp.kappas > 0)
     assert res.level is not None and 0 < res.level <= cfg.delta
     assert band["kappa_median"] == float(np.median(gp.kappas[: band["forecasts"]]))
+    # The episode figure draws the band as flown (a PNG, written whole).
+    png = plot_episode(res, sc, tmp_path / "episode.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The per-episode figures in details() are those of the flights.
     for name, run in res.runs.items():
         per = details([res])[name]["per_episode"]
