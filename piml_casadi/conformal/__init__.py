@@ -62,8 +62,8 @@ from ._monitor import (
     MonitorConfig as MonitorConfig,
     MonitorResult as MonitorResult,
 )
+from ._adaptive import AdaptiveConformal as AdaptiveConformal
 from ._online import (
-    AdaptiveConformal as AdaptiveConformal,
     ForecastConformal as ForecastConformal,
     ForecastOutcome as ForecastOutcome,
     HorizonConformal as HorizonConformal,
