@@ -153,7 +153,7 @@ def forecast_model(
     from ._gpdphs import GPdPHSForecastConfig, GPdPHSForecaster  # the one learner of the model error
 
     # The intensity is one number: 8 forecasts of 2 samples each give thousands of residuals, at a
-    # fifth of the cost of the planner forecaster's default (16 forecasts, 4 samples).
+    # third of the cost of the planner forecaster's default (16 forecasts, 4 samples).
     learner = GPdPHSForecaster(np.linspace(0.0, model.length_, cfg.grid), GPdPHSForecastConfig(
         model=model.config, samples=2, process_origins=8, state_window=cfg.state_window, mhe_modes=cfg.mhe_modes,
         backend="numpy", seed=cfg.seed, observation_noise=cfg.observation_noise, process_noise=False))
