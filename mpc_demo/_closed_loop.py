@@ -5,11 +5,14 @@ first ``fit_fraction`` (with its model error, :meth:`GPdPHSForecaster.learn_proc
 multipliers calibrated (split conformal) on forecasts whose targets lie in the rest of the window: one
 kappa for the whole horizon (:func:`calibrate_band`, reported) and, with ``online``, one per lead time
 that then adapts in flight (:func:`online_band`): before each control step the robot scores the forecasts
-made up to ``horizon`` steps earlier against the motion one step ago (:func:`recent_motion`, from the
-frames it has seen), the rule updates, and the new forecast is flown with the updated kappas. Offline and
-online, a score allows for the target's own error (it is an estimate of the motion): ``|target - mean| /
-sqrt(std^2 + target variance)``. A step whose band is infinite flies the fallback (the band is never lowered to regain
-feasibility) and counts as failed. The bounds on the obstacle's speed (per node) and
+made up to ``horizon`` steps earlier against the motion ``online_lag`` steps ago (:func:`recent_motion`,
+from the frames it has seen, so with frames on both sides of that time), the rule updates, and the new
+forecast is flown with the updated kappas. Offline, a score allows for the target's own error (a
+denoised frame inside the window): ``|target - mean| / sqrt(std^2 + target variance)``; online it does
+not (``online_target_var``): the recent estimate and the state the forecast started from are estimated
+from the same frames, their errors are not independent, and allowing for the estimate's variance hides
+the misses at the first leads, where the band is narrowest. A step whose band is infinite flies the
+fallback (the band is never lowered to regain feasibility) and counts as failed. The bounds on the obstacle's speed (per node) and
 slope that the planner's continuous-motion padding needs come from the window too, denoised. Then, each
 control step ``dt``, the frames observed so far go to the planner's forecaster, the MPC is solved and its
 first acceleration applied for ``dt`` (exact double integrator). The path is checked against the true motion at ``fine_dt`` afterwards.
@@ -83,6 +86,13 @@ class ClosedLoopConfig:
     online_form : {"forecast", "lead"}
         One multiplier for the whole horizon, adapted on missed forecasts, or one per lead time
         (:func:`piml_casadi.forecast.online_band`).
+    online_lag : int
+        Control steps between the time the online rule scores and now: the motion then is estimated from
+        the frames on both sides of it (``lag * dt`` after), more accurately than at the newest frame;
+        each forecast's outcome is known ``lag`` steps later (the rule's bound holds with the longer delay).
+    online_target_var : bool
+        Allow, in the online score, for the variance of the estimated motion (see the module notes for
+        why the default does not).
     speed_factor : float
         Safety factor on the largest obstacle speeds and slope seen in the (denoised) observation window.
     planner : PlannerConfig
@@ -101,6 +111,8 @@ class ClosedLoopConfig:
     online_gamma: float = 0.05
     online_rule: str = "quantile"
     online_form: str = "forecast"
+    online_lag: int = 3
+    online_target_var: bool = False
     speed_factor: float = 1.2
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
@@ -129,6 +141,10 @@ class ClosedLoopConfig:
             raise ConfigError(f"`online_rule` must be 'quantile' or 'aci'; got {self.online_rule!r}.")
         if self.online_form not in ("forecast", "lead"):
             raise ConfigError(f"`online_form` must be 'forecast' or 'lead'; got {self.online_form!r}.")
+        if isinstance(self.online_lag, bool) or not isinstance(self.online_lag, int) or self.online_lag < 1:
+            raise ConfigError(f"`online_lag` must be an integer >= 1; got {self.online_lag!r}.")
+        if not isinstance(self.online_target_var, bool):
+            raise ConfigError(f"`online_target_var` must be True or False; got {self.online_target_var!r}.")
         if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
             raise ConfigError(f"`calibration_stride` must be an integer >= 1; got {self.calibration_stride!r}.")
         if self.fine_dt > self.planner.dt:
@@ -397,11 +413,12 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
             finite = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
             band = np.full(pc.horizon, kappas[name])
             if rules is not None:
-                if k > 0:  # the motion one step ago, from the frames seen: scores the earlier forecasts
+                lag = cfg.online_lag
+                if k >= lag:  # the motion `lag` steps ago, from the frames seen: scores the earlier forecasts
                     seen = obs.select_frames(0, int(np.searchsorted(obs.t, t_now + 1e-9, side="right")))
-                    motion, motion_var = recent_motion(seen, t_now - pc.dt, z_nodes, field_gp=gp.model_.field_gp_,
-                                                       return_var=True)
-                    rules.observe(k - 1, motion, motion_var)
+                    motion, motion_var = recent_motion(seen, t_now - lag * pc.dt, z_nodes,
+                                                       field_gp=gp.model_.field_gp_, return_var=True)
+                    rules.observe(k - lag, motion, motion_var if cfg.online_target_var else None)
                 band = rules.kappa
                 if finite:
                     rules.record(k, mean.T, std.T)

@@ -502,6 +502,14 @@ def test_closed_loop_config_rejects_unknown_planner():
         ClosedLoopConfig(planners=("oracle", "magic"))
 
 
+@pytest.mark.parametrize("lag", [0, -1, 1.5, True])
+def test_closed_loop_config_rejects_bad_online_lag(lag):
+    with pytest.raises(ConfigError, match="online_lag"):
+        ClosedLoopConfig(online_lag=lag)
+    with pytest.raises(ConfigError, match="online_target_var"):
+        ClosedLoopConfig(online_target_var=1)
+
+
 def test_recording_episode_replays_shared_data(shared_data_dir):
     rec = recording_windows(shared_data_dir / "rightdown.mat")
     ep = recording_episode(rec, 0, t_obs=0.4, t_run=0.3, horizon_s=0.1)

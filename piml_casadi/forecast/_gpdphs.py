@@ -53,7 +53,11 @@ class GPdPHSForecastConfig:
     samples : int
         Pathwise sample Hamiltonians in the ensemble (the std).
     state_window : int
-        Most recent frames the moving-horizon state estimate fits.
+        Most recent frames the moving-horizon state estimate fits. Short on purpose: the estimate fits the
+        model's trajectory over the window, so the model's own error (in frequency, say) biases the state
+        at the window's end, and that bias is not in the estimate's covariance, which only shrinks as the
+        window grows. 12 frames (53 ms at 226 fps) is about where the first lead's error and std are of
+        one size on the simulated string and the replays; over 30 frames the std was a quarter of the error.
     mhe_modes : int
         Sine modes of deflection and of velocity the state estimate fits.
     max_step : float
@@ -80,7 +84,7 @@ class GPdPHSForecastConfig:
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
                                        max_iter=100, n_features=100)
     samples: int = 4
-    state_window: int = 30
+    state_window: int = 12
     mhe_modes: int = 6
     max_step: float = 0.01
     seed: int = 0
