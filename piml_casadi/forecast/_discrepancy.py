@@ -45,6 +45,10 @@ class ProcessNoise:
         Mean of ``r^2 / a`` before it (how much the residuals exceed the carried variance).
     calibrated_ratio : float
         Mean of ``r^2 / (a + q b)`` after it (about 1 when the growth law fits).
+    observation_var : float or None
+        Variance of a new observation about the forecast of the motion [m^2]: the maximum-likelihood
+        ``v`` of the same forecasts' residuals against the raw frames, ``N(0, a + q b + v)`` (None: not
+        learned). What a prediction band for the camera's points adds to the std.
     """
 
     intensity: float
@@ -52,14 +56,18 @@ class ProcessNoise:
     max_lead: float = 0.0
     variance_ratio: float = math.nan
     calibrated_ratio: float = math.nan
+    observation_var: float | None = None
 
     def __post_init__(self) -> None:
         check_nonnegative(self.intensity, "intensity")
+        if self.observation_var is not None:
+            check_nonnegative(self.observation_var, "observation_var")
 
     def to_dict(self) -> dict:
         """The fields as plain numbers (for JSON)."""
         return {"intensity": self.intensity, "n_origins": self.n_origins, "max_lead_s": self.max_lead,
-                "variance_ratio": self.variance_ratio, "calibrated_ratio": self.calibrated_ratio}
+                "variance_ratio": self.variance_ratio, "calibrated_ratio": self.calibrated_ratio,
+                "observation_var": self.observation_var}
 
 
 def fit_process_noise(residuals: np.ndarray, carried_var: np.ndarray, response: np.ndarray, *,

@@ -19,7 +19,7 @@ Chebyshev fit covers and diverged) comes from the numpy back end and says so: ``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -220,7 +220,9 @@ class GPdPHSForecaster:
         are compared with ``targets`` (default: ``field`` denoised by its field GP,
         :func:`piml_casadi.motion.denoised`: the band is for the motion, not the camera's noise) at lead
         times one frame apart up to ``max_lead``, and the intensity ``q`` of a white force is the
-        maximum-likelihood one (:func:`fit_process_noise`). Sets and returns :attr:`process_noise_`.
+        maximum-likelihood one (:func:`fit_process_noise`); the same forecasts against the raw frames then
+        give the noise of a new observation about them (``observation_var``, the ``noise_var`` of later
+        forecasts). Sets and returns :attr:`process_noise_`.
 
         Parameters
         ----------
@@ -258,15 +260,34 @@ class GPdPHSForecaster:
             raise DataError(f"{field.n_frames} frames leave {len(origins)} forecasts to learn the process noise "
                             "from; give more frames.")
         mean, std, _ = self._batch([field.select_frames(0, i + 1) for i in origins], lead, process=False)
+
         obs = at_positions(tgt.z, np.nan_to_num(tgt.s), self.mhe_.nodes)
         obs[~tgt.mask.all(axis=1)] = np.nan
         target = np.stack([np.stack([np.interp(field.t[i] + lead, tgt.t, obs[:, j]) for j in range(obs.shape[1])],
                                     axis=1) for i in origins])
         resid = target - mean
         resid[:, :, [0, -1]] = np.nan  # the fixed ends carry no error to learn from
-        self.process_noise_ = fit_process_noise(resid, std**2, self.mhe_.process_response(lead).T,
-                                                max_lead=float(lead[-1]))
+        response = self.mhe_.process_response(lead).T
+        pn = fit_process_noise(resid, std**2, response, max_lead=float(lead[-1]))
+        # The same forecasts against the raw frames, at the observed positions, give the noise of a new
+        # observation about them. (The field GP's noise is larger: it counts as noise the fast motion its
+        # smooth prior cannot follow, part of which the model forecasts.)
+        later = np.minimum(np.add.outer(np.asarray(origins), np.arange(1, n_lead + 1)), field.n_frames - 1)
+        on_frame = np.abs(field.t[later] - (field.t[origins][:, None] + lead)) < 0.25 * frame_dt
+        inside = field.mask & ~field.pinned[None, :]
+        if np.any(on_frame[:, :, None] & inside[later]):
+            to_obs = lambda a: at_positions(self.mhe_.nodes, a, field.z)  # noqa: E731
+            raw = np.where(on_frame[:, :, None] & inside[later], field.s[later] - to_obs(mean), np.nan)
+            carried = np.maximum(to_obs(std**2 + pn.intensity * response[None]), 1e-12)
+            v = fit_process_noise(raw, carried, np.ones_like(raw)).intensity
+            pn = replace(pn, observation_var=v)
+        self.process_noise_ = pn
         return self.process_noise_
+
+    def _noise_var(self, state: StateEstimate) -> float:
+        """A new observation's noise about the forecast: learned with the model error, else the estimate's."""
+        pn = self.process_noise_
+        return state.noise_var if pn is None or pn.observation_var is None else pn.observation_var
 
     def process_var(self, lead: np.ndarray) -> np.ndarray:
         """Variance of the learned model error at the nodes, ``(len(lead), n_nodes)`` (zero if none)."""
@@ -311,8 +332,9 @@ class GPdPHSForecaster:
 
         With the CasADi back end and ``times = t0 + dt * (1 .. horizon)`` the state is estimated at ``t0``
         (at most one frame after the last one: a short extrapolation by the linear flow) and the exported
-        ``forecast`` function integrates the ensemble. ``noise_var`` of the result is the residual
-        variance of the state estimate's fit to the frames.
+        ``forecast`` function integrates the ensemble. ``noise_var`` of the result is the noise of a new observation about the
+        forecast, learned with the model error (:attr:`ProcessNoise.observation_var`), or else the state
+        estimate's noise variance.
         """
         if not hasattr(self, "model_"):
             raise ConfigError("Call fit(train_field) or from_model(model) before forecast() on GPdPHSForecaster.")
@@ -328,12 +350,12 @@ class GPdPHSForecaster:
                 mean, std_ens = (np.asarray(a, dtype=float).T for a in self.export_(state.x, 0))
                 if np.all(np.isfinite(mean)) and np.all(np.isfinite(std_ens)):
                     std = self._with_state_var(std_ens**2, state, times - t0)
-                    return Forecast(t=times, z=self.mhe_.nodes, mean=mean, std=std, noise_var=state.noise_var,
+                    return Forecast(t=times, z=self.mhe_.nodes, mean=mean, std=std, noise_var=self._noise_var(state),
                                     method=self.name, backend="casadi", info={"state_t": state.t})
                 fallback = "a Chebyshev member of the CasADi ensemble diverged"
             else:
                 fallback = "the forecast times are not the CasADi back end's grid"
         mean, std, (state,) = self._batch([history], times - t_last)
         info = {"state_t": state.t} if fallback is None else {"state_t": state.t, "fallback": fallback}
-        return Forecast(t=times, z=self.mhe_.nodes, mean=mean[0], std=std[0], noise_var=state.noise_var,
+        return Forecast(t=times, z=self.mhe_.nodes, mean=mean[0], std=std[0], noise_var=self._noise_var(state),
                         method=self.name, backend="numpy", info=info)

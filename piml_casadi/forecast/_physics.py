@@ -129,7 +129,8 @@ def forecast_model(
     With ``config.process_noise`` (and not ``mean_only``) the std also carries the model error that
     grows with lead time, learned from forecasts the model makes within ``history``
     (:meth:`GPdPHSForecaster.learn_process_noise`, numpy back end, at lead times up to the last of
-    ``times``); ``info["process_noise"]`` reports it.
+    ``times``); ``info["process_noise"]`` reports it, and ``noise_var`` is the noise of a new observation
+    about the forecast learned with it (:attr:`ProcessNoise.observation_var`).
 
     Returns
     -------
@@ -162,4 +163,5 @@ def forecast_model(
     var_nodes = learner.process_var(fc.t - fc.info["state_t"])  # (T, grid)
     var = CubicSpline(learner.mhe_.nodes, var_nodes, axis=1)(fc.z)
     std = np.sqrt(fc.std**2 + np.maximum(var, 0.0))
-    return dataclasses.replace(fc, std=std, info={**fc.info, "process_noise": pn.to_dict()})
+    noise_var = fc.noise_var if pn.observation_var is None else pn.observation_var
+    return dataclasses.replace(fc, std=std, noise_var=noise_var, info={**fc.info, "process_noise": pn.to_dict()})
