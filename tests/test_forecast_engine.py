@@ -109,6 +109,21 @@ def test_a_forecast_says_which_back_end_made_it(numpy_fc, train, history, grid_t
     assert numpy_fc.forecast(history, grid_times).info.get("fallback") is None
 
 
+def test_learned_observation_noise_recovers_the_simulated_camera_noise(numpy_fc, history, grid_times):
+    # The simulator adds white noise of 1 mm to every point. The noise of a new observation about the
+    # forecasts is learned from a few thousand residuals at the raw frames (16 forecasts, up to 8 leads,
+    # 18 points): the sampling error of a variance from n residuals is sqrt(2 / n), a few per cent; the
+    # tolerance (0.7 to 1.4 times) leaves room for what the carried variance misses at the first leads
+    # of a tiny model, which the fit can only book as noise.
+    pn = numpy_fc.process_noise_
+    assert pn.observation_var is not None
+    assert 0.7e-6 <= pn.observation_var <= 1.4e-6
+    assert pn.to_dict()["observation_var"] == pn.observation_var
+    f = numpy_fc.forecast(history, grid_times)
+    assert f.noise_var == pn.observation_var  # the predictive std is for the camera's points
+    np.testing.assert_allclose(f.predictive_std**2, f.std**2 + pn.observation_var)
+
+
 def test_forecast_before_fit_is_a_clear_error(history, grid_times):
     fc = GPdPHSForecaster(np.linspace(0.0, history.length, NODES), horizon=HORIZON, dt=DT)
     with pytest.raises(ConfigError, match="fit"):
