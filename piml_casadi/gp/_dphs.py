@@ -223,8 +223,9 @@ class _Design:
     groups : ndarray of int (rows,)
         Equation group of each row (0: ``q_t``, 1: ``p_t``, 2: kinematic, 3: gauge), each with its noise.
     force_dir : ndarray (rows,)
-        Rows the body force enters: ``y + g force_dir`` is what ``M g`` explains (1 on the nodal ``p_t``
-        rows, ``Q_pt^T 1`` on their coordinates, 0 elsewhere).
+        Rows the body force enters: ``y + g force_dir`` is what ``M g`` explains (on the nodal ``p_t``
+        rows the projection ``Q_pt Q_pt^T 1`` of a uniform force onto the node values the data can take,
+        on their coordinates ``Q_pt^T 1``, 0 elsewhere).
     mp, mq : ndarray (2 n,)
         Gradients of the prior mean's two terms at ``X``, interleaved like ``g``: ``(p, 0)`` and ``(0, q)``,
         so that the prior-mean gradient is ``mp + T mq``.
@@ -529,9 +530,16 @@ class GPdPHS:
                            axis=1)  # per slice: the coordinates of [q_t; p_t; v]
         y = np.append(y.ravel()[perm], 0.0)
         groups = np.repeat([0, 1, 2, 3], [s * sizes[0], s * sizes[1], s * sizes[2], 1])
-        # The body force's direction in the rows: -g on every p_t node, so Q_pt^T 1 in coordinates.
+        # The body force's direction in the rows: -g on every p_t node, seen in the subspace the p_t data
+        # live in (Q_pt^T 1 in coordinates, Q_pt Q_pt^T 1 on the nodes). Why projected on the nodes too:
+        # the static sag a uniform force holds has every odd mode, but the modal data keep only the
+        # leading ones; the force's part outside them balances the sag's part the reconstruction left
+        # out, so on the nodes it is a misfit no stiffness can explain. Unprojected, the fit traded it
+        # against T, most where the swing is small next to the sag (the later windows of a recording),
+        # where the learned T came out well above what the modes' own frequencies say.
         force_dir = np.zeros(y.size)
-        force_dir[groups == 1] = np.tile(Qs[1].sum(axis=0), s)
+        Qf = d.row_bases[1]
+        force_dir[groups == 1] = np.tile(Qf.sum(axis=0) if joint else Qf @ Qf.sum(axis=0), s)
         if joint:
             factor = d.data_factor(slices, project=True)
             var = np.zeros(y.size)

@@ -1,0 +1,39 @@
+"""Identification of the string's parameters by GP-dPHS where the swing is small next to the static sag."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piml_casadi.gp import GPdPHS, GPdPHSConfig
+from piml_casadi.sim import StringConfig, simulate_string
+
+
+def _sagging_string(seed: int, *, amplitude: float, sag: float):
+    """A simulated linear string with the static sag of a uniform body force added.
+
+    The string is linear, so the swing plus the exact equilibrium ``T s'' + g = 0`` (a parabola of depth
+    ``sag`` at mid-span) is again an exact solution, with ``g = -8 T sag / L^2``.
+    """
+    cfg = StringConfig(n_points=20, duration=159 / 226, noise_std=0.001, seed=seed, amplitude=amplitude,
+                       stiffening=0.0)
+    f = simulate_string(cfg).field
+    a, b = f.z[0], f.z[-1]
+    shape = -sag * 4 * (f.z - a) * (b - f.z) / (b - a) ** 2
+    return f.replace(s=f.s + shape[None, :]), cfg.tension, -8 * cfg.tension * sag / (b - a) ** 2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tension_and_force_are_recovered_under_a_large_sag(seed):
+    # A 10 mm swing under a 30 mm sag: the later windows of the recordings look like this. The modal
+    # derivative data keep only the leading modes of the parabola; when the body force was not seen in
+    # the same modes the fit traded the misfit against the tension and learned half of it.
+    field, tension, force = _sagging_string(seed, amplitude=-0.01, sag=0.03)
+    m = GPdPHS(GPdPHSConfig(damping="structural")).fit(field)
+    P, Q = m.data_.p.ravel(), m.data_.q.ravel()
+    h = 1e-4
+    stiffness = (m.grad_mean(P, Q + h)[1] - m.grad_mean(P, Q - h)[1]) / (2 * h)  # the effective tension
+    # Seeds 0-2 recover T within 1 % and g within 3.1 %: 3 % and 5 % leave room for other noise draws
+    # while a tension off by a tenth (what the frequency of the swing would show) still fails.
+    np.testing.assert_allclose(np.median(stiffness), tension, rtol=0.03)
+    np.testing.assert_allclose(m.force_, force, rtol=0.05)
