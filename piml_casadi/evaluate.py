@@ -1,7 +1,7 @@
 """Forecast evaluation on the paper's protocol.
 
-Each method is fitted on the first ``train_frac`` of the frames and forecasts the rest causally (only
-frames up to the last training frame are read). Reported per method: the test NMSE against the raw
+Each method is fitted on the first ``train_frac`` of the frames (or all but the last ``horizon``) and
+forecasts the rest causally (only frames up to the last training frame are read). Reported per method: the test NMSE against the raw
 observations, the fraction of valid test observations inside the 2-sigma predictive band (None for
 point forecasts), the fit and forecast wall times, and method details (damping structure and ``c``).
 """
@@ -96,7 +96,7 @@ def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig
         fc = forecast_model(model, train, test.t, config=fc_config, mean_only=mean_only)
         extra = {"damping": model.damping_, "c": model.c_, "force": model.force_,
                  "prior_tension": model.prior_tension_,
-                 "evidence": model.evidence_}
+                 "evidence": model.evidence_, "trajectory_fit": model.trajectory_fit_}
         if "process_noise" in fc.info:  # the model error learned on the training frames
             extra["process_noise"] = fc.info["process_noise"]
         return fc, cache["fit_s"], time.perf_counter() - t1, extra
@@ -125,6 +125,7 @@ def evaluate(
     field: DeflectionField,
     *,
     train_frac: float = 0.8,
+    horizon: int | None = None,
     methods: Sequence[str] = DEFAULT_METHODS,
     seed: int | None = None,
     gp_config: GPdPHSConfig | None = None,
@@ -136,9 +137,13 @@ def evaluate(
     Parameters
     ----------
     field : DeflectionField
-        Frames to split (first ``train_frac`` train, the rest test).
+        Frames to split (first ``train_frac`` train, the rest test; or the last ``horizon`` test).
     train_frac : float
-        Training fraction in (0, 1).
+        Training fraction in (0, 1); ignored when ``horizon`` is given.
+    horizon : int, optional
+        Number of test frames: the last ``horizon`` frames are forecast from the ones before them. Longer
+        horizons at the same training frames test what a short one cannot (an error in the frequency
+        grows with lead time).
     methods : sequence of str
         Names from :data:`METHODS`.
     seed : int, optional
@@ -161,7 +166,15 @@ def evaluate(
         raise ConfigError(f"Unknown method(s) {unknown}; choose from {list(METHODS)}.")
     if not methods:
         raise ConfigError("Give at least one method.")
-    train, test = field.split(train_frac)
+    if horizon is None:
+        train, test = field.split(train_frac)
+    else:
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ConfigError(f"`horizon` must be a whole number of frames >= 1; got {horizon!r}.")
+        if field.n_frames - horizon < 2:
+            raise DataError(f"A field of {field.n_frames} frames leaves fewer than 2 training frames before a "
+                            f"horizon of {horizon}; use more frames or a shorter horizon.")
+        train, test = field.select_frames(0, field.n_frames - horizon), field.select_frames(field.n_frames - horizon)
     if not test.mask.any():
         raise DataError("Every test observation is masked; nothing to score.")
     if not train.mask.any(axis=1).sum() >= 10:

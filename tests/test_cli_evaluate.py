@@ -46,6 +46,15 @@ def test_evaluate_json_has_the_documented_keys(field_path, tmp_path, capsys):
     assert png.stat().st_size > 1000
 
 
+def test_evaluate_horizon_tests_on_the_last_frames(field_path, capsys):
+    n = DeflectionField.load(field_path).n_frames
+    code, out, _ = _run(["evaluate", str(field_path), *TINY, "--methods", "linear-wave,dmd", "--horizon", "30",
+                         "--json"], capsys)
+    assert code == 0
+    data = json.loads(out)
+    assert (data["train_frames"], data["test_frames"]) == (n - 30, 30)
+
+
 def test_fit_then_predict_round_trip(field_path, tmp_path, capsys):
     model = tmp_path / "m.npz"
     code, out, _ = _run(["fit", str(field_path), "-o", str(model), "--points", "12", "--json"], capsys)
@@ -76,6 +85,9 @@ def _bad_npz(tmp_path, name, **changes):
     ("frac0", "train-frac"),
     ("frac15", "train-frac"),
     ("allmasked", "masked"),
+    ("horizon0", "--horizon"),
+    ("horizonlong", "shorter horizon"),
+    ("both", "not both"),
     ("nan", "NaN"),
     ("method", "methods"),
 ])
@@ -89,6 +101,12 @@ def test_evaluate_bad_input(case, match, field_path, tmp_path, capsys):
         args += ["--train-frac", "0"]
     elif case == "frac15":
         args += ["--train-frac", "1.5"]
+    elif case == "horizon0":
+        args += ["--horizon", "0"]
+    elif case == "horizonlong":
+        args += ["--horizon", str(DeflectionField.load(field_path).n_frames - 1)]
+    elif case == "both":
+        args += ["--horizon", "10", "--train-frac", "0.5"]
     elif case == "allmasked":
         f = DeflectionField.load(field_path)
         mask = f.mask.copy()

@@ -66,13 +66,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     samples, seed = config_default(ForecastConfig, "samples"), config_default(ForecastConfig, "seed")
     p = sub.add_parser(
         "evaluate", help="fit GP-dPHS and baselines on the training frames and score their forecasts",
-        description=("Fit each method on the first --train-frac of the frames, forecast the rest causally "
+        description=("Fit each method on the first --train-frac of the frames (or all but the last --horizon), "
+                     "forecast the rest causally "
                      "and report test NMSE (against the raw observations), 2-sigma coverage, fit and forecast "
                      f"times. Methods: {', '.join(METHODS)}."),
     )
     p.add_argument("input", metavar="REC.mat|FIELD.npz")
     _add_input(p, default_frames=None)
-    p.add_argument("--train-frac", type=float, default=0.8, help="training fraction in (0, 1) (default: 0.8)")
+    p.add_argument("--train-frac", type=float, default=None,
+                   help="training fraction in (0, 1) (default: 0.8; not with --horizon)")
+    p.add_argument("--horizon", type=int, default=None, metavar="H",
+                   help="test on the last H frames, forecast from all the frames before them (instead of "
+                        "--train-frac)")
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                    help=f"comma-separated methods (default: {','.join(DEFAULT_METHODS)})")
     p.add_argument("--samples", type=int, default=samples, help=f"GP-dPHS ensemble size (default: {samples})")
@@ -91,7 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_input(p, default_frames=None)
     damping = config_default(GPdPHSConfig, "damping")
     p.add_argument("--damping", choices=("auto", "viscous", "structural"), default=damping,
-                   help=f"damping structure; auto fits both, keeps the one of higher evidence (default: {damping})")
+                   help=f"damping structure; auto keeps the one whose linear string fits the trajectories better "
+                        f"(default: {damping})")
     add_json_flag(p)
     p.set_defaults(func=run_fit)
 
@@ -116,7 +122,12 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
     unknown = [m for m in methods if m not in METHODS]
     if unknown or not methods:
         raise ConfigError(f"`--methods` must be a comma-separated subset of {','.join(METHODS)}; got {args.methods!r}.")
-    check_fraction(args.train_frac, "--train-frac")
+    if args.horizon is not None:
+        if args.train_frac is not None:
+            raise ConfigError("Give `--train-frac` or `--horizon`, not both: each sets the split.")
+        check_int(args.horizon, "--horizon", minimum=1)
+    train_frac = 0.8 if args.train_frac is None else args.train_frac
+    check_fraction(train_frac, "--train-frac")
     check_int(args.slices, "--slices", minimum=4)
     check_int(args.samples, "--samples", minimum=2)
     check_int(args.seed, "--seed", minimum=0)
@@ -124,7 +135,7 @@ def run_evaluate(args: argparse.Namespace) -> CommandResult:
         check_output(args.plot, inputs=[args.input], suffixes=(".png",), option="--plot")
     field = _read(args)
     gp_cfg = GPdPHSConfig(n_slices=args.slices, n_opt_slices=max(2, min(args.slices, GPdPHSConfig().n_opt_slices)))
-    result = evaluate(field, train_frac=args.train_frac, methods=methods, seed=args.seed, gp_config=gp_cfg,
+    result = evaluate(field, train_frac=train_frac, horizon=args.horizon, methods=methods, seed=args.seed, gp_config=gp_cfg,
                       forecast_config=ForecastConfig(samples=args.samples, seed=args.seed),
                       progress=lambda name: print(f"evaluate: {name} ...", file=sys.stderr, flush=True))
     data = result.to_json()
@@ -151,7 +162,7 @@ def run_fit(args: argparse.Namespace) -> CommandResult:
     save_model(model, out, provenance={"source": str(args.input), "frames": field.frame_numbers.tolist(),
                                        "points": field.n_points, "meta": field.meta})
     data = {"output": str(out), "frames": field.n_frames, "points": field.n_points, "damping": model.damping_,
-            "c": model.c_, "force": model.force_, "evidence": model.evidence_,
+            "c": model.c_, "force": model.force_, "evidence": model.evidence_, "trajectory_fit": model.trajectory_fit_,
             "lengthscales": list(model.lengthscales_), "sigma_f2": model.sigma_f2_}
     return CommandResult(data=data, text=f"wrote {out}: damping {model.damping_}, c = {model.c_:.4g}", files=[str(out)])
 
