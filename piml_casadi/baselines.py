@@ -14,42 +14,15 @@ Each baseline has ``fit(train)`` returning ``self`` and ``forecast(history, time
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-from scipy.interpolate import CubicSpline
-from scipy.optimize import least_squares
 
 from ._errors import ConfigError, DataError
 from .field import DeflectionField
 from .forecast import Forecast, ForecastConfig, at_positions, forecast_density
-from .gp import FieldGP
-from .pde import DAMPING_STRUCTURES, StringPDE, sine_modes
+from .gp import FieldGP, fit_linear_string
+from .pde import LinearDensity
 
 __all__ = ["HankelDMDForecaster", "HoldLast", "LinearDensity", "LinearWave", "VanillaGP"]
-
-
-@dataclass(frozen=True)
-class LinearDensity:
-    """``h = p^2 / 2 + T q^2 / 2``: the linear string (unit mass density)."""
-
-    tension: float
-
-    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """Energy density at each ``(p, q)`` (broadcasting)."""
-        return 0.5 * np.asarray(p, dtype=float) ** 2 + 0.5 * self.tension * np.asarray(q, dtype=float) ** 2
-
-    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(dh/dp, dh/dq) = (p, T q)``: new arrays of the broadcast shape of ``p`` and ``q``."""
-        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
-        return p.copy(), self.tension * q
-
-
-def _linear_flow(pde: StringPDE) -> tuple[np.ndarray, np.ndarray]:
-    """``A, b`` with ``rhs(x) = A x + b`` for a linear density."""
-    b = pde.rhs(0.0, np.zeros(pde.n_state))
-    A = (pde.rhs(0.0, np.eye(pde.n_state)) - b).T
-    return A, b
 
 
 class LinearWave:
@@ -70,6 +43,9 @@ class LinearWave:
     damping_ : str
     rms_ : float
         RMS residual of the trajectory fit on the training frames [m].
+    structures_ : dict
+        The fit of each damping structure: ``{"viscous": {"tension", "c", "force", "rms"}, "structural":
+        {...}}``; the one of smaller ``rms`` is kept.
     """
 
     def __init__(self, *, grid: int = 31, n_modes: int = 4, config: ForecastConfig | None = None) -> None:
@@ -83,50 +59,11 @@ class LinearWave:
         """Fit ``T``, ``c``, force and the damping structure on the training frames; returns ``self``."""
         if train.n_frames < 10:
             raise DataError(f"linear-wave needs at least 10 training frames; got {train.n_frames}.")
-        L = train.length
-        z0 = float(train.z[0])
-        nodes = np.linspace(0.0, L, self.grid)
-        first = train.select_frames(0, min(train.n_frames, self.config.state_window))
-        gp = FieldGP().fit(first)
-        s0 = gp.predict_grid([train.t[0]], nodes + z0)[0]
-        v0 = gp.predict_grid([train.t[0]], nodes + z0, dt=1)[0]
-        modes = sine_modes(nodes, (0.0, L), self.n_modes)  # (K, grid)
-        interp = CubicSpline(nodes + z0, np.eye(self.grid), axis=0)(train.z)  # (N_obs, grid)
-        t = train.t - train.t[0]
-        obs, mask = train.s, train.mask
-        # Initial tension from the dominant temporal frequency (mode 1: f = sqrt(T) / 2L).
-        spec = np.abs(np.fft.rfft(np.where(mask, obs, 0.0) - 0, axis=0)).sum(axis=1)
-        freqs = np.fft.rfftfreq(train.n_frames, float(np.median(np.diff(train.t))))
-        f1 = freqs[1 + int(np.argmax(spec[1:]))]
-        T0 = (2 * L * f1) ** 2
-        best = None
-        for damping in DAMPING_STRUCTURES:
-            c0 = 1e-2 if damping == "structural" else 0.5
-
-            def resid(th: np.ndarray, damping: str = damping) -> np.ndarray:
-                T, c, force = np.exp(th[0]), np.exp(th[1]), th[2]
-                pde = StringPDE(LinearDensity(T), grid=self.grid, length=L, damping=damping, c=c, force=force)
-                A, b = _linear_flow(pde)
-                s_init = s0 + th[3 : 3 + self.n_modes] @ modes
-                v_init = v0 + th[3 + self.n_modes :] @ modes
-                x0 = pde.state_from_deflection(s_init, v_init)
-                w, V = np.linalg.eig(A)
-                xe = np.linalg.lstsq(A, -b, rcond=None)[0]  # equilibrium (A is singular along sum(q))
-                coef = np.linalg.solve(V, x0 - xe)
-                X = (np.exp(np.outer(t, w)) * coef) @ V.T + xe
-                S = pde.deflection(X.real) @ interp.T
-                return (S - np.where(mask, obs, S))[mask]
-
-            th0 = np.concatenate([[np.log(T0), np.log(c0), 0.0], np.zeros(2 * self.n_modes)])
-            res = least_squares(resid, th0, method="lm", max_nfev=400)
-            if best is None or res.cost < best[1].cost:
-                best = (damping, res)
-        damping, res = best
-        self.damping_ = damping
-        self.tension_ = float(np.exp(res.x[0]))
-        self.c_ = float(np.exp(res.x[1]))
-        self.force_ = float(res.x[2])
-        self.rms_ = float(np.sqrt(2 * res.cost / max(1, int(mask.sum()))))
+        fits = fit_linear_string(train, grid=self.grid, n_modes=self.n_modes, state_window=self.config.state_window)
+        self.structures_ = {k: f.to_dict() for k, f in fits.items()}
+        best = min(fits.values(), key=lambda f: f.rms)
+        self.damping_, self.tension_, self.c_, self.force_, self.rms_ = (best.damping, best.tension, best.c,
+                                                                          best.force, best.rms)
         return self
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:

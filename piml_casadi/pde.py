@@ -43,7 +43,8 @@ from ._errors import ConfigError, DataError
 from ._validate import check_int, check_number, check_positive
 from .field import DeflectionField
 
-__all__ = ["EnergyDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "sine_modes", "staggered_rhs"]
+__all__ = ["EnergyDensity", "LinearDensity", "StringPDE", "PDESolution", "DAMPING_STRUCTURES", "linear_flow",
+           "sine_modes", "staggered_rhs"]
 
 DAMPING_STRUCTURES = ("viscous", "structural")
 Damping = Literal["viscous", "structural"]
@@ -57,6 +58,22 @@ class EnergyDensity(Protocol):
 
     def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
         """Partial derivatives ``(dh/dp, dh/dq)`` at each (p, q)."""
+
+
+@dataclass(frozen=True)
+class LinearDensity:
+    """``h = p^2 / 2 + T q^2 / 2``: the linear string (unit mass density)."""
+
+    tension: float
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Energy density at each ``(p, q)`` (broadcasting)."""
+        return 0.5 * np.asarray(p, dtype=float) ** 2 + 0.5 * self.tension * np.asarray(q, dtype=float) ** 2
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dh/dp, dh/dq) = (p, T q)``: new arrays of the broadcast shape of ``p`` and ``q``."""
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        return p.copy(), self.tension * q
 
 
 GradFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -354,3 +371,10 @@ class StringPDE:
             s = CubicSpline(z, s, axis=1)(z_out)
             z = z_out
         return DeflectionField(t=sol.t, z=z, s=s, meta=meta or {})
+
+
+def linear_flow(pde: StringPDE) -> tuple[np.ndarray, np.ndarray]:
+    """``A, b`` with ``pde.rhs(t, x) = A x + b``, for a PDE with a linear density."""
+    b = pde.rhs(0.0, np.zeros(pde.n_state))
+    A = (pde.rhs(0.0, np.eye(pde.n_state)) - b).T
+    return A, b

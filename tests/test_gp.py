@@ -295,7 +295,7 @@ def test_given_field_gp_hyperparameters_run_no_optimiser(field_gp, sim):
 
 
 def test_a_gpdphs_stopped_at_max_iter_warns_for_every_structure(sim, small_model):
-    cfg = dataclasses.replace(SMALL, damping="auto", max_iter=2)
+    cfg = dataclasses.replace(SMALL, damping="auto", dissipation="evidence", max_iter=2)
     with pytest.warns(ConvergenceWarning) as record:  # the given field GP is not refitted: no warning of its own
         m = GPdPHS(cfg).fit(sim.field.select_frames(0, 100), field_gp=small_model.field_gp_)
     assert m.optimizer_success_ is False and m.optimizer_iterations_ == 2

@@ -37,3 +37,19 @@ def test_tension_and_force_are_recovered_under_a_large_sag(seed):
     # while a tension off by a tenth (what the frequency of the swing would show) still fails.
     np.testing.assert_allclose(np.median(stiffness), tension, rtol=0.03)
     np.testing.assert_allclose(m.force_, force, rtol=0.05)
+
+
+@pytest.mark.parametrize("damping", ["structural", "viscous"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_evidence_chooses_the_true_damping_structure(damping, seed):
+    # Both structures damp the first mode alike (the default c halves it in 1.1 s either way); they differ
+    # in how fast the higher modes decay, which the trajectories over 0.7 s show.
+    field = simulate_string(StringConfig(n_points=20, duration=159 / 226, noise_std=0.002, seed=seed,
+                                         damping=damping)).field
+    m = GPdPHS(GPdPHSConfig()).fit(field)
+    assert m.damping_ == damping, m.evidence_
+    true_c = StringConfig(damping=damping).c
+    # The trajectory fit puts c 5-6 % above the truth for the viscous string and 3 % for the structural one
+    # on these seeds (the linear string stands in for a mildly nonlinear one); 15 % leaves room for other
+    # draws, while the evidence's c (0.0001 to 1.8 for the viscous string, true 1.26) would fail.
+    np.testing.assert_allclose(m.c_, true_c, rtol=0.15)

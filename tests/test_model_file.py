@@ -76,7 +76,7 @@ def test_round_trip_restores_the_model(model, model_path):
     np.testing.assert_allclose(loaded.h_var(P, Q), model.h_var(P, Q), rtol=1e-7)
     assert loaded.config == model.config and loaded.config.field_gp.max_iter == 60
     for name in ("damping_", "c_", "force_", "length_", "z0_", "prior_tension_", "sigma_f2_", "lengthscales_",
-                 "noise_var_", "nll_", "jitter_", "evidence_"):
+                 "noise_var_", "nll_", "jitter_", "evidence_", "trajectory_fit_"):
         assert getattr(loaded, name) == getattr(model, name), name
     assert loaded.provenance_ == {"source": "string.npz"}
     assert not hasattr(loaded, "field_gp_") and not hasattr(loaded, "data_")  # documented as not stored
@@ -161,7 +161,13 @@ FORGED = {
     "unknown-damping": (_with(damping="elastic"), "`damping` must be one of"),
     "damping-against-config": (_with(damping="viscous"), "contradicts `config.damping`"),
     "no-prior-tension": (_with(prior_tension=0.0), "`prior_tension` 0 contradicts"),
-    "edited-evidence": (_with(evidence={"structural": {"nll": 0.0, "c": 1.0}}), "`evidence` contradicts"),
+    "edited-evidence": (lambda st: _with(evidence={st[1]["damping"]: {"nll": 0.0, "c": 1.0}})(st),
+                        "`evidence` contradicts"),
+    "edited-trajectory-fit": (lambda st: _with(trajectory_fit={
+        k: dict(v, c=2 * v["c"]) if k == st[1]["damping"] else v
+        for k, v in st[1]["trajectory_fit"].items()})(st), "`trajectory_fit` contradicts"),
+    "trajectory-fit-empty": (_with(trajectory_fit={}), "`trajectory_fit` must have one entry for each of"),
+    "trajectory-fit-null": (_with(trajectory_fit=None), "`trajectory_fit` must have one entry for each of"),
     "list-provenance": (_with(provenance=[]), "`provenance` must be an object"),
     "config-not-object": (_with(config=6.5), "`config` must be an object"),
     "float-config-field": (_with(config=_config(n_slices=6.0)), "`config.n_slices` must be of type int"),
@@ -172,8 +178,8 @@ FORGED = {
                                                              "frame_noise": True})),
                               "`config.field_gp`: `max_iter` must be >= 1"),
     "huge-design": (_with(config=_config(n_slices=10**6, n_opt_slices=10**6)), "GiB to load"),
-    "version-4": (_with(version=4), "version 4; this piml_casadi reads version 5"),
-    "version-string": (_with(version="5"), "version '5'"),
+    "version-4": (_with(version=4), "version 4; this piml_casadi reads version 6"),
+    "version-string": (_with(version="6"), "version '6'"),
     "other-schema": (_with(schema="piml-casadi/field"), "schema is 'piml-casadi/field'"),
 }
 

@@ -1,4 +1,5 @@
-"""Gaussian processes of the package: the field GP on s(t, z) and the GP-dPHS on the energy density."""
+"""Gaussian processes of the package: the field GP on s(t, z) and the GP-dPHS on the energy density (with
+the trajectory fit of the linear string it takes its damping from)."""
 
 from .._errors import ConvergenceWarning as ConvergenceWarning
 from ._data import DerivativeData as DerivativeData
@@ -11,6 +12,7 @@ from ._expansion import (
     se_expansion_terms as se_expansion_terms,
 )
 from ._field_gp import FieldGP as FieldGP, FieldGPConfig as FieldGPConfig
+from ._string_fit import StringFit as StringFit, fit_linear_string as fit_linear_string
 from ._model_file import (
     MODEL_SCHEMA as MODEL_SCHEMA,
     MODEL_VERSION as MODEL_VERSION,
@@ -30,6 +32,8 @@ __all__ = [
     "RandomFourierFunction",
     "SEGradientExpansion",
     "SampleDensity",
+    "StringFit",
+    "fit_linear_string",
     "rff_terms",
     "se_expansion_terms",
     "load_model",

@@ -19,7 +19,9 @@ at all nodes are jointly Gaussian with the gradient-gradient kernel ``d_x d_x'^T
 ``y = M(c) g + noise`` and ``Cov(y) = M K_gg M^T + Sigma``: the physics-informed kernel
 ``(J - R) d_x k d_x'^T (J - R)^T`` in discrete form. Why this form: it needs only second derivatives of
 ``k`` (the local form needs fourth), it uses the same operator as the forecasting solver, and ``c``
-enters ``M`` linearly, so it is one more kernel hyperparameter learned by the marginal likelihood.
+enters ``M`` linearly, so it can be one more kernel hyperparameter learned by the marginal likelihood
+(``GPdPHSConfig.dissipation="evidence"``); by default it is held at the value of the linear string
+fitted to the training frames' trajectories, which also chooses the structure (see the config).
 ``Sigma`` is the field GP's posterior covariance of the derived values (its marginal variances, or with
 ``GPdPHSConfig.data_covariance="joint"`` their dense joint covariance) plus a learned noise per equation.
 
@@ -39,8 +41,8 @@ the smaller change that removes the contradiction itself; it is not the default 
 ``GPdPHSConfig.data_covariance``). With ``"independent"`` (or a nodal basis, which spans its rows) the
 projection is the identity.
 
-Hyperparameters (``sigma_f2``, the two length scales, the noise levels, ``T``, the body force and
-``c = exp(log c) >= 0``, which keeps the model passive by construction) minimise the negative log
+Hyperparameters (``sigma_f2``, the two length scales, the noise levels, ``T``, the body force and, with
+``dissipation="evidence"``, ``c = exp(log c) >= 0``; ``c >= 0`` keeps the model passive) minimise the negative log
 marginal likelihood with L-BFGS (scipy) with the analytic gradient of the evidence, jitter on the
 diagonal.
 
@@ -71,6 +73,7 @@ from ..pde import DAMPING_STRUCTURES, StringPDE
 from ._data import DerivativeData
 from ._expansion import RandomFourierFunction, SampleDensity, SEGradientExpansion
 from ._field_gp import FieldGP, FieldGPConfig
+from ._string_fit import fit_linear_string
 from ._optimizer import OptimizerStatus, warn_if_not_converged
 
 __all__ = ["GPdPHS", "GPdPHSConfig"]
@@ -78,6 +81,7 @@ __all__ = ["GPdPHS", "GPdPHSConfig"]
 DampingChoice = Literal["auto", "viscous", "structural"]
 PriorMean = Literal["linear-string", "zero"]
 DataCovariance = Literal["joint", "independent"]
+Dissipation = Literal["trajectory", "evidence"]
 _NOISE_NAMES = ("log_n_qt", "log_n_pt", "log_n_v")
 
 
@@ -88,7 +92,20 @@ class GPdPHSConfig:
     Parameters
     ----------
     damping : {"auto", "viscous", "structural"}
-        Damping structure; ``"auto"`` fits both and keeps the one with the higher evidence.
+        Damping structure; ``"auto"`` chooses between the two (see ``dissipation``).
+    dissipation : {"trajectory", "evidence"}
+        Where the damping comes from. ``"trajectory"``: the structure (with ``damping="auto"``) and ``c``
+        of the linear string fitted to the training frames' trajectories
+        (:func:`~piml_casadi.gp.fit_linear_string`; the structure of the smaller residual), ``c`` then held
+        there in the evidence while the other hyperparameters are learned. ``"evidence"``: ``c`` is a
+        hyperparameter of the evidence and ``"auto"`` keeps the structure of the higher evidence. Why
+        trajectories: the damping is a term of a few per cent of the accelerations, below the field GP's
+        bias in them, while over the window its decay accumulates in the motion. On the simulated string
+        (0.7 s of frames, seeds 0-2) the trajectory fit finds the true structure, viscous or structural,
+        and ``c`` within 6 %; the evidence chooses structural for a viscous string too (by 0.3 to 2.4
+        nats), and is no better with ``c`` fixed at the trajectory values. Where the two structures
+        forecast alike (the recorded spring's weak second mode decays the same under both) the choice
+        matters little and may differ between windows.
     n_slices : int
         Number of time instants (evenly spread over the training frames) that supply derivative data.
     n_opt_slices : int
@@ -146,6 +163,7 @@ class GPdPHSConfig:
     """
 
     damping: DampingChoice = "auto"
+    dissipation: Dissipation = "trajectory"
     n_slices: int = 30
     n_opt_slices: int = 15
     n_nodes: int = 20
@@ -162,6 +180,8 @@ class GPdPHSConfig:
     def __post_init__(self) -> None:
         if self.damping not in ("auto",) + DAMPING_STRUCTURES:
             raise ConfigError(f"`damping` must be 'auto', 'viscous' or 'structural'; got {self.damping!r}.")
+        if self.dissipation not in ("trajectory", "evidence"):
+            raise ConfigError(f"`dissipation` must be 'trajectory' or 'evidence'; got {self.dissipation!r}.")
         if self.n_slices < 2:
             raise ConfigError(f"`n_slices` must be >= 2; got {self.n_slices}.")
         if not (2 <= self.n_opt_slices):
@@ -355,7 +375,12 @@ class GPdPHS:
     c_ : float
         Learned damping coefficient (>= 0).
     evidence_ : dict
-        ``{structure: {"nll": ..., "c": ...}}`` for every structure fitted.
+        ``{structure: {"nll": ..., "c": ...}}`` for every structure whose evidence was optimised (with
+        ``dissipation="trajectory"`` the selected one only).
+    trajectory_fit_ : dict or None
+        With ``dissipation="trajectory"``: ``{structure: {"tension", "c", "force", "rms"}}``, the linear
+        string's trajectory fit of each structure considered (the selected one has the smallest ``rms``
+        and gives ``c_``); None otherwise.
     sigma_f2_, lengthscales_, noise_var_ :
         Learned kernel hyperparameters (``lengthscales_ = (l_p, l_q)``, ``noise_var_ = (q_t, p_t, v)``:
         one noise variance per equation group).
@@ -471,9 +496,16 @@ class GPdPHS:
         self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n, span=(field.z[0], field.z[-1]),
                                                   modal_share=cfg.modal_share)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
-        fits = {s: self._fit_structure(s) for s in structures}
+        if cfg.dissipation == "trajectory":
+            traj = fit_linear_string(field, structures=structures)
+            self.trajectory_fit_ = {s: f.to_dict() for s, f in traj.items()}
+            best = min(traj, key=lambda s: traj[s].rms)
+            fits = {best: self._fit_structure(best, c=traj[best].c)}
+        else:
+            self.trajectory_fit_ = None
+            fits = {s: self._fit_structure(s) for s in structures}
+            best = min(fits, key=lambda s: fits[s].nll)
         self.evidence_ = {s: {"nll": f.nll, "c": f.c} for s, f in fits.items()}
-        best = min(fits, key=lambda s: fits[s].nll)
         self._set_posterior(best, fits[best])
         return {s: f.status for s, f in fits.items()}
 
@@ -561,17 +593,21 @@ class GPdPHS:
     def _initial(self, des: _Design) -> np.ndarray:
         # Length scales a few data spreads wide (h is smooth over the region the data visit); sigma_f2 so
         # that the prior gradient std matches the spread of the data; noise a small share of each
-        # equation's spread; no damping and no body force to start.
+        # equation's spread; tension, damping and body force from the linear string's momentum balance.
         X, y, groups = des.X, des.y, des.groups
         sp, sq = X.std(axis=0) + 1e-12
         lp, lq = 3 * sp, 3 * sq
         noise = [math.log(1e-3 * np.var(y[groups == g]) + 1e-30) for g in range(3)]
-        # Tension to start: least squares of the momentum balance p_t = T D q - g (zero damping).
+        # Least squares of p_t = T D q + c S p - g. Why c too: log c is the parameter, so the evidence's
+        # gradient in it is c times that in c, and from a near-zero start the optimiser never moved it (a
+        # viscous string was fitted with no damping, and lost the evidence to the structural one).
         rows = groups == 1
-        A = np.stack([np.asarray(des.M0 @ des.mq)[rows], des.force_dir[rows]], axis=1)
-        t0 = float(np.linalg.lstsq(A, y[rows], rcond=None)[0][0]) if np.any(A[:, 0]) else 0.0
+        A = np.stack([np.asarray(des.M0 @ des.mq)[rows], np.asarray(des.M1 @ des.mp)[rows], -des.force_dir[rows]],
+                     axis=1)
+        t0, c0, _ = np.linalg.lstsq(A, y[rows], rcond=None)[0] if np.any(A[:, 0]) else (0.0, 0.0, 0.0)
         log_t = math.log(t0) if t0 > 0 else 0.0
-        return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), math.log(1e-4), *noise, 0.0, log_t])
+        log_c = math.log(c0) if c0 > 1e-4 else math.log(1e-4)
+        return np.array([math.log(4 * (lp * sp) ** 2), math.log(lp), math.log(lq), log_c, *noise, 0.0, log_t])
 
     def _nll(self, theta: np.ndarray, des: _Design, with_grad: bool = True) -> tuple[float, np.ndarray] | dict:
         """Negative log marginal likelihood and its analytic gradient in ``theta``.
@@ -632,11 +668,14 @@ class GPdPHS:
             grad[8] = -tension * alpha @ (M @ des.mq)
         return float(nll), grad
 
-    def _fit_structure(self, damping: str) -> _StructureFit:
+    def _fit_structure(self, damping: str, c: float | None = None) -> _StructureFit:
+        """Optimise the evidence of ``damping`` (with ``c`` given, the damping is held there)."""
         n_s = self.data_.t.size
         opt_slices = np.unique(np.linspace(0, n_s - 1, min(self.config.n_opt_slices, n_s)).round().astype(int))
         des = self._design(damping, opt_slices, prior=self.config.prior_mean == "linear-string")
         theta0 = self._initial(des)
+        if c is not None:
+            theta0[3] = math.log(max(c, 1e-8))
         # Jitter relative to the prior data variance at the start (probed without jitter), then held fixed
         # so the gradient is exact.
         probe = self._nll(theta0, des, with_grad=False)
@@ -646,7 +685,7 @@ class GPdPHS:
         hi = theta0 + np.array([12, 4, 4, 16, 8, 8, 8, np.inf, 6])
         if not des.prior:
             lo[8] = hi[8] = theta0[8]
-        lo[3], hi[3] = math.log(1e-8), math.log(1e3)
+        lo[3], hi[3] = (theta0[3], theta0[3]) if c is not None else (math.log(1e-8), math.log(1e3))
         res = minimize(self._nll, theta0, args=(des,), jac=True, method="L-BFGS-B",
                        bounds=list(zip(lo, hi)), options={"maxiter": self.config.max_iter})
         theta = res.x

@@ -30,7 +30,7 @@ from ._expansion import SEGradientExpansion
 __all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
 
 MODEL_SCHEMA = "piml-casadi/gp-dphs"
-MODEL_VERSION = 5
+MODEL_VERSION = 6
 
 # The arrays of a model file besides `meta`, with the dtype kinds they may have (float, integer).
 # `coef_cov`, `basis` and `coef_index` rebuild the dense data covariance (see DerivativeData): the joint
@@ -38,11 +38,14 @@ MODEL_VERSION = 5
 # the factor of the data rows itself. The basis also fixes the rows of the joint design (each slice's rows
 # in the coordinates of the data's row bases, see `row_bases`). Empty (no columns) with
 # `data_covariance="independent"`. Version 5: the joint design's rows are those coordinates (version 4
-# held the node values).
+# held the node values). Version 6: the damping from the trajectory fit (`trajectory_fit`, the config's
+# `dissipation`).
 _ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f",
                 "coef_cov": "f", "basis": "f", "coef_index": "iu"}
 _HEADER_FIELDS = ("damping", "c", "force", "length", "z0", "prior_tension", "sigma_f2", "lengthscales",
-                  "noise_var", "nll", "evidence", "jitter", "field_noise", "config", "provenance")
+                  "noise_var", "nll", "evidence", "trajectory_fit", "jitter", "field_noise", "config",
+                  "provenance")
+_TRAJECTORY_KEYS = ("c", "force", "rms", "tension")
 _FIELD_NOISE_KEYS = ("frame_noise_var", "lengthscale_z", "noise_var")
 # A header is a few kB (the provenance lists the training frames); a megabyte of JSON is no model file.
 _MAX_META_CHARS = 1_000_000
@@ -107,7 +110,7 @@ def save_model(model: GPdPHS, path: str | os.PathLike[str], *, provenance: dict 
         "prior_tension": model.prior_tension_,
         "sigma_f2": model.sigma_f2_, "lengthscales": list(model.lengthscales_),
         "noise_var": list(model.noise_var_), "nll": model.nll_, "evidence": model.evidence_,
-        "jitter": model.jitter_, "field_noise": dict(model.field_noise_),
+        "trajectory_fit": model.trajectory_fit_, "jitter": model.jitter_, "field_noise": dict(model.field_noise_),
         "config": dataclasses.asdict(model.config),
         "provenance": provenance or {},
     }
@@ -218,6 +221,7 @@ def _model_from_header(meta: object, path: Path) -> GPdPHS:
     model.noise_var_ = _numbers(meta["noise_var"], "noise_var", path, 3, low=0.0, strict=True)
     model.nll_ = _number(meta["nll"], "nll", path)
     model.jitter_ = _number(meta["jitter"], "jitter", path, low=0.0)
+    model.trajectory_fit_ = _trajectory_fit(meta["trajectory_fit"], model, path)
     model.evidence_ = _evidence(meta["evidence"], model, path)
     noise = meta["field_noise"]
     if not isinstance(noise, dict) or sorted(noise) != list(_FIELD_NOISE_KEYS):
@@ -232,9 +236,39 @@ def _model_from_header(meta: object, path: Path) -> GPdPHS:
     return model
 
 
+def _considered(model: GPdPHS) -> tuple[str, ...]:
+    return DAMPING_STRUCTURES if model.config.damping == "auto" else (model.config.damping,)
+
+
+def _trajectory_fit(value: object, model: GPdPHS, path: Path) -> dict | None:
+    """The header's trajectory fit: None unless ``dissipation="trajectory"``; then one entry per structure
+    considered, the selected one of the smallest ``rms`` and giving ``c``."""
+    if model.config.dissipation != "trajectory":
+        if value is not None:
+            raise _invalid(path, f"`trajectory_fit` must be null with `config.dissipation` "
+                                 f"{model.config.dissipation!r}; got {_show(value)}")
+        return None
+    considered = _considered(model)
+    if not isinstance(value, dict) or sorted(value) != sorted(considered):
+        raise _invalid(path, f"`trajectory_fit` must have one entry for each of {list(considered)}; got {_show(value)}")
+    out = {}
+    for s, entry in value.items():
+        if not isinstance(entry, dict) or sorted(entry) != list(_TRAJECTORY_KEYS):
+            raise _invalid(path, f"`trajectory_fit.{s}` must be an object with {list(_TRAJECTORY_KEYS)}; "
+                                 f"got {_show(entry)}")
+        out[s] = {k: _number(entry[k], f"trajectory_fit.{s}.{k}", path, **({} if k == "force" else {"low": 0.0}))
+                  for k in _TRAJECTORY_KEYS}
+    best = out[model.damping_]
+    if best["c"] != model.c_ or any(e["rms"] < best["rms"] for e in out.values()):
+        raise _invalid(path, "`trajectory_fit` contradicts `damping` or `c` (the selected structure has the smallest "
+                             "`rms`, and its `c` is the model's)")
+    return out
+
+
 def _evidence(value: object, model: GPdPHS, path: Path) -> dict:
-    """The header's evidence: one entry per structure fitted, the selected one the best, with its ``nll`` and ``c``."""
-    fitted = DAMPING_STRUCTURES if model.config.damping == "auto" else (model.config.damping,)
+    """The header's evidence: one entry per structure whose evidence was optimised (the selected one only
+    when the damping comes from the trajectories), the selected one the best, with its ``nll`` and ``c``."""
+    fitted = (model.damping_,) if model.config.dissipation == "trajectory" else _considered(model)
     if not isinstance(value, dict) or sorted(value) != sorted(fitted):
         raise _invalid(path, f"`evidence` must have one entry for each of {list(fitted)}; got {_show(value)}")
     out = {}
