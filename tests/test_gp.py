@@ -105,11 +105,12 @@ def test_field_gp_scattered_equals_grid_and_dense_equals_kronecker(sim):
     kron = FieldGP().fit(f)
     hyp = {"lengthscales": kron.lengthscales_, "sigma_f2": kron.sigma_f2_, "noise_var": kron.noise_var_,
            "frame_noise_var": kron.frame_noise_var_}
-    # One masked entry forces the exact dense path; with the same hyperparameters and the entry's
+    # One masked entry forces the exact dense path (when no frame may be dropped to complete the grid);
+    # with the same hyperparameters and the entry's
     # neighbours unchanged the two paths differ only by that one observation.
     mask = f.mask.copy()
     mask[5, 7] = False
-    dense = FieldGP().fit(f.replace(mask=mask), hyperparameters=hyp)
+    dense = FieldGP(FieldGPConfig(max_dropped_share=0.0)).fit(f.replace(mask=mask), hyperparameters=hyp)
     assert kron.complete_ and not dense.complete_
     t, z = f.t[10:14], f.z[2:6]
     m_grid, v_grid = kron.predict_grid(t, z, dt=1, return_var=True)
@@ -323,12 +324,13 @@ def test_a_kernel_matrix_that_is_not_positive_definite_is_a_data_error():
     # of 1e-10 m (variance 1e-20 m^2) the Gram matrix's smallest eigenvalues are far below its largest
     # times the machine epsilon, and LAPACK's Cholesky meets a negative pivot. 1e-14 m^2 still factorises.
     hyp = {"lengthscales": (0.05, 0.2), "sigma_f2": 1e-4, "noise_var": 1e-20}
+    dense = FieldGP(FieldGPConfig(max_dropped_share=0.0))  # the dense path's Cholesky
     with pytest.raises(DataError, match="not positive definite") as err:
-        FieldGP().fit(_masked_string_field(), hyperparameters=hyp)
+        dense.fit(_masked_string_field(), hyperparameters=hyp)
     text = str(err.value)
     assert "399 valid observations" in text and "noise_var = 1e-20 m^2" in text and "frame_noise_var = 0 m^2" in text
     assert "mask repeated frames" in text and "\n" not in text  # the CLI prints it as one line
-    FieldGP().fit(_masked_string_field(), hyperparameters={**hyp, "noise_var": 1e-14})
+    dense.fit(_masked_string_field(), hyperparameters={**hyp, "noise_var": 1e-14})
 
 
 def test_a_failed_eigendecomposition_is_a_data_error(sim, monkeypatch):
@@ -431,3 +433,32 @@ def test_prior_tension_is_learned_on_a_string():
         simulate_string(SIM).field.select_frames(0, 100))
     assert 0.8 * SIM.tension < model.prior_tension_ < 1.2 * SIM.tension
     assert model.mean_.quadratic[0] == 1.0 and model.mean_.quadratic[1] == model.prior_tension_
+
+
+# ------------------------------------------------------------------------- complete sub-grid
+def test_complete_grid_drops_the_cheaper_of_a_sparse_column_and_a_partial_row():
+    from piml_casadi.gp._field_gp import complete_grid
+
+    mask = np.ones((40, 10), dtype=bool)
+    mask[:, 9] = False
+    mask[[3, 17, 30], 9] = True  # a position seen in 3 frames only: drop it (3 entries), not 37 frames
+    mask[25, 4] = False  # one frame missing one point: drop the frame (9 entries)
+    rows, cols = complete_grid(mask, max_dropped=20)
+    assert mask[np.ix_(rows, cols)].all()
+    assert list(np.flatnonzero(~cols)) == [9] and list(np.flatnonzero(~rows)) == [25]
+    # beyond the budget nothing is dropped (the exact dense path then takes every observation)
+    rows, cols = complete_grid(mask, max_dropped=5)
+    assert rows.all() and cols.all()
+
+
+def test_a_field_gp_on_a_nearly_complete_grid_takes_the_kronecker_path(sim):
+    f = sim.field.select_frames(0, 60)
+    mask = f.mask.copy()
+    mask[::2, 5] = False  # half the frames miss one interior point
+    gp = FieldGP().fit(f.replace(mask=mask))
+    assert gp.complete_  # the position dropped: 30 of 60 x 20 observations, under 5 %
+    ref = FieldGP(FieldGPConfig(max_dropped_share=0.0)).fit(f.replace(mask=mask))
+    assert not ref.complete_
+    # Both see almost the same data: the smooth posterior means agree to a small share of the motion.
+    s_k, s_d = (g.predict_grid(f.t[10:50], f.z) for g in (gp, ref))
+    assert np.abs(s_k - s_d).max() < 0.05 * np.abs(s_d).max()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from piml_casadi import ModelFileError
-from piml_casadi.gp import FieldGP, GPdPHS, GPdPHSConfig, load_model, save_model
+from piml_casadi.gp import FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig, load_model, save_model
 from piml_casadi.gp._se import se_factor
 from piml_casadi.pde import sine_modes
 from piml_casadi.sim import StringConfig, simulate_string
@@ -44,7 +44,7 @@ def test_functional_posterior_equals_the_dense_computation(small_field, masked):
     mask = f.mask.copy()
     if masked:
         mask[4, 3] = mask[11, 6] = False  # forces the dense path
-    gp = FieldGP().fit(f.replace(mask=mask))
+    gp = FieldGP(FieldGPConfig(max_dropped_share=0.0)).fit(f.replace(mask=mask))  # no entry dropped
     assert gp.complete_ is not masked
     t = f.t[8:13]
     z = np.linspace(f.z[0], f.z[-1], 16)

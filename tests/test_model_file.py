@@ -175,7 +175,7 @@ FORGED = {
     "config-unknown-field": (_with(config=_config(colour="red")), "unknown fields ['colour']"),
     "config-without-field-gp": (_with(config=_config(field_gp=None)), "lacks fields ['field_gp']"),
     "field-gp-out-of-range": (_with(config=_config(field_gp={"max_iter": 0, "max_dense": 2500, "min_noise_ratio": 1e-6,
-                                                             "frame_noise": True})),
+                                                             "frame_noise": True, "max_dropped_share": 0.05})),
                               "`config.field_gp`: `max_iter` must be >= 1"),
     "huge-design": (_with(config=_config(n_slices=10**6, n_opt_slices=10**6)), "GiB to load"),
     "version-4": (_with(version=4), "version 4; this piml_casadi reads version 6"),

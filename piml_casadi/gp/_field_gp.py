@@ -53,12 +53,19 @@ class FieldGPConfig:
         Lower bound of the noise variance relative to the data variance (keeps the problem well posed).
     frame_noise : bool
         Learn the frame noise (see the module notes); False fits white noise only.
+    max_dropped_share : float
+        Largest share of the valid observations that may be left out so that the rest forms a complete
+        grid, which the exact Kronecker path fits in a fraction of a second instead of the dense path's
+        tens of seconds: a position observed in only a few frames (at the edge of the tracked span) or
+        a frame missing a point or two is dropped whole (see :func:`complete_grid`). 0 keeps every
+        observation.
     """
 
     max_iter: int = 200
     max_dense: int = 2500
     min_noise_ratio: float = 1e-6
     frame_noise: bool = True
+    max_dropped_share: float = 0.05
 
     def __post_init__(self) -> None:
         if self.max_iter < 1:
@@ -67,6 +74,39 @@ class FieldGPConfig:
             raise ConfigError(f"`max_dense` must be >= 10; got {self.max_dense}.")
         if not (0 < self.min_noise_ratio < 1):
             raise ConfigError(f"`min_noise_ratio` must be in (0, 1); got {self.min_noise_ratio}.")
+        if not (0 <= self.max_dropped_share < 1):
+            raise ConfigError(f"`max_dropped_share` must be in [0, 1); got {self.max_dropped_share}.")
+
+
+def complete_grid(mask: np.ndarray, max_dropped: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of ``mask`` to keep so that the kept grid has no masked entry.
+
+    Greedy: while masked entries remain, drop the row or column whose masked entries are the largest
+    share of it (ties: the one with fewer valid entries), as long as at most ``max_dropped`` valid
+    entries are dropped in all; otherwise nothing is dropped. Returns boolean keep masks (all True
+    when the grid cannot be completed within the budget, or is complete already).
+    """
+    rows = np.ones(mask.shape[0], dtype=bool)
+    cols = np.ones(mask.shape[1], dtype=bool)
+    dropped = 0
+    while True:
+        sub = mask[np.ix_(rows, cols)]
+        if sub.all() or not sub.any():
+            break
+        miss_r, miss_c = (~sub).sum(axis=1), (~sub).sum(axis=0)
+        share_r, share_c = miss_r / sub.shape[1], miss_c / sub.shape[0]
+        valid_r, valid_c = sub.shape[1] - miss_r, sub.shape[0] - miss_c
+        i = int(np.lexsort((valid_r, -share_r))[0])
+        j = int(np.lexsort((valid_c, -share_c))[0])
+        take_row = (share_r[i], -valid_r[i]) >= (share_c[j], -valid_c[j])
+        dropped += int(valid_r[i] if take_row else valid_c[j])
+        if dropped > max_dropped:
+            return np.ones(mask.shape[0], dtype=bool), np.ones(mask.shape[1], dtype=bool)
+        if take_row:
+            rows[np.flatnonzero(rows)[i]] = False
+        else:
+            cols[np.flatnonzero(cols)[j]] = False
+    return rows, cols
 
 
 def _given_theta(hyperparameters: dict) -> np.ndarray:
@@ -171,10 +211,14 @@ class FieldGP:
         # simply left out: the rest still forms a grid t x z, so the Kronecker path stays exact.
         rows = field.mask.any(axis=1)
         cols = field.mask.any(axis=0)  # positions never observed (beyond the tracked span) likewise
+        keep_r, keep_c = complete_grid(field.mask[rows][:, cols], int(self.config.max_dropped_share * n_valid))
+        rows[np.flatnonzero(rows)[~keep_r]] = False
+        cols[np.flatnonzero(cols)[~keep_c]] = False
         mask = field.mask[rows][:, cols]
         t = field.t[rows] - self.t0_
         z = field.z[cols]
         self.complete_ = bool(mask.all())
+        n_valid = int(mask.sum())
         if not self.complete_ and n_valid > self.config.max_dense:
             raise DataError(
                 f"{n_valid} valid observations with partly masked frames exceed `max_dense` = "

@@ -47,7 +47,7 @@ class StringFit:
         return {"tension": self.tension, "c": self.c, "force": self.force, "rms": self.rms}
 
 
-def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 4, state_window: int = 12,
+def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 4, state_window: int = 40,
                       structures: tuple[str, ...] = DAMPING_STRUCTURES) -> dict[str, StringFit]:
     """Fit the linear string to the trajectories of ``train`` for each damping structure.
 
@@ -60,7 +60,8 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
     n_modes : int
         Sine modes of the initial deflection and velocity corrected with ``T, c, force``.
     state_window : int
-        First frames the field GP of the initial state is fitted on.
+        First frames the field GP of the initial state is fitted on (a state at the window's start, so
+        frames on one side only: 40 is 0.18 s at 226 fps).
     structures : tuple of str
         Damping structures to fit.
 
@@ -103,7 +104,10 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
             x0 = pde.state_from_deflection(s0 + th[3 : 3 + n_modes] @ modes, v0 + th[3 + n_modes :] @ modes)
             w, V = np.linalg.eig(A)
             xe = np.linalg.lstsq(A, -b, rcond=None)[0]  # equilibrium (A is singular along sum(q))
-            coef = np.linalg.solve(V, x0 - xe)
+            try:
+                coef = np.linalg.solve(V, x0 - xe)
+            except np.linalg.LinAlgError:  # a trial at a critically damped mode: no eigenbasis
+                return np.full(int(mask.sum()), 1e3 * scale)
             with np.errstate(over="ignore", invalid="ignore"):  # a trial step may make the flow unstable
                 X = (np.exp(np.outer(t, w)) * coef) @ V.T + xe
             S = pde.deflection(X.real) @ interp.T
