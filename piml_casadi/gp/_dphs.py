@@ -100,10 +100,10 @@ class GPdPHSConfig:
         there in the evidence while the other hyperparameters are learned. ``"evidence"``: ``c`` is a
         hyperparameter of the evidence and ``"auto"`` keeps the structure of the higher evidence. Why
         trajectories: the damping is a term of a few per cent of the accelerations, below the field GP's
-        bias in them, while over the window its decay accumulates in the motion. On the simulated string
-        (0.7 s of frames, seeds 0-2) the trajectory fit finds the true structure, viscous or structural,
-        and ``c`` within 6 %; the evidence chooses structural for a viscous string too (by 0.3 to 2.4
-        nats), and is no better with ``c`` fixed at the trajectory values. Where the two structures
+        bias in them, while over the window its decay accumulates in the motion. On 0.7 s of the
+        simulated string the trajectory fit finds the true structure, viscous or structural, on every
+        seed tested (``tests/test_identification.py``); the evidence chooses structural for a viscous
+        string too, and does so as well with ``c`` fixed at the trajectory values. Where the two structures
         forecast alike (the recorded spring's weak second mode decays the same under both) the choice
         matters little and may differ between windows.
     n_slices : int
