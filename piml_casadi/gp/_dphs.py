@@ -152,8 +152,8 @@ class GPdPHSConfig:
         independent counts the same information hundreds of times and makes the posterior over ``h``
         far too narrow. With ``"joint"`` the rows are observed in the coordinates of the data's modal
         subspace (see the module docstring). The default is ``"independent"`` because ``"joint"``, so
-        projected, still forecasts worse: NMSE 0.0179 / 0.0099 / 0.0271 against 0.0165 / 0.0067 / 0.0162 on
-        rightdown, leftdown and the simulated string (``benchmarks/forecast_accuracy.py``), and on small
+        projected, forecast worse on the paper windows of the shared recordings and on the simulated
+        string when the two were compared on the forecast-accuracy protocol, and on small
         designs (10 slices x 12 nodes) the evidence switches the GP off (``sigma_f2`` and ``l_q`` on their
         bounds; the nonlinear part of the momentum rows is no larger than the learned noise that takes up
         the field GP's bias in the accelerations), which leaves a confident linear string that misses
