@@ -691,6 +691,14 @@ class GPdPHS:
         theta = res.x
         full = self._design(damping, np.arange(n_s), prior=des.prior, gauge_var=des.gauge_var, jitter=des.jitter)
         post = self._nll(theta, full, with_grad=False)
+        # All slices are more nearly redundant than the optimisation slices, so their Gram matrix may
+        # fail to factorise at the jitter the evidence was optimised with: raise it tenfold, at most
+        # three times (to 1000 times, still far below the data's noise), before giving up.
+        for _ in range(3):
+            if post["ok"]:
+                break
+            full = dataclasses.replace(full, jitter=10 * max(full.jitter, 1e-12))
+            post = self._nll(theta, full, with_grad=False)
         if not post["ok"]:
             raise DataError("GP-dPHS posterior is numerically singular; raise `jitter` or use fewer slices.")
         return _StructureFit(design=full, theta=theta, nll=float(res.fun), post=post,
