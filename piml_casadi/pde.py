@@ -155,9 +155,9 @@ class PDESolution:
     ----------
     t : ndarray (T,)
         Output times [s].
-    x : ndarray (T, 2N - 3)
-        States ``(p interior nodes, q cells)``.
-    s : ndarray (T, N)
+    x : ndarray (T, 2N - 3) or (B, T, 2N - 3)
+        States ``(p interior nodes, q cells)`` (per member of a batch).
+    s : ndarray (T, N) or (B, T, N)
         Deflection at the grid nodes [m].
     success : bool
         Whether the integrator reached the last time.
@@ -280,9 +280,11 @@ class StringPDE:
     def _half_cell_grads(self, x: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(dh/dp, dh/dq)`` at the left and right half of every cell, each ``[..., N-1]``."""
         p_left, p_right, q = self._pairs(x)
-        hp_l, hq_l = (np.asarray(a, dtype=float) for a in self._grad(p_left, q))
-        hp_r, hq_r = (np.asarray(a, dtype=float) for a in self._grad(p_right, q))
-        return hp_l, hq_l, hp_r, hq_r
+        # Both halves in one call: the density's fixed cost per call is paid once.
+        hp, hq = (np.asarray(a, dtype=float) for a in self._grad(np.concatenate([p_left, p_right], axis=-1),
+                                                                 np.concatenate([q, q], axis=-1)))
+        m = q.shape[-1]
+        return hp[..., :m], hq[..., :m], hp[..., m:], hq[..., m:]
 
     def efforts(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Efforts ``e_p`` at interior nodes and ``e_q`` on cells, ``grad H / dz``."""
@@ -329,6 +331,11 @@ class StringPDE:
     ) -> PDESolution:
         """Integrate from ``x0`` at ``t_eval[0]`` with an adaptive solver (``scipy.integrate.solve_ivp``).
 
+        ``x0`` may be one state ``(2N - 3,)`` or a batch ``(B, 2N - 3)`` for a right-hand side that takes
+        one (an ensemble's :class:`~piml_casadi.forecast.EnsembleGrad`, members on axis 0). A batch is
+        integrated as one system: every member takes the same steps, chosen by the solver's error norm
+        over all of them, and ``x`` and ``s`` of the result gain the batch axis in front.
+
         Raises
         ------
         DataError
@@ -336,20 +343,24 @@ class StringPDE:
         """
         x0 = np.asarray(x0, dtype=float)
         t_eval = np.asarray(t_eval, dtype=float)
-        if x0.shape != (self.n_state,):
-            raise DataError(f"`x0` must have shape ({self.n_state},); got {x0.shape}.")
+        if x0.ndim not in (1, 2) or x0.shape[-1] != self.n_state:
+            raise DataError(f"`x0` must have shape ({self.n_state},) or (batch, {self.n_state}); got {x0.shape}.")
         if t_eval.ndim != 1 or t_eval.size < 1 or np.any(np.diff(t_eval) <= 0):
             raise DataError("`t_eval` must be a non-empty, strictly increasing 1-D array of times.")
         if t_eval.size == 1:
-            return PDESolution(t_eval, x0[None], self.deflection(x0)[None], True, "single time", 0)
-        extra = {"jac": self._numerical_jacobian()} if method in ("Radau", "BDF", "LSODA") else {}
+            x = x0[..., None, :]
+            return PDESolution(t_eval, x, self.deflection(x), True, "single time", 0)
+        shape = x0.shape
+        fun = self.rhs if x0.ndim == 1 else (lambda t, y: self.rhs(t, y.reshape(shape)).ravel())
+        extra = {"jac": self._numerical_jacobian()} if method in ("Radau", "BDF", "LSODA") and x0.ndim == 1 else {}
         sol = solve_ivp(
-            self.rhs, (t_eval[0], t_eval[-1]), x0, t_eval=t_eval, method=method,
+            fun, (t_eval[0], t_eval[-1]), x0.ravel(), t_eval=t_eval, method=method,
             rtol=rtol, atol=atol, max_step=max_step, **extra,
         )
         x = sol.y.T
         if x.shape[0] < t_eval.size:  # failed early: pad with NaN so shapes stay fixed
-            x = np.vstack([x, np.full((t_eval.size - x.shape[0], self.n_state), np.nan)])
+            x = np.vstack([x, np.full((t_eval.size - x.shape[0], x0.size), np.nan)])
+        x = np.moveaxis(x.reshape((t_eval.size,) + shape), 0, -2)  # (..., T, n_state)
         return PDESolution(t_eval, x, self.deflection(x), bool(sol.success), str(sol.message), int(sol.nfev))
 
     def _numerical_jacobian(self) -> Callable[[float, np.ndarray], np.ndarray]:

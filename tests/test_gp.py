@@ -12,6 +12,7 @@ from piml_casadi import ConfigError, DataError, ModelFileError
 from piml_casadi import DeflectionField
 from piml_casadi.gp import (ConvergenceWarning, DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig,
                             load_model, save_model)
+from piml_casadi.gp._expansion import se_expansion_moments, se_expansion_terms, se_moment_weights
 from piml_casadi.gp._se import se_factor, se_prior_derivative_variance
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -70,6 +71,19 @@ def test_se_factor_derivatives_match_finite_differences(oa, ob):
     else:
         fd = (f(a[0], b[0] + h, oa, ob - 1) - f(a[0], b[0] - h, oa, ob - 1)) / (2 * h)
     np.testing.assert_allclose(se_factor(a, b, ell, oa, ob)[0, 0], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_the_moment_form_of_the_se_expansion_equals_its_direct_sums():
+    rng = np.random.default_rng(4)
+    ls = np.array([0.7, 0.2])
+    c = rng.normal(size=(50, 2)) / ls  # scaled centres, spread over about two length scales
+    w = rng.normal(size=(3, 50, 2)) / ls  # three members' scaled weights
+    u = 3.0 * rng.normal(size=(3, 40, 2))  # points out to several length scales from the centres
+    got = se_expansion_moments(u, c, se_moment_weights(c, w), 0.4, ls)
+    ref = se_expansion_terms(u[..., 0:1] - c[:, 0], u[..., 1:2] - c[:, 1], w[:, None, :, 0], w[:, None, :, 1], 0.4, ls)
+    for g, r in zip(got, ref):
+        # Expanding the squares costs round-off of order |u|^2 eps relative to the terms (|u| <= ~10 here).
+        np.testing.assert_allclose(g, r, rtol=0, atol=1e-12 * np.abs(r).max())
 
 
 def test_prior_derivative_variance():

@@ -70,6 +70,21 @@ def test_batched_rhs_matches_single() -> None:
     assert_allclose(pde.energy(xs), [pde.energy(x) for x in xs], rtol=1e-14)
 
 
+def test_a_batch_of_states_is_solved_as_one_system_with_each_members_trajectory() -> None:
+    pde = StringPDE(StringDensity(tension=TENSION), grid=9, length=LENGTH, c=0.01)
+    xs = np.stack([_random_state(pde, s) for s in range(3)])
+    t = np.linspace(0.0, 0.2, 9)
+    batch = pde.solve(xs, t, rtol=1e-10, atol=1e-12)
+    assert batch.success and batch.x.shape == (3, t.size, pde.n_state) and batch.s.shape == (3, t.size, pde.grid)
+    for x0, x, s in zip(xs, batch.x, batch.s):
+        one = pde.solve(x0, t, rtol=1e-10, atol=1e-12)
+        # Different step sequences at rtol 1e-10: they agree to a few times that of the state's scale.
+        assert_allclose(x, one.x, rtol=0, atol=1e-8 * np.abs(one.x).max())
+        assert_allclose(s, one.s, rtol=0, atol=1e-8 * np.abs(one.s).max())
+    with pytest.raises(DataError, match="batch"):
+        pde.solve(np.zeros((2, 2, pde.n_state)), t)
+
+
 def test_state_deflection_round_trip() -> None:
     pde = StringPDE(StringDensity(tension=TENSION), grid=15, length=LENGTH)
     s = 0.05 * np.sin(np.pi * pde.z / LENGTH) + 0.01 * np.sin(3 * np.pi * pde.z / LENGTH)

@@ -15,7 +15,7 @@ from typing import TypeVar
 import numpy as np
 
 from .._errors import ConfigError, DataError
-from ..gp import rff_terms, se_expansion_terms
+from ..gp import rff_grads, se_expansion_moments, se_moment_weights
 from ..pde import StringPDE
 
 __all__ = ["EnsembleGrad", "ensemble_statistics", "ensemble_variance", "rk4_ensemble", "rk4_step"]
@@ -88,10 +88,10 @@ class EnsembleGrad:
 
     Notes
     -----
-    Evaluating all members in one vectorised call replaces ``2 M`` small numpy calls per right-hand side
-    by one: for a 7-member ensemble on 12 nodes it is about ten times faster. The formulas are those of the
-    classes themselves (``grad`` of ``sum_i k(x, c_i) r_i^T L^-1 w_i`` and of the RFF cosine sum), and
-    the test suite checks them against each member's own ``grad``.
+    Evaluating all members in one vectorised call replaces ``M`` small numpy calls per right-hand side by
+    one batched pair of matrix products (:func:`~piml_casadi.gp.se_expansion_moments`,
+    :func:`~piml_casadi.gp.rff_grads`), the forms the classes' own ``grad`` use; the test suite checks
+    the result against each member's ``grad``.
     """
 
     def __init__(self, densities: list) -> None:
@@ -113,7 +113,8 @@ class EnsembleGrad:
         self.lengthscales = np.asarray(ref.lengthscales, dtype=float)
         self.centres = np.asarray(ref.centres, dtype=float) / self.lengthscales  # length-scale units
         self.sigma_f2 = float(ref.sigma_f2)
-        self.w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) / self.lengthscales  # (M, C, 2)
+        w_scaled = np.stack([np.asarray(e.weights, dtype=float) for e in exps]) / self.lengthscales  # (M, C, 2)
+        self.moments = se_moment_weights(self.centres, w_scaled)  # (M, C, 9)
         self.quadratic = np.stack([np.asarray(e.quadratic, dtype=float) for e in exps])  # (M, 2) prior means
         F = max((pr.omega.shape[0] for pr in priors if pr is not None), default=0)
         self.omega = np.zeros((self.n_members, F, 2))
@@ -131,19 +132,13 @@ class EnsembleGrad:
         if p.shape[0] != self.n_members:
             raise DataError(f"EnsembleGrad expects {self.n_members} members on axis 0; got shape {p.shape}.")
         shape = p.shape
-        M = self.n_members
-        x0 = p.reshape(M, -1, 1)
-        x1 = q.reshape(M, -1, 1)
-        c, w, ls = self.centres, self.w_scaled, self.lengthscales
-        _, g0, g1 = se_expansion_terms(x0 / ls[0] - c[None, None, :, 0], x1 / ls[1] - c[None, None, :, 1],
-                                       w[:, None, :, 0], w[:, None, :, 1], self.sigma_f2, ls)  # (M, P)
-        g0 = g0 + self.quadratic[:, None, 0] * x0[..., 0]
-        g1 = g1 + self.quadratic[:, None, 1] * x1[..., 0]
+        x = np.stack([p.reshape(self.n_members, -1), q.reshape(self.n_members, -1)], axis=-1)  # (M, P, 2)
+        _, g0, g1 = se_expansion_moments(x / self.lengthscales, self.centres, self.moments, self.sigma_f2,
+                                         self.lengthscales)  # (M, P)
+        g = np.stack([g0, g1], axis=-1) + self.quadratic[:, None, :] * x
         if self.omega.shape[1]:
-            _, r0, r1 = rff_terms(x0, x1, self.omega[:, None, :, 0], self.omega[:, None, :, 1],
-                                  self.phase[:, None, :], self.coef[:, None, :])
-            g0, g1 = g0 + r0, g1 + r1
-        return g0.reshape(shape), g1.reshape(shape)
+            g += rff_grads(x, self.omega, self.phase, self.coef)[1]
+        return g[..., 0].reshape(shape), g[..., 1].reshape(shape)
 
 
 def rk4_ensemble(pde: StringPDE, x0: np.ndarray, t0: float, times: np.ndarray, max_step: float) -> np.ndarray:

@@ -9,12 +9,12 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from tqdm.auto import tqdm
 
-from .._errors import DataError
+from .._errors import ConfigError, DataError
 from ..field import DeflectionField
-from ..gp import GPdPHS
+from ..gp import GPdPHS, SampleDensity, SEGradientExpansion
 from ..pde import StringPDE
 from ._config import ForecastConfig
-from ._ensemble import ensemble_statistics
+from ._ensemble import EnsembleGrad, ensemble_statistics
 from ._estimate import ObservationNoise, estimate_state, estimate_state_mhe
 from ._result import Forecast
 
@@ -34,7 +34,32 @@ def _integrate(pde: StringPDE, s0: np.ndarray, v0: np.ndarray, t0: float, times:
                cfg: ForecastConfig) -> tuple[np.ndarray, bool]:
     x0 = pde.state_from_deflection(s0, v0)
     sol = pde.solve(x0, np.concatenate([[t0], times]), rtol=cfg.rtol, atol=cfg.atol)
-    return sol.s[1:], sol.success
+    return sol.s[..., 1:, :], sol.success
+
+
+def _integrate_samples(densities: Sequence[object], s0s: np.ndarray, v0s: np.ndarray, t0: float, times: np.ndarray,
+                       cfg: ForecastConfig, **pde_args: object) -> list[np.ndarray] | None:
+    """The sample members of one GP-dPHS's ensemble as one system, or None where that does not apply.
+
+    The centre (member 0) is integrated on its own, so the forecast mean is the posterior-mean model's
+    trajectory whatever the samples do. One vectorised right-hand side for the samples
+    (:class:`EnsembleGrad`) costs a fraction of their separate calls; the solver's error norm then spans
+    all of them, so the steps are those of the hardest one. If any sample fails or leaves the finite
+    numbers, None sends the caller to the member-by-member integration, which drops just that member.
+    """
+    samples = list(densities[1:])
+    if len(samples) < 2 or not all(isinstance(d, (SEGradientExpansion, SampleDensity)) for d in samples):
+        return None
+    try:
+        grad = EnsembleGrad(samples)
+    except ConfigError:  # expansions of different models
+        return None
+    centre, ok = _integrate(StringPDE(densities[0], grid=cfg.grid, **pde_args), s0s[0], v0s[0], t0, times, cfg)
+    if not (ok and np.all(np.isfinite(centre))):
+        return None  # the member-by-member path reports it
+    with np.errstate(over="ignore", invalid="ignore"):
+        s, ok = _integrate(StringPDE(grad, grid=cfg.grid, **pde_args), s0s[1:], v0s[1:], t0, times, cfg)
+    return [centre, *s] if ok and np.all(np.isfinite(s)) else None
 
 
 def forecast_density(
@@ -93,16 +118,20 @@ def forecast_density(
     s0s, v0s = np.repeat(state.s[None], n, 0), np.repeat(state.v[None], n, 0)
     if n > 1 and cfg.state_uncertainty:
         s0s[1:], v0s[1:] = state.draw(n - 1, rng)
-    members, failed = [], 0
-    for i in tqdm(range(n), desc=f"forecast {method}", disable=not cfg.progress or n == 1, leave=False):
-        pde = StringPDE(densities[i], grid=cfg.grid, length=length, damping=damping, c=c, force=force)
-        s, ok = _integrate(pde, s0s[i], v0s[i], state.t, times, cfg)
-        if ok and np.all(np.isfinite(s)):
-            members.append(s)
-        elif i == 0:
-            raise DataError("The forecast's centre (the first density) failed to integrate; the model is unstable here.")
-        else:
-            failed += 1
+    pde_args = dict(length=length, damping=damping, c=c, force=force)
+    members, failed = _integrate_samples(densities, s0s, v0s, state.t, times, cfg, **pde_args), 0
+    if members is None:
+        members = []
+        for i in tqdm(range(n), desc=f"forecast {method}", disable=not cfg.progress or n == 1, leave=False):
+            s, ok = _integrate(StringPDE(densities[i], grid=cfg.grid, **pde_args), s0s[i], v0s[i], state.t, times,
+                               cfg)
+            if ok and np.all(np.isfinite(s)):
+                members.append(s)
+            elif i == 0:
+                raise DataError("The forecast's centre (the first density) failed to integrate; the model is "
+                                "unstable here.")
+            else:
+                failed += 1
     if n > 1 and len(members) < 3:
         raise DataError(f"{failed} of the {n - 1} forecast samples failed to integrate, leaving too few for a "
                         "standard deviation; the model is unstable here.")

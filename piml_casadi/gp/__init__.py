@@ -8,8 +8,11 @@ from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,
     SEGradientExpansion as SEGradientExpansion,
+    rff_grads as rff_grads,
     rff_terms as rff_terms,
+    se_expansion_moments as se_expansion_moments,
     se_expansion_terms as se_expansion_terms,
+    se_moment_weights as se_moment_weights,
 )
 from ._field_gp import FieldGP as FieldGP, FieldGPConfig as FieldGPConfig
 from ._string_fit import StringFit as StringFit, fit_linear_string as fit_linear_string
@@ -34,8 +37,11 @@ __all__ = [
     "SampleDensity",
     "StringFit",
     "fit_linear_string",
+    "rff_grads",
     "rff_terms",
+    "se_expansion_moments",
     "se_expansion_terms",
+    "se_moment_weights",
     "load_model",
     "save_model",
 ]
