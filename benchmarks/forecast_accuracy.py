@@ -18,7 +18,8 @@ the fraction of test observations inside the 2-sigma predictive band.
 Targets per fixed-end case: GP-dPHS NMSE below the linear wave's and DMD's; at 40 frames <= 0.02 wherever
 the linear wave reaches 0.02; 2-sigma coverage in [0.90, 0.99]; fit plus forecast <= 30 s. Per recording,
 over its four windows: the same damping structure on at least three and every ``c`` within 30 % of their
-median.
+median. Reported with them: the fitted model's fundamental frequency and decay rate per window
+(:func:`piml_casadi.forecast.fundamental_mode`), which mean the same under either damping structure.
 
 Writes ``benchmarks/results/forecast_accuracy.json`` and one PNG per case, and prints a table.
 """
@@ -112,10 +113,17 @@ def _identification(report: dict, groups: dict) -> dict:
         structures = Counter(f["damping"] for f in fits)
         top, n_top = structures.most_common(1)[0]
         c = np.array([f["c"] for f in fits if f["damping"] == top])
+        # The fundamental's decay rate means the same under either structure: what the windows agree on.
+        decay = np.array([f["fundamental"]["decay_rate"] if f.get("fundamental") else np.nan for f in fits])
         out[name] = {"windows": len(fits), "damping": [f["damping"] for f in fits], "c": [f["c"] for f in fits],
                      "evidence": [f["evidence"] for f in fits],
+                     "fundamental_hz": [f["fundamental"]["frequency_hz"] if f.get("fundamental") else None
+                                        for f in fits],
+                     "fundamental_decay": [None if np.isnan(d) else float(d) for d in decay],
                      "damping_same_on_3_of_4": n_top >= min(3, len(fits)),
-                     "c_within_30pct_of_median": bool(np.all(np.abs(c / np.median(c) - 1) <= 0.30))}
+                     "c_within_30pct_of_median": bool(np.all(np.abs(c / np.median(c) - 1) <= 0.30)),
+                     "fundamental_decay_within_30pct_of_median": bool(
+                         np.all(np.abs(decay / np.nanmedian(decay) - 1) <= 0.30))}
     return out
 
 
@@ -160,7 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     report["identification"] = _identification(report, {k: v for k, v in groups.items() if len(v) > 1})
     for name, ident in report["identification"].items():
         print(f"{name}: damping {ident['damping']}, c {[round(c, 4) for c in ident['c']]}, same on 3 of 4: "
-              f"{ident['damping_same_on_3_of_4']}, c within 30 %: {ident['c_within_30pct_of_median']}")
+              f"{ident['damping_same_on_3_of_4']}, c within 30 %: {ident['c_within_30pct_of_median']}; "
+              f"fundamental decay [1/s] {[None if d is None else round(d, 3) for d in ident['fundamental_decay']]}, "
+              f"within 30 %: {ident['fundamental_decay_within_30pct_of_median']}")
     # The spread over the fixed-end cases per horizon (the recording-ends ones are a comparison).
     report["gp_dphs_spread"] = {}
     for h in HORIZONS:

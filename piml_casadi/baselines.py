@@ -20,7 +20,7 @@ from ._errors import ConfigError, DataError
 from .field import DeflectionField
 from .forecast import Forecast, ForecastConfig, at_positions, forecast_density
 from .gp import FieldGP, fit_linear_string
-from .pde import LinearDensity
+from .pde import LinearDensity, StringPDE
 
 __all__ = ["HankelDMDForecaster", "HoldLast", "LinearDensity", "LinearWave", "VanillaGP"]
 
@@ -41,6 +41,8 @@ class LinearWave:
     ----------
     tension_, c_, force_ : float
     damping_ : str
+    length_ : float
+        Span between the fixed ends [m].
     rms_ : float
         RMS residual of the trajectory fit on the training frames [m].
     structures_ : dict
@@ -64,7 +66,15 @@ class LinearWave:
         best = min(fits.values(), key=lambda f: f.rms)
         self.damping_, self.tension_, self.c_, self.force_, self.rms_ = (best.damping, best.tension, best.c,
                                                                           best.force, best.rms)
+        self.length_ = train.length
         return self
+
+    def pde(self, grid: int | None = None) -> StringPDE:
+        """The fitted linear string as a method-of-lines model (``grid`` default: the forecast's)."""
+        if not hasattr(self, "tension_"):
+            raise ConfigError("LinearWave is not fitted; call `fit(train)` first.")
+        return StringPDE(LinearDensity(self.tension_), grid=grid or self.config.grid, length=self.length_,
+                         damping=self.damping_, c=self.c_, force=self.force_)
 
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
         """Point forecast from the causal state estimate (``std`` None)."""

@@ -18,8 +18,9 @@ import numpy as np
 from ._errors import ConfigError, DataError
 from .baselines import HankelDMDForecaster, LinearWave, VanillaGP
 from .field import DeflectionField, nmse
-from .forecast import Forecast, ForecastConfig, forecast_model
+from .forecast import Forecast, ForecastConfig, forecast_model, fundamental_mode
 from .gp import GPdPHS, GPdPHSConfig
+from .pde import StringPDE
 
 __all__ = ["METHODS", "DEFAULT_METHODS", "MethodResult", "EvaluationResult", "evaluate", "coverage"]
 
@@ -84,6 +85,15 @@ def coverage(forecast: Forecast, observed: DeflectionField, k: float = 2.0) -> f
     return float(np.mean(np.abs(observed.s[m] - forecast.mean[m]) <= k * sd[m]))
 
 
+def _fundamental(pde: StringPDE) -> dict[str, float] | None:
+    """The slowest mode's frequency and decay rate, comparable across damping structures (None if none)."""
+    try:
+        f, sigma = fundamental_mode(pde)
+    except DataError:
+        return None
+    return {"frequency_hz": f, "decay_rate": sigma}
+
+
 def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig, cache: dict) -> Callable:
     # gp-dphs and gp-dphs-mean forecast with one fitted model (fitted once, its fit time reported by both)
     def run(train: DeflectionField, test: DeflectionField) -> tuple[Forecast, float, float, dict]:
@@ -95,7 +105,7 @@ def _gp_dphs(mean_only: bool, gp_config: GPdPHSConfig, fc_config: ForecastConfig
         t1 = time.perf_counter()
         fc = forecast_model(model, train, test.t, config=fc_config, mean_only=mean_only)
         extra = {"damping": model.damping_, "c": model.c_, "force": model.force_,
-                 "prior_tension": model.prior_tension_,
+                 "prior_tension": model.prior_tension_, "fundamental": _fundamental(model.pde(fc_config.grid)),
                  "evidence": model.evidence_, "trajectory_fit": model.trajectory_fit_}
         if "process_noise" in fc.info:  # the model error learned on the training frames
             extra["process_noise"] = fc.info["process_noise"]
@@ -192,7 +202,7 @@ def evaluate(
         "gp-dphs-mean": _gp_dphs(True, gp_cfg, fc_cfg, shared),
         "linear-wave": _fitted(lambda: LinearWave(grid=fc_cfg.grid, config=lw_cfg),
                                lambda m: {"damping": m.damping_, "c": m.c_, "tension": m.tension_,
-                                          "force": m.force_}),
+                                          "force": m.force_, "fundamental": _fundamental(m.pde())}),
         "vanilla-gp": _fitted(VanillaGP),
         "dmd": _fitted(HankelDMDForecaster),
         "nominal-lstm": _fitted(lambda: _lstm("nominal-lstm")),

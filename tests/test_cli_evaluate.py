@@ -41,6 +41,10 @@ def test_evaluate_json_has_the_documented_keys(field_path, tmp_path, capsys):
         assert r["nmse"] >= 0
     assert data["methods"]["gp-dphs"]["damping"] in ("viscous", "structural")
     assert data["methods"]["gp-dphs"]["c"] >= 0
+    # The simulated string's fundamental is near 4 Hz and lightly damped: both physics models report it.
+    for m in ("gp-dphs", "linear-wave"):
+        fund = data["methods"][m]["fundamental"]
+        assert 3.0 < fund["frequency_hz"] < 5.0 and 0 <= fund["decay_rate"] < 5.0
     assert data["methods"]["dmd"]["coverage_2sigma"] is None
     assert 0 <= data["methods"]["gp-dphs"]["coverage_2sigma"] <= 1
     assert png.stat().st_size > 1000

@@ -8,6 +8,7 @@ from numpy.testing import assert_allclose
 
 from piml_casadi import ConfigError, DataError
 from piml_casadi.baselines import LinearDensity  # h = p^2/2 + T q^2/2: the linear wave equation, speed sqrt(T)
+from piml_casadi.forecast import fundamental_mode
 from piml_casadi.pde import StringPDE
 from piml_casadi.sim import StringDensity
 
@@ -118,6 +119,19 @@ def test_linear_mode_frequencies(n_points: int) -> None:
     x = k[0] * pde.dz / 2
     assert 0 < (f1_exact - f1) / f1_exact <= x**2 / 6
     assert (f1_exact - f1) / f1_exact >= x**2 / 6 - x**4 / 120
+
+
+@pytest.mark.parametrize("damping,c", [("viscous", 1.3), ("structural", 0.02), ("viscous", 0.0)])
+def test_fundamental_mode_is_the_slowest_modes_frequency_and_decay(damping: str, c: float) -> None:
+    pde = StringPDE(LinearDensity(TENSION), grid=21, length=LENGTH, damping=damping, c=c, force=-2.0)
+    f, sigma = fundamental_mode(pde)
+    # The discrete mode 1 (the staggered Laplacian's eigenvalue) and its damping: c/2 viscous, c k^2/2
+    # structural with k^2 = omega_1^2 / T its eigenvalue of G^T G; the body force only shifts the equilibrium.
+    omega1 = 2 * np.sqrt(TENSION) / pde.dz * np.sin(np.pi * pde.dz / (2 * LENGTH))
+    sigma_ref = c / 2 if damping == "viscous" else c * omega1**2 / (2 * TENSION)
+    # The Jacobian is a central difference of a linear right-hand side: exact up to round-off (~1e-9).
+    assert sigma == pytest.approx(sigma_ref, rel=1e-6, abs=1e-9)
+    assert f == pytest.approx(np.sqrt(omega1**2 - sigma_ref**2) / (2 * np.pi), rel=1e-6)
 
 
 def test_linear_mode_time_domain() -> None:

@@ -41,6 +41,7 @@ from ._estimate import (
     equilibrium_and_jacobian as equilibrium_and_jacobian,
     estimate_state as estimate_state,
     estimate_state_mhe as estimate_state_mhe,
+    fundamental_mode as fundamental_mode,
 )
 from ._gpdphs import (
     BACKENDS as BACKENDS,
@@ -73,6 +74,7 @@ __all__ = [
     "estimate_state",
     "estimate_state_mhe",
     "fit_process_noise",
+    "fundamental_mode",
     "online_band",
     "forecast_density",
     "forecast_model",

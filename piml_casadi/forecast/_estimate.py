@@ -15,7 +15,7 @@ from ..pde import StringPDE, sine_modes
 from ._result import StateEstimate
 
 __all__ = ["MovingHorizonEstimator", "ObservationNoise", "equilibrium_and_jacobian", "estimate_state",
-           "estimate_state_mhe"]
+           "estimate_state_mhe", "fundamental_mode"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -123,6 +123,30 @@ def equilibrium_and_jacobian(pde: StringPDE, *, rtol: float = 1e-9, max_iter: in
         f"{float(np.abs(r).max()):.3g} (tolerance {tol:.3g}); the model's stiffness may vanish near zero strain, "
         "so refit it on more frames."
     )
+
+
+def fundamental_mode(pde: StringPDE) -> tuple[float, float]:
+    """Frequency [Hz] and decay rate [1/s] of the slowest oscillating mode of ``pde`` about its equilibrium.
+
+    From the eigenvalues ``-sigma +- i omega`` of the Jacobian at the equilibrium
+    (:func:`equilibrium_and_jacobian`), the pair with the smallest ``omega > 0``: ``omega / 2 pi`` and
+    ``sigma``, the decay rate of that mode's amplitude. Unlike the damping coefficient it means the same
+    for every damping structure (a viscous ``c`` gives ``sigma = c / 2``, a structural one
+    ``c k_1^2 / 2`` with ``k_1`` the mode's wavenumber), so fits of different structures compare by it.
+
+    Raises
+    ------
+    DataError
+        If the model has no equilibrium near rest, or no mode oscillates (an overdamped model).
+    """
+    _, jac = equilibrium_and_jacobian(pde)
+    lam = np.linalg.eigvals(jac)
+    osc = lam[lam.imag > 1e-9 * max(1.0, float(np.abs(lam).max()))]
+    if osc.size == 0:
+        raise DataError("The model has no oscillating mode about its equilibrium (overdamped); there is no "
+                        "fundamental frequency to report.")
+    slowest = osc[np.argmin(osc.imag)]
+    return float(slowest.imag / (2 * np.pi)), float(-slowest.real)
 
 
 class MovingHorizonEstimator:
