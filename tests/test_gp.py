@@ -12,6 +12,7 @@ from piml_casadi import ConfigError, DataError, ModelFileError
 from piml_casadi import DeflectionField
 from piml_casadi.gp import (ConvergenceWarning, DerivativeData, FieldGP, FieldGPConfig, GPdPHS, GPdPHSConfig,
                             load_model, save_model)
+from piml_casadi.gp._design import initial_theta, neg_log_evidence
 from piml_casadi.gp._expansion import se_expansion_moments, se_expansion_terms, se_moment_weights
 from piml_casadi.gp._se import se_factor, se_prior_derivative_variance
 from piml_casadi.sim import StringConfig, simulate_string
@@ -153,10 +154,10 @@ def test_field_gp_joint_posterior_diagonal_matches_variances(field_gp, sim):
 def test_evidence_gradient_matches_finite_differences(small_model):
     m = small_model
     des = m._design("structural", np.arange(4), prior=True, gauge_var=1e-6, jitter=1e-6)
-    theta = m._initial(des) + np.random.default_rng(0).normal(0, 0.2, 9)
-    _, grad = m._nll(theta, des)
+    theta = initial_theta(des) + np.random.default_rng(0).normal(0, 0.2, 9)
+    _, grad = neg_log_evidence(theta, des)
     h = 1e-6  # central differences of a smooth objective: O(h^2) error, far below the 1e-4 tolerance
-    fd = np.array([(m._nll(theta + e, des)[0] - m._nll(theta - e, des)[0]) / (2 * h) for e in np.eye(9) * h])
+    fd = np.array([(neg_log_evidence(theta + e, des)[0] - neg_log_evidence(theta - e, des)[0]) / (2 * h) for e in np.eye(9) * h])
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
 
 

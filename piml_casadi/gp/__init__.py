@@ -3,7 +3,8 @@ the trajectory fit of the linear string it takes its damping from)."""
 
 from .._errors import ConvergenceWarning as ConvergenceWarning
 from ._data import DerivativeData as DerivativeData
-from ._dphs import GPdPHS as GPdPHS, GPdPHSConfig as GPdPHSConfig
+from ._dphs import GPdPHS as GPdPHS
+from ._dphs_config import GPdPHSConfig as GPdPHSConfig
 from ._expansion import (
     RandomFourierFunction as RandomFourierFunction,
     SampleDensity as SampleDensity,

@@ -75,7 +75,7 @@ def data_factor(root: np.ndarray, basis: np.ndarray, coef_index: tuple[int, int,
     ``root`` (n_o n_slices n_b, r) is a factor of the coefficients' covariance, ordered (order, slice,
     basis function); ``basis[i]`` (n_nodes, n_b) maps the coefficients of order ``coef_index[i]`` of a
     slice to the nodal values of the ``i``-th quantity (``q_t``, ``p_t``, ``p``). Rows as
-    :meth:`GPdPHS._design` groups them: ``q_t`` at the interior nodes of every slice, ``p_t`` likewise,
+    :func:`~piml_casadi.gp._design.build_design` groups them: ``q_t`` at the interior nodes of every slice, ``p_t`` likewise,
     ``p`` at every node, then a zero row for the gauge. With ``project`` the rows of each quantity and
     slice are the coordinates ``Q_i^T`` in :func:`row_bases` instead of the node values. Returns (rows, r).
     """
@@ -201,7 +201,7 @@ class DerivativeData:
     def data_factor(self, slices: np.ndarray, *, project: bool = False) -> np.ndarray:
         """Factor ``F`` (rows, r) of the joint covariance ``F F^T`` of the design's data on ``slices``.
 
-        Rows in the order :meth:`GPdPHS._design` groups them (``q_t`` at the interior nodes of every
+        Rows in the order :func:`~piml_casadi.gp._design.build_design` groups them (``q_t`` at the interior nodes of every
         slice, ``p_t`` likewise, ``p`` at every node, the gauge), the gauge row zero; with ``project`` the
         node values of each quantity are replaced by their coordinates in :attr:`row_bases`.
         """

@@ -24,7 +24,9 @@ from .._errors import ConfigError, ModelFileError
 from .._io import atomic_write_with
 from ..pde import DAMPING_STRUCTURES
 from ._data import covariance_root, data_factor, row_bases
-from ._dphs import GPdPHS, GPdPHSConfig, _grad_gram
+from ._design import grad_gram
+from ._dphs import GPdPHS
+from ._dphs_config import GPdPHSConfig
 from ._expansion import SEGradientExpansion
 
 __all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
@@ -69,7 +71,7 @@ def _triplets(A: sparse.spmatrix) -> np.ndarray:
 def _design_sizes(n_slices: int, n_nodes: int, sizes: tuple[int, int, int] | None = None) -> tuple[int, int, int]:
     """Rows of ``M`` (the data), gradient points (the centres) and the most nonzeros of ``M`` for a design.
 
-    Per slice (see :meth:`GPdPHS._design`, which builds them), with the node values as rows: ``n_nodes - 2``
+    Per slice (see :func:`~piml_casadi.gp._design.build_design`, which builds them), with the node values as rows: ``n_nodes - 2``
     rows ``q_t = D e_p`` (2 nonzeros each), as many rows ``p_t = D e_q + c S e_p`` (at most 5) and
     ``n_nodes`` kinematic rows (1); then one gauge row (1) and one gauge point. ``sizes`` are the rows per
     slice of ``q_t``, ``p_t`` and ``v`` of a joint design (the widths of its row bases); when they are not
@@ -436,7 +438,7 @@ def load_model(path: str | os.PathLike[str]) -> GPdPHS:
                                              np.arange(s), project=True)
         else:
             model._data_factor = np.zeros((model._y.size, 0))
-        K = _grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
+        K = grad_gram(model._X, model.sigma_f2_, np.asarray(model.lengthscales_))
         C = model._M @ K @ model._M.T
         C = 0.5 * (C + C.T) + model._data_factor @ model._data_factor.T
         C[np.diag_indices_from(C)] += model._noise_diag + model.jitter_
