@@ -153,13 +153,13 @@ def test_the_samples_integrated_as_one_system_give_the_member_by_member_forecast
                                                                                    monkeypatch):
     import piml_casadi.forecast._physics as physics
 
-    cfg = ForecastConfig(grid=NODES, samples=4, process_noise=False)
+    cfg = ForecastConfig(grid=NODES, samples=4, process_noise=False, rtol=1e-6, atol=1e-9)
     batched = forecast_model(numpy_fc.model_, history, grid_times, config=cfg)
     monkeypatch.setattr(physics, "_integrate_samples", lambda *a, **k: None)
     single = forecast_model(numpy_fc.model_, history, grid_times, config=cfg)
     assert batched.info["members"] == single.info["members"] == 5
     assert np.array_equal(batched.mean, single.mean)  # the centre is integrated alone either way
-    # Other step sequences at the default rtol 1e-6: the samples agree to 1e-5 of the largest deflection.
+    # Other step sequences at rtol 1e-6: the samples agree to 1e-5 of the largest deflection.
     assert_allclose(batched.std, single.std, rtol=0, atol=1e-5 * np.abs(single.mean).max())
 
 
