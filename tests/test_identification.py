@@ -1,11 +1,14 @@
-"""Identification of the string's parameters by GP-dPHS where the swing is small next to the static sag."""
+"""Identification of the string's parameters: by GP-dPHS under a large static sag, the damping structure, and
+the linear string's trajectory fit from a coarse start."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
-from piml_casadi.gp import GPdPHS, GPdPHSConfig
+from piml_casadi.gp import GPdPHS, GPdPHSConfig, fit_linear_string
+from piml_casadi.recordings import import_points
 from piml_casadi.sim import StringConfig, simulate_string
 
 
@@ -53,3 +56,18 @@ def test_the_evidence_chooses_the_true_damping_structure(damping, seed):
     # on these seeds (the linear string stands in for a mildly nonlinear one); 15 % leaves room for other
     # draws, while the evidence's c (0.0001 to 1.8 for the viscous string, true 1.26) would fail.
     np.testing.assert_allclose(m.c_, true_c, rtol=0.15)
+
+
+@pytest.mark.parametrize("first", [118, 227, 337])
+def test_the_trajectory_fit_finds_the_swing_from_a_coarse_spectral_start(shared_data_dir, first):
+    # 90 frames (0.4 s, what a planner fits on) of leftdown: the spectrum's peak resolves 2.5 Hz at 4 Hz,
+    # and from that start the descent used to damp the swing away (viscous c ~ 1e10, a flat trajectory
+    # 18-36 mm off, on these windows with one BLAS thread, as GP-dPHS fits).
+    field = import_points(shared_data_dir / "leftdown.mat", frames=(first, first + 90), n_points=21, ends="fit")
+    with threadpool_limits(1):
+        fits = fit_linear_string(field)
+    for f in fits.values():
+        # Both structures fit the 4 Hz swing (T about 12, f = sqrt(T) / 2L) to 1.6-3.8 mm, the camera's
+        # noise and the model's error; a damping that kills the swing is off by far more.
+        assert 10 < f.tension < 14 and f.rms < 0.005, f
+    assert fits["viscous"].c < 5 and fits["structural"].c < 0.1

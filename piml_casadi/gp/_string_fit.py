@@ -115,7 +115,15 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
             # A diverging trial is a large residual (the step is then rejected), not NaNs in the solver.
             return r if np.all(np.isfinite(r)) else np.full(r.size, 1e3 * scale)
 
-        th0 = np.concatenate([[np.log(T0), np.log(c0), 0.0], np.zeros(2 * n_modes)])
+        # The spectrum's peak is coarse (0.4 s of frames resolve 2.5 Hz at 4 Hz), and from a start with the
+        # wrong frequency damping the swing away is the nearest descent: the fit then ends overdamped
+        # (c ~ 1e10, a flat trajectory). So the start's tension is the best of a scan over frequencies
+        # 0.5 to 2 times the peak, each with the initial damping.
+        def cost(T: float) -> float:
+            return float(np.sum(resid(np.concatenate([[np.log(T), np.log(c0), 0.0], np.zeros(2 * n_modes)])) ** 2))
+
+        T_start = min(T0 * np.geomspace(0.25, 4.0, 41), key=cost)
+        th0 = np.concatenate([[np.log(T_start), np.log(c0), 0.0], np.zeros(2 * n_modes)])
         res = least_squares(resid, th0, method="lm", max_nfev=400)
         out[damping] = StringFit(damping=damping, tension=float(np.exp(res.x[0])), c=float(np.exp(res.x[1])),
                                  force=float(res.x[2]), rms=float(np.sqrt(2 * res.cost / n_valid)))
