@@ -119,12 +119,11 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
         # wrong frequency damping the swing away is the nearest descent: the fit then ends overdamped
         # (c ~ 1e10, a flat trajectory). So the start's tension is the best of a scan over frequencies
         # 0.5 to 2 times the peak, each with the initial damping.
-        def cost(T: float) -> float:
-            return float(np.sum(resid(np.concatenate([[np.log(T), np.log(c0), 0.0], np.zeros(2 * n_modes)])) ** 2))
+        def start(T: float) -> np.ndarray:
+            return np.concatenate([[np.log(T), np.log(c0), 0.0], np.zeros(2 * n_modes)])
 
-        T_start = min(T0 * np.geomspace(0.25, 4.0, 41), key=cost)
-        th0 = np.concatenate([[np.log(T_start), np.log(c0), 0.0], np.zeros(2 * n_modes)])
-        res = least_squares(resid, th0, method="lm", max_nfev=400)
+        T_start = min(T0 * np.geomspace(0.25, 4.0, 41), key=lambda T: float(np.sum(resid(start(T)) ** 2)))
+        res = least_squares(resid, start(T_start), method="lm", max_nfev=400)
         out[damping] = StringFit(damping=damping, tension=float(np.exp(res.x[0])), c=float(np.exp(res.x[1])),
                                  force=float(res.x[2]), rms=float(np.sqrt(2 * res.cost / n_valid)))
     return out
