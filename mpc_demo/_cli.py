@@ -16,17 +16,19 @@ from tqdm.auto import tqdm
 from piml_casadi import ConfigError, PimlError
 from piml_casadi.files import atomic_path, check_output
 
-from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
 from piml_casadi.forecast import GPdPHSForecastConfig
+
+from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
+from ._forecasters import nominal_branch
 from ._planner import MPCPlanner, PlannerConfig
-from ._scenario import ScenarioConfig, recording_episode, recording_windows, simulated_episode
+from ._scenario import OBSTACLES, ScenarioConfig, recording_episode, recording_windows, simulated_episode, stick_episode
 
 __all__ = ["build_parser", "main", "run_demo", "format_table"]
 
 DEFAULT_PLOT_DIR = Path("out") / "demo"
 # Planners whose forecasts come from the nominal model's world (its monitor decides when GP-dPHS is the
 # branch the product would use); with none of them chosen the monitor is not loaded.
-_MONITORED = ("gp-dphs", "gp-dphs-mean", "nominal-lstm")
+_MONITORED = ("pnp", "gp-dphs", "gp-dphs-mean", "nominal-lstm")
 
 
 def _planner_list(text: str) -> tuple[str, ...]:
@@ -42,17 +44,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m mpc_demo",
         description=(
-            "MPC of a point robot past a swinging string (a drone past a cable). Every planner flies the same "
-            "episodes against the true motion (simulated nonlinear string with fresh noise, or a replayed "
-            "recording); collisions are checked against the truth at 1 ms. Prints a table, writes JSON "
+            "MPC of a point robot past a swinging obstacle (a drone past a cable). Every planner flies the same "
+            "episodes against the true motion (simulated nonlinear string with fresh noise, a replayed "
+            "recording, or the swinging stick of the nominal model's data set seen through the same camera "
+            "noise); collisions are checked against the truth at 1 ms. The pnp planner is the product: the "
+            "nominal LSTM with its calibrated band while its conformal monitor says in distribution, a safe "
+            "hold from the monitor's declaration until GP-dPHS is fitted and calibrated, GP-dPHS after that. "
+            "Prints a table, writes JSON "
             '{"episodes", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
-            '"solve_ms_median", "solve_ms_p95", "failed_solves"}}} (gp-dphs also "band": {"delta", "forecasts", '
-            '"forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run", ...}) and figures of the '
-            'first episode.'
+            '"solve_ms_median", "solve_ms_p95", "failed_solves"}}} (gp-dphs and pnp also "band": {"delta", '
+            '"forecasts", "forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run", ...}; pnp '
+            'also "switched", "switch_frame_median", "switch_latency_s_median") and figures of the first episode.'
         ),
     )
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i (default 0)")
+    p.add_argument("--obstacle", choices=OBSTACLES, default="string",
+                   help="simulated obstacle: the nonlinear string (default) or the nominal model's swinging stick")
     p.add_argument("--recording", type=Path, default=None,
                    help="replay a tracked-points recording (.mat) instead of the simulator; each episode starts at "
                         "a seeded frame after frame 102")
@@ -85,18 +93,34 @@ def format_table(summary: dict, extra: dict | None = None) -> str:
     for name, m in summary["planners"].items():
         ttg = "-" if m["time_to_goal_s"] is None else f"{m['time_to_goal_s']:.3f}"
         ex = (extra or {}).get(name, {})
+        med, p95 = ("-" if m[k] is None else f"{m[k]:.1f}" for k in ("solve_ms_median", "solve_ms_p95"))
         lines.append(
             f"{name:14s} {m['collisions']:>10d} {1e3 * m['min_clearance_m']:>12.1f} {ttg:>10s} "
             f"{ex.get('reached', '-'):>7} {ex.get('path_length_m_median', math.nan):>8.3f} "
-            f"{m['solve_ms_median']:>14.1f} {m['solve_ms_p95']:>8.1f} {m['failed_solves']:>6d}"
+            f"{med:>14s} {p95:>8s} {m['failed_solves']:>6d}"
         )
     return "\n".join(lines)
 
 
-def format_band(band: dict, delta: float) -> str:
-    """One line on the GP-dPHS band's coverage of the true motion during the flights (:func:`band_coverage`)."""
+def format_switch(pnp: dict, episodes: int) -> str:
+    """One line on the ``pnp`` planner's switch (:func:`mpc_demo._closed_loop.switch_summary`)."""
+    if not pnp["switched"]:
+        return f"pnp: the monitor declared no episode out of distribution ({episodes} flown on the nominal LSTM)"
+
+    def fmt(v: float | None, unit: str) -> str:
+        return "-" if v is None else f"{v:.3g}{unit}"
+
+    return (f"pnp: switched to GP-dPHS in {pnp['switched']} of {episodes} episodes, {fmt(pnp['switch_frame_median'], '')} "
+            f"frames after monitoring started (median); declaration to planner-ready model "
+            f"{fmt(pnp['switch_latency_s_median'], ' s')} (fit {fmt(pnp['fit_s_median'], ' s')}, band "
+            f"{fmt(pnp['calibration_s_median'], ' s')} of wall clock); no model in time in {pnp['not_ready']}; "
+            f"held a safe state for {fmt(pnp['held_s_median'], ' s')} of the flight (median)")
+
+
+def format_band(band: dict, delta: float, name: str = "gp-dphs") -> str:
+    """One line on a planner's band's coverage of the true motion during the flights (:func:`band_coverage`)."""
     rolling = band.get("rolling_coverage_min")
-    return (f"gp-dphs band during the flights: the truth left it in {band['missed']} of {band['forecasts']} "
+    return (f"{name} band during the flights: the truth left it in {band['missed']} of {band['forecasts']} "
             f"forecasts ({band['forecast_miss_rate']:.1%}, conformal level delta {delta}) and at "
             f"{band['entry_miss_rate']:.2%} of their entries; longest run of missed forecasts "
             f"{band['longest_miss_run']}, lowest coverage over 50 forecasts "
@@ -113,7 +137,9 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             raise ConfigError(f"`--{name.replace('_', '-')}` must be a positive number; got {v}.")
-    scenario = ScenarioConfig()
+    if args.recording is not None and args.obstacle != "string":
+        raise ConfigError("`--recording` replays a string; it cannot be combined with `--obstacle stick`.")
+    scenario = ScenarioConfig(obstacle=args.obstacle)
     pc = PlannerConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, subdivide=args.subdivide)
     cfg = ClosedLoopConfig(planners=tuple(args.planners), t_run=args.t_run, planner=pc, forecast=GPdPHSForecastConfig())
     planner = MPCPlanner(scenario, pc)  # built once for all episodes
@@ -124,17 +150,19 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
                disable=args.no_progress, file=sys.stderr)
     from piml_casadi.nominal import load_monitor, load_nominal
 
-    lstm = load_nominal() if "nominal-lstm" in cfg.planners else None
+    lstm = load_nominal() if "nominal-lstm" in cfg.planners or "pnp" in cfg.planners else None
     monitor = load_monitor() if any(name in cfg.planners for name in _MONITORED) else None
+    nominal = nominal_branch(planner.z_nodes, pc, delta=cfg.delta, model=lstm) if "pnp" in cfg.planners else None
     try:
         for i in range(args.episodes):
             seed = args.seed + i
             if rec is None:
-                ep = simulated_episode(seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
+                make = stick_episode if args.obstacle == "stick" else simulated_episode
+                ep = make(seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
             else:
                 ep = recording_episode(rec, seed, t_obs=args.t_obs, t_run=args.t_run, horizon_s=horizon_s)
             results.append(run_episode(ep, scenario, cfg, planner=planner, lstm_model=lstm, monitor=monitor,
-                                       progress=lambda _name: bar.update(1)))
+                                       nominal=nominal, progress=lambda _name: bar.update(1)))
     finally:
         bar.close()
     summary = summarise(results, cfg.planners)
@@ -147,8 +175,11 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     if kappas:
         notes.append(f"GP-dPHS kappa per episode: {kappas}")
     text = format_table(summary, extra) + ("\n" + "; ".join(notes) if notes else "")
-    if extra.get("gp-dphs", {}).get("band"):
-        text += "\n" + format_band(extra["gp-dphs"]["band"], cfg.delta)
+    for name in ("gp-dphs", "pnp"):
+        if extra.get(name, {}).get("band"):
+            text += "\n" + format_band(extra[name]["band"], cfg.delta, name)
+    if "pnp" in summary["planners"]:
+        text += "\n" + format_switch(summary["planners"]["pnp"], len(results))
     return summary, results, text
 
 
@@ -207,7 +238,8 @@ def output_plan(args: argparse.Namespace) -> tuple[dict[str, Path], list[Path]]:
     return files, created
 
 
-def write_outputs(files: dict[str, Path], created: list[Path], results: list[EpisodeResult], summary: dict) -> list[Path]:
+def write_outputs(files: dict[str, Path], created: list[Path], results: list[EpisodeResult], summary: dict,
+                  scenario: ScenarioConfig | None = None) -> list[Path]:
     """Write the figures and the JSON summary all or nothing: each to a temporary file, renamed at the end.
 
     On failure the temporary files and the directories this call created are removed again.
@@ -222,7 +254,7 @@ def write_outputs(files: dict[str, Path], created: list[Path], results: list[Epi
             if "png" in files:
                 from ._plots import animate_episode, plot_episode
 
-                scenario = ScenarioConfig()
+                scenario = scenario or ScenarioConfig()
                 plot_episode(results[0], scenario, staged["png"])
                 animate_episode(results[0], scenario, staged["animation"])
             if "json" in files:
@@ -246,7 +278,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         files, created = output_plan(args)
         summary, results, table = run_demo(args)
-        written = write_outputs(files, created, results, summary)
+        written = write_outputs(files, created, results, summary, ScenarioConfig(obstacle=args.obstacle))
     except PimlError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 1

@@ -25,6 +25,7 @@ per forecaster and control step and shared by the planners that use the same for
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,8 +40,9 @@ from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibra
 from piml_casadi.motion import denoised, observed_motion_bounds, recent_motion
 
 from ._collision import path_clearance
-from ._forecasters import LSTMForecaster, OracleForecaster
+from ._forecasters import LSTMForecaster, OracleForecaster, nominal_branch
 from ._planner import MPCPlanner, PlannerConfig, double_integrator_step
+from ._pnp import PnPForecaster, PnPPlannerConfig, SwitchRecord
 from ._scenario import Episode, ScenarioConfig, obstacle_world_points
 
 __all__ = [
@@ -55,7 +57,7 @@ __all__ = [
 ]
 
 #: Planner names, each fed by its own forecaster.
-PLANNERS = ("oracle", "gp-dphs", "gp-dphs-mean", "nominal-lstm", "hold-last")
+PLANNERS = ("oracle", "pnp", "gp-dphs", "gp-dphs-mean", "nominal-lstm", "hold-last")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -99,6 +101,8 @@ class ClosedLoopConfig:
         MPC options (horizon, dt, nodes, weights).
     forecast : GPdPHSForecastConfig
         GP-dPHS options.
+    pnp : PnPPlannerConfig
+        Options of the plug-and-play planner (its switch to GP-dPHS).
     """
 
     planners: tuple[str, ...] = PLANNERS
@@ -116,6 +120,7 @@ class ClosedLoopConfig:
     speed_factor: float = 1.2
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
+    pnp: PnPPlannerConfig = field(default_factory=PnPPlannerConfig)
 
     def __post_init__(self) -> None:
         planners = tuple(self.planners)
@@ -147,6 +152,13 @@ class ClosedLoopConfig:
             raise ConfigError(f"`online_target_var` must be True or False; got {self.online_target_var!r}.")
         if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
             raise ConfigError(f"`calibration_stride` must be an integer >= 1; got {self.calibration_stride!r}.")
+        if not isinstance(self.pnp, PnPPlannerConfig):
+            raise ConfigError(f"`pnp` must be a PnPPlannerConfig; got {type(self.pnp).__name__}.")
+        if self.pnp.calibration_forecasts + 1 < 1.0 / self.delta - 1e-9:  # else the conformal quantile is infinite
+            raise ConfigError(
+                f"`pnp.calibration_forecasts` ({self.pnp.calibration_forecasts}) must be at least "
+                f"{math.ceil(1.0 / self.delta - 1 - 1e-9)} for a finite band at delta = {self.delta}."
+            )
         if self.fine_dt > self.planner.dt:
             raise ConfigError(f"`fine_dt` ({self.fine_dt}) must not exceed the control step ({self.planner.dt}).")
 
@@ -191,7 +203,13 @@ class PlannerRun:
         Failed steps whose problem was shown infeasible before solving (no reachable position clears the
         band; :meth:`MPCPlanner.solve`).
     kappas : ndarray (K, horizon) or None
-        The per-lead band multipliers each step's forecast was flown with (None: ``kappa`` throughout).
+        The per-lead band multipliers each step's forecast was flown with (None: ``kappa`` throughout;
+        NaN at steps without a forecast).
+    held : int
+        Steps the robot held a safe state because no model was ready (:meth:`MPCPlanner.hold`; ``pnp``
+        between its declaration and a planner-ready GP-dPHS); not failures.
+    modes : tuple of str or None
+        ``pnp``: what each step flew (:data:`mpc_demo._pnp.MODES`); None for the other planners.
     """
 
     name: str
@@ -211,6 +229,8 @@ class PlannerRun:
     plans: list
     infeasible: int = 0
     kappas: np.ndarray | None = None
+    held: int = 0
+    modes: tuple[str, ...] | None = None
 
     def kappa_at(self, step: int, horizon: int) -> np.ndarray:
         """The per-lead multipliers (horizon,) the forecast of control step ``step`` was flown with."""
@@ -239,8 +259,9 @@ class EpisodeResult:
         Planner nodes [m].
     ood : bool or None
         The plug-and-play decision on the observation window: whether the nominal LSTM's conformal
-        monitor declared the obstacle out of distribution (so the physics branch, GP-dPHS, is the one
-        the product would use); None when no monitor was given.
+        monitor had declared the obstacle out of distribution when the robot started (the ``pnp``
+        planner's stream when it is run, else the monitor run once on the window); None when no monitor
+        was given.
     dt : float
         Control step [s] (the step between forecasts and between their horizon steps).
     delta : float
@@ -248,6 +269,8 @@ class EpisodeResult:
     level : float or None
         Target miss rate of the online rules: ``delta`` for the forecast form, the per-lead level for the
         per-lead form (None without an online band).
+    switch : SwitchRecord or None
+        What the ``pnp`` planner's monitor and switch did (None if it was not run).
     """
 
     episode: Episode
@@ -262,6 +285,7 @@ class EpisodeResult:
     dt: float = math.nan
     delta: float = math.nan
     level: float | None = None
+    switch: SwitchRecord | None = None
 
     def forecast_times(self, step: int, horizon: int) -> np.ndarray:
         """Times [s] of the horizon steps of the forecast made at control step ``step``."""
@@ -288,7 +312,9 @@ def run_episode(
     planner: MPCPlanner | None = None,
     lstm_model: object | None = None,
     monitor: object | None = None,
+    nominal: object | None = None,
     progress: Callable[[str], None] | None = None,
+    clock: Callable[[], float] | None = None,
 ) -> EpisodeResult:
     """Fly every configured planner through one episode and check the flights against the truth.
 
@@ -305,9 +331,16 @@ def run_episode(
         The nominal model (default: the shipped one, loaded when ``nominal-lstm`` is run).
     monitor : ConformalMonitor, optional
         The nominal model's conformal monitor (:func:`piml_casadi.nominal.load_monitor`); if given, its
-        decision on the observation window is recorded as ``EpisodeResult.ood``.
+        decision on the observation window is recorded as ``EpisodeResult.ood``. The ``pnp`` planner
+        streams every frame through it (default: the shipped one).
+    nominal : Forecaster, optional
+        The ``pnp`` planner's nominal branch with its calibrated band (:func:`nominal_branch`, built for
+        this planner's nodes, horizon and step; default: built here, which takes seconds).
     progress : callable, optional
         Called with the planner name after each flight (for a progress bar).
+    clock : callable, optional
+        The wall clock [s] that times the ``pnp`` planner's fit and calibration (default
+        ``time.perf_counter``; a test passes a fake one to place the switch in simulated time).
 
     Returns
     -------
@@ -320,10 +353,10 @@ def run_episode(
         observation window too short to fit and calibrate.
     """
     with threadpool_limits(1):  # small matrices: BLAS threads only contend on shared cores
-        return _run_episode(episode, scenario, config, planner, lstm_model, monitor, progress)
+        return _run_episode(episode, scenario, config, planner, lstm_model, monitor, nominal, progress, clock)
 
 
-def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progress) -> EpisodeResult:
+def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nominal, progress, clock) -> EpisodeResult:
     cfg = config or ClosedLoopConfig()
     pc = cfg.planner
     if planner is None:
@@ -350,7 +383,6 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     speeds, slope = observed_motion_bounds(pre_clean, z_nodes)
     planner.set_obstacle_speed(cfg.speed_factor * speeds, slope=cfg.speed_factor * slope)
 
-    ood = None if monitor is None else bool(monitor.run(pre).declared_ood)
     forecasters: dict[str, object] = {}
     kappas: dict[str, float] = {}
     kappa_gp, n_cal = None, 0
@@ -380,6 +412,20 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
     if "nominal-lstm" in names:
         forecasters["nominal-lstm"] = LSTMForecaster(z_nodes, lstm_model)
         kappas["nominal-lstm"] = 0.0
+    pnp = None
+    if "pnp" in names:
+        if monitor is None:
+            from piml_casadi.nominal import load_monitor
+
+            monitor = load_monitor()
+        if nominal is None:
+            nominal = nominal_branch(z_nodes, pc, delta=cfg.delta, model=lstm_model)
+        online_opts = ({"gamma": cfg.online_gamma, "rule": cfg.online_rule, "form": cfg.online_form}
+                       if cfg.online else None)
+        pnp = PnPForecaster(obs, z_nodes, monitor, nominal, cfg.pnp, horizon=pc.horizon, dt=pc.dt, delta=cfg.delta,
+                            online=online_opts, **({} if clock is None else {"clock": clock}))
+        forecasters["pnp"] = pnp
+        kappas["pnp"] = float(nominal.kappa_)
     if "hold-last" in names:
         forecasters["hold-last"] = HoldLast(z_nodes)
         kappas["hold-last"] = 0.0
@@ -406,18 +452,36 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
         failed, infeasible, fallbacks, reached_at = 0, 0, {"shifted": 0, "retreat": 0}, math.nan
         adapt = online if name == "gp-dphs" else None
         rules = copy.deepcopy(adapt)  # every flight starts from the offline rules
-        flown = []
+        first_record = 0  # the first step the rules record a forecast at
+        band_gp = gp if name == "gp-dphs" else None  # the GP-dPHS forecaster whose band the rules adapt
+        flown, modes, held = [], [], 0
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
+            if pnp is not None and name == "pnp":
+                mode = pnp.mode(t_now)
+                modes.append(mode)
+                if mode == "hold":  # no model may be trusted: a safe state, no forecast
+                    res = planner.hold(x, "waiting for a planner-ready GP-dPHS")
+                    held += 1
+                    flown.append(np.full(pc.horizon, np.nan))
+                    plans.append(res.states[:, :3])
+                    x = double_integrator_step(x, res.u0, pc.dt)
+                    controls.append(res.u0)
+                    times.append(t_now + pc.dt)
+                    states.append(x.copy())
+                    continue
+                if mode == "physics" and band_gp is None:
+                    band_gp, kappas[name] = pnp.physics_, float(pnp.kappa_)
+                    rules, first_record = copy.deepcopy(pnp.rules_), k
             mean, std = forecast(name, k, t_now)
             finite = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
             band = np.full(pc.horizon, kappas[name])
             if rules is not None:
                 lag = cfg.online_lag
-                if k >= lag:  # the motion `lag` steps ago, from the frames seen: scores the earlier forecasts
+                if k - lag >= first_record:  # the motion `lag` steps ago, from the frames seen: scores earlier forecasts
                     seen = obs.select_frames(0, int(np.searchsorted(obs.t, t_now + 1e-9, side="right")))
                     motion, motion_var = recent_motion(seen, t_now - lag * pc.dt, z_nodes,
-                                                       field_gp=gp.model_.field_gp_, return_var=True)
+                                                       field_gp=band_gp.model_.field_gp_, return_var=True)
                     rules.observe(k - lag, motion, motion_var if cfg.online_target_var else None)
                 band = rules.kappa
                 if finite:
@@ -455,15 +519,22 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, progre
             path_length=float(np.linalg.norm(np.diff(pf, axis=0), axis=1).sum()),
             min_clearance=clr.min_clearance, collided=clr.collided, first_collision_time=clr.first_collision_time,
             kappa=kappas[name], plans=plans, infeasible=infeasible,
-            kappas=np.array(flown) if rules is not None else None,
+            kappas=np.array(flown) if rules is not None or name == "pnp" else None,
+            held=held, modes=tuple(modes) if name == "pnp" else None,
         )
         if progress is not None:
             progress(name)
     named_cache = {name: cache.get(id(forecasters[name]), {}) for name in names}
+    if pnp is not None:  # the monitor streamed the window in the loop: its verdict when the robot started
+        sw = pnp.record()
+        ood = bool(sw.switched and sw.t_declared <= episode.t_start)
+    else:
+        ood = None if monitor is None else bool(monitor.run(pre).declared_ood)
     return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal,
                          obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
                          forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt, delta=cfg.delta,
-                         level=None if online is None else float(np.max(online.alpha)))
+                         level=None if online is None else float(np.max(online.alpha)),
+                         switch=None if pnp is None else pnp.record())
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -487,29 +558,57 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     out: dict = {"episodes": len(results), "planners": {}}
     for name in names:
         runs = [r.runs[name] for r in results]
-        ms = np.concatenate([r.solve_ms for r in runs] + [np.array([np.nan])])
+        ms = np.concatenate([r.solve_ms for r in runs])
         ttg = np.array([r.time_to_goal for r in runs if r.reached])
         out["planners"][name] = {
             "collisions": int(sum(r.collided for r in runs)),
             "min_clearance_m": float(min(r.min_clearance for r in runs)),
             "time_to_goal_s": _finite_or_none(float(np.median(ttg))) if ttg.size else None,
-            "solve_ms_median": float(np.nanmedian(ms)),
-            "solve_ms_p95": float(np.nanpercentile(ms, 95)),
+            "solve_ms_median": float(np.median(ms)) if ms.size else None,
+            "solve_ms_p95": float(np.percentile(ms, 95)) if ms.size else None,
             "failed_solves": int(sum(r.failed for r in runs)),
         }
-        if name == "gp-dphs":
-            out["planners"][name]["band"] = _band_summary(results)
+        if name in ("gp-dphs", "pnp"):
+            out["planners"][name]["band"] = _band_summary(results, name)
+        if name == "pnp":
+            out["planners"][name].update(switch_summary(results))
     return out
 
 
-def _band_summary(results: Sequence[EpisodeResult]) -> dict | None:
+def _median_or_none(values: Sequence[float | None]) -> float | None:
+    vals = [float(v) for v in values if v is not None and math.isfinite(v)]
+    return float(np.median(vals)) if vals else None
+
+
+def switch_summary(results: Sequence[EpisodeResult]) -> dict:
+    """The ``pnp`` planner's switch over the episodes: ``switched`` (episodes in which the monitor declared
+    OOD), ``switch_frame_median`` (frames from the start of monitoring to the declaration),
+    ``switch_latency_s_median`` (declaration to a planner-ready GP-dPHS, waits for frames and wall-clock
+    compute included), ``fit_s_median`` and ``calibration_s_median`` (wall clock of each part),
+    ``not_ready`` (switched episodes without a planner-ready model) and ``held_s_median`` (time the robot
+    held a safe state after its start, over the switched episodes)."""
+    sw = [r.switch for r in results if r.switch is not None and r.switch.switched]
+    held = [r.runs["pnp"].held * r.dt for r in results if r.switch is not None and r.switch.switched and "pnp" in r.runs]
+    return {
+        "switched": len(sw),
+        "switch_frame_median": _median_or_none([s.switch_frame for s in sw]),
+        "switch_latency_s_median": _median_or_none([s.latency_s for s in sw]),
+        "fit_s_median": _median_or_none([s.fit_seconds for s in sw]),
+        "calibration_s_median": _median_or_none([s.calibration_seconds for s in sw]),
+        "not_ready": sum(s.t_ready is None for s in sw),
+        "held_s_median": _median_or_none(held),
+    }
+
+
+def _band_summary(results: Sequence[EpisodeResult], name: str = "gp-dphs") -> dict | None:
     try:
-        band = band_coverage(results)
+        band = band_coverage(results, name)
     except DataError:  # no finite forecast was flown: nothing to report
         return None
     keys = ("forecasts", "forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run",
             "rolling_coverage_min")
-    offline = [r.kappa for r in results if r.kappa is not None]
+    offline = [r.kappa for r in results if r.kappa is not None] if name == "gp-dphs" else \
+        [r.switch.kappa for r in results if r.switch is not None and r.switch.kappa is not None]
     return {"delta": float(results[0].delta), **{k: band[k] for k in keys},
             "kappa_offline_median": float(np.median(offline)) if offline else None}
 
@@ -579,11 +678,13 @@ def band_coverage(results: Sequence[EpisodeResult], name: str = "gp-dphs", *, wi
 
 def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None) -> dict:
     """Further figures: per planner reached count, median path length, fallbacks, IPOPT solves, failed
-    steps shown infeasible before solving (``infeasible_unsolved``, part of the failed solves) and, per
-    episode (``"per_episode"``), time to goal (None if not reached), minimum clearance, solves, failed
-    solves and those shown infeasible;
-    for ``gp-dphs`` the band's coverage of the true motion during the flights (:func:`band_coverage`); per
-    episode kappa, the number of calibration forecasts and the monitor's OOD decision."""
+    steps shown infeasible before solving (``infeasible_unsolved``, part of the failed solves), steps
+    held (``held``) and, per episode (``"per_episode"``), time to goal (None if not reached), minimum
+    clearance, solves, failed solves and those shown infeasible;
+    for ``gp-dphs`` and ``pnp`` the band's coverage of the true motion during the flights
+    (:func:`band_coverage`); per episode kappa, the number of calibration forecasts, the monitor's OOD
+    decision on the observation window and (``"switch"``) the ``pnp`` planner's :class:`SwitchRecord` as
+    a dict."""
     names = list(names or results[0].runs)
     out = {}
     for name in names:
@@ -595,6 +696,7 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
             "fallback_retreat": int(sum(r.fallbacks["retreat"] for r in runs)),
             "solves": int(sum(r.solve_ms.size for r in runs)),
             "infeasible_unsolved": int(sum(r.infeasible for r in runs)),
+            "held": int(sum(r.held for r in runs)),
             # per episode, in the order of ``results``: which flights are late, fail or come close
             "per_episode": {
                 "time_to_goal_s": [_finite_or_none(r.time_to_goal) for r in runs],
@@ -604,12 +706,14 @@ def details(results: Sequence[EpisodeResult], names: Sequence[str] | None = None
                 "infeasible_unsolved": [int(r.infeasible) for r in runs],
             },
         }
-    if "gp-dphs" in names:
-        try:
-            out["gp-dphs"]["band"] = band_coverage(results)
-        except DataError:  # no finite forecast was flown: nothing to report
-            out["gp-dphs"]["band"] = None
+    for name in ("gp-dphs", "pnp"):
+        if name in names:
+            try:
+                out[name]["band"] = band_coverage(results, name)
+            except DataError:  # no finite forecast was flown: nothing to report
+                out[name]["band"] = None
     out["kappa"] = [r.kappa for r in results]
+    out["switch"] = [None if r.switch is None else dataclasses.asdict(r.switch) for r in results]
     out["ood_declared"] = [r.ood for r in results]
     out["n_calibration"] = [r.n_calibration for r in results]
     return out

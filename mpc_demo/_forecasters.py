@@ -21,7 +21,7 @@ from piml_casadi.nominal import NominalLSTM, NominalLSTMForecaster, load_nominal
 
 from ._scenario import ObstacleTruth
 
-__all__ = ["OracleForecaster", "LSTMForecaster"]
+__all__ = ["OracleForecaster", "LSTMForecaster", "nominal_branch"]
 
 
 class OracleForecaster:
@@ -62,3 +62,16 @@ class LSTMForecaster:
         f = self.lstm.fit(history).forecast(history, times)
         mean = at_positions(f.z, f.mean, self.z_nodes)
         return Forecast(t=f.t, z=self.z_nodes, mean=mean, std=np.zeros_like(mean), method=self.name)
+
+
+def nominal_branch(z_nodes: np.ndarray, planner: object, *, delta: float = 0.05, model: NominalLSTM | None = None,
+                   **options: object) -> object:
+    """The ``pnp`` planner's nominal branch: the LSTM with its band calibrated in distribution.
+
+    :class:`piml_casadi.nominal.CalibratedNominalForecaster` at the planner's nodes, horizon and step
+    (``planner`` is a :class:`PlannerConfig`), calibrated; ``options`` go to it.
+    """
+    from piml_casadi.nominal import CalibratedNominalForecaster
+
+    return CalibratedNominalForecaster(z_nodes, model, horizon=planner.horizon, dt=planner.dt, delta=delta,
+                                       **options).calibrate()

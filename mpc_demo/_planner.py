@@ -29,6 +29,7 @@ same bound with ``kappa = 0``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -148,8 +149,9 @@ class PlanResult:
     solve_ms : float
         Wall-clock time of the solve call [ms].
     fallback : str
-        ``"none"``, ``"shifted"`` (previous plan shifted by one step) or ``"retreat"`` (no plan left: stop
-        along the obstacle's plane and back away from it, :attr:`PlannerConfig.retreat_speed`).
+        ``"none"``, ``"shifted"`` (previous plan shifted by one step), ``"retreat"`` (no plan left: stop
+        along the obstacle's plane and back away from it, :attr:`PlannerConfig.retreat_speed`) or
+        ``"hold"`` (:meth:`MPCPlanner.hold`: no forecast to plan with).
     solved : bool
         Whether IPOPT ran. False when the problem was shown infeasible before solving (``solve_ms`` is then
         the time of that check) or :meth:`MPCPlanner.fallback` was called.
@@ -448,6 +450,33 @@ class MPCPlanner:
     def fallback(self, x0: np.ndarray, message: str) -> PlanResult:
         """The fallback plan without solving (for example when no usable forecast exists): a failed result."""
         return self._fallback(np.asarray(x0, dtype=float), message, 0.0, solved=False)
+
+    def hold(self, x0: np.ndarray, message: str = "hold") -> PlanResult:
+        """A safe state while no forecast may be trusted (no IPOPT run), ``fallback`` ``"hold"``.
+
+        The obstacle lies in its plane, so the distance from that plane bounds the clearance from below
+        whatever the obstacle does. If braking keeps the robot's whole path at least its radius plus the
+        scenario's ``clear_of_plane`` from the plane, it brakes to rest. Otherwise it can no longer stop
+        short of the swept region, and stopping inside it is the worst choice: it goes on with the crossing
+        it had planned (the rest of the last solved plan, from the last forecast it trusted) and then backs
+        away from the plane on the side it reached, as the fallback does.
+        """
+        cfg, sc = self.config, self.scenario
+        rob = sc.robot
+        x0 = np.asarray(x0, dtype=float)
+        normal = np.cross(sc.chord_dir, sc.up)
+        side = 1.0 if float((x0[:3] - sc.end0) @ normal) >= 0 else -1.0
+        x, states, U = x0.copy(), [x0.copy()], []
+        for _ in range(cfg.horizon):
+            U.append(np.clip(-x[3:] / cfg.dt, -rob.a_max, rob.a_max))
+            x = double_integrator_step(x, U[-1], cfg.dt)
+            states.append(x.copy())
+        states_a = np.array(states)
+        if np.min(side * (states_a[:, :3] - sc.end0) @ normal) < rob.radius + sc.clear_of_plane:
+            return dataclasses.replace(self._fallback(x0, message, 0.0, solved=False), fallback="hold")
+        self._plan_left = None
+        self._prev = (states_a.T.copy(), np.array(U).T.copy(), None)  # the plan flown: dynamically consistent
+        return PlanResult(False, message, U[0].copy(), states_a, np.array(U), 0.0, "hold", False)
 
     def _fallback(self, x0: np.ndarray, message: str, solve_ms: float, *, solved: bool = True) -> PlanResult:
         cfg, rob = self.config, self.scenario.robot

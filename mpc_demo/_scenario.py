@@ -1,8 +1,17 @@
 """Scenario template: the world geometry, the robot's limits and the obstacle's true motion.
 
-World frame: the string's fixed ends lie on the x axis, symmetric about the origin; ``up`` is +z; the
-obstacle's plane is ``y = 0``. Node ``j`` of the obstacle, at position ``z_j`` along the chord with
-deflection ``s_j``, is at the world point ``end0 + z_j * chord_dir + s_j * up``. The robot flies from a
+World frame: the obstacle's plane is ``y = 0``. Node ``j`` of the obstacle, at position ``z_j`` along its
+rest line with deflection ``s_j``, is at the world point ``end0 + z_j * chord_dir + s_j * up``. Two
+obstacles:
+
+- ``"string"`` (the default; also the replayed recordings): fixed ends on the x axis, symmetric about the
+  origin, ``chord_dir`` +x, ``up`` +z; it swings up and down across the corridor.
+- ``"stick"``: the nominal model's own world (the pendulum of ``piml-casadi simulate stick``), hanging from
+  a pivot above the corridor, ``chord_dir`` -z, ``up`` +x; it swings sideways across the corridor. A
+  point at distance ``z`` from the pivot moves by ``z sin(theta)`` perpendicular to the rest line (the
+  deflection field's geometry; the rotating stick's points lie within ``z (1 - cos theta)`` of it, 6 mm at
+  the tip for the data set's largest angle, 0.17 rad).
+ The robot flies from a
 start at ``y < 0`` to a goal at ``y > 0`` inside a box-shaped corridor (a window in a wall, or the gap of
 a frame the cable is strung across) so that it cannot fly around the swept region and has to time its
 passage through it.
@@ -18,6 +27,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from piml_casadi import ConfigError, DataError, DeflectionField, StringConfig, import_points, simulate_string
+from piml_casadi.sim import StickConfig, simulate_stick
 from piml_casadi.motion import denoised
 
 __all__ = [
@@ -26,12 +36,16 @@ __all__ = [
     "ObstacleTruth",
     "Episode",
     "obstacle_world_points",
+    "OBSTACLES",
     "simulated_episode",
+    "stick_episode",
     "recording_episode",
     "recording_windows",
 ]
 
 _LENGTH = 0.4191
+#: Obstacle kinds of a scenario (see the module notes).
+OBSTACLES = ("string", "stick")
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # step of the recording windows' starts (fraction of the span)
 
 
@@ -50,6 +64,13 @@ def _seed(seed: object) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ConfigError(f"`seed` must be a non-negative integer; got {seed!r}.")
     return int(seed)
+
+
+def _episode_seed(seed: object, t_obs: object, t_run: object, horizon_s: object) -> int:
+    """A simulated episode's seed as an int, its durations checked (ConfigError)."""
+    for name, value in (("t_obs", t_obs), ("t_run", t_run), ("horizon_s", horizon_s)):
+        _positive(name, value)
+    return _seed(seed)
 
 
 def _positive(name: str, value: object) -> float:
@@ -89,9 +110,15 @@ class ScenarioConfig:
 
     Parameters
     ----------
+    obstacle : {"string", "stick"}
+        The obstacle's kind and so its placement (see the module notes).
     length : float
-        Distance between the obstacle's fixed ends [m]; the ends are at ``x = -length/2`` and
-        ``x = +length/2`` (``end0``, ``end1``).
+        Distance between the string's fixed ends [m], at ``x = -length/2`` and ``x = +length/2``; or the
+        stick's length from its pivot to its tip.
+    pivot : (x, 0, z)
+        The stick's pivot [m] (unused for the string); it must lie in the obstacle's plane ``y = 0``. The
+        default hangs the stick over the middle of the corridor with its tip 0.12 m below it, so that the
+        corridor's heights are swept at 0.26 to 0.34 m from the pivot (up to 58 mm to each side).
     start, goal : (x, y, z)
         Robot start and goal [m]; the start must lie at ``y < 0`` and the goal at ``y > 0``, each more than
         ``robot.radius + clear_of_plane`` from the obstacle's plane ``y = 0``.
@@ -111,7 +138,9 @@ class ScenarioConfig:
         If a value is out of range, the start or goal is outside the corridor or in the swept region.
     """
 
+    obstacle: str = "string"
     length: float = _LENGTH
+    pivot: tuple[float, float, float] = (0.08, 0.0, 0.30)
     start: tuple[float, float, float] = (0.08, -0.25, 0.0)
     goal: tuple[float, float, float] = (0.08, 0.25, 0.0)
     box_lower: tuple[float, float, float] = (0.0, -0.3, -0.04)
@@ -121,13 +150,17 @@ class ScenarioConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
 
     def __post_init__(self) -> None:
+        if self.obstacle not in OBSTACLES:
+            raise ConfigError(f"`obstacle` must be one of {', '.join(OBSTACLES)}; got {self.obstacle!r}.")
         object.__setattr__(self, "length", _positive("length", self.length))
-        for name in ("start", "goal", "box_lower", "box_upper"):
+        for name in ("start", "goal", "box_lower", "box_upper", "pivot"):
             object.__setattr__(self, name, _vec3(name, getattr(self, name)))
         object.__setattr__(self, "clear_of_plane", _positive("clear_of_plane", self.clear_of_plane))
         object.__setattr__(self, "goal_tolerance", _positive("goal_tolerance", self.goal_tolerance))
         if not isinstance(self.robot, RobotConfig):
             raise ConfigError(f"`robot` must be a RobotConfig; got {type(self.robot).__name__}.")
+        if self.pivot[1] != 0.0:
+            raise ConfigError(f"`pivot` must lie in the obstacle's plane y = 0; got y = {self.pivot[1]}.")
         lo, hi = np.array(self.box_lower), np.array(self.box_upper)
         if np.any(hi <= lo):
             raise ConfigError("`box_upper` must exceed `box_lower` in every coordinate.")
@@ -153,18 +186,21 @@ class ScenarioConfig:
 
     @property
     def end0(self) -> np.ndarray:
-        """World position of the obstacle's first fixed end (z = 0 along the chord)."""
+        """World position of the obstacle's first fixed end (z = 0 along the rest line): the string's left
+        end or the stick's pivot."""
+        if self.obstacle == "stick":
+            return np.array(self.pivot)
         return np.array([-0.5 * self.length, 0.0, 0.0])
 
     @property
     def chord_dir(self) -> np.ndarray:
-        """Unit vector from ``end0`` to the other end."""
-        return np.array([1.0, 0.0, 0.0])
+        """Unit vector along the rest line, from ``end0`` to the other end (the stick's tip)."""
+        return np.array([0.0, 0.0, -1.0]) if self.obstacle == "stick" else np.array([1.0, 0.0, 0.0])
 
     @property
     def up(self) -> np.ndarray:
         """Unit vector of positive deflection."""
-        return np.array([0.0, 0.0, 1.0])
+        return np.array([1.0, 0.0, 0.0]) if self.obstacle == "stick" else np.array([0.0, 0.0, 1.0])
 
 
 def obstacle_world_points(scenario: ScenarioConfig, z: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -256,9 +292,7 @@ def simulated_episode(
     ConfigError
         On a negative seed or non-positive durations.
     """
-    seed = _seed(seed)
-    for name, value in (("t_obs", t_obs), ("t_run", t_run), ("horizon_s", horizon_s)):
-        _positive(name, value)
+    seed = _episode_seed(seed, t_obs, t_run, horizon_s)
     rng = np.random.default_rng([seed, 6])
     cfg = StringConfig(
         n_points=n_points,
@@ -277,6 +311,46 @@ def simulated_episode(
     observed = observed.replace(meta=dict(observed.meta, fps=float(fps)))
     return Episode(observed=observed, truth=ObstacleTruth(sim.clean), t_start=t_obs,
                    t_end=float(sim.clean.t[-1]), label=f"sim seed {seed}")
+
+
+def stick_episode(
+    seed: int,
+    *,
+    t_obs: float = 0.8,
+    t_run: float = 2.0,
+    horizon_s: float = 0.2,
+    fps: float = 226.0,
+    oversample: int = 5,
+    n_points: int = 21,
+    noise_std: float = 0.001,
+) -> Episode:
+    """An episode with the swinging stick of the nominal data set D0 (the nominal model's own world).
+
+    The pendulum is D0's (:class:`piml_casadi.sim.StickConfig` defaults: released from rest at 0.04 to
+    0.17 rad, white noise on its angular velocity), integrated with the same step (D0's 20 steps per frame
+    at 226 fps); the seed draws the release and the noise. The truth is the clean field at
+    ``oversample * fps``; the camera sees every ``oversample``-th frame with ``noise_std`` of white noise at
+    every point but the pivot (the simulated string's camera: 1 mm).
+
+    Raises
+    ------
+    ConfigError
+        On a negative seed or non-positive durations.
+    """
+    seed = _episode_seed(seed, t_obs, t_run, horizon_s)
+    if not (isinstance(noise_std, (int, float)) and math.isfinite(noise_std) and noise_std >= 0):
+        raise ConfigError(f"`noise_std` must be a number >= 0 [m]; got {noise_std!r}.")
+    rng = np.random.default_rng([seed, 7])
+    substeps = max(1, round(StickConfig().substeps / oversample))
+    clean = simulate_stick(StickConfig(n_points=n_points, fps=fps * oversample, substeps=substeps,
+                                       duration=t_obs + t_run + horizon_s + 0.05, seed=int(rng.integers(2**31 - 1))))
+    frames = clean.select_frames(step=oversample)
+    noise = rng.normal(0.0, noise_std, size=frames.s.shape)
+    noise[:, 0] = 0.0  # the pivot does not move
+    meta = dict(frames.meta, fps=float(fps), provenance=dict(frames.meta["provenance"], camera_noise_std=noise_std))
+    observed = frames.replace(s=frames.s + noise, meta=meta)
+    return Episode(observed=observed, truth=ObstacleTruth(clean), t_start=t_obs, t_end=float(clean.t[-1]),
+                   label=f"stick seed {seed}")
 
 
 def _fill_masked(field: DeflectionField) -> DeflectionField:
