@@ -303,7 +303,8 @@ def recording_windows(path: str | Path, *, first_frame: int = 102) -> Deflection
     """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
 
     The fixed ends are the fitted clamps (``import_points(..., ends="fit")``), as ``piml-casadi evaluate``
-    uses: the tracked ends at the image border move with the spring.
+    uses: the tracked ends at the image border move with the spring. The demo's truth is queried from one
+    clamp to the other, so the clamps are added as columns of zeros (:meth:`DeflectionField.with_fixed_ends`).
 
     Raises
     ------
@@ -311,7 +312,7 @@ def recording_windows(path: str | Path, *, first_frame: int = 102) -> Deflection
         If the file is not a tracked-points recording.
     """
     field = import_points(path, frames=(first_frame, None), n_points=21, ends="fit")
-    return _fill_masked(field)
+    return _fill_masked(field.with_fixed_ends())
 
 
 def _window_start(seed: int, n_starts: int) -> int:

@@ -66,7 +66,7 @@ class LinearWave:
         best = min(fits.values(), key=lambda f: f.rms)
         self.damping_, self.tension_, self.c_, self.force_, self.rms_ = (best.damping, best.tension, best.c,
                                                                           best.force, best.rms)
-        self.length_ = train.length
+        self.length_ = train.span_length
         return self
 
     def pde(self, grid: int | None = None) -> StringPDE:

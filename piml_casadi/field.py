@@ -1,8 +1,20 @@
 """The deflection field: the one data type the pipeline passes along.
 
-A :class:`DeflectionField` holds times ``t`` [s], positions ``z`` along the obstacle [m] (from one fixed
-end to the other), the transverse deflection ``s[t, z]`` [m] (positive up), a boolean validity mask of
-the same shape, and metadata (fps, units, source, free-form provenance).
+A :class:`DeflectionField` holds times ``t`` [s], the observed positions ``z`` along the obstacle [m], the
+positions of its two fixed ends ``span`` [m] (in the coordinates of ``z``, enclosing it), the transverse
+deflection ``s[t, z]`` [m] (positive up), a boolean validity mask of the same shape, and metadata (fps,
+units, source, free-form provenance).
+
+Two lengths, two kinds of consumer:
+
+- ``length = z[-1] - z[0]``, the *observed* extent: what a model of the observations alone reads (the
+  nominal LSTM normalises by it and resamples within it);
+- ``span_length = span[1] - span[0]``, the distance between the fixed ends: what the physics reads (the
+  string's length, its sine modes, its nodes, all measured from ``span[0]``).
+
+By default ``span = (z[0], z[-1])``: the first and last positions are the fixed ends, and the two
+lengths are equal. A field that observes only part of the obstacle (a spring clamped outside the
+camera's image) has a wider span, and no column for the ends.
 
 File format (``.npz``, readable by any tool with numpy)::
 
@@ -10,8 +22,11 @@ File format (``.npz``, readable by any tool with numpy)::
     z     float64 (N,)      strictly increasing positions along the obstacle [m]
     s     float64 (T, N)    deflection [m], positive up; entries where mask is False are NaN
     mask  bool    (T, N)    True where s is a valid observation
-    meta  str     ()        JSON object: {"schema_version": 1, "fps": float|null,
+    span  float64 (2,)      positions of the fixed ends [m], span[0] <= z[0] and z[-1] <= span[1]
+    meta  str     ()        JSON object: {"schema_version": 2, "fps": float|null,
                             "units": {"t": "s", "z": "m", "s": "m"}, "source": str, "provenance": {...}}
+
+A file of schema version 1 (no ``span``) is read with ``span = (z[0], z[-1])``, which is what it meant.
 """
 
 from __future__ import annotations
@@ -32,7 +47,9 @@ from ._io import atomic_write_with
 
 __all__ = ["DeflectionField", "SCHEMA_VERSION", "nmse"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Schema versions :meth:`DeflectionField.load` reads (1: no ``span``, the end positions are the fixed ends).
+_READABLE_VERSIONS = (1, 2)
 _UNITS = {"t": "s", "z": "m", "s": "m"}
 
 
@@ -55,6 +72,24 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
 
 
+def _check_span(span: Any, z: np.ndarray) -> tuple[float, float]:
+    """``span`` as two floats enclosing ``z`` (default ``(z[0], z[-1])``), or a FieldError saying what is wrong."""
+    if span is None:
+        return float(z[0]), float(z[-1])
+    a = _as_real_array(span, "span")
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise FieldError(f"`span` must be two finite positions (first fixed end, second fixed end) [m]; got {span!r}.")
+    lo, hi = float(a[0]), float(a[1])
+    # Round-off of positions computed from the ends (a linspace between them) must not count as outside.
+    tol = 1e-12 * max(1.0, abs(lo), abs(hi))
+    if not (lo <= z[0] + tol and z[-1] <= hi + tol):
+        raise FieldError(
+            f"`span` ({lo:.6g}, {hi:.6g}) must enclose the positions z = [{z[0]:.6g}, {z[-1]:.6g}]: the fixed ends "
+            "lie at or beyond the first and last position; give the ends in the coordinates of `z`."
+        )
+    return min(lo, float(z[0])), max(hi, float(z[-1]))
+
+
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.array(a, copy=True)
     a.setflags(write=False)
@@ -70,18 +105,22 @@ class DeflectionField:
     t : array_like, shape (T,)
         Strictly increasing sample times [s].
     z : array_like, shape (N,)
-        Strictly increasing positions along the obstacle [m], from one fixed end to the other.
+        Strictly increasing observed positions along the obstacle [m].
     s : array_like, shape (T, N)
         Transverse deflection [m], positive up. Entries outside ``mask`` are ignored (stored as NaN).
     mask : array_like of bool, shape (T, N), optional
         True where ``s`` is a valid observation. Default: where ``s`` is finite.
     meta : mapping, optional
         Metadata: ``fps`` (float or None), ``source`` (str) and any JSON-serialisable ``provenance``.
+    span : (float, float), optional
+        Positions of the two fixed ends [m], in the coordinates of ``z``: ``span[0] <= z[0]`` and
+        ``z[-1] <= span[1]``. Default ``(z[0], z[-1])``: the end positions are the fixed ends.
 
     Raises
     ------
     FieldError
-        On wrong shapes, non-monotonic axes, non-finite valid entries or non-serialisable metadata.
+        On wrong shapes, non-monotonic axes, non-finite valid entries, non-serialisable metadata, or a
+        span that is not two finite numbers enclosing ``z``.
 
     Notes
     -----
@@ -93,6 +132,7 @@ class DeflectionField:
     s: np.ndarray
     mask: np.ndarray = None  # type: ignore[assignment]
     meta: Mapping[str, Any] = field(default_factory=dict)
+    span: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         t, z, s = (_as_real_array(getattr(self, name), name) for name in ("t", "z", "s"))
@@ -140,11 +180,13 @@ class DeflectionField:
             meta = json.loads(json.dumps(meta, default=_json_default))
         except (TypeError, ValueError) as exc:
             raise FieldError(f"`meta` must be JSON-serialisable: {exc}.") from None
+        span = _check_span(self.span, z)
         object.__setattr__(self, "t", _readonly(t))
         object.__setattr__(self, "z", _readonly(z))
         object.__setattr__(self, "s", _readonly(s))
         object.__setattr__(self, "mask", _readonly(mask))
         object.__setattr__(self, "meta", meta)
+        object.__setattr__(self, "span", span)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -164,8 +206,19 @@ class DeflectionField:
 
     @property
     def length(self) -> float:
-        """Length between the first and last position [m]."""
+        """Observed extent ``z[-1] - z[0]`` [m], between the first and last position (not the fixed ends:
+        see :attr:`span_length`)."""
         return float(self.z[-1] - self.z[0])
+
+    @property
+    def span_length(self) -> float:
+        """Length between the fixed ends, ``span[1] - span[0]`` [m]: the obstacle's length for the physics."""
+        return float(self.span[1] - self.span[0])
+
+    @property
+    def observes_ends(self) -> bool:
+        """Whether the first and last positions are the fixed ends (``span == (z[0], z[-1])``)."""
+        return self.span == (float(self.z[0]), float(self.z[-1]))
 
     @property
     def duration(self) -> float:
@@ -184,10 +237,10 @@ class DeflectionField:
     def pinned(self) -> np.ndarray:
         """Positions whose every valid value is exactly 0 (bool, (N,)): fixed ends put in by construction.
 
-        The deflection is measured from the chord through the ends, or ``import_points(..., ends="fit")``
-        places the clamps beyond the tracked span: such a column is a boundary condition, not a
-        measurement, and a model of the noise should not be fitted to it. Never-observed positions and
-        a field that is zero everywhere give False.
+        The deflection is measured from the chord through the ends (``import_points`` with
+        ``ends="recording"`` or ``"frame"``), or a field of an older format holds the clamps as columns:
+        such a column is a boundary condition, not a measurement, and a model of the noise should not be
+        fitted to it. Never-observed positions and a field that is zero everywhere give False.
         """
         seen = self.mask.any(axis=0)
         pinned = np.all(np.where(self.mask, self.s == 0.0, True), axis=0) & seen
@@ -201,16 +254,40 @@ class DeflectionField:
         pinned = self.pinned
         return self.replace(mask=self.mask & ~pinned[None, :]) if pinned.any() else self
 
+    def with_fixed_ends(self) -> DeflectionField:
+        """This field with a column of zeros at each fixed end it has no column for (itself if it has both).
+
+        The ends' zeros are valid in every frame with a valid entry. What a fit that should know the
+        boundary condition reads (the field GP of an initial state, which would otherwise extrapolate to
+        the ends): a field whose end positions are the fixed ends carries the same information.
+        """
+        lo, hi = self.span
+        add_lo, add_hi = lo < float(self.z[0]), hi > float(self.z[-1])
+        if not (add_lo or add_hi):
+            return self
+        seen = self.mask.any(axis=1, keepdims=True)
+        zeros = np.where(seen, 0.0, np.nan)
+        z, s, mask = [self.z], [self.s], [self.mask]
+        if add_lo:
+            z, s, mask = [[lo], *z], [zeros, *s], [seen, *mask]
+        if add_hi:
+            z, s, mask = [*z, [hi]], [*s, zeros], [*mask, seen]
+        return self.replace(z=np.concatenate(z), s=np.concatenate(s, axis=1), mask=np.concatenate(mask, axis=1))
+
     def __repr__(self) -> str:
         return (
             f"DeflectionField(frames={self.n_frames}, points={self.n_points}, fps={self.fps}, "
-            f"length={self.length:.4g} m, masked={int((~self.mask).sum())}, source={self.meta['source']!r})"
+            f"length={self.length:.4g} m, span=({self.span[0]:.4g}, {self.span[1]:.4g}) m, masked={int((~self.mask).sum())}, source={self.meta['source']!r})"
         )
 
     # ------------------------------------------------------------------ derived fields
     def replace(self, **changes: Any) -> DeflectionField:
-        """Return a new field with some of ``t``, ``z``, ``s``, ``mask``, ``meta`` replaced."""
-        args = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": self.meta}
+        """Return a new field with some of ``t``, ``z``, ``s``, ``mask``, ``meta``, ``span`` replaced.
+
+        The span is kept unless replaced; new positions ``z`` must then lie within it (a
+        :class:`FieldError` otherwise).
+        """
+        args = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": self.meta, "span": self.span}
         unknown = set(changes) - set(args)
         if unknown:
             raise TypeError(f"replace() got unexpected fields {sorted(unknown)}.")
@@ -310,7 +387,7 @@ class DeflectionField:
                 vals = CubicSpline(zi, si, bc_type="not-a-knot")(zn)
             inside = (zn >= zi[0] - 1e-12) & (zn <= zi[-1] + 1e-12)
             s_new[i, inside] = vals[inside]
-        return self.replace(z=zn, s=s_new, mask=np.isfinite(s_new))
+        return self.replace(z=zn, s=s_new, mask=np.isfinite(s_new))  # the span is kept
 
     # ------------------------------------------------------------------ file format
     def save(self, path: str | os.PathLike[str], *, extra_arrays: Mapping[str, np.ndarray] | None = None) -> Path:
@@ -320,7 +397,8 @@ class DeflectionField:
         of the field ignore them.
         """
         meta = dict(self.meta, schema_version=SCHEMA_VERSION)
-        arrays = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "meta": np.array(json.dumps(meta))}
+        arrays = {"t": self.t, "z": self.z, "s": self.s, "mask": self.mask, "span": np.asarray(self.span, dtype=float),
+                  "meta": np.array(json.dumps(meta))}
         clash = set(extra_arrays or {}) & set(arrays)
         if clash:
             raise FieldError(f"`extra_arrays` may not replace the field's own arrays {sorted(clash)}.")
@@ -335,6 +413,10 @@ class DeflectionField:
         ------
         FieldFileError
             If the file is missing, not an npz, lacks an array, or has an unknown schema version.
+
+        Notes
+        -----
+        A file of schema version 1 has no ``span`` and is read with the default span ``(z[0], z[-1])``.
         """
         path = Path(path)
         if not path.is_file():
@@ -345,6 +427,7 @@ class DeflectionField:
                 if missing:
                     raise FieldFileError(f"`{path}` is not a deflection field: missing arrays {sorted(missing)}.")
                 arrays = {k: data[k] for k in ("t", "z", "s", "mask")}
+                span = data["span"] if "span" in data.files else None
                 meta = json.loads(str(data["meta"]))
         except FieldFileError:
             raise
@@ -353,12 +436,16 @@ class DeflectionField:
         if not isinstance(meta, dict):
             raise FieldFileError(f"`{path}`: `meta` must be a JSON object.")
         version = meta.pop("schema_version", None)
-        if version != SCHEMA_VERSION:
+        if isinstance(version, bool) or version not in _READABLE_VERSIONS:
             raise FieldFileError(
-                f"`{path}` has schema_version {version!r}; this version of piml_casadi reads {SCHEMA_VERSION}."
+                f"`{path}` has schema_version {version!r}; this version of piml_casadi reads "
+                f"{' and '.join(map(str, _READABLE_VERSIONS))}."
             )
+        if version >= 2 and span is None:
+            raise FieldFileError(f"`{path}` is not a deflection field: missing array ['span'] (schema_version {version}).")
         try:
-            return cls(t=arrays["t"], z=arrays["z"], s=arrays["s"], mask=arrays["mask"].astype(bool), meta=meta)
+            return cls(t=arrays["t"], z=arrays["z"], s=arrays["s"], mask=arrays["mask"].astype(bool), meta=meta,
+                       span=None if version < 2 else span)
         except FieldError as exc:
             raise FieldFileError(f"`{path}` holds an invalid field: {exc}") from None
 

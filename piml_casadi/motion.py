@@ -43,7 +43,8 @@ def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp
     frames of the same obstacle), conditioned on the recent frames only: no optimisation, about a
     millisecond, and nothing after the last frame is read. Take ``t`` a little before the last frame
     (a control step, say): at the last frame itself the estimate is one-sided and noisier. Fixed ends
-    (columns identically zero) give 0; positions outside the observed span give NaN. With
+    (columns identically zero, or the field's ``span`` ends) give 0; other positions outside the observed
+    ones give NaN. With
     ``return_var`` also the estimate's posterior variance at ``z`` [m^2] (0 at the fixed ends), which a
     score of a forecast against it must allow for.
 
@@ -67,7 +68,8 @@ def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp
     seen = recent.z[measured.mask.any(axis=0)]
     outside = (z < seen[0] - 1e-12) | (z > seen[-1] + 1e-12)
     out[outside], var[outside] = np.nan, np.nan
-    pinned = np.isin(np.round(z, 12), np.round(recent.z[recent.pinned], 12))
+    ends = np.append(recent.z[recent.pinned], recent.span)
+    pinned = np.isin(np.round(z, 12), np.round(ends, 12))
     out[pinned], var[pinned] = 0.0, 0.0
     return (out, var) if return_var else out
 

@@ -9,7 +9,7 @@ a planner would receive them from the camera:
 2. at every ``every``-th frame (the *forecast origin*) a forecast of the next ``horizon`` frames is made:
    from the nominal predictor (autoregressive LSTM, in metres at the field's points; no std) while no
    physics model exists, from the GP-dPHS ensemble (:func:`~piml_casadi.forecast.forecast_model`: mean and
-   std, state re-estimated causally from the frames seen so far) afterwards;
+   std, state re-estimated causally from the newest ``fit_frames`` frames seen so far) afterwards;
 3. when the monitor declares OOD at frame ``i``, the physics model is fitted once on the newest
    ``fit_frames`` frames up to ``i`` (if fewer than ``min_fit_frames`` frames exist yet, the fit waits until
    that many have been observed and the nominal branch keeps forecasting meanwhile).
@@ -17,6 +17,12 @@ a planner would receive them from the camera:
 Only origins whose ``horizon`` following frames exist in the field are forecast, so every forecast is
 scored against observations (per-forecast and per-branch NMSE). Everything is causal: a forecast from
 origin ``i`` and the fit at frame ``i`` use frames ``<= i`` only.
+
+A physics forecast is the one :func:`piml_casadi.evaluate.evaluate` makes with the same options: with
+the default :class:`PnPConfig` (``gp = GPdPHSConfig()``, ``forecast = ForecastConfig()``, both
+``evaluate``'s defaults) the forecast from the fit frame of a model fitted on frames ``a .. i`` equals
+``evaluate``'s GP-dPHS forecast with ``a .. i`` as training frames; later origins read the newest
+``fit_frames`` frames as their history, as a fit there would.
 """
 
 from __future__ import annotations
@@ -65,9 +71,10 @@ class PnPConfig:
     every : int
         Forecast at every ``every``-th frame (physics forecasts cost about a second each).
     gp : GPdPHSConfig
-        Settings of the GP-dPHS fit.
+        Settings of the GP-dPHS fit (default: :func:`~piml_casadi.evaluate.evaluate`'s).
     forecast : ForecastConfig
-        Settings of the physics forecasts (ensemble size, state-estimation window, ...).
+        Settings of the physics forecasts (ensemble size, state-estimation window, ...; default:
+        :func:`~piml_casadi.evaluate.evaluate`'s, so that the two forecast alike).
     model_dir : str, optional
         Directory of the nominal model and its calibration (default: ``$PIML_MODEL_DIR``, else the model
         shipped in the package; see :func:`piml_casadi.nominal.default_model_dir`).
@@ -88,7 +95,7 @@ class PnPConfig:
     horizon: int = 5
     every: int = 5
     gp: GPdPHSConfig = GPdPHSConfig()
-    forecast: ForecastConfig = ForecastConfig(samples=8)
+    forecast: ForecastConfig = ForecastConfig()
     model_dir: str | None = None
     progress: bool = False
 
@@ -279,10 +286,10 @@ class PlugAndPlay:
         elif not isinstance(physics_field, DeflectionField):
             raise DataError(f"`physics_field` must be a DeflectionField; got {type(physics_field).__name__}.")
         elif (physics_field.s.shape != fld.s.shape or not np.array_equal(physics_field.t, fld.t)
-              or not np.array_equal(physics_field.z, fld.z)
+              or not np.array_equal(physics_field.z, fld.z) or physics_field.span != fld.span
               or not np.array_equal(physics_field.frame_numbers, fld.frame_numbers)):
             raise DataError(
-                "`physics_field` must hold the same frames (times, frame numbers) and points as the field; "
+                "`physics_field` must hold the same frames (times, frame numbers), points and span as the field; "
                 "import both from one recording and frame range."
             )
         else:
@@ -326,7 +333,9 @@ class PlugAndPlay:
                 continue
             mean, std, branch = nan_block, nan_block, "none"
             if model is not None:
-                hist = phys.select_frames(max(0, i + 1 - cfg.forecast.state_window), i + 1)
+                # The newest fit_frames frames: at the fit frame exactly the frames the model was fitted
+                # on, the history evaluate() forecasts from (its process noise is learned on it).
+                hist = phys.select_frames(max(0, i + 1 - cfg.fit_frames), i + 1)
                 try:
                     fc = forecast_model(model, hist, fld.t[i + 1 : i + 1 + hz], config=cfg.forecast)
                     mean, branch = fc.mean, "physics"

@@ -36,7 +36,7 @@ from .field import DeflectionField
 
 __all__ = [
     "TrackedPoints", "read_points", "import_points", "shared_data_dir", "DEFAULT_FPS", "DEFAULT_LENGTH_M",
-    "SHARED_DIR_ENV",
+    "FIT_COVERAGE", "SHARED_DIR_ENV",
 ]
 
 #: Frame rate of the shared recordings [1/s] (Blackfly S camera at 226 fps).
@@ -303,31 +303,64 @@ def _fitted_clamps(
     return a + u_a * e, a + u_b * e
 
 
+def _chord_coordinates(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Chord coordinate ``u`` [px] and upward deflection ``v`` [px] of the points ``p`` on the chord ``a``-``b``."""
+    chord = b - a
+    e = chord / float(np.hypot(*chord))
+    up = np.array([e[1], -e[0]])  # perpendicular with a negative row component: up in the image
+    rel = p - a
+    return rel @ e, rel @ up
+
+
+def _observed_extent(rec: TrackedPoints, a: np.ndarray, b: np.ndarray, frames: np.ndarray, min_points: int,
+                     coverage: float) -> tuple[float, float]:
+    """Chord interval [px] that the tracked points of at least ``coverage`` of the usable ``frames`` cover.
+
+    Per frame with ``min_points`` or more distinct points, its points cover ``[min u, max u]``; the
+    interval returned is ``[q(min u), q'(max u)]`` with ``q`` the ``coverage`` quantile of the first ends
+    and ``q'`` the ``1 - coverage`` quantile of the last ones, so each of its two ends lies inside the
+    points of at least that share of the frames.
+    """
+    lo, hi = [], []
+    for k in frames:
+        p = rec.usable(int(k))
+        if p.shape[0] < min_points:
+            continue
+        u, _ = _chord_coordinates(p, a, b)
+        lo.append(u.min())
+        hi.append(u.max())
+    if not lo:
+        raise RecordingError(f"`{rec.source}`: no selected frame has {min_points} or more distinct points.")
+    u_lo, u_hi = float(np.quantile(lo, coverage)), float(np.quantile(hi, 1.0 - coverage))
+    if not u_hi > u_lo:
+        raise RecordingError(
+            f"`{rec.source}`: the tracked points of the selected frames share no common stretch of the chord; "
+            "select more frames or use `ends='recording'`."
+        )
+    return u_lo, u_hi
+
+
 def _resample_frame(
-    p: np.ndarray, a: np.ndarray, b: np.ndarray, u_nodes: np.ndarray, min_points: int, max_gap_px: float
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, u_nodes: np.ndarray, min_points: int, max_gap_px: float,
+    *, fixed_ends: bool = True,
 ) -> np.ndarray:
     """Deflection [px, positive up] at the chord positions ``u_nodes`` [px], NaN where not observed.
 
-    The end nodes are the fixed ends: 0 by definition. An inner node is NaN when it lies outside the
-    span of the frame's points or inside a gap between consecutive points wider than ``max_gap_px``.
+    With ``fixed_ends`` the end nodes are the fixed ends: 0 by definition; otherwise every node is a
+    measured one. A measured node is NaN when it lies outside the span of the frame's points or inside
+    a gap between consecutive points wider than ``max_gap_px``.
     """
     out = np.full(u_nodes.size, np.nan)
     if p.shape[0] < min_points:
         return out
-    chord = b - a
-    length_px = float(np.hypot(*chord))
-    e = chord / length_px
-    up = np.array([e[1], -e[0]])  # perpendicular with a negative row component: up in the image
-    rel = p - a
-    u = rel @ e
-    v = rel @ up
+    u, v = _chord_coordinates(p, a, b)
     # Several points can share a chord coordinate (a vertical run of pixels): average them so that the
     # centreline is a function of u.
     u_unique, inverse = np.unique(u, return_inverse=True)
     v_mean = np.bincount(inverse, weights=v) / np.bincount(inverse)
     if u_unique.size < min_points:
         return out
-    inner = u_nodes[1:-1]
+    inner = u_nodes[1:-1] if fixed_ends else u_nodes
     if u_unique.size >= 3:
         vals = PchipInterpolator(u_unique, v_mean, extrapolate=False)(inner)
     else:  # two distinct points (min_points == 2): a straight segment
@@ -336,9 +369,18 @@ def _resample_frame(
     j = np.clip(j, 1, u_unique.size - 1)
     gap = u_unique[j] - u_unique[j - 1]
     vals[gap > max_gap_px] = np.nan
+    if not fixed_ends:
+        return vals
     out[1:-1] = vals
     out[0] = out[-1] = 0.0
     return out
+
+
+#: Share of the usable frames whose tracked points cover the observed positions of ``ends="fit"``: all of
+#: them, so that every usable frame is complete (the nominal LSTM and its monitor read complete frames
+#: only). On the shared recordings the tails of the frames' extents are short: over 200-frame windows the
+#: interval all frames cover is within 2 mm of the one 95 % of them cover.
+FIT_COVERAGE = 1.0
 
 
 def import_points(
@@ -348,7 +390,7 @@ def import_points(
     n_points: int = 20,
     fps: float = DEFAULT_FPS,
     length_m: float = DEFAULT_LENGTH_M,
-    ends: EndsMode = "recording",
+    ends: EndsMode = "fit",
     min_points: int = 5,
     max_gap: float = 0.25,
     mask_repeated: bool = False,
@@ -363,21 +405,26 @@ def import_points(
         Half-open frame range ``[A, B)`` in the recording's own numbering; either side may be None.
         Default: all frames. The paper's window of ``rightdown`` is ``(102, 301)``.
     n_points : int, default 20
-        Number N of positions, evenly spaced along the chord from one end (z = 0) to the other
-        (z = ``length_m``), both ends included.
+        Number N of positions, evenly spaced along the chord. With ``ends="recording"`` or ``"frame"``
+        from one end (z = 0) to the other (z = ``length_m``), both ends included; with ``ends="fit"``
+        over the part of the chord the tracked points cover (see ``ends``).
     fps : float, default 226.0
         Frame rate [1/s]; frame k is at time ``t = k / fps`` (the recording's own clock).
     length_m : float, default 0.4191
         Length between the fixed ends [m]; sets the pixel scale ``px_per_m = |B - A| / length_m``.
-    ends : {"recording", "frame", "fit"}, default "recording"
-        Where the fixed ends are. ``"recording"``: one pair for the whole recording, the median over all
-        its frames of each frame's first and last de-duplicated point (robust to the tracker's end points,
-        which wander by 10 to 30 px and jump by up to 80 px when the spring leaves the image edge).
-        ``"frame"``: each frame's own extreme points (the chord then tilts with the motion).
-        ``"fit"``: the clamps on the line through the recording's ends, placed where the fundamental mode
-        fitted to the selected frames' motion vanishes (for an obstacle clamped outside the image); the
-        positions between a clamp and the first tracked point are masked, and ``length_m`` is the
-        clamp-to-clamp length.
+    ends : {"fit", "recording", "frame"}, default "fit"
+        Where the fixed ends are. ``"fit"``: the clamps on the line through the recording's ends (see
+        ``"recording"``), placed where the fundamental mode fitted to the selected frames' motion vanishes
+        (for an obstacle clamped outside the image); ``length_m`` is the clamp-to-clamp length, z is
+        measured from the first clamp and the field's ``span`` is ``(0, length_m)``. Its N positions are
+        observed ones only, evenly spaced from the first to the last chord position that the tracked points
+        of every usable selected frame reach (:data:`FIT_COVERAGE`), so that each frame with at least
+        ``min_points`` distinct points observes every position; there is no column for the clamps.
+        ``"recording"``: one pair for the whole recording, the median over all its frames of each frame's
+        first and last de-duplicated point (robust to the tracker's end points, which wander by 10 to
+        30 px and jump by up to 80 px when the spring leaves the image edge); the end positions are these
+        fixed ends, held at 0. ``"frame"``: each frame's own extreme points (the chord then tilts with the
+        motion), the end positions likewise held at 0.
     min_points : int, default 5
         A frame with fewer distinct usable points is masked entirely.
     max_gap : float, default 0.25
@@ -389,9 +436,13 @@ def import_points(
     Returns
     -------
     DeflectionField
-        ``t`` [s], ``z`` [m], ``s`` [m] positive up, and the mask. The end positions hold 0 (the fixed
-        ends) in every frame that is not masked. ``meta['provenance']`` records the source file and its
-        SHA-256, the frame numbers, the ends in pixels, ``px_per_m``, and the repeated frames.
+        ``t`` [s], ``z`` [m], ``s`` [m] positive up, the mask and the ``span`` (the fixed ends in the
+        coordinates of ``z``). With ``ends="recording"`` or ``"frame"`` the span is ``(0, length_m)`` =
+        ``(z[0], z[-1])`` and the end positions hold 0 in every frame that is not masked; with
+        ``ends="fit"`` the span is ``(0, length_m)`` and ``z`` lies strictly inside it.
+        ``meta['provenance']`` records the source file and its SHA-256, the frame numbers, the ends in
+        pixels, ``px_per_m``, the observed chord interval (``"observed_m"``, ``ends="fit"`` only), and the
+        repeated frames.
 
     Raises
     ------
@@ -428,7 +479,13 @@ def import_points(
             f"{frame_numbers.size * int(n_points):.3g} values (more than {_MAX_FIELD_ENTRIES:.3g}); import fewer "
             f"points or a shorter frame range."
         )
-    z = np.linspace(0.0, float(length_m), int(n_points))
+    if ends == "fit":
+        u_lo, u_hi = _observed_extent(rec, a_rec, b_rec, frame_numbers, int(min_points), FIT_COVERAGE)
+        # A hair inside, so that the round trip through metres cannot put an end node past a frame's points.
+        pad = 1e-9 * (u_hi - u_lo)
+        z = np.linspace(u_lo + pad, u_hi - pad, int(n_points)) / px_per_m
+    else:
+        z = np.linspace(0.0, float(length_m), int(n_points))
     s = np.full((frame_numbers.size, z.size), np.nan)
     scales = []
     for i, k in enumerate(frame_numbers):
@@ -446,7 +503,8 @@ def import_points(
             scales.append(scale)
         else:
             a, b, scale = a_rec, b_rec, px_per_m
-        s[i] = _resample_frame(p, a, b, z * scale, int(min_points), float(max_gap) * float(length_m) * scale) / scale
+        s[i] = _resample_frame(p, a, b, z * scale, int(min_points), float(max_gap) * float(length_m) * scale,
+                               fixed_ends=ends != "fit") / scale
     mask = np.isfinite(s)
     provenance = {
         "kind": "tracked-points",
@@ -469,5 +527,8 @@ def import_points(
     else:
         provenance["ends_px"] = None
         provenance["px_per_m"] = float(np.median(scales)) if scales else None
+    if ends == "fit":
+        provenance["observed_m"] = [float(z[0]), float(z[-1])]
+        provenance["coverage"] = FIT_COVERAGE
     meta = {"fps": float(fps), "source": f"recording:{Path(rec.source).name}", "provenance": provenance}
-    return DeflectionField(t=frame_numbers / float(fps), z=z, s=s, mask=mask, meta=meta)
+    return DeflectionField(t=frame_numbers / float(fps), z=z, s=s, mask=mask, meta=meta, span=(0.0, float(length_m)))

@@ -173,7 +173,8 @@ def test_file_is_plain_npz_readable_without_the_package(tmp_path):
     f = make_field()
     f.save(tmp_path / "f.npz")
     with np.load(tmp_path / "f.npz", allow_pickle=False) as data:
-        assert set(data.files) == {"t", "z", "s", "mask", "meta"}
+        assert set(data.files) == {"t", "z", "s", "mask", "span", "meta"}
+        assert_array_equal(data["span"], f.span)
         meta = json.loads(str(data["meta"]))
         assert meta["schema_version"] == SCHEMA_VERSION and meta["fps"] == 226.0
         assert meta["units"] == {"t": "s", "z": "m", "s": "m"}
@@ -228,7 +229,7 @@ def _write_npz(path, **arrays):
 def _good_arrays(meta: dict | None = None) -> dict:
     f = make_field()
     m = dict(f.meta, schema_version=SCHEMA_VERSION) if meta is None else meta
-    return {"t": f.t, "z": f.z, "s": f.s, "mask": f.mask, "meta": np.array(json.dumps(m))}
+    return {"t": f.t, "z": f.z, "s": f.s, "mask": f.mask, "span": np.asarray(f.span), "meta": np.array(json.dumps(m))}
 
 
 @pytest.mark.parametrize(
@@ -243,7 +244,10 @@ def _good_arrays(meta: dict | None = None) -> dict:
         (lambda p: _write_npz(p, **dict(_good_arrays(), meta=np.array("{not json"))), "damaged"),
         (lambda p: _write_npz(p, **dict(_good_arrays(), meta=np.array("[1, 2]"))), "must be a JSON object"),
         (lambda p: _write_npz(p, **_good_arrays({"fps": 1.0})), "schema_version None"),
-        (lambda p: _write_npz(p, **_good_arrays({"schema_version": 2, "fps": 1.0})), "schema_version 2"),
+        (lambda p: _write_npz(p, **_good_arrays({"schema_version": 3, "fps": 1.0})), "schema_version 3"),
+        (lambda p: _write_npz(p, **_good_arrays({"schema_version": True, "fps": 1.0})), "schema_version True"),
+        (lambda p: _write_npz(p, **{k: v for k, v in _good_arrays().items() if k != "span"}), r"missing array \['span'\]"),
+        (lambda p: _write_npz(p, **dict(_good_arrays(), span=np.array([0.1, 0.2]))), "holds an invalid field.*span"),
         (lambda p: _write_npz(p, **_good_arrays({"schema_version": "1"})), "schema_version '1'"),
         (
             lambda p: _write_npz(p, **dict(_good_arrays(), t=np.array([0.0, 1.0]))),
@@ -257,7 +261,7 @@ def _good_arrays(meta: dict | None = None) -> dict:
     ],
     ids=[
         "missing-file", "garbage", "empty", "bad-zip", "missing-s", "missing-most", "meta-not-json",
-        "meta-not-object", "no-version", "version-2", "version-str", "short-t", "nan-under-mask", "pickled",
+        "meta-not-object", "no-version", "version-3", "version-bool", "missing-span", "span-inside-z", "version-str", "short-t", "nan-under-mask", "pickled",
     ],
 )
 def test_load_errors(tmp_path, make, match):
@@ -441,3 +445,89 @@ def test_pinned_columns():
     np.testing.assert_array_equal(f.pinned, [True, False, True, False])  # never-observed is not pinned
     zero = DeflectionField(t=[0.0, 0.1], z=[0.0, 0.1], s=np.zeros((2, 2)))
     assert not zero.pinned.any()  # all zero: nothing to tell a boundary from the data
+
+
+# ------------------------------------------------------------------------------------------ span
+def _partial(T: int = 12, N: int = 7) -> DeflectionField:
+    """A field that observes only the inner part of its span (a spring clamped outside the image)."""
+    rng = np.random.default_rng(5)
+    z = np.linspace(0.03, 0.38, N)
+    return DeflectionField(t=np.arange(T) / 226.0, z=z, s=rng.normal(scale=0.01, size=(T, N)),
+                           meta={"fps": 226.0}, span=(0.0, 0.4191))
+
+
+def test_span_defaults_to_the_end_positions():
+    f = make_field()
+    assert f.span == (0.0, 0.4191) and f.observes_ends
+    assert f.span_length == f.length
+    assert isinstance(f.span[0], float)
+
+
+def test_span_round_trip_and_kept_by_derived_fields(tmp_path):
+    f = _partial()
+    assert not f.observes_ends and f.span_length == 0.4191 and f.length == pytest.approx(0.35)
+    g = DeflectionField.load(f.save(tmp_path / "f.npz"))
+    assert g.span == f.span
+    assert_same_field(f, g)
+    assert f.select_frames(2, 8).span == f.span
+    assert all(part.span == f.span for part in f.split(0.5))
+    assert f.replace(s=f.s * 2).span == f.span
+    assert f.resample_z(5).span == f.span
+    assert f.resample_z(np.linspace(0.1, 0.2, 4)).span == f.span
+
+
+@pytest.mark.parametrize(
+    ("span", "match"),
+    [
+        ((0.05, 0.4191), "must enclose"),  # first fixed end after the first position
+        ((0.0, 0.3), "must enclose"),
+        ((0.4191, 0.0), "must enclose"),
+        ((0.0, np.inf), "two finite"),
+        ((0.0,), "two finite"),
+        ((0.0, 0.1, 0.2), "two finite"),
+        ("ab", "array of numbers"),
+        ((0.0, 1j), "real"),
+    ],
+)
+def test_span_validation(span, match):
+    f = _partial()
+    with pytest.raises(FieldError, match=match):
+        DeflectionField(t=f.t, z=f.z, s=f.s, span=span)
+
+
+def test_replace_z_outside_the_span_is_an_error():
+    f = _partial()
+    with pytest.raises(FieldError, match="must enclose"):
+        f.replace(z=f.z + 0.1)
+
+
+def test_schema_1_file_loads_with_the_end_positions_as_its_span(tmp_path):
+    """A file written before fields recorded their span: no `span` array, schema_version 1."""
+    f = make_field()
+    arrays = {"t": f.t, "z": f.z, "s": f.s, "mask": f.mask,
+              "meta": np.array(json.dumps(dict(f.meta, schema_version=1)))}
+    _write_npz(tmp_path / "old.npz", **arrays)
+    g = DeflectionField.load(tmp_path / "old.npz")
+    assert_same_field(f, g)
+    assert g.span == (float(f.z[0]), float(f.z[-1]))
+    # read back, it is written in the current schema
+    with np.load(g.save(tmp_path / "new.npz")) as data:
+        assert json.loads(str(data["meta"]))["schema_version"] == SCHEMA_VERSION == 2
+        assert_array_equal(data["span"], g.span)
+
+
+def test_with_fixed_ends_adds_zero_columns_at_the_span_ends():
+    f = _partial()
+    s = f.s.copy()
+    s[4] = np.nan  # a lost frame: its end entries are not observations either
+    f = f.replace(s=s, mask=np.isfinite(s))
+    g = f.with_fixed_ends()
+    assert_array_equal(g.z, np.r_[0.0, f.z, 0.4191])
+    assert g.span == f.span and g.observes_ends
+    assert_array_equal(g.s[:, 1:-1], f.s)
+    assert np.all(g.s[g.mask[:, 0], 0] == 0.0) and np.all(g.s[g.mask[:, -1], -1] == 0.0)
+    assert_array_equal(g.mask[:, 0], f.mask.any(axis=1))
+    assert g.pinned[[0, -1]].all() and not g.pinned[1:-1].any()
+    assert g.with_fixed_ends() is g
+    full = make_field()
+    assert full.with_fixed_ends() is full

@@ -52,7 +52,7 @@ def synthetic(tmp_path):
 
 
 def test_synthetic_half_sine_is_recovered(synthetic):
-    f = import_points(synthetic, n_points=20, fps=100.0, length_m=LENGTH_M)
+    f = import_points(synthetic, n_points=20, fps=100.0, length_m=LENGTH_M, ends="recording")
     assert (f.n_frames, f.n_points) == (30, 20)
     assert_allclose(f.z, np.linspace(0, LENGTH_M, 20))
     assert_allclose(f.t, np.arange(30) / 100.0)
@@ -72,7 +72,7 @@ def test_synthetic_half_sine_is_recovered(synthetic):
 
 
 def test_up_is_positive(synthetic):
-    f = import_points(synthetic)
+    f = import_points(synthetic, ends="recording")
     mid = f.n_points // 2
     # Frame 0 has amp = +300 px along UP, i.e. towards smaller image rows: positive deflection.
     p = read_points(synthetic).points[0]
@@ -81,14 +81,14 @@ def test_up_is_positive(synthetic):
 
 
 def test_length_sets_the_scale(synthetic):
-    f1 = import_points(synthetic, length_m=0.4)
-    f2 = import_points(synthetic, length_m=0.8)
+    f1 = import_points(synthetic, length_m=0.4, ends="recording")
+    f2 = import_points(synthetic, length_m=0.8, ends="recording")
     assert_allclose(f2.s, 2 * f1.s, rtol=1e-12, atol=1e-15)
     assert f2.meta["provenance"]["px_per_m"] == pytest.approx(CHORD_PX / 0.8)
 
 
 def test_duplicates_and_order_do_not_matter(tmp_path, synthetic):
-    clean = import_points(synthetic)
+    clean = import_points(synthetic, ends="recording")
     rng = np.random.default_rng(0)
     frames = []
     for a in amps(30):
@@ -98,7 +98,7 @@ def test_duplicates_and_order_do_not_matter(tmp_path, synthetic):
         frames.append(q[np.argsort(q[:, 0], kind="stable")])
     path = tmp_path / "dup.mat"
     write_rec(path, frames)
-    assert_allclose(import_points(path).s, clean.s, atol=1e-12)
+    assert_allclose(import_points(path, ends="recording").s, clean.s, atol=1e-12)
 
 
 def test_shared_chord_coordinate_is_averaged(tmp_path):
@@ -112,7 +112,7 @@ def test_shared_chord_coordinate_is_averaged(tmp_path):
         frames.append(q[np.argsort(q[:, 0], kind="stable")])
     path = tmp_path / "vertical.mat"
     write_rec(path, frames)
-    f = import_points(path, n_points=3, length_m=1.0)
+    f = import_points(path, n_points=3, length_m=1.0, ends="recording")
     assert_allclose(f.s[:, 1], 50 / 1000, rtol=1e-12)  # 50 px up on a 1000 px chord of 1 m
 
 
@@ -124,13 +124,13 @@ def test_too_few_points_masks_the_frame(tmp_path):
     write_rec(path, frames)
     rec = read_points(path)
     assert rec.n_frames == 6 and rec.points[4].shape == (0, 2)
-    f = import_points(path)
+    f = import_points(path, ends="recording")
     assert_array_equal(f.mask.all(axis=1), [True, True, False, True, False, True])
     assert not f.mask[2].any() and not f.mask[4].any()
     assert np.isnan(f.s[2]).all()
-    f2 = import_points(path, min_points=3)  # 3 distinct points are now enough, but 50% gaps are not bridged
+    f2 = import_points(path, min_points=3, ends="recording")  # 3 distinct points are now enough, but 50% gaps are not bridged
     assert_array_equal(f2.mask[2], np.arange(20) % 19 == 0)
-    assert import_points(path, min_points=3, max_gap=1.0).mask[2].all()
+    assert import_points(path, min_points=3, max_gap=1.0, ends="recording").mask[2].all()
 
 
 def test_unobserved_positions_are_masked_not_invented(tmp_path):
@@ -142,7 +142,7 @@ def test_unobserved_positions_are_masked_not_invented(tmp_path):
     frames[3] = frame_points(amps(4)[3], u=left)
     path = tmp_path / "gaps.mat"
     write_rec(path, frames)
-    f = import_points(path, n_points=21)
+    f = import_points(path, n_points=21, ends="recording")
     zf = f.z / LENGTH_M
     inner = np.arange(21)[1:-1]
     lo, hi = kept[kept < 0.5 * CHORD_PX].max() / CHORD_PX, kept[kept > 0.5 * CHORD_PX].min() / CHORD_PX
@@ -153,7 +153,7 @@ def test_unobserved_positions_are_masked_not_invented(tmp_path):
     # The fixed ends stay 0 (the boundary condition), measured or not.
     assert_array_equal(f.s[[1, 3]][:, [0, -1]], 0.0)
     assert f.mask[[0, 2]].all()
-    g = import_points(path, n_points=21, max_gap=0.5)  # a 40% gap is now bridged
+    g = import_points(path, n_points=21, max_gap=0.5, ends="recording")  # a 40% gap is now bridged
     assert g.mask[1].all()
 
 
@@ -163,21 +163,21 @@ def test_non_finite_points_are_dropped(tmp_path, synthetic):
     frames[5][10:20, 1] = np.nan
     path = tmp_path / "nan.mat"
     write_rec(path, frames)
-    f = import_points(path)
+    f = import_points(path, ends="recording")
     assert f.mask.all()
-    assert_allclose(f.s[5], import_points(synthetic).s[5], atol=0.2 / PX_PER_M)  # 10 of 100 points missing
+    assert_allclose(f.s[5], import_points(synthetic, ends="recording").s[5], atol=0.2 / PX_PER_M)  # 10 of 100 points missing
 
 
 def test_frame_window_uses_the_recording_numbering(synthetic):
-    full = import_points(synthetic)
-    w = import_points(synthetic, frames=(7, 19))
+    full = import_points(synthetic, ends="recording")
+    w = import_points(synthetic, frames=(7, 19), ends="recording")
     assert w.n_frames == 12
     assert w.meta["provenance"]["frames"] == list(range(7, 19))
     assert_array_equal(w.frame_numbers, np.arange(7, 19))
     assert_allclose(w.t, np.arange(7, 19) / 226.0)
     assert_array_equal(w.s, full.s[7:19])  # ends from the whole recording: a window is a slice
-    assert import_points(synthetic, frames=(None, 5)).n_frames == 5
-    assert import_points(synthetic, frames=(25, None)).n_frames == 5
+    assert import_points(synthetic, frames=(None, 5), ends="recording").n_frames == 5
+    assert import_points(synthetic, frames=(25, None), ends="recording").n_frames == 5
 
 
 def test_ends_per_frame_follow_moving_ends(tmp_path):
@@ -203,11 +203,11 @@ def test_mask_repeated_frames(tmp_path):
     path = tmp_path / "rep.mat"
     write_rec(path, frames)
     assert_array_equal(read_points(path).repeated_frames(), [3, 4])
-    kept = import_points(path)
+    kept = import_points(path, ends="recording")
     assert kept.mask.all() and kept.meta["provenance"]["repeated_frames"] == [3, 4]
-    masked = import_points(path, mask_repeated=True)
+    masked = import_points(path, mask_repeated=True, ends="recording")
     assert_array_equal(masked.mask.any(axis=1), [True, True, True, False, False, True])
-    assert import_points(path, frames=(4, 6)).meta["provenance"]["repeated_frames"] == [4]
+    assert import_points(path, frames=(4, 6), ends="recording").meta["provenance"]["repeated_frames"] == [4]
 
 
 def test_input_file_not_modified(synthetic):
@@ -288,7 +288,7 @@ def test_shared_recordings(shared_data_dir, name, n_frames):
     rec = read_points(shared_data_dir / name)
     assert rec.n_frames == n_frames
     assert {p.shape for p in rec.points} == {(100, 2)}
-    f = import_points(shared_data_dir / name)
+    f = import_points(shared_data_dir / name, ends="recording")
     assert (f.n_frames, f.n_points) == (n_frames, 20)
     assert f.mask.all()  # every frame has 20 or more distinct points
     assert_array_equal(f.s[:, [0, -1]], 0.0)
@@ -303,7 +303,7 @@ def test_shared_recordings(shared_data_dir, name, n_frames):
 @pytest.mark.parametrize(("name", "sign"), [("rightdown.mat", -1), ("leftdown.mat", +1)])
 def test_paper_window(shared_data_dir, name, sign):
     path = shared_data_dir / name
-    f = import_points(path, frames=(102, 301), n_points=20)
+    f = import_points(path, frames=(102, 301), n_points=20, ends="recording")
     assert (f.n_frames, f.n_points) == (199, 20)
     assert f.meta["provenance"]["frames"] == list(range(102, 301))
     assert f.mask.all()
@@ -363,7 +363,7 @@ def test_import_matches_the_paper_window(shared_data_dir):
     from scipy.interpolate import CubicSpline
 
     t, sp, defl, xy, frames = _reference(shared_data_dir)
-    f = import_points(shared_data_dir / "rightdown.mat", frames=(102, 300), n_points=20)
+    f = import_points(shared_data_dir / "rightdown.mat", frames=(102, 300), n_points=20, ends="recording")
     prov = f.meta["provenance"]
     a, b = (np.asarray(v) for v in prov["ends_px"])
     e = (b - a) / np.hypot(*(b - a))
@@ -402,12 +402,42 @@ def test_fitted_clamps_outside_the_tracked_span(tmp_path):
     assert_allclose(a_fit, A_PX, atol=1.0)
     assert_allclose(b_fit, B_PX, atol=1.0)
     assert f.meta["provenance"]["px_per_m"] == pytest.approx(PX_PER_M, rel=1e-3)
+    # The field holds the observed positions only: evenly spaced over the tracked part of the chord (every
+    # frame tracks all of it here), z measured from the first clamp, the clamps recorded as its span.
+    assert f.span == (0.0, LENGTH_M)
     z_frac = f.z / LENGTH_M
-    inside = (z_frac >= 0.08 + 1e-3) & (z_frac <= 0.90 - 1e-3)
-    assert f.mask[:, inside].all()
-    assert not f.mask[:, 1:-1][:, ~inside[1:-1]].any()  # untracked positions are masked, not invented
+    # the tracked extremes are the end positions, to the clamp fit's fraction of a pixel (1e-3 of the chord)
+    assert_allclose(z_frac[[0, -1]], [0.08, 0.90], atol=1e-3)
+    assert_allclose(np.diff(f.z), np.diff(f.z)[0], rtol=1e-9)
+    assert f.mask.all() and not f.pinned.any()  # no clamp columns, no never-observed columns
     truth = np.outer(amps(30), np.sin(np.pi * z_frac)) / PX_PER_M
-    assert_allclose(f.s[:, inside], truth[:, inside], atol=1.0 / PX_PER_M)
+    assert_allclose(f.s, truth, atol=1.0 / PX_PER_M)
+    assert f.meta["provenance"]["observed_m"] == [f.z[0], f.z[-1]]
     # with the recording's ends the same data have zero deflection at the tracked extremes instead
-    g = import_points(path, n_points=40, fps=100.0, length_m=LENGTH_M)
+    g = import_points(path, n_points=40, fps=100.0, length_m=LENGTH_M, ends="recording")
     assert g.meta["provenance"]["px_per_m"] < 0.85 * PX_PER_M
+
+
+def test_fit_is_the_default_and_recording_keeps_the_end_positions(tmp_path):
+    u = np.linspace(0.08, 0.90, 100) * CHORD_PX
+    path = tmp_path / "clamped_outside.mat"
+    write_rec(path, [frame_points(a, u=u) for a in amps(30)])
+    f = import_points(path, n_points=12, length_m=LENGTH_M)
+    assert f.meta["provenance"]["ends"] == "fit" and not f.observes_ends
+    g = import_points(path, n_points=12, length_m=LENGTH_M, ends="recording")
+    assert g.span == (0.0, LENGTH_M) == (g.z[0], g.z[-1]) and g.observes_ends
+    assert g.pinned[[0, -1]].all()
+
+
+@pytest.mark.parametrize("name", ["rightdown.mat", "leftdown.mat"])
+@pytest.mark.parametrize("frames", [(102, 301), (302, 501), (502, 701)])
+def test_fit_import_of_the_shared_recordings(shared_data_dir, name, frames):
+    f = import_points(shared_data_dir / name, frames=frames)
+    lo, hi = f.span
+    assert (lo, hi) == (0.0, 0.4191)
+    assert lo < f.z[0] and f.z[-1] < hi
+    # every frame has 100 distinct points, so every frame observes every position: no masked entry, no
+    # column that is a boundary condition
+    assert f.mask.all() and not f.pinned.any()
+    # the clamps lie outside the image: the tracked part starts 1 to 3 cm from each clamp
+    assert 0.005 < f.z[0] < 0.04 and 0.005 < hi - f.z[-1] < 0.04

@@ -17,7 +17,7 @@ from .._errors import ConfigError
 from ..field import DeflectionField
 
 __all__ = [
-    "CommandResult", "add_json_flag", "add_monitor_options", "closed_stdout", "config_default", "emit", "load_input",
+    "CommandResult", "ENDS_HELP", "add_ends_option", "add_json_flag", "add_monitor_options", "closed_stdout", "config_default", "emit", "load_input",
     "parse_frames", "parse_int_list", "to_jsonable",
 ]
 
@@ -104,6 +104,21 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
 
 
+#: What ``--ends`` means, for every command that imports a recording.
+ENDS_HELP = (
+    "fixed ends of a .mat recording: fit (default) = the clamps on the line through the recording's ends, where "
+    "the fundamental fitted to the selected frames vanishes; the field then holds the observed positions only "
+    "(from the first to the last chord position every usable frame's points reach) and records the clamps as "
+    "its span. recording = the median over all frames of each frame's extreme points, frame = each frame's own "
+    "extremes; with these the end positions are the fixed ends, held at 0"
+)
+
+
+def add_ends_option(parser: argparse.ArgumentParser) -> None:
+    """Add ``--ends`` (how a ``.mat`` recording's fixed ends are found), default ``fit``."""
+    parser.add_argument("--ends", choices=("fit", "recording", "frame"), default="fit", help=ENDS_HELP)
+
+
 def add_monitor_options(parser: argparse.ArgumentParser, config: type) -> None:
     """Add ``--delta``, ``--switch-delta`` and ``--run-length``, with the defaults of ``config``.
 
@@ -156,13 +171,13 @@ def parse_int_list(spec: str, name: str, n: int | None = None) -> list[int]:
 
 def load_input(
     path: str, frames: tuple[int | None, int | None], n_points: int, *, mask_repeated: bool = False,
-    ends: str = "recording",
+    ends: str = "fit",
 ) -> DeflectionField:
     """Read a ``.npz`` field or import a ``.mat`` recording, restricted to the frame range ``[A, B)``.
 
     ``mask_repeated`` masks recording frames that repeat the previous one exactly (the shared
     recordings hold about 40 % such copies, which carry no new observation); ``ends`` is passed to
-    :func:`~piml_casadi.recordings.import_points` for a ``.mat``.
+    :func:`~piml_casadi.recordings.import_points` for a ``.mat`` (default ``"fit"``, as there).
 
     Raises
     ------

@@ -14,7 +14,7 @@ from .._io import check_output
 from .._validate import check_int
 from ..conformal import MonitorConfig, MonitorResult
 from ..plots import save_figure
-from ._common import CommandResult, add_json_flag, add_monitor_options, load_input, parse_frames
+from ._common import CommandResult, add_ends_option, add_json_flag, add_monitor_options, load_input, parse_frames
 
 __all__ = ["register", "plot_monitor"]
 
@@ -41,6 +41,7 @@ def register(subparsers: Any) -> None:
         "--points", type=int, default=None,
         help="points to import from a .mat recording (default: the model's count, 100)",
     )
+    add_ends_option(p)
     p.add_argument("--model", default=None, metavar="DIR",
                    help="model directory (default: $PIML_MODEL_DIR, else the model shipped in the package)")
     p.add_argument(
@@ -120,7 +121,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     frames = parse_frames(args.frames)
     model_dir = args.model
     n_points = args.points or load_nominal(model_dir).n_points
-    field = load_input(args.input, frames, n_points)
+    field = load_input(args.input, frames, n_points, ends=args.ends)
     monitor = load_monitor(model_dir, config=cfg, recompute=args.recompute_calibration, progress=True)
     span = monitor.predictor.n_history + monitor.predictor.n_horizon
     if field.n_frames < span:

@@ -14,7 +14,7 @@ from ..evaluate import DEFAULT_METHODS, METHODS, evaluate
 from ..field import DeflectionField
 from ..forecast import ForecastConfig, forecast_model
 from ..gp import GPdPHS, GPdPHSConfig, load_model, save_model
-from ._common import CommandResult, add_json_flag, config_default, load_input, parse_frames
+from ._common import CommandResult, add_ends_option, add_json_flag, config_default, load_input, parse_frames
 
 __all__ = ["register"]
 
@@ -35,10 +35,7 @@ def _add_input(p: argparse.ArgumentParser, *, default_frames: str | None) -> Non
     p.add_argument("--keep-repeated", action="store_true",
                    help="keep recording frames that repeat the previous frame exactly (default: mask them, they "
                         "carry no new observation)")
-    p.add_argument("--ends", choices=("fit", "recording", "frame"), default="fit",
-                   help="fixed ends of a .mat recording (see import-points; default: fit, the clamps where the "
-                        "fitted fundamental vanishes: the physics models hold the field's end positions fixed, "
-                        "and the tracked ends of a recording cut off at the image border move)")
+    add_ends_option(p)
 
 
 def _read(args: argparse.Namespace) -> DeflectionField:

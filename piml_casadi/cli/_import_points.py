@@ -8,7 +8,7 @@ import numpy as np
 
 from .._io import check_output
 from ..recordings import DEFAULT_FPS, DEFAULT_LENGTH_M, import_points
-from ._common import CommandResult, add_json_flag, parse_frames
+from ._common import CommandResult, add_ends_option, add_json_flag, parse_frames
 
 __all__ = ["register"]
 
@@ -20,11 +20,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="import a tracked-points recording (.mat) as a deflection field (.npz)",
         description=(
             "Read tracked centreline points (MATLAB arrays x = column, y = row, z = 0-based frame), "
-            "resample each frame at N positions evenly spaced along the chord between the fixed ends, "
-            "measure the deflection perpendicular to the chord in metres (positive up) and write a "
-            "deflection field. The ends are the median over all frames of each frame's extreme points. "
+            "resample each frame at N positions evenly spaced along the chord, measure the deflection "
+            "perpendicular to the chord in metres (positive up) and write a deflection field. By default "
+            "(--ends fit) the fixed ends are the clamps fitted to the motion, beyond the image, and the N "
+            "positions span the part of the chord every usable frame's points cover; the field records the "
+            "clamps as its span (z from the first clamp). With --ends recording or frame the N positions run "
+            "from one tracked end to the other, both ends included and held at 0. "
             "Frames with too few distinct points are masked, never invented. With --json, "
-            "masked_frames is the number of frames with at least one masked entry."
+            "masked_frames is the number of frames with at least one masked entry, length_m the observed "
+            "extent z[-1] - z[0] and span_m the fixed ends."
         ),
     )
     p.add_argument("recording", metavar="REC.mat", help="tracked-points recording (.mat with x, y, z)")
@@ -34,13 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="half-open frame range in the recording's numbering (default: all), e.g. 102:301",
     )
     p.add_argument("--points", type=int, default=20, metavar="N",
-                   help="positions along the chord, both ends included, N >= 3 (default: 20)")
+                   help="positions along the chord, N >= 3 (default: 20)")
     p.add_argument("--fps", type=float, default=DEFAULT_FPS, help=f"frame rate [1/s] (default: {DEFAULT_FPS:g})")
     p.add_argument("--length-m", type=float, default=DEFAULT_LENGTH_M,
                    help=f"length between the fixed ends [m] (default: {DEFAULT_LENGTH_M:g})")
-    p.add_argument("--ends", choices=("recording", "frame", "fit"), default="recording",
-                   help="fixed ends from the whole recording (median, default), each frame's own extremes, or "
-                        "fitted clamps where the fundamental mode vanishes (obstacle clamped outside the image)")
+    add_ends_option(p)
     p.add_argument("--mask-repeated", action="store_true",
                    help="mask frames that repeat the previous frame's points exactly")
     add_json_flag(p)
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace) -> CommandResult:
         "fps": field.fps,
         "duration_s": field.duration,
         "length_m": field.length,
+        "span_m": list(field.span),
         "px_per_m": prov["px_per_m"],
         "ends_px": prov["ends_px"],
         "max_abs_deflection_m": max_abs,

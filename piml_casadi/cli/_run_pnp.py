@@ -13,7 +13,9 @@ from .._io import check_output
 from .._validate import check_int
 from ..pnp import BRANCHES, PlugAndPlay, PnPConfig, PnPResult
 from ..plots import save_figure
-from ._common import CommandResult, add_json_flag, add_monitor_options, config_default, load_input, parse_frames
+from ._common import (
+    CommandResult, add_ends_option, add_json_flag, add_monitor_options, config_default, load_input, parse_frames,
+)
 
 __all__ = ["register", "plot_pnp", "result_json"]
 
@@ -49,6 +51,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--samples", type=int, default=samples,
                    help=f"sample Hamiltonians per physics forecast (default {samples})")
     p.add_argument("--points", type=int, default=20, help="points to import from a .mat recording (default 20)")
+    add_ends_option(p)
     p.add_argument(
         "--keep-repeated", action="store_true",
         help=(".mat input: let GP-dPHS see frames that repeat the previous one (default: masked for the physics "
@@ -131,10 +134,10 @@ def run(args: argparse.Namespace) -> CommandResult:
         forecast=ForecastConfig(samples=args.samples), model_dir=args.model, progress=True,
     )
     frames = parse_frames(args.frames)
-    field = load_input(args.input, frames, args.points)
+    field = load_input(args.input, frames, args.points, ends=args.ends)
     physics = None
     if Path(args.input).suffix.lower() == ".mat" and not args.keep_repeated:
-        physics = load_input(args.input, frames, args.points, mask_repeated=True)
+        physics = load_input(args.input, frames, args.points, mask_repeated=True, ends=args.ends)
     result = PlugAndPlay(cfg).run(field, physics_field=physics)
     files: list[str] = []
     if args.plot is not None:

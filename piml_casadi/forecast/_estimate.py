@@ -81,7 +81,7 @@ def estimate_state(
     recent = history.select_frames(max(0, history.n_frames - window), None)
     if not recent.mask.any():
         raise DataError("The most recent frames are all masked; no state can be estimated.")
-    gp = FieldGP(field_gp_config).fit(recent)
+    gp = FieldGP(field_gp_config).fit(recent.with_fixed_ends())  # the ends' zeros: no extrapolation to them
     t = float(history.t[-1])
     mean, cov = gp.joint_posterior(t, np.asarray(z, dtype=float), [(0, 0), (1, 0)])
     m = len(z)
@@ -256,7 +256,7 @@ class MovingHorizonEstimator:
             raise DataError(f"`at` = {t_b} precedes the last observed frame ({t_last}); the estimate is causal.")
         pde, ta = self.pde, float(recent.t[0])
         if initial == "field-gp":
-            gp = FieldGP().fit(recent)
+            gp = FieldGP().fit(recent.with_fixed_ends())  # the ends' zeros: no extrapolation to them
             s_a = gp.predict_grid([ta], self.nodes)[0]
             v_a = gp.predict_grid([ta], self.nodes, dt=1)[0]
             x_a0 = pde.state_from_deflection(s_a, v_a) - self.x_eq_

@@ -159,8 +159,8 @@ class GPdPHSForecaster:
     def fit(self, train: DeflectionField) -> GPdPHSForecaster:
         """Learn the GP-dPHS from ``train`` (frames observed before the forecasts) and, with
         ``config.process_noise``, its model error on the same frames; returns self."""
-        self._check_nodes(train.length)
-        self._prepare(GPdPHS(self.config.model).fit(train), z0=float(train.z[0]))
+        self._check_nodes(train.span_length)
+        self._prepare(GPdPHS(self.config.model).fit(train), z0=train.span[0])
         if self.config.process_noise:
             self.learn_process_noise(train)
         return self
@@ -168,7 +168,8 @@ class GPdPHSForecaster:
     def from_model(self, model: GPdPHS, *, z0: float = 0.0) -> GPdPHSForecaster:
         """Use an already fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`); returns self.
 
-        ``z0`` is the position of the model's first node in the coordinates of the histories [m]. No
+        ``z0`` is the position of the model's first node (the first fixed end, the histories'
+        ``span[0]``) in the coordinates of the histories [m]. No
         process noise is learned here (there are no frames); call :meth:`learn_process_noise` with the
         frames the model was fitted on to add it.
         """
@@ -261,7 +262,10 @@ class GPdPHSForecaster:
                             "from; give more frames.")
         mean, std, _ = self._batch([field.select_frames(0, i + 1) for i in origins], lead, process=False)
 
-        obs = at_positions(tgt.z, np.nan_to_num(tgt.s), self.mhe_.nodes)
+        # With the ends' zeros the spline to the nodes interpolates, also where the field observes only
+        # part of its span.
+        tgt_ends = tgt.with_fixed_ends()
+        obs = at_positions(tgt_ends.z, np.nan_to_num(tgt_ends.s), self.mhe_.nodes)
         obs[~tgt.mask.all(axis=1)] = np.nan
         target = np.stack([np.stack([np.interp(field.t[i] + lead, tgt.t, obs[:, j]) for j in range(obs.shape[1])],
                                     axis=1) for i in origins])

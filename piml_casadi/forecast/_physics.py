@@ -100,8 +100,8 @@ def forecast_density(
     """
     cfg = config or ForecastConfig()
     times = _check_times(history, times)
-    length = history.length
-    z0 = float(history.z[0])
+    length = history.span_length  # the string between its fixed ends, nodes from the first one
+    z0 = history.span[0]
     nodes = np.linspace(0.0, length, cfg.grid)
     if cfg.estimator == "mhe":
         # The estimator linearises the model being evaluated: the ensemble's first member (the mean
@@ -169,10 +169,10 @@ def forecast_model(
     """
     cfg = config or ForecastConfig()
     model._check_fitted()
-    if abs(history.length - model.length_) > 1e-6 * model.length_:
+    if abs(history.span_length - model.length_) > 1e-6 * model.length_:
         raise DataError(
-            f"The history spans {history.length:.6g} m but the model was fitted on {model.length_:.6g} m; "
-            "forecast a recording of the same obstacle."
+            f"The history's fixed ends are {history.span_length:.6g} m apart but the model was fitted on "
+            f"{model.length_:.6g} m; forecast a recording of the same obstacle, imported with the same ends."
         )
     densities = [model.mean_] if mean_only else [model.mean_, *model.sample(cfg.samples, seed=cfg.seed)]
     noise = ObservationNoise.from_model(model) if cfg.observation_noise else None
@@ -187,7 +187,7 @@ def forecast_model(
     learner = GPdPHSForecaster(np.linspace(0.0, model.length_, cfg.grid), GPdPHSForecastConfig(
         model=model.config, samples=2, process_origins=8, state_window=cfg.state_window, mhe_modes=cfg.mhe_modes,
         backend="numpy", seed=cfg.seed, observation_noise=cfg.observation_noise, process_noise=False))
-    learner.from_model(model, z0=float(history.z[0]))
+    learner.from_model(model, z0=history.span[0])
     pn = learner.learn_process_noise(history, max_lead=float(fc.t[-1] - fc.info["state_t"]))
     var_nodes = learner.process_var(fc.t - fc.info["state_t"])  # (T, grid)
     var = CubicSpline(learner.mhe_.nodes, var_nodes, axis=1)(fc.z)

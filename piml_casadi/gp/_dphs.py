@@ -120,9 +120,9 @@ class GPdPHS:
     field_gp_ : FieldGP
         The field GP that supplied the derivative data. Not stored in model files.
     length_ : float
-        Length of the obstacle [m].
+        Length of the obstacle between its fixed ends [m] (the training field's ``span_length``).
     z0_ : float
-        Position of the field's first point [m].
+        Position of the first fixed end in the training field's coordinates [m] (``span[0]``).
     data_ : DerivativeData
         The derivative data the model was conditioned on. Not stored in model files.
     field_noise_ : dict
@@ -201,14 +201,16 @@ class GPdPHS:
                              # the 1e-300 floor of the optimiser stands for "no frame noise"
                              "frame_noise_var": float(gp.frame_noise_var_) if gp.frame_noise_var_ > 1e-200 else 0.0,
                              "lengthscale_z": float(gp.lengthscales_[1])}
-        self.length_ = field.length
-        self.z0_ = float(field.z[0])
+        # The physics lives between the fixed ends (the span), which a field may observe only part of.
+        lo, hi = field.span
+        self.length_ = field.span_length
+        self.z0_ = lo
         e = cfg.edge_frames
         t_sl = np.linspace(field.t[e], field.t[field.n_frames - 1 - e], cfg.n_slices)
-        margin = cfg.end_margin * field.length
+        margin = cfg.end_margin * field.span_length
         seen = field.z[measured.mask.any(axis=0)]  # derivative data only where the field GP interpolates
-        z_n = np.linspace(max(field.z[0] + margin, seen[0]), min(field.z[-1] - margin, seen[-1]), cfg.n_nodes)
-        self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n, span=(field.z[0], field.z[-1]),
+        z_n = np.linspace(max(lo + margin, seen[0]), min(hi - margin, seen[-1]), cfg.n_nodes)
+        self.data_ = DerivativeData.from_field_gp(self.field_gp_, t_sl, z_n, span=(lo, hi),
                                                   modal_share=cfg.modal_share)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         if cfg.dissipation == "trajectory":

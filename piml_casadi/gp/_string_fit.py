@@ -54,7 +54,7 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
     Parameters
     ----------
     train : DeflectionField
-        Frames to fit (at least 10); its end positions are the fixed ends.
+        Frames to fit (at least 10); its ``span`` holds the fixed ends.
     grid : int
         Method-of-lines nodes.
     n_modes : int
@@ -77,10 +77,11 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
     """
     if train.n_frames < 10:
         raise DataError(f"A trajectory fit of the string needs at least 10 frames; got {train.n_frames}.")
-    L = train.length
-    z0 = float(train.z[0])
+    L = train.span_length
+    z0 = train.span[0]
     nodes = np.linspace(0.0, L, grid)
-    gp = FieldGP().fit(train.select_frames(0, min(train.n_frames, state_window)))
+    # The ends' zeros tell the initial state's field GP the boundary condition (no extrapolation to them).
+    gp = FieldGP().fit(train.select_frames(0, min(train.n_frames, state_window)).with_fixed_ends())
     s0 = gp.predict_grid([train.t[0]], nodes + z0)[0]
     v0 = gp.predict_grid([train.t[0]], nodes + z0, dt=1)[0]
     modes = sine_modes(nodes, (0.0, L), n_modes)  # (K, grid)

@@ -157,17 +157,23 @@ class RenderResult:
     config: RenderConfig = field(repr=False)
 
 
+def _default_length(fld: DeflectionField) -> float:
+    """The second fixed end of a field that records it beyond its positions, else ``z[0] + z[-1]``."""
+    return float(fld.span[1]) if not fld.observes_ends else float(fld.z[0] + fld.z[-1])
+
+
 def _length_of(fld: DeflectionField, config: RenderConfig) -> float:
     if config.length_m is not None:
         return float(config.length_m)
-    return float(fld.z[0] + fld.z[-1])
+    return _default_length(fld)
 
 
 def field_profile(fld: DeflectionField, z: np.ndarray, *, length_m: float | None = None) -> np.ndarray:
     """The continuous shape the synthetic camera draws, evaluated at positions ``z``.
 
     Per frame, a natural cubic spline through the field's positions and zero deflection at the fixed
-    ends ``z = 0`` and ``z = length_m`` (default ``z[0] + z[-1]``).
+    ends ``z = 0`` and ``z = length_m`` (default: ``span[1]`` of a field whose span reaches beyond its
+    positions, else ``z[0] + z[-1]``).
 
     Parameters
     ----------
@@ -188,7 +194,7 @@ def field_profile(fld: DeflectionField, z: np.ndarray, *, length_m: float | None
     DataError
         If the field has masked entries or positions outside ``[0, length_m]``.
     """
-    return _profile_splines(fld, float(fld.z[0] + fld.z[-1]) if length_m is None else float(length_m))(
+    return _profile_splines(fld, _default_length(fld) if length_m is None else float(length_m))(
         np.asarray(z, dtype=float)
     )
 
