@@ -74,7 +74,10 @@ def test_masked_frames_counts_frames_with_any_masked_entry(capsys, tmp_path):
     z = np.concatenate([np.full(len(p), k) for k, p in enumerate(frames)])
     path = tmp_path / "rec.mat"
     scipy.io.savemat(path, {"x": xy[:, 0][None], "y": xy[:, 1][None], "z": z[None]})
-    code, out, _ = run(capsys, "import-points", str(path), "-o", str(tmp_path / "f.npz"), "--json")
+    # the tracked ends as the fixed ends: the positions run over the whole chord, so the untracked part of
+    # frame 4 is masked (with the default `--ends fit` the positions are those every frame covers)
+    code, out, _ = run(capsys, "import-points", str(path), "-o", str(tmp_path / "f.npz"), "--ends", "recording",
+                       "--json")
     assert code == 0 and json.loads(out)["masked_frames"] == 2
 
 
@@ -86,9 +89,14 @@ def test_paper_window(capsys, tmp_path, shared_data_dir):
     data = json.loads(out)
     assert (data["frames"], data["points"], data["masked_frames"]) == (199, 20, 0)
     assert data["duration_s"] == pytest.approx(198 / 226)
-    assert 0.09 < data["max_abs_deflection_m"] < 0.105  # see test_recordings.test_paper_window
+    # With the fitted clamps (the default ends) the chord is longer than between the tracked ends, so the
+    # same pixels are fewer metres: measured 87.9 mm, against 99 mm with the tracked ends as the fixed ends
+    # (see test_recordings.test_paper_window).
+    assert 0.08 < data["max_abs_deflection_m"] < 0.095
+    assert data["span_m"] == [0.0, 0.4191] and 0.3 < data["length_m"] < 0.4191
     f = DeflectionField.load(out_path)
     assert f.s.shape == (199, 20)
+    assert f.span == (0.0, 0.4191) and not f.pinned.any()
     assert_array_equal(f.frame_numbers, np.arange(102, 301))
     code, out, _ = run(capsys, "import-points", str(shared_data_dir / "rightdown.mat"), "-o", str(out_path),
                        "--frames", "102:301", "--mask-repeated", "--json")

@@ -477,3 +477,31 @@ def test_a_field_gp_on_a_nearly_complete_grid_takes_the_kronecker_path(sim):
     # Both see almost the same data: the smooth posterior means agree to a small share of the motion.
     s_k, s_d = (g.predict_grid(f.t[10:50], f.z) for g in (gp, ref))
     assert np.abs(s_k - s_d).max() < 0.05 * np.abs(s_d).max()
+
+
+def test_a_field_observing_the_inner_part_of_its_span_gives_the_same_string(sim):
+    """Crop the simulated string to its inner 70 % (a spring clamped outside the image), keep the span."""
+    cfg = GPdPHSConfig(n_slices=12, n_opt_slices=6, n_nodes=16, damping="structural")
+    full = sim.field.select_frames(0, 100)
+    L = full.span_length
+    inner = (full.z > 0.15 * L) & (full.z < 0.85 * L)
+    part = full.replace(z=full.z[inner], s=full.s[:, inner], mask=full.mask[:, inner])
+    assert part.span == full.span == (0.0, L) and not part.observes_ends
+    m_full, m_part = GPdPHS(cfg).fit(full), GPdPHS(cfg).fit(part)
+    assert m_part.length_ == L and m_part.z0_ == 0.0  # the string between its fixed ends, not the crop
+    T = SIM.tension
+    # Near q = 0 the density's stiffness is T; as on the full field (see the prior-tension test), the
+    # learned tension and the trajectory fit's are within 20 % of it (measured: prior 10.3 full, 10.7
+    # cropped; trajectory 10.7 both; T = 11.2).
+    for m in (m_full, m_part):
+        assert 0.8 * T < m.prior_tension_ < 1.2 * T
+        assert 0.8 * T < m.trajectory_fit_["structural"]["tension"] < 1.2 * T
+    # and the crop leaves the trajectory fit's tension (the frequency sets it) where it was: measured 1e-4
+    # apart; 1 % is a tenth of the 10 % a span off by 5 % would shift it (T scales with the length squared).
+    assert m_part.trajectory_fit_["structural"]["tension"] == pytest.approx(
+        m_full.trajectory_fit_["structural"]["tension"], rel=0.01)
+    # Taking the crop's end positions as the fixed ends instead (a 30 % shorter string) gets the
+    # frequency only with a tension about (0.7)^2 = 0.5 times as large (measured 5.0): the span is what
+    # makes it right.
+    wrong = GPdPHS(cfg).fit(DeflectionField(t=part.t, z=part.z, s=part.s, mask=part.mask, meta=part.meta))
+    assert wrong.trajectory_fit_["structural"]["tension"] < 0.7 * T

@@ -320,3 +320,31 @@ def test_physics_field_must_match(pp: PlugAndPlay) -> None:
         pp.run(fld, physics_field=fld.select_frames(1, None))
     with pytest.raises(DataError, match="physics_field"):
         pp.run(fld, physics_field=fld.s)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------ same as evaluate
+def test_defaults_are_evaluates() -> None:
+    """One GP-dPHS fit and one forecast configuration for run-pnp and evaluate (their defaults)."""
+    assert PnPConfig().gp == GPdPHSConfig()
+    assert PnPConfig().forecast == ForecastConfig()
+
+
+def test_physics_forecast_at_the_fit_frame_is_evaluates(pp: PlugAndPlay, string_field: DeflectionField) -> None:
+    """Same fit frames, same test frames: the pipeline's physics forecast is evaluate()'s GP-dPHS forecast."""
+    from piml_casadi.evaluate import evaluate
+
+    cfg = PnPConfig(fit_frames=40, min_fit_frames=40, every=1, gp=TINY.gp, forecast=TINY.forecast)
+    fld = string_field.select_frames(0, 46)  # origins up to frame 40: the fit frame (39) and one after
+    res = PlugAndPlay(cfg, monitor=pp.monitor).run(fld)
+    assert res.switch_frame is not None and res.switch_frame <= 39  # so the fit waits for frame 39
+    assert res.fit_frame == 39 and res.fit_range == (0, 39)
+    j = int(np.flatnonzero(res.origin_frames == 39)[0])
+    assert res.branches[j] == "physics"
+    ev = evaluate(fld.select_frames(0, 45), horizon=cfg.horizon, methods=["gp-dphs"], gp_config=cfg.gp,
+                  forecast_config=cfg.forecast)
+    fc = ev.methods["gp-dphs"].forecast
+    np.testing.assert_array_equal(fc.t, fld.t[40:45])
+    # The same computation on the same inputs in one process (one BLAS thread in the fit): equal up to
+    # the last bits a reordered sum could change, far below the 1 um the integrator resolves.
+    np.testing.assert_allclose(res.mean[j], fc.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(res.std[j], fc.std, rtol=0, atol=1e-12)
