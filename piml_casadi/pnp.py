@@ -63,9 +63,11 @@ class PnPConfig:
         The newest frames GP-dPHS is fitted on when OOD is declared.
     min_fit_frames : int
         Fewest frames to fit on; if OOD is declared earlier, the fit waits until this many were observed.
-        The default, 60, is about one period of the recorded spring's 4 Hz fundamental at 226 fps: on
-        ``rightdown`` (from frame 102, OOD declared at 118) a fit on 20 frames forecast with NMSE 1.5,
-        one on 60 frames with 0.11.
+        The default, 100 (``fit_frames``: the fit always has its full window), is about 1.8 periods of the
+        recorded spring's 4 Hz fundamental at 226 fps. A fit on one period (60 frames) pins the frequency
+        less well: over three windows of each shared recording its forecasts, scored from the same frames
+        on, were about three times worse on the first window of ``rightdown`` and within a fifth of the
+        100-frame fit's on the other five; the price is that the nominal branch forecasts 40 frames longer.
     horizon : int
         Frames forecast from each origin (default 5, the nominal LSTM's horizon).
     every : int
@@ -91,7 +93,7 @@ class PnPConfig:
     switch_delta: float = 0.01
     run_length: int = 3
     fit_frames: int = 100
-    min_fit_frames: int = 60
+    min_fit_frames: int = 100
     horizon: int = 5
     every: int = 5
     gp: GPdPHSConfig = GPdPHSConfig()

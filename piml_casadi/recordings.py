@@ -11,10 +11,13 @@ Geometry of the import (see :func:`import_points`)::
                    \\__ u along the chord __/                              s = deflection perpendicular
                          centreline  ~~~~                                   to the chord, positive up
 
-The fixed ends are estimated once per recording as the median, over all frames, of each frame's
-extreme (first and last de-duplicated) point; the chord A-B defines the z axis (0 at A, L at B),
-``px_per_m = |B - A| / length_m`` converts pixels to metres, and each frame's centreline is resampled
-at N chord-evenly spaced positions.
+By default (``ends="fit"``) the fixed ends A and B are the clamps, fitted to the motion on the line
+through the tracked ends (a spring clamped outside the image); with ``ends="recording"`` they are the
+median, over all frames, of each frame's extreme (first and last de-duplicated) point. The chord A-B
+defines the z axis (0 at A, L at B), ``px_per_m = |B - A| / length_m`` converts pixels to metres, and each
+frame's centreline is resampled at N chord-evenly spaced positions: between the tracked extremes that
+every frame reaches with ``ends="fit"`` (the field's ``span`` is then ``(0, L)``, beyond its positions),
+from A to B otherwise.
 """
 
 from __future__ import annotations

@@ -30,8 +30,11 @@ def register(subparsers: Any) -> None:
         description=(
             "Stream the frames one at a time: the conformal monitor scores every window of the nominal LSTM "
             "(as in `detect`); while it says in distribution, forecasts of the next HORIZON frames come from "
-            "the LSTM. When it declares OOD, GP-dPHS is fitted once on the newest FIT_FRAMES frames and every "
-            "later forecast (mean and std, state re-estimated causally) comes from the physics model. A "
+            "the LSTM. When it declares OOD, GP-dPHS is fitted once on the newest FIT_FRAMES frames (waiting for "
+            "MIN_FIT_FRAMES) and every later forecast (mean and std, from the newest FIT_FRAMES frames) comes "
+            "from the physics model, with evaluate's GP-dPHS and forecast options: at the fit frame it is "
+            "evaluate's forecast with the fit frames as training frames. A .mat recording is imported with "
+            "--ends (default fit, as evaluate) and its repeated frames masked for the physics branch. A "
             "forecast is made at every EVERY-th frame whose HORIZON following frames were observed, and "
             "scored against them (NMSE per branch)."
         ),
