@@ -311,7 +311,10 @@ def test_real_recording_switches_early(pp: PlugAndPlay, shared_data_dir: Path) -
     assert res.fit_range == (102, 102 + 39)  # waited for min_fit_frames
     assert res.branch_counts()["physics"] >= 2 and np.isfinite(res.branch_nmse["physics"])
     _check_bookkeeping(res, fld, cfg, scored=masked)
-    assert res.model is not None and res.model.length_ == pytest.approx(fld.length)
+    # the default import observes the tracked part of the spring only; the model is the string between the
+    # fitted clamps
+    assert not fld.observes_ends
+    assert res.model is not None and res.model.length_ == pytest.approx(fld.span_length) and res.model.z0_ == 0.0
 
 
 def test_physics_field_must_match(pp: PlugAndPlay) -> None:
@@ -320,6 +323,9 @@ def test_physics_field_must_match(pp: PlugAndPlay) -> None:
         pp.run(fld, physics_field=fld.select_frames(1, None))
     with pytest.raises(DataError, match="physics_field"):
         pp.run(fld, physics_field=fld.s)  # type: ignore[arg-type]
+    wider = fld.replace(span=(fld.z[0] - 0.01, fld.z[-1] + 0.01))  # same frames and points, other fixed ends
+    with pytest.raises(DataError, match="span"):
+        pp.run(fld, physics_field=wider)
 
 
 # ------------------------------------------------------------------------------------------ same as evaluate
