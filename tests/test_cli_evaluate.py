@@ -157,3 +157,23 @@ def test_a_field_is_used_at_the_positions_it_holds(field_path, tmp_path, capsys)
         code, _, err = _run(command + ["--points", "20"], capsys)
         assert code == 1 and "a field of 12 points" in err and len(err.strip().splitlines()) == 1
     assert not model.exists()
+
+
+def test_fit_and_predict_on_a_field_that_observes_part_of_its_span(tmp_path, capsys):
+    """A field cropped to its inner positions, the span kept: the model is the whole string, the forecast
+    is at the field's positions and records the same fixed ends."""
+    sim = simulate_string(StringConfig(n_points=14, duration=90 / 226, noise_std=0.001, seed=2)).field
+    part = sim.replace(z=sim.z[2:-2], s=sim.s[:, 2:-2], mask=sim.mask[:, 2:-2])
+    path = part.save(tmp_path / "part.npz")
+    model = tmp_path / "m.npz"
+    assert _run(["fit", str(path), "-o", str(model)], capsys)[0] == 0
+    fc = tmp_path / "fc.npz"
+    code, _, _ = _run(["predict", str(model), "--from", str(path), "--horizon", "0.02", "-o", str(fc), "--samples",
+                       "3"], capsys)
+    assert code == 0
+    f = DeflectionField.load(fc)
+    assert f.span == part.span == sim.span and np.array_equal(f.z, part.z)
+    # the file holds the string between the span's ends, not between the crop's
+    with np.load(model) as d:
+        meta = json.loads(str(d["meta"]))
+    assert meta["length"] == pytest.approx(sim.span_length) and meta["z0"] == 0.0

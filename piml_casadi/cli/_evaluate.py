@@ -187,7 +187,7 @@ def run_predict(args: argparse.Namespace) -> CommandResult:
     times = history.t[-1] + np.arange(1, n + 1) / fps
     fc = forecast_model(model, history, times, config=ForecastConfig(samples=args.samples, seed=args.seed))
     fc.save(out, meta={"fps": fps, "source": f"predict:{args.model}",
-                       "provenance": {"history": str(args.history), "samples": args.samples}})
+                       "provenance": {"history": str(args.history), "samples": args.samples}}, span=history.span)
     data = {"output": str(out), "frames": int(times.size), "points": int(fc.z.size), "horizon_s": float(n / fps),
             "max_std_m": float(np.max(fc.std))}
     return CommandResult(data=data, text=f"wrote {out}: {n} frames, max std {1e3 * data['max_std_m']:.2f} mm",

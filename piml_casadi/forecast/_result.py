@@ -91,14 +91,18 @@ class Forecast:
         """Standard deviation of a new observation: ``sqrt(std^2 + noise_var)`` (None without std)."""
         return None if self.std is None else np.sqrt(self.std**2 + self.noise_var)
 
-    def to_field(self, meta: dict | None = None) -> DeflectionField:
-        """The forecast mean as a :class:`DeflectionField`."""
-        return DeflectionField(t=self.t, z=self.z, s=self.mean, meta=meta or {"source": f"forecast:{self.method}"})
+    def to_field(self, meta: dict | None = None, *, span: tuple[float, float] | None = None) -> DeflectionField:
+        """The forecast mean as a :class:`DeflectionField`; ``span``: its fixed ends (default ``(z[0], z[-1])``),
+        the history's ``span`` for a forecast at the history's positions."""
+        return DeflectionField(t=self.t, z=self.z, s=self.mean, meta=meta or {"source": f"forecast:{self.method}"},
+                               span=span)
 
-    def save(self, path: str | os.PathLike[str], meta: dict | None = None) -> Path:
-        """Write the forecast as a deflection-field file (the mean) with extra arrays ``std`` and
-        ``predictive_std`` (NaN for point forecasts); :meth:`DeflectionField.load` reads its mean."""
-        f = self.to_field(meta)
+    def save(self, path: str | os.PathLike[str], meta: dict | None = None, *,
+             span: tuple[float, float] | None = None) -> Path:
+        """Write the forecast as a deflection-field file (the mean, with ``span`` as in :meth:`to_field`) with
+        extra arrays ``std`` and ``predictive_std`` (NaN for point forecasts); :meth:`DeflectionField.load`
+        reads its mean."""
+        f = self.to_field(meta, span=span)
         nan = np.full_like(self.mean, np.nan)
         extra = {"std": nan if self.std is None else self.std,
                  "predictive_std": nan if self.std is None else self.predictive_std}
