@@ -423,7 +423,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
         online_opts = ({"gamma": cfg.online_gamma, "rule": cfg.online_rule, "form": cfg.online_form}
                        if cfg.online else None)
         pnp = PnPForecaster(obs, z_nodes, monitor, nominal, cfg.pnp, horizon=pc.horizon, dt=pc.dt, delta=cfg.delta,
-                            online=online_opts, **({} if clock is None else {"clock": clock}))
+                            online=online_opts, camera=episode.camera, **({} if clock is None else {"clock": clock}))
         forecasters["pnp"] = pnp
         kappas["pnp"] = float(nominal.kappa_)
     if "hold-last" in names:
@@ -529,7 +529,8 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
         sw = pnp.record()
         ood = bool(sw.switched and sw.t_declared <= episode.t_start)
     else:
-        ood = None if monitor is None else bool(monitor.run(pre).declared_ood)
+        camera = obs if episode.camera is None else episode.camera
+        ood = None if monitor is None else bool(monitor.run(camera.select_frames(0, n_start)).declared_ood)
     return EpisodeResult(episode=episode, runs=runs, kappa=kappa_gp, n_calibration=n_cal,
                          obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
                          forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt, delta=cfg.delta,

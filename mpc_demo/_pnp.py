@@ -123,7 +123,8 @@ class PnPForecaster:
     Parameters
     ----------
     observed : DeflectionField
-        Every camera frame of the episode (revealed causally by :meth:`mode`).
+        Every frame of the episode (revealed causally by :meth:`mode`), with the obstacle's fixed ends:
+        GP-dPHS reads these.
     z_nodes : ndarray
         Planner nodes [m].
     monitor : ConformalMonitor
@@ -141,21 +142,28 @@ class PnPForecaster:
         online band (the offline kappa throughout).
     clock : callable
         Wall clock [s] (``time.perf_counter``).
+    camera : DeflectionField, optional
+        The same frames at the positions the camera sees (``Episode.camera``), when ``observed`` adds fixed
+        ends outside the image: the monitor reads these, as ``piml-casadi detect`` does (default ``observed``).
     """
 
     name = "pnp"
 
     def __init__(self, observed: DeflectionField, z_nodes: np.ndarray, monitor: object, nominal: object,
                  config: PnPPlannerConfig, *, horizon: int, dt: float, delta: float,
-                 online: dict | None = None, clock: Callable[[], float] = time.perf_counter) -> None:
-        if not bool(observed.mask.all()):
+                 online: dict | None = None, clock: Callable[[], float] = time.perf_counter,
+                 camera: DeflectionField | None = None) -> None:
+        camera = observed if camera is None else camera
+        if not bool(camera.mask.all()):
             raise DataError("The plug-and-play planner's monitor needs complete frames; fill the masked entries.")
-        self.observed = observed
+        if camera.n_frames != observed.n_frames or not np.array_equal(camera.t, observed.t):
+            raise DataError("`camera` must hold the frames (times) of `observed`.")
+        self.observed, self.camera = observed, camera
         self.z_nodes = np.asarray(z_nodes, dtype=float)
         self.monitor, self.nominal, self.config = monitor, nominal, config
         self.horizon, self.dt, self.delta, self.online_options = int(horizon), float(dt), float(delta), online
         self._clock = clock
-        self._prepared = monitor.prepare(observed)
+        self._prepared = monitor.prepare(camera)
         self._stream = monitor.stream()
         self._pushed = 0  # frames given to the monitor
         self._declared_at: int | None = None  # frame index of the declaration
@@ -264,7 +272,11 @@ class PnPForecaster:
 
     # ------------------------------------------------------------------ forecasts
     def forecast(self, history: DeflectionField, times: np.ndarray) -> Forecast:
-        """The forecast of the branch in use at the history's last frame (``"hold"``: a DataError)."""
+        """The forecast of the branch in use at ``t_now = times[0] - dt`` (``"hold"``: a DataError).
+
+        ``history`` is the first frames of ``observed``: the planner's nodes run from one fixed end to the
+        other, so both branches forecast from the field that has them.
+        """
         t_now = float(times[0]) - self.dt
         m = self.mode(t_now)
         if m == "nominal":

@@ -260,6 +260,10 @@ class Episode:
         Last time the truth covers [s].
     label : str
         Where the episode comes from.
+    camera : DeflectionField or None
+        The frames as the camera sees them when it does not see the whole obstacle (a recording's positions
+        inside the image; ``observed`` adds the fixed ends outside it); None: ``observed``. The nominal
+        model's monitor reads these.
     """
 
     observed: DeflectionField
@@ -267,6 +271,7 @@ class Episode:
     t_start: float
     t_end: float
     label: str
+    camera: DeflectionField | None = None
 
 
 def simulated_episode(
@@ -376,17 +381,16 @@ def _fill_masked(field: DeflectionField) -> DeflectionField:
 def recording_windows(path: str | Path, *, first_frame: int = 102) -> DeflectionField:
     """The recording from ``first_frame`` on (after the hand releases the spring), masked entries filled.
 
-    The fixed ends are the fitted clamps (``import_points(..., ends="fit")``), as ``piml-casadi evaluate``
-    uses: the tracked ends at the image border move with the spring. The demo's truth is queried from one
-    clamp to the other, so the clamps are added as columns of zeros (:meth:`DeflectionField.with_fixed_ends`).
+    The positions are those the camera sees, and the fixed ends are the fitted clamps outside the image, the
+    field's span (``import_points(..., ends="fit")``, the package's default): the tracked ends at the image
+    border move with the spring. :func:`recording_episode` adds the clamps for the planner.
 
     Raises
     ------
     RecordingError
         If the file is not a tracked-points recording.
     """
-    field = import_points(path, frames=(first_frame, None), n_points=21, ends="fit")
-    return _fill_masked(field.with_fixed_ends())
+    return _fill_masked(import_points(path, frames=(first_frame, None), n_points=21, ends="fit"))
 
 
 def _window_start(seed: int, n_starts: int) -> int:
@@ -408,8 +412,11 @@ def recording_episode(
     sequence): consecutive seeds give distinct windows spread evenly over the recording. (Independent
     random starts repeated 2 of 20 windows on rightdown and 1 on leftdown.)
 
-    The camera sees the recording as it is; the truth the flight is checked against is the recording
-    without its noise (:func:`piml_casadi.motion.denoised`, the field GP's posterior mean over the window).
+    The camera sees the recording as it is (``Episode.camera``: the observed positions); the planner's
+    forecasters read it with the clamps added as columns of zeros (``Episode.observed``,
+    :meth:`DeflectionField.with_fixed_ends`: the planner's nodes run from one clamp to the other), and the
+    truth the flight is checked against is that field without its noise
+    (:func:`piml_casadi.motion.denoised`, the field GP's posterior mean over the window).
 
     Raises
     ------
@@ -430,5 +437,7 @@ def recording_episode(
     first = _window_start(seed, recording.n_frames - n_need + 1)
     window = recording.select_frames(first, first + n_need)
     window = window.replace(t=window.t - window.t[0])
-    return Episode(observed=window, truth=ObstacleTruth(denoised(window)), t_start=t_obs, t_end=float(window.t[-1]),
-                   label=f"{recording.meta.get('source', 'recording')} from frame {int(window.frame_numbers[0])}")
+    full = window.with_fixed_ends()
+    return Episode(observed=full, truth=ObstacleTruth(denoised(full)), t_start=t_obs, t_end=float(window.t[-1]),
+                   label=f"{recording.meta.get('source', 'recording')} from frame {int(window.frame_numbers[0])}",
+                   camera=None if full is window else window)
