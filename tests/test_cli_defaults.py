@@ -67,11 +67,12 @@ HELP_ONLY = [
     ("simulate", "--damping", f"default {StringConfig().damping}"),
     ("simulate", "--points", f"string default {StringConfig().n_points}, stick {StickConfig().n_points}"),
     ("simulate", "--duration", f"string default {StringConfig().duration:g}, stick {StickConfig().duration:g}"),
+    ("simulate", "--noise", f"string default {StringConfig().noise_std:g}, stick {StickConfig().noise_std:g}"),
     *(
         ("simulate", flag, f"default {getattr(StringConfig(), name):g}")
         for flag, name in (("--fps", "fps"), ("--length", "length"), ("--seed", "seed"),
                            ("--stiffening", "stiffening"), ("--pluck-at", "pluck_at"), ("--amplitude", "amplitude"),
-                           ("--pluck-width", "pluck_width"), ("--noise", "noise_std"),
+                           ("--pluck-width", "pluck_width"),
                            ("--fine-points", "fine_points"), ("--rtol", "rtol"), ("--atol", "atol"))
     ),
     *(

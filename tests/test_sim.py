@@ -339,9 +339,36 @@ def test_stick_deterministic_and_dataset() -> None:
     assert not np.array_equal(other[0].s, ds[0].s)
 
 
+def test_stick_observation_noise_seeded_std_recovered_default_exact() -> None:
+    clean = simulate_stick(duration=2.0, seed=21)
+    assert_array_equal(clean.s, simulate_stick(duration=2.0, seed=21, noise_std=0.0).s)
+    # the default leaves every field bit-identical: the exact z sin(theta) of the recorded angles
+    theta = np.asarray(clean.meta["provenance"]["theta_rad"])
+    assert_array_equal(clean.s, np.sin(theta)[:, None] * clean.z[None, :])
+    assert clean.meta["provenance"]["observation_noise"] == "none"
+    noisy = simulate_stick(duration=2.0, seed=21, noise_std=0.002)
+    again = simulate_stick(duration=2.0, seed=21, noise_std=0.002)
+    other = simulate_stick(duration=2.0, seed=22, noise_std=0.002)
+    assert_array_equal(noisy.s, again.s)
+    assert noisy.meta["provenance"]["theta_rad"] == clean.meta["provenance"]["theta_rad"]  # same motion
+    resid = noisy.s - clean.s
+    assert_array_equal(resid[:, 0], 0.0)  # the pivot is the fixed end
+    assert not np.array_equal(resid[:, 1:], (other.s - simulate_stick(duration=2.0, seed=22).s)[:, 1:])
+    # 453 x 99 = 44,847 draws: the sample std has relative standard error 1/sqrt(2n) = 0.33%; allow 2%.
+    assert resid[:, 1:].std() == pytest.approx(0.002, rel=0.02)
+    assert abs(resid[:, 1:].mean()) < 4 * 0.002 / math.sqrt(resid[:, 1:].size)
+    # white: neighbouring frames and points uncorrelated (|r| ~ 1/sqrt(n) = 0.005; allow 0.03)
+    r = resid[:, 1:]
+    assert abs(np.corrcoef(r[1:].ravel(), r[:-1].ravel())[0, 1]) < 0.03
+    assert abs(np.corrcoef(r[:, 1:].ravel(), r[:, :-1].ravel())[0, 1]) < 0.03
+    assert "0.002" in noisy.meta["provenance"]["observation_noise"]
+    assert noisy.meta["provenance"]["config"]["noise_std"] == 0.002
+
+
 @pytest.mark.parametrize(
     "kwargs,match",
     [
+        ({"noise_std": -0.001}, "noise_std"),
         ({"n_points": 1}, "n_points"),
         ({"fps": -1.0}, "fps"),
         ({"duration": 0.0}, "duration"),
@@ -404,6 +431,10 @@ def test_cli_stick_json_and_text(tmp_path, capsys) -> None:
     assert DeflectionField.load(out).meta["source"] == "simulate:stick"
     code, stdout, _ = _run(capsys, "simulate", "stick", "-o", str(out), "--duration", "0.1")
     assert code == 0 and stdout.startswith("wrote")
+    code, stdout, _ = _run(capsys, "simulate", "stick", "-o", str(out), "--duration", "0.3", "--noise", "0.001",
+                           "--seed", "4", "--json")
+    assert code == 0 and json.loads(stdout)["noise_std_m"] == 0.001
+    assert_array_equal(DeflectionField.load(out).s, simulate_stick(duration=0.3, noise_std=0.001, seed=4).s)
 
 
 @pytest.mark.parametrize(

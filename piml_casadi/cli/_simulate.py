@@ -28,7 +28,7 @@ _OPTIONS: tuple[tuple[str, str, type, str, tuple[str, ...]], ...] = (
     ("--pluck-at", "pluck_at", float, "pluck point as a fraction of the length", ("string",)),
     ("--amplitude", "amplitude", float, "signed peak initial deflection [m] (negative: pulled down)", ("string",)),
     ("--pluck-width", "pluck_width", float, "kink smoothing, fraction of the length", ("string",)),
-    ("--noise", "noise_std", float, "observation noise std [m]", ("string",)),
+    ("--noise", "noise_std", float, "observation noise std [m]", ("string", "stick")),
     ("--fine-points", "fine_points", int, "nodes of the fine simulation grid", ("string",)),
     ("--rtol", "rtol", float, "integrator relative tolerance", ("string",)),
     ("--atol", "atol", float, "integrator absolute tolerance", ("string",)),
@@ -138,6 +138,7 @@ def run(args: argparse.Namespace) -> CommandResult:
             "initial_angle_rad": prov["initial_angle_rad"],
             "pendulum_length_m": float(config.pendulum_length),
             "angular_velocity_noise": float(config.angular_velocity_noise),
+            "noise_std_m": float(config.noise_std),
             "linear_f_hz": config.angular_frequency / (2 * np.pi),
         }
     field.save(out)

@@ -67,8 +67,12 @@ class StickConfig:
         the noise adds a Gaussian of standard deviation ``sigma sqrt(dt)`` to ``omega``.
     substeps : int
         Integrator steps per frame (>= 1); see :func:`stick_angles`.
+    noise_std : float
+        Standard deviation of the white Gaussian observation noise [m] added to the observed deflection
+        of every point but the pivot (the fixed end, known exactly as the string's clamped ends are), a
+        camera's tracking noise. The default 0 observes the stick exactly.
     seed : int
-        Seed of the initial angle and the noise (non-negative).
+        Seed of the initial angle, the angular-velocity noise and the observation noise (non-negative).
 
     Raises
     ------
@@ -85,6 +89,7 @@ class StickConfig:
     max_angle: float = 0.17
     angular_velocity_noise: float = 0.05
     substeps: int = 20
+    noise_std: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,6 +104,7 @@ class StickConfig:
             self, "angular_velocity_noise", check_nonnegative(self.angular_velocity_noise, "angular_velocity_noise")
         )
         _normalise(self, "substeps", check_int(self.substeps, "substeps", minimum=1))
+        _normalise(self, "noise_std", check_nonnegative(self.noise_std, "noise_std"))
         _normalise(self, "seed", check_int(self.seed, "seed", minimum=0))
 
     @property
@@ -167,8 +173,8 @@ def simulate_stick(config: StickConfig | None = None, **overrides: object) -> De
     Returns
     -------
     DeflectionField
-        ``s[t, z] = z sin(theta(t))`` at ``n_points`` positions from the pivot (``z = 0``) to the tip,
-        source ``"simulate:stick"``; the provenance holds the configuration, the initial angle and the
+        ``s[t, z] = z sin(theta(t))`` (plus the observation noise, if ``noise_std > 0``) at ``n_points``
+        positions from the pivot (``z = 0``) to the tip, source ``"simulate:stick"``; the provenance holds the configuration, the initial angle and the
         angle and angular velocity at every frame.
 
     Raises
@@ -186,12 +192,21 @@ def simulate_stick(config: StickConfig | None = None, **overrides: object) -> De
     theta, omega, theta0 = stick_angles(config)
     z = np.linspace(0.0, config.length, config.n_points)
     s = np.sin(theta)[:, None] * z[None, :]
+    if config.noise_std > 0:
+        # Its own stream, so the motion of a seed does not depend on whether it is observed with noise.
+        noise = np.random.default_rng([config.seed, 1]).normal(0.0, config.noise_std, size=s.shape)
+        noise[:, 0] = 0.0
+        s = s + noise
     meta = {
         "fps": float(config.fps),
         "source": "simulate:stick",
         "provenance": {
             "config": asdict(config),
             "model": "theta'' = -(g/l) sin(theta) + sigma * white noise on omega; s = z sin(theta)",
+            "observation_noise": (
+                f"white Gaussian, std {config.noise_std:g} m, on every point but the pivot"
+                if config.noise_std > 0 else "none"
+            ),
             "initial_angle_rad": theta0,
             "angular_frequency_rad_s": config.angular_frequency,
             "theta_rad": theta.tolist(),
