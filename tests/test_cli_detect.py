@@ -155,7 +155,7 @@ def test_train_nominal_help_defaults_match_config() -> None:
     c = TrainConfig()
     assert HELP_DEFAULTS == {
         "trajectories": c.n_trajectories, "epochs": c.epochs, "calibration": c.n_calibration,
-        "hidden": c.lstm.hidden, "layers": c.lstm.layers, "seed": c.seed,
+        "hidden": c.lstm.hidden, "layers": c.lstm.layers, "seed": c.seed, "camera_noise": c.camera_noise,
     }
 
 

@@ -65,18 +65,30 @@ def test_shipped_files_small_and_hash_matches(shipped: NominalLSTM) -> None:
     assert (shipped.n_history, shipped.n_horizon, shipped.n_points) == (10, 5, 100)
 
 
+def test_shipped_metadata_records_the_camera_noise(shipped: NominalLSTM) -> None:
+    tr, cal, ho = shipped.meta["training"], shipped.meta["calibration"], shipped.meta["heldout"]
+    cam = tr["camera_noise_m"]
+    assert cam > 0 and "input_noise_m" in tr
+    assert tr["stick_config"]["noise_std"] == 0.0  # the training targets are clean
+    assert cal["noise_std_m"] == cam and cal["stick_config"]["noise_std"] == cam and ho["noise_std_m"] == cam
+
+
 def test_shipped_reproduces_recorded_heldout_error(shipped: NominalLSTM) -> None:
     ho = shipped.meta["heldout"]
     stick = dict(shipped.meta["training"]["stick_config"])
     n_points = stick.pop("n_points")
+    clean = stick_dataset(n_trajectories=ho["n_trajectories"], seed=ho["dataset_seed"], n_points=n_points, **stick)
+    stick["noise_std"] = ho["noise_std_m"]
     fields = stick_dataset(n_trajectories=ho["n_trajectories"], seed=ho["dataset_seed"], n_points=n_points, **stick)
     err = heldout_error(shipped, fields)
     # float32 network: summation order may differ with the thread count; 1e-4 relative covers that.
     assert err["windows"] == ho["windows"]
     np.testing.assert_allclose(err["rmse"], ho["rmse"], rtol=1e-4)
     np.testing.assert_allclose(err["mean_score"], ho["mean_score"], rtol=1e-4)
-    # and the error is small: 1e-3 of the span is 0.4 mm on the 0.42 m stick
-    assert err["rmse"] < 1e-3
+    truth = heldout_error(shipped, fields, truth=clean)
+    np.testing.assert_allclose(truth["rmse"], ho["rmse_clean_truth"], rtol=1e-4)
+    # against the clean stick the error is below the camera noise (span-normalised: noise / span)
+    assert truth["rmse"] < ho["noise_std_m"] / fields[0].length
 
 
 # ------------------------------------------------------------------------------------- damaged files
@@ -273,6 +285,11 @@ def test_forecast_on_own_grid(shipped: NominalLSTM) -> None:
         (lambda m: m.forecast(_sine_field(20, 0.42, n_frames=5), 3), DataError, "at least 10 frames"),
         (lambda m: LSTMConfig(n_points=2), ConfigError, "n_points"),
         (lambda m: TrainConfig(epochs=0), ConfigError, "epochs"),
+        (lambda m: TrainConfig(camera_noise=-1e-3), ConfigError, "camera_noise"),
+        (lambda m: TrainConfig(train_noise=-1e-3), ConfigError, "train_noise"),
+        (lambda m: TrainConfig(calibration_duration=0.0), ConfigError, "calibration_duration"),
+        (lambda m: TrainConfig(stick={"noise_std": 1e-3}), ConfigError, "camera_noise"),
+        (lambda m: heldout_error(m, [_sine_field(100, 0.42, n_frames=20)], truth=[]), DataError, "one per field"),
         (lambda m: RetrainConfig(learning_rate=2.0), ConfigError, "learning_rate"),
         (lambda m: make_baseline("nope"), ConfigError, "Unknown baseline"),
         (lambda m: NominalLSTMForecaster(m).predict(3), DataError, "fit"),
@@ -328,6 +345,18 @@ def test_shipped_monitor_stick_in_distribution_and_string_ood() -> None:
     for f in stick_dataset(n_trajectories=3, seed=4242):
         assert not mon.run(f).declared_ood
     string = simulate_string(n_points=20, duration=0.5).field
+    res = mon.run(string)
+    assert res.declared_ood and res.first_ood_frame <= 20
+
+
+def test_shipped_monitor_noisy_stick_in_distribution_noisy_string_ood() -> None:
+    mon = load_monitor()
+    cam = mon.predictor.meta["training"]["camera_noise_m"]
+    # seeded stick trajectories seen through the camera the monitor is calibrated for stay in distribution
+    for f in stick_dataset(n_trajectories=3, seed=4243, duration=1.0, noise_std=cam):
+        assert not mon.run(f).declared_ood
+    # the string seen through the same camera is declared OOD within 20 frames
+    string = simulate_string(n_points=21, duration=0.3, noise_std=cam, seed=3).field
     res = mon.run(string)
     assert res.declared_ood and res.first_ood_frame <= 20
 

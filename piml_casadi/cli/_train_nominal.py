@@ -13,7 +13,8 @@ __all__ = ["register"]
 
 # Defaults shown in --help; they are TrainConfig's (tests check that they agree). Kept literal so that
 # building the parser does not import torch.
-HELP_DEFAULTS = {"trajectories": 221, "epochs": 20, "calibration": 5000, "hidden": 64, "layers": 1, "seed": 0}
+HELP_DEFAULTS = {"trajectories": 221, "epochs": 20, "calibration": 5000, "hidden": 64, "layers": 1, "seed": 0,
+                 "camera_noise": 0.001}
 
 
 def register(subparsers: Any) -> None:
@@ -38,6 +39,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--hidden", type=int, default=None, help=f"LSTM hidden size (default {d['hidden']})")
     p.add_argument("--layers", type=int, default=None, help=f"LSTM layers (default {d['layers']})")
     p.add_argument("--seed", type=int, default=None, help=f"seed of data, initialisation and batches (default {d['seed']})")
+    p.add_argument("--camera-noise", type=float, default=None, metavar="M",
+                   help="white observation noise [m] of the camera: on the calibration and test trajectories and the "
+                   f"training inputs (default {d['camera_noise']:g})")
+    p.add_argument("--train-noise", type=float, default=None, metavar="M",
+                   help="observation noise [m] of the training inputs instead (0: clean; default: the camera noise)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -54,6 +60,8 @@ def run(args: argparse.Namespace) -> CommandResult:
             ("epochs", args.epochs),
             ("n_calibration", args.calibration),
             ("seed", args.seed),
+            ("camera_noise", args.camera_noise),
+            ("train_noise", args.train_noise),
         )
         if v is not None
     }

@@ -132,7 +132,8 @@ def load_monitor(
 
         tr = model.meta.get("training", {})
         try:
-            stick = dict(tr["stick_config"])
+            # Calibration trajectories as recorded (camera noise, duration); older files: the training ones.
+            stick = dict(cal_meta["stick_config"] if "stick_config" in cal_meta else tr["stick_config"])
             n_cal, seed, wseed = int(cal_meta["n_trajectories"]), int(cal_meta["dataset_seed"]), int(cal_meta["window_seed"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"The metadata lacks what is needed to recompute the calibration ({exc}).") from None

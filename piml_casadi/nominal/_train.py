@@ -4,7 +4,12 @@ Four disjoint, seeded sets of stick trajectories (:func:`piml_casadi.sim.stick_d
 base seeds ``seed``, ``seed + 1``, ``seed + 2`` and ``seed + 3``: training, validation (loss curve),
 conformal calibration (never seen in training), held-out test (the error recorded in the metadata).
 Every window of ``n_history + n_horizon`` consecutive frames of a training trajectory is a training
-sample. The calibration scores (one window per calibration trajectory at a seeded uniform offset, and
+sample.
+
+The model is built for a camera (``TrainConfig.camera_noise``, white noise on the observed points): the
+calibration and test trajectories are observed through it, so that its monitor holds a stick seen with that
+noise in distribution; the training inputs can be observed with noise too (``train_noise``) while the
+targets stay clean. The calibration scores (one window per calibration trajectory at a seeded uniform offset, and
 every window's score of each calibration trajectory for the stream-level switch calibration) are
 computed once here and stored in ``<name>_calibration.npz`` beside the weights, so that monitoring
 starts without any forecasting.
@@ -26,7 +31,7 @@ from tqdm.auto import tqdm
 
 from .._errors import ConfigError, DataError
 from .._io import atomic_write_with
-from .._validate import check_fraction, check_int
+from .._validate import check_fraction, check_int, check_nonnegative, check_positive
 from ..conformal import SwitchCalibration, calibration_scores, sliding_windows, window_scores
 from ..field import DeflectionField
 from ._model import FORMAT_NAME, LSTMConfig, NominalLSTM, sha256_file
@@ -65,7 +70,20 @@ class TrainConfig:
     lstm : LSTMConfig
         Architecture.
     stick : dict
-        Overrides of :class:`piml_casadi.sim.StickConfig` for all four sets (default: none).
+        Overrides of :class:`piml_casadi.sim.StickConfig` for all four sets (default: none; ``seed``,
+        ``n_points`` and ``noise_std`` are set by this configuration).
+    camera_noise : float
+        Standard deviation [m] of the white observation noise of the camera the model is built for
+        (:attr:`piml_casadi.sim.StickConfig.noise_std`): the calibration and held-out test trajectories are
+        observed with it, so that a stick seen through that camera is in distribution for the monitor. The
+        default 1 mm is the simulated camera of the MPC demo and bounds the tracker noise of the recordings.
+    train_noise : float or None
+        Observation noise [m] of the training and validation inputs (noise augmentation); the targets are
+        the clean frames, so the network learns to forecast the stick's motion from noisy frames. None
+        (default) uses ``camera_noise``; 0 trains on clean frames.
+    calibration_duration : float
+        Length [s] of the calibration trajectories: the switch's false-alarm bound covers that many seconds
+        of monitoring from the first frame (default 3 s, an MPC demo episode).
     """
 
     n_trajectories: int = 221
@@ -79,6 +97,9 @@ class TrainConfig:
     threads: int = 1
     lstm: LSTMConfig = field(default_factory=LSTMConfig)
     stick: dict = field(default_factory=dict)
+    camera_noise: float = 0.001
+    train_noise: float | None = None
+    calibration_duration: float = 3.0
 
     def __post_init__(self) -> None:
         check_int(self.n_trajectories, "n_trajectories", minimum=1)
@@ -92,9 +113,27 @@ class TrainConfig:
         check_fraction(self.learning_rate, "learning_rate")
         if not isinstance(self.lstm, LSTMConfig):
             raise ConfigError("`lstm` must be an LSTMConfig.")
-        if "seed" in self.stick or "n_points" in self.stick:
-            raise ConfigError("`stick` may not override `seed` or `n_points` (set by the training config).")
+        if not isinstance(self.stick, dict):
+            raise ConfigError(f"`stick` must be a dict of StickConfig fields; got {type(self.stick).__name__}.")
+        if {"seed", "n_points", "noise_std"} & set(self.stick):
+            raise ConfigError("`stick` may not override `seed`, `n_points` or `noise_std` (set by the training "
+                              "config: use `camera_noise` / `train_noise` for the observation noise).")
         object.__setattr__(self, "stick", dict(self.stick))
+        object.__setattr__(self, "camera_noise", check_nonnegative(self.camera_noise, "camera_noise", unit="m"))
+        if self.train_noise is not None:
+            object.__setattr__(self, "train_noise", check_nonnegative(self.train_noise, "train_noise", unit="m"))
+        object.__setattr__(
+            self, "calibration_duration", check_positive(self.calibration_duration, "calibration_duration", unit="s")
+        )
+
+    @property
+    def training_noise(self) -> float:
+        """Observation noise of the training inputs [m]: ``train_noise``, or ``camera_noise`` if None."""
+        return self.camera_noise if self.train_noise is None else float(self.train_noise)
+
+    def calibration_stick(self) -> dict[str, Any]:
+        """Stick overrides of the calibration trajectories (camera noise, calibration duration)."""
+        return dict(self.stick, noise_std=self.camera_noise, duration=self.calibration_duration)
 
     def dataset_seeds(self) -> dict[str, int]:
         """Base seeds of the four trajectory sets."""
@@ -154,8 +193,19 @@ def stack_frames(model: NominalLSTM, fields: list[DeflectionField]) -> np.ndarra
     return out
 
 
-def heldout_error(model: NominalLSTM, fields: list[DeflectionField]) -> dict[str, float]:
+def heldout_error(
+    model: NominalLSTM, fields: list[DeflectionField], *, truth: list[DeflectionField] | None = None
+) -> dict[str, float]:
     """Errors of the model over every window of ``fields`` (span-normalised units).
+
+    Parameters
+    ----------
+    model : NominalLSTM
+    fields : list of DeflectionField
+        The observed fields the model forecasts from.
+    truth : list of DeflectionField, optional
+        Frames the forecasts are scored against, one per field with the same shape (for example the
+        clean fields of noisy observations); default ``fields``.
 
     Returns
     -------
@@ -165,9 +215,13 @@ def heldout_error(model: NominalLSTM, fields: list[DeflectionField]) -> dict[str
         per-step RMS), ``windows`` (count).
     """
     h, w = model.n_history, model.n_horizon
+    if truth is not None and len(truth) != len(fields):
+        raise DataError(f"`truth` has {len(truth)} fields for {len(fields)} observed fields; give one per field.")
     err2, obs, scores = [], [], []
-    for f in fields:
+    for i, f in enumerate(fields):
         hist, fut = sliding_windows(model.prepare(f), h, w)
+        if truth is not None:
+            _, fut = sliding_windows(model.prepare(truth[i]), h, w)
         pred = model.predict(hist)
         err2.append(((pred - fut) ** 2).ravel())
         obs.append(fut.ravel())
@@ -266,19 +320,27 @@ def train_nominal(
         val_f = _dataset(cfg.n_validation, seeds["validation"], lc.n_points, cfg.stick)
         probe = NominalLSTM(lc)
         frames_np = stack_frames(probe, train_f)
+        noisy = dict(cfg.stick, noise_std=cfg.training_noise)
+        # Inputs seen through the camera, targets clean: the same seeds give the same motion.
+        inputs_np = frames_np if cfg.training_noise == 0 else stack_frames(
+            probe, _dataset(cfg.n_trajectories, seeds["train"], lc.n_points, noisy))
         if frames_np.shape[1] < span:
             raise DataError(f"Stick trajectories have {frames_np.shape[1]} frames; a window needs {span}.")
         scale = float(np.std(frames_np))
         if not scale > 0:
             raise DataError("The training frames have zero variance; check the stick configuration.")
         val_np = stack_frames(probe, val_f)
+        val_in_np = val_np if cfg.training_noise == 0 else stack_frames(
+            probe, _dataset(cfg.n_validation, seeds["validation"], lc.n_points, noisy))
         seconds["data"] = time.perf_counter() - t0
 
         t1 = time.perf_counter()
         model = NominalLSTM(lc, scale=scale, seed=cfg.seed)
         net = model.net
         frames = torch.as_tensor(frames_np / scale, dtype=torch.float32)
+        inputs = frames if inputs_np is frames_np else torch.as_tensor(inputs_np / scale, dtype=torch.float32)
         val = torch.as_tensor(val_np / scale, dtype=torch.float32)
+        val_in = val if val_in_np is val_np else torch.as_tensor(val_in_np / scale, dtype=torch.float32)
         n_win = frames_np.shape[1] - span + 1
         all_idx = np.stack(np.meshgrid(np.arange(frames_np.shape[0]), np.arange(n_win), indexing="ij"), -1).reshape(-1, 2)
         val_idx = np.stack(np.meshgrid(np.arange(val_np.shape[0]), np.arange(val_np.shape[1] - span + 1), indexing="ij"), -1).reshape(-1, 2)
@@ -295,9 +357,8 @@ def train_nominal(
             total = 0.0
             for b in range(steps_per_epoch):
                 idx = all_idx[order[b * cfg.batch_size : (b + 1) * cfg.batch_size]]
-                win = _gather(frames, idx, span)
-                pred = net(win[:, : lc.n_history])
-                loss = torch.mean((pred - win[:, lc.n_history :]) ** 2)
+                pred = net(_gather(inputs, idx, span)[:, : lc.n_history])
+                loss = torch.mean((pred - _gather(frames, idx, span)[:, lc.n_history :]) ** 2)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -308,17 +369,22 @@ def train_nominal(
             with torch.no_grad():
                 vl = 0.0
                 for b in range(0, val_idx.shape[0], 8192):
-                    win = _gather(val, val_idx[b : b + 8192], span)
-                    vl += float(torch.sum(torch.mean((net(win[:, : lc.n_history]) - win[:, lc.n_history :]) ** 2, dim=(1, 2))))
+                    vi = val_idx[b : b + 8192]
+                    pred = net(_gather(val_in, vi, span)[:, : lc.n_history])
+                    vl += float(torch.sum(torch.mean((pred - _gather(val, vi, span)[:, lc.n_history :]) ** 2, dim=(1, 2))))
                 val_losses.append(vl / val_idx.shape[0])
             bar.set_postfix(train=f"{train_losses[-1]:.3g}", val=f"{val_losses[-1]:.3g}")
         net.eval()
         seconds["training"] = time.perf_counter() - t1
 
         t2 = time.perf_counter()
-        test_f = _dataset(cfg.n_test, seeds["test"], lc.n_points, cfg.stick)
+        test_stick = dict(cfg.stick, noise_std=cfg.camera_noise)
+        test_f = _dataset(cfg.n_test, seeds["test"], lc.n_points, test_stick)
         heldout = heldout_error(model, test_f)
-        cal_f = _dataset(cfg.n_calibration, seeds["calibration"], lc.n_points, cfg.stick)
+        if cfg.camera_noise > 0:
+            clean = heldout_error(model, test_f, truth=_dataset(cfg.n_test, seeds["test"], lc.n_points, cfg.stick))
+            heldout.update({f"{k}_clean_truth": v for k, v in clean.items() if k != "windows"})
+        cal_f = _dataset(cfg.n_calibration, seeds["calibration"], lc.n_points, cfg.calibration_stick())
         per_window, streams = calibration_scores(
             model, tqdm(cal_f, desc="calibration scores", unit="traj", disable=not progress),
             reduce="max", seed=cfg.calibration_window_seed(),
@@ -340,11 +406,16 @@ def train_nominal(
         ),
     )
     stick_cfg = _stick_config_dict(lc.n_points, cfg.stick)
+    cal_stick = _stick_config_dict(lc.n_points, cfg.calibration_stick())
     model.meta = {
         "description": "Nominal 10-in-5-out LSTM trained on the pendulum-stick data set D0 (piml_casadi.sim.stick_dataset).",
         "training": {
             "data": "piml_casadi.sim.stick_dataset",
             "stick_config": stick_cfg,
+            "camera_noise_m": cfg.camera_noise,
+            "input_noise_m": cfg.training_noise,
+            "noise": "inputs seen with white Gaussian noise of std input_noise_m on every point but the pivot "
+            "(StickConfig.noise_std, same seeds as the clean targets); targets clean",
             "dataset_seeds": seeds,
             "seed": cfg.seed,
             "n_trajectories": cfg.n_trajectories,
@@ -366,13 +437,16 @@ def train_nominal(
             "validation_losses": val_losses,
             "seconds": {k: round(v, 2) for k, v in seconds.items()},
         },
-        "heldout": dict(heldout, n_trajectories=cfg.n_test, dataset_seed=seeds["test"], units="span-normalised s / L"),
+        "heldout": dict(heldout, n_trajectories=cfg.n_test, dataset_seed=seeds["test"], noise_std_m=cfg.camera_noise,
+                        units="span-normalised s / L; against the noisy observed frames, *_clean_truth against the clean ones"),
         "calibration": {
             "file": cal_path.name,
             "sha256": sha256_file(cal_path),
             "n_trajectories": cfg.n_calibration,
             "dataset_seed": seeds["calibration"],
             "window_seed": cfg.calibration_window_seed(),
+            "stick_config": cal_stick,
+            "noise_std_m": cfg.camera_noise,
             "windows_per_trajectory": n_checks,
             "switch_horizon": n_checks,
             "score": "max over the forecast steps of the per-step RMS error over the points (span-normalised)",
