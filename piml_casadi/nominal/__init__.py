@@ -4,7 +4,9 @@ Public names: :class:`NominalLSTM` (the predictor, a :class:`~piml_casadi.confor
 :class:`LSTMConfig`, :class:`TrainConfig` and :func:`train_nominal` (training), :func:`load_nominal` and
 :func:`load_monitor` (the shipped model and its conformal monitor; :func:`default_model_dir` and
 :func:`shipped_model_dir` say where they are), and the forecasting baselines
-:class:`NominalLSTMForecaster` (``nominal-lstm``) and :class:`RetrainedLSTMForecaster` (``lstm-retrained``).
+:class:`NominalLSTMForecaster` (``nominal-lstm``) and :class:`RetrainedLSTMForecaster` (``lstm-retrained``),
+and :class:`CalibratedNominalForecaster`, the nominal forecast at a planner's nodes with a split-conformal
+band calibrated on in-distribution stick forecasts.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from ._baselines import (
     RetrainedLSTMForecaster as RetrainedLSTMForecaster,
     make_baseline as make_baseline,
 )
+from ._band import CalibratedNominalForecaster as CalibratedNominalForecaster
 from ._model import LSTMConfig as LSTMConfig, NominalLSTM as NominalLSTM
 from ._shipped import (
     default_model_dir as default_model_dir,
@@ -27,6 +30,7 @@ from ._train import TrainConfig as TrainConfig, TrainResult as TrainResult, held
 
 __all__ = [
     "BASELINES",
+    "CalibratedNominalForecaster",
     "LSTMConfig",
     "NominalLSTM",
     "NominalLSTMForecaster",
