@@ -1,16 +1,23 @@
-"""OOD detection benchmark of the nominal LSTM's conformal monitor.
+"""OOD detection benchmark of the nominal LSTM's conformal monitor, for the camera the model is built for.
 
-Run: ``.venv/bin/python benchmarks/ood_detection.py`` (about 1-2 minutes on one core).
+Run: ``.venv/bin/python benchmarks/ood_detection.py`` (about 10 minutes on one core, most of it simulating
+the 50 strings of the MPC demo).
 
 1. In distribution: ``--trajectories`` fresh stick trajectories (``stick_dataset(seed=--seed)``, seeds
-   disjoint from training/validation/calibration/test, which use base seeds 0..3), monitored from their
-   first frame. Per delta in {0.01, 0.05, 0.1}: the per-window false-alarm rate pooled over all windows
-   (target <= delta + 0.02) and the fraction of streams whose persistent decision switched (bound:
-   switch_delta = 0.01 within the calibrated horizon of 439 checks).
-2. Out of distribution: both shared spring recordings monitored from frame 102 (the paper's window
-   start), and a simulated string (``simulate_string(duration=2)``) from its frame 0. Target: the
-   persistent decision declares OOD within 20 frames of the start and stays there (the decision latches;
-   also reported: the fraction of later scored windows that are flagged).
+   disjoint from training/validation/calibration/test, which use base seeds 0..3), as long as the
+   calibration trajectories (the switch's calibrated horizon), observed with white noise of 0, 0.5 mm and
+   the camera's noise recorded in the model's metadata, monitored from their first frame. Per noise: the
+   number of streams whose persistent decision switched, with a one-sided 95% Clopper-Pearson upper bound
+   (target: consistent with switch_delta = 0.01, i.e. a one-sided binomial test at p = switch_delta does
+   not reject at the 1% level). At the camera's noise, per delta in {0.01, 0.05, 0.1}: the per-window
+   false-alarm rate pooled over all windows (target <= delta + 0.02).
+2. Out of distribution, monitored from the first frame of each stream: the MPC demo's simulated strings
+   (``mpc_demo._scenario.simulated_episode(seed).observed``, 1 mm noise, seeds 0..``--strings``-1), the
+   string of ``simulate_string(duration=2)``, and windows of ``--window`` frames of both shared recordings
+   starting every ``--stride`` frames from frame 102 (imported with ``ends="fit"`` at the import's
+   default points). Target: declared OOD
+   within 20 frames of the first frame of the stream (counted in the stream's frames) in every case, at
+   the monitor's default delta 0.05; the delay's distribution is reported per source.
 
 Writes ``benchmarks/results/ood_detection.json`` and ``benchmarks/results/ood_detection.png`` and prints
 a table.
@@ -24,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import beta, binom
 from tqdm.auto import tqdm
 
 from piml_casadi.conformal import MonitorConfig, MonitorResult
@@ -39,20 +47,28 @@ START = 102
 MAX_LATENCY = 20
 
 
-def _ood_entry(name: str, res: MonitorResult, start_frame: int) -> dict:
-    latency = None if res.first_ood_frame is None else int(res.first_ood_frame - start_frame)
-    after = res.window_end_frames > (res.first_ood_frame if res.first_ood_frame is not None else np.inf)
-    scored = after & ~np.isnan(res.scores)
+def _delay(field, res: MonitorResult) -> int | None:
+    """Frames of the stream from its first frame to the declaration (None: never declared)."""
+    if res.first_ood_frame is None:
+        return None
+    return int(np.searchsorted(field.frame_numbers, res.first_ood_frame))
+
+
+def _delay_summary(name: str, delays: list[int | None], starts: list[int]) -> dict:
+    d = np.array([np.inf if x is None else x for x in delays], dtype=float)
+    late = [int(s) for s, x in zip(starts, d) if x > MAX_LATENCY]
+    values, counts = np.unique(d[np.isfinite(d)], return_counts=True)
     return {
         "name": name,
-        "start_frame": start_frame,
-        "windows": res.n_windows,
-        "first_ood_frame": res.first_ood_frame,
-        "latency_frames": latency,
-        "stays_ood": bool(res.declared_ood and res.ood[np.argmax(res.ood):].all()),
-        "flagged_after_switch": float(res.flags[scored].mean()) if scored.any() else None,
-        "median_score": float(np.nanmedian(res.scores)),
-        "pass": bool(latency is not None and latency <= MAX_LATENCY and res.ood[-1]),
+        "streams": int(d.size),
+        "never_declared": int(np.sum(~np.isfinite(d))),
+        "delay_min": float(d.min()),
+        "delay_median": float(np.median(d)),
+        "delay_max": float(d.max()),
+        "delay_histogram": {str(int(v)): int(c) for v, c in zip(values, counts)},
+        "late": int(len(late)),
+        "late_starts": late,
+        "pass": not late,
     }
 
 
@@ -60,6 +76,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trajectories", type=int, default=200, help="fresh in-distribution stick trajectories")
     parser.add_argument("--seed", type=int, default=1000, help="base seed of the fresh trajectories")
+    parser.add_argument("--strings", type=int, default=50, help="simulated strings of the MPC demo (seeds 0..N-1)")
+    parser.add_argument("--window", type=int, default=80, help="frames of each recording window")
+    parser.add_argument("--stride", type=int, default=25, help="frames between recording window starts")
     parser.add_argument("--model", default=None, help="model directory (default: shipped)")
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results"), help="output directory")
     args = parser.parse_args()
@@ -68,78 +87,95 @@ def main() -> None:
     t0 = time.perf_counter()
     base = load_monitor(args.model, config=MonitorConfig(delta=0.05))
     monitors = {d: base.with_delta(d) for d in DELTAS}
+    meta = base.predictor.meta
+    camera = float(meta["training"].get("camera_noise_m", 0.0))
+    duration = float(meta["calibration"].get("stick_config", meta["training"]["stick_config"])["duration"])
+    sd = base.config.switch_delta
 
     # ---- in distribution
-    fresh = stick_dataset(n_trajectories=args.trajectories, seed=args.seed)
-    scored = [base.score(f) for f in tqdm(fresh, desc="score fresh stick trajectories", unit="traj")]
-    id_rows = []
-    for d, mon in monitors.items():
-        res = [mon.decide(*s) for s in scored]
-        flags = np.concatenate([r.flags for r in res])
-        id_rows.append(
-            {
-                "delta": d,
-                "threshold": mon.threshold,
-                "windows": int(flags.size),
-                "false_alarm_rate": float(flags.mean()),
-                "target": d + 0.02,
-                "streams": len(res),
-                "false_switch_rate": float(np.mean([r.declared_ood for r in res])),
-                "switch_delta": mon.config.switch_delta,
-                "pass": bool(flags.mean() <= d + 0.02),
-            }
-        )
+    id_rows, far_rows, curves = [], [], {}
+    for noise in sorted({0.0, 0.0005, camera}):
+        fresh = stick_dataset(n_trajectories=args.trajectories, seed=args.seed, duration=duration, noise_std=noise)
+        scored = [base.score(f) for f in tqdm(fresh, desc=f"stick, noise {noise * 1e3:g} mm", unit="traj")]
+        res = [base.decide(*s) for s in scored]
+        n = int(sum(r.declared_ood for r in res))
+        id_rows.append({
+            "noise_std_m": noise, "streams": len(res), "checks_per_stream": int(scored[0][0].size),
+            "false_switches": n, "false_switch_rate": n / len(res),
+            "upper_95": float(beta.ppf(0.95, n + 1, len(res) - n)) if n < len(res) else 1.0,
+            "p_value_at_switch_delta": float(binom.sf(n - 1, len(res), sd)),
+            "switch_delta": sd, "pass": bool(binom.sf(n - 1, len(res), sd) > 0.01),
+        })
+        if noise == camera:
+            curves[f"stick, {noise * 1e3:g} mm noise (in distribution)"] = (scored[0], base.decide(*scored[0]))
+            for d, mon in monitors.items():
+                flags = np.concatenate([mon.decide(*s).flags for s in scored])
+                far_rows.append({"delta": d, "threshold": mon.threshold, "windows": int(flags.size),
+                                 "false_alarm_rate": float(flags.mean()), "target": d + 0.02,
+                                 "pass": bool(flags.mean() <= d + 0.02)})
 
     # ---- out of distribution
-    ood_rows, curves = [], {}
+    from mpc_demo._scenario import simulated_episode
+
+    ood_rows = []
+    strings = [simulated_episode(s).observed for s in tqdm(range(args.strings), desc="MPC demo strings", unit="sim")]
+    ood_rows.append(_delay_summary("MPC demo string (1 mm)", [_delay(f, base.run(f)) for f in strings],
+                                   list(range(args.strings))))
+    curves["MPC demo string, seed 0"] = (base.score(strings[0]), base.run(strings[0]))
+    string = simulate_string(duration=2.0, seed=0).field
+    ood_rows.append(_delay_summary("simulate_string(duration=2)", [_delay(string, base.run(string))], [0]))
     data = shared_data_dir()
     for name in ("rightdown", "leftdown"):
         path = data / f"{name}.mat" if data else None
         if path is None or not path.is_file():
             ood_rows.append({"name": name, "skipped": f"{path or name + '.mat'} not found (set PIML_SHARED_DIR)"})
             continue
-        field = import_points(path, frames=(START, None), n_points=base.predictor.n_points)
-        sc = base.score(field)
-        for d, mon in monitors.items():
-            ood_rows.append(dict(_ood_entry(name, mon.decide(*sc), START), delta=d))
-        curves[name] = (sc, base.decide(*sc))
-    string = simulate_string(duration=2.0, seed=0).field
-    sc = base.score(string)
-    for d, mon in monitors.items():
-        ood_rows.append(dict(_ood_entry("simulated string", mon.decide(*sc), 0), delta=d))
-    curves["simulated string"] = (sc, base.decide(*sc))
-    curves["stick (in distribution)"] = (scored[0], base.decide(*scored[0]))
+        n_frames = import_points(path).n_frames
+        starts = list(range(START, n_frames - args.window + 1, args.stride))
+        delays = []
+        for st in tqdm(starts, desc=name, unit="window"):
+            # the import's default points: at 100 the points near the clamps are masked in every frame
+            f = import_points(path, frames=(st, st + args.window), ends="fit")
+            delays.append(_delay(f, base.run(f)))
+            if st == START:
+                curves[f"{name} from frame {START}"] = (base.score(f), base.run(f))
+        ood_rows.append(_delay_summary(name, delays, starts))
     seconds = time.perf_counter() - t0
 
     # ---- report
-    print(f"In distribution: {args.trajectories} fresh stick trajectories (seed {args.seed}), calibration K = "
-          f"{base.calibration.size}, run length {base.config.run_length}, switch_delta {base.config.switch_delta}")
-    print(f"{'delta':>6} {'threshold':>10} {'windows':>8} {'FAR':>7} {'target':>7} {'false switch':>12}  pass")
+    print(f"Camera noise of the model {camera * 1e3:g} mm; calibration K = {base.calibration.size}, run length "
+          f"{base.config.run_length}, switch_delta {sd}, horizon {base.switch.horizon} checks")
+    print(f"{'stick noise':>11} {'streams':>7} {'false switches':>14} {'95% upper':>9} {'p at sd':>8}  pass")
     for r in id_rows:
+        print(f"{r['noise_std_m'] * 1e3:>8g} mm {r['streams']:>7d} {r['false_switches']:>14d} {r['upper_95']:>9.4f} "
+              f"{r['p_value_at_switch_delta']:>8.3f}  {r['pass']}")
+    print(f"{'delta':>6} {'threshold':>10} {'windows':>8} {'FAR':>7} {'target':>7}  pass")
+    for r in far_rows:
         print(f"{r['delta']:>6g} {r['threshold']:>10.3g} {r['windows']:>8d} {r['false_alarm_rate']:>7.4f} "
-              f"{r['target']:>7.3f} {r['false_switch_rate']:>12.3f}  {r['pass']}")
-    print(f"\nOut of distribution (declare within {MAX_LATENCY} frames of the start and stay OOD)")
-    print(f"{'input':<18} {'delta':>6} {'start':>6} {'first OOD':>9} {'latency':>7} {'stays':>6} {'flagged after':>13}  pass")
+              f"{r['target']:>7.3f}  {r['pass']}")
+    print(f"\nOut of distribution (declared within {MAX_LATENCY} frames of the stream's first frame, delta 0.05)")
+    print(f"{'input':<28} {'streams':>7} {'min':>5} {'median':>6} {'max':>5} {'late':>5}  pass")
     for r in ood_rows:
         if "skipped" in r:
-            print(f"{r['name']:<18} skipped: {r['skipped']}")
+            print(f"{r['name']:<28} skipped: {r['skipped']}")
             continue
-        fa = "-" if r["flagged_after_switch"] is None else f"{r['flagged_after_switch']:.3f}"
-        print(f"{r['name']:<18} {r['delta']:>6g} {r['start_frame']:>6d} {str(r['first_ood_frame']):>9} "
-              f"{str(r['latency_frames']):>7} {str(r['stays_ood']):>6} {fa:>13}  {r['pass']}")
+        print(f"{r['name']:<28} {r['streams']:>7d} {r['delay_min']:>5g} {r['delay_median']:>6g} {r['delay_max']:>5g} "
+              f"{r['late']:>5d}  {r['pass']}")
     print(f"\ntotal {seconds:.1f} s")
 
     result = {
         "benchmark": "ood_detection",
         "command": "python benchmarks/ood_detection.py" + (f" --trajectories {args.trajectories}" if args.trajectories != 200 else ""),
-        "model_sha256": base.predictor.meta["weights"]["sha256"],
+        "model_sha256": meta["weights"]["sha256"],
+        "camera_noise_m": camera,
         "calibration_size": base.calibration.size,
-        "switch": {"run_length": base.config.run_length, "switch_delta": base.config.switch_delta,
+        "switch": {"run_length": base.config.run_length, "switch_delta": sd,
                    "horizon_checks": base.switch.horizon, "switch_threshold": base.switch.threshold},
         "in_distribution": id_rows,
+        "false_alarms_at_camera_noise": far_rows,
         "out_of_distribution": ood_rows,
         "seconds": round(seconds, 1),
-        "all_pass": all(r["pass"] for r in id_rows) and all(r.get("pass", False) for r in ood_rows),
+        "all_pass": all(r["pass"] for r in id_rows + far_rows) and all(r.get("pass", False) for r in ood_rows),
     }
     jpath = atomic_write_text(out / "ood_detection.json", json.dumps(result, indent=2, default=float) + "\n")
     _plot(curves, base, out / "ood_detection.png")
