@@ -161,6 +161,10 @@ class CalibratedNominalForecaster:
     def calibrate(self) -> CalibratedNominalForecaster:
         """Estimate the scale and the conformal quantile on simulated in-distribution forecasts; returns self.
 
+        Nothing is stored: the calibration runs where the forecaster is built (at the start of a demo).
+        Its cost is simulating the ``n_trajectories`` stick trajectories (each only as long as its
+        forecasts need); the LSTM runs once per rollout step on all forecasts together.
+
         Raises
         ------
         ConfigError
