@@ -106,7 +106,8 @@ def load_monitor(
         File stem.
     recompute : bool
         Recompute the calibration scores by simulating the calibration trajectories recorded in the
-        metadata (same seeds) instead of reading the stored ones (about two minutes for the shipped 5000).
+        metadata (same seeds, duration and camera noise) instead of reading the stored ones (minutes for
+        the shipped 5000).
     progress : bool
         Progress bar while recomputing.
 
