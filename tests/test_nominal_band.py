@@ -129,3 +129,18 @@ def test_band_forecast_needs_calibration_and_the_grid(band: CalibratedNominalFor
         band.forecast(f, t0 + 0.01 * np.arange(1, 30))
     with pytest.raises(DataError, match="before the last frame"):
         band.forecast(f, t0 - 0.05 + 0.01 * np.arange(1, 4))
+
+
+def test_band_at_the_cameras_points_matches_the_forecast_path() -> None:
+    """At 21 observed points the batched calibration forecasts go through the model grid and back as forecast() does."""
+    b = CalibratedNominalForecaster(NODES, load_nominal(), delta=0.2, n_trajectories=30, n_points=21).calibrate()
+    assert b.stick_config_["n_points"] == 21
+    f = simulate_stick(duration=0.6, seed=79, noise_std=0.001, n_points=21)
+    t_now = 0.4017
+    k = int(math.floor(t_now * f.fps))
+    mean, _ = b._batch(b.model_, [(f, np.array([t_now]))])
+    fc = b.forecast(f.select_frames(0, k + 1), t_now + 0.01 * np.arange(1, 21))
+    # float32 network and two spline paths that are the same linear maps: 1e-9 m (1 nm) covers rounding
+    np.testing.assert_allclose(mean[0], fc.mean, rtol=1e-5, atol=1e-9)
+    with pytest.raises(ConfigError, match="n_points"):
+        CalibratedNominalForecaster(NODES, n_points=2)

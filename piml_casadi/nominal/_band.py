@@ -30,7 +30,7 @@ from dataclasses import asdict
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import CubicHermiteSpline
+from scipy.interpolate import CubicHermiteSpline, CubicSpline
 
 from .._errors import ConfigError, DataError
 from .._validate import check_fraction, check_int, check_nonnegative, check_positive
@@ -87,6 +87,10 @@ class CalibratedNominalForecaster:
         seeds are refused.
     floor : float
         Smallest ``std`` [m] (> 0): the pivot does not move, and a zero scale would make a score infinite.
+    n_points : int, optional
+        Points the camera observes along the stick, evenly spaced from the pivot to the tip (>= 3;
+        default the model's). The calibration trajectories are observed at these points, as the planner's
+        history is: the noise of fewer points, resampled to the model's grid, is correlated along the stick.
 
     Attributes
     ----------
@@ -121,6 +125,7 @@ class CalibratedNominalForecaster:
         n_trajectories: int = 600,
         seed: int | None = None,
         floor: float = 1e-6,
+        n_points: int | None = None,
     ) -> None:
         z = np.asarray(z_nodes, dtype=float)
         if z.ndim != 1 or z.size == 0 or not np.all(np.isfinite(z)):
@@ -136,6 +141,7 @@ class CalibratedNominalForecaster:
         self.n_trajectories = check_int(n_trajectories, "n_trajectories", minimum=2)
         self.seed = None if seed is None else check_int(seed, "seed", minimum=0)
         self.floor = check_positive(floor, "floor", unit="m")
+        self.n_points = None if n_points is None else check_int(n_points, "n_points", minimum=3)
         n_conf = self.n_trajectories - self._n_scale()
         if (n_conf + 1) * (1.0 - self.delta) > n_conf:
             need = math.ceil((1.0 - self.delta) / self.delta)
@@ -154,7 +160,8 @@ class CalibratedNominalForecaster:
         recorded = dict(model.meta.get("training", {}).get("stick_config") or {})
         known = set(StickConfig.__dataclass_fields__) - {"seed", "duration", "n_points", "noise_std"}
         base = {k: v for k, v in recorded.items() if k in known}
-        d = asdict(StickConfig(**base, n_points=model.n_points, noise_std=self.noise_std))
+        n = model.n_points if self.n_points is None else self.n_points
+        d = asdict(StickConfig(**base, n_points=n, noise_std=self.noise_std))
         d.pop("seed")
         return d
 
@@ -237,7 +244,7 @@ class CalibratedNominalForecaster:
         h = model.n_history
         fps = float(groups[0][0].fps)
         leads = self.dt * np.arange(1, self.horizon + 1)
-        hist, t_last, t_now, truth = [], [], [], []
+        hist, anchor, t_last, t_now, truth = [], [], [], [], []
         for f, times in groups:
             frames = model.prepare(f)
             prov = f.meta["provenance"]
@@ -245,6 +252,7 @@ class CalibratedNominalForecaster:
             for t in np.atleast_1d(times):
                 k = int(math.floor(t * fps + 1e-9))
                 hist.append(frames[k - h + 1 : k + 1])
+                anchor.append(f.s[k])
                 t_last.append(k / fps)
                 t_now.append(t)
                 truth.append(np.sin(theta(t + leads))[:, None] * (self.z_nodes - f.z[0])[None, :])
@@ -258,16 +266,23 @@ class CalibratedNominalForecaster:
                 nxt = model.predict(np.concatenate(buf, axis=1)[:, -h:])
                 buf.append(nxt)
                 made += nxt.shape[1]
-        frames = np.concatenate(buf, axis=1)[:, h - 1 : h + n_steps]  # last observed frame, then the forecast
+        f0 = groups[0][0]
+        z_grid = model.model_z(f0)
+        # Back from the model's grid to the observed points (NominalLSTM.forecast), linear in the data.
+        if f0.n_points == z_grid.size and np.allclose(f0.z, z_grid, rtol=0, atol=1e-12 * f0.length):
+            back = np.eye(z_grid.size)
+        else:
+            back = CubicSpline(z_grid, np.eye(z_grid.size), axis=0, bc_type="natural")(f0.z).T  # (N, n_obs)
+        rolled = np.concatenate(buf, axis=1)[:, h : h + n_steps] * f0.length @ back
+        # The last observed frame, then the forecast (NominalLSTMForecaster.forecast's time interpolation).
+        frames = np.concatenate([np.stack(anchor)[:, None], rolled], axis=1)
         pos = (t_now_a[:, None] + leads[None, :] - t_last_a[:, None]) * fps  # fractional frame index, (B, H)
         i0 = np.clip(np.floor(pos).astype(int), 0, n_steps - 1)
         w = (pos - i0)[..., None]
         rows = np.arange(x.shape[0])[:, None]
-        f0 = groups[0][0]
-        grid = ((1.0 - w) * frames[rows, i0] + w * frames[rows, i0 + 1]) * f0.length
-        z_grid = model.model_z(f0)
-        spline = at_positions(z_grid, np.eye(z_grid.size), self.z_nodes)  # (N, n_nodes): row j, basis j
-        return grid @ spline, np.stack(truth)
+        obs = (1.0 - w) * frames[rows, i0] + w * frames[rows, i0 + 1]
+        spline = at_positions(f0.z, np.eye(f0.n_points), self.z_nodes)  # (n_obs, n_nodes): row j, basis j
+        return obs @ spline, np.stack(truth)
 
     # ------------------------------------------------------------------ forecasting
     def forecast(self, history: DeflectionField, times: Any) -> Forecast:
