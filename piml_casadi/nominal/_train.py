@@ -77,6 +77,8 @@ class TrainConfig:
         (:attr:`piml_casadi.sim.StickConfig.noise_std`): the calibration and held-out test trajectories are
         observed with it, so that a stick seen through that camera is in distribution for the monitor. The
         default 1 mm is the simulated camera of the MPC demo and bounds the tracker noise of the recordings.
+        The noise is white at the model's ``n_points``: a camera that sees fewer points, resampled to the
+        model's grid, gives noise correlated along the stick, which this calibration does not cover.
     train_noise : float or None
         Observation noise [m] of the training and validation inputs (noise augmentation); the targets are
         the clean frames, so the network learns to forecast the stick's motion from noisy frames. None
