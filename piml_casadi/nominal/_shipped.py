@@ -106,7 +106,8 @@ def load_monitor(
         File stem.
     recompute : bool
         Recompute the calibration scores by simulating the calibration trajectories recorded in the
-        metadata (same seeds) instead of reading the stored ones (about two minutes for the shipped 5000).
+        metadata (same seeds, duration and camera noise) instead of reading the stored ones (minutes for
+        the shipped 5000).
     progress : bool
         Progress bar while recomputing.
 
@@ -132,7 +133,8 @@ def load_monitor(
 
         tr = model.meta.get("training", {})
         try:
-            stick = dict(tr["stick_config"])
+            # Calibration trajectories as recorded (camera noise, duration); older files: the training ones.
+            stick = dict(cal_meta["stick_config"] if "stick_config" in cal_meta else tr["stick_config"])
             n_cal, seed, wseed = int(cal_meta["n_trajectories"]), int(cal_meta["dataset_seed"]), int(cal_meta["window_seed"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"The metadata lacks what is needed to recompute the calibration ({exc}).") from None
