@@ -326,7 +326,7 @@ def stick_episode(
     horizon_s: float = 0.2,
     fps: float = 226.0,
     oversample: int = 5,
-    n_points: int = 21,
+    n_points: int = 100,
     noise_std: float = 0.001,
 ) -> Episode:
     """An episode with the swinging stick of the nominal data set D0 (the nominal model's own world).
@@ -334,8 +334,11 @@ def stick_episode(
     The pendulum is D0's (:class:`piml_casadi.sim.StickConfig` defaults: released from rest at 0.04 to
     0.17 rad, white noise on its angular velocity), integrated with the same step (D0's 20 steps per frame
     at 226 fps); the seed draws the release and the noise. The truth is the clean field at
-    ``oversample * fps``; the camera sees every ``oversample``-th frame with ``noise_std`` of white noise at
-    every point but the pivot (the simulated string's camera: 1 mm).
+    ``oversample * fps``; the camera sees every ``oversample``-th frame at D0's ``n_points`` (100) with
+    ``noise_std`` of white noise at every point but the pivot (the simulated string's camera: 1 mm). The
+    nominal model's monitor is calibrated for that camera; seen at 21 points the resampled noise is
+    correlated along the stick, which the calibration does not cover, and nearly every such stick is
+    declared out of distribution.
 
     Raises
     ------

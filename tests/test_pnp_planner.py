@@ -7,7 +7,16 @@ import math
 import numpy as np
 import pytest
 
-from mpc_demo import ClosedLoopConfig, MPCPlanner, OracleForecaster, PlannerConfig, ScenarioConfig, run_episode, summarise
+from mpc_demo import (
+    ClosedLoopConfig,
+    MPCPlanner,
+    OracleForecaster,
+    PlannerConfig,
+    ScenarioConfig,
+    nominal_branch,
+    run_episode,
+    summarise,
+)
 from mpc_demo._pnp import PnPForecaster, PnPPlannerConfig
 from mpc_demo._scenario import simulated_episode, stick_episode
 from piml_casadi import ConfigError, DataError
@@ -216,15 +225,34 @@ def test_stick_scenario_geometry_and_episode():
     with pytest.raises(ConfigError, match="pivot"):
         ScenarioConfig(obstacle="stick", pivot=(0.08, 0.1, 0.3))
     ep = stick_episode(2, t_run=0.5)
-    # The camera sees every 5th frame of the truth with 1 mm of noise, the pivot without.
+    # The camera sees every 5th frame of the truth at 100 points with 1 mm of noise, the pivot without.
     assert ep.observed.n_frames == (ep.truth.field.n_frames + 4) // 5
     clean = ep.truth.field.s[::5]
     noise = ep.observed.s - clean
     assert np.all(noise[:, 0] == 0.0)
-    assert 0.9e-3 < np.std(noise[:, 1:]) < 1.1e-3  # 7000 entries: the sample std errs by about 1 %
+    assert ep.observed.n_points == 100
+    assert 0.9e-3 < np.std(noise[:, 1:]) < 1.1e-3  # 35000 entries: the sample std errs by 0.4 %
     assert np.all(np.abs(ep.truth.field.s[:, -1]) <= SHORT.length * math.sin(0.17) + 1e-3)
     with pytest.raises(ConfigError, match="noise_std"):
         stick_episode(0, noise_std=-1.0)
     with pytest.raises(DataError):
         PnPForecaster(ep.observed.replace(mask=np.zeros_like(ep.observed.mask)), np.linspace(0, 0.4191, 5),
                       ScriptedMonitor(None), None, PnPPlannerConfig(), horizon=5, dt=0.01, delta=0.1)
+
+
+def test_stick_episode_flies_the_nominal_branch_without_switching():
+    """The stick is the nominal model's own world: with the shipped monitor (calibrated for the 1 mm camera)
+    a seeded stick episode is never declared out of distribution, and the planner flies the LSTM with its
+    calibrated band the whole way, clear of the true stick."""
+    sc = ScenarioConfig(obstacle="stick", start=(0.08, -0.12, 0.0), goal=(0.08, 0.12, 0.0))
+    ep = stick_episode(0, t_obs=0.6, t_run=0.6, horizon_s=0.1)
+    cfg = ClosedLoopConfig(planners=("pnp",), t_run=0.6, planner=PLANNER, pnp=PnPPlannerConfig(forecast=TINY_GP))
+    z = np.linspace(0.0, sc.length, PLANNER.grid)
+    nominal = nominal_branch(z, PLANNER, delta=cfg.delta, n_trajectories=60)
+    assert 0 < nominal.kappa_ < math.inf
+    res = run_episode(ep, sc, cfg, nominal=nominal)
+    run = res.runs["pnp"]
+    assert not res.switch.switched and res.ood is False
+    assert set(run.modes) == {"nominal"} and run.held == 0
+    assert np.all(run.kappas == nominal.kappa_)
+    assert not run.collided and run.min_clearance >= 0.0
