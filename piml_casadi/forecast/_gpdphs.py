@@ -26,7 +26,7 @@ import numpy as np
 from .._errors import ConfigError, DataError
 from .._validate import check_int, check_positive
 from ..field import DeflectionField
-from ..gp import GPdPHS, GPdPHSConfig
+from ..gp import FieldGP, GPdPHS, GPdPHSConfig
 from ._ensemble import EnsembleGrad, ensemble_statistics, rk4_ensemble
 from ._discrepancy import ProcessNoise, fit_process_noise
 from ._estimate import MovingHorizonEstimator, ObservationNoise
@@ -79,6 +79,10 @@ class GPdPHSForecastConfig:
     process_origins : int
         Most forecasts within the training frames (evenly spread) the process noise is learned from: each
         integrates the whole ensemble, so this bounds the cost (about a second per 4 forecasts of 0.1 s).
+    cheb_tol : float
+        Target relative RMS gradient error of the CasADi back end's Chebyshev densities
+        (``ExportConfig.cheb_tol``): a looser target picks a lower degree, which makes the export and
+        every forecast cheaper; the error reached is in :attr:`GPdPHSForecaster.export_info_`.
     """
 
     model: GPdPHSConfig = GPdPHSConfig(damping="structural", n_slices=30, n_opt_slices=15, n_nodes=20,
@@ -93,6 +97,7 @@ class GPdPHSForecastConfig:
     process_noise: bool = True
     observation_noise: bool = True
     process_origins: int = 16
+    cheb_tol: float = 1e-6
 
     def __post_init__(self) -> None:
         if not isinstance(self.model, GPdPHSConfig):
@@ -110,6 +115,32 @@ class GPdPHSForecastConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"`{name}` must be True or False; got {getattr(self, name)!r}.")
         check_int(self.process_origins, "process_origins", minimum=3, reason="forecasts")
+        if not (isinstance(self.cheb_tol, float) and 0.0 < self.cheb_tol < 1.0):
+            raise ConfigError(f"`cheb_tol` must be a float in (0, 1); got {self.cheb_tol!r}.")
+
+    @classmethod
+    def fast_switch(cls, **overrides: object) -> GPdPHSForecastConfig:
+        """The options for the switch to GP-dPHS in flight, when the robot holds a safe state until it is fitted.
+
+        A smaller design (15 time slices, 8 of them for the evidence, 12 nodes: 180 kernel centres
+        instead of 600), with the prior mean's tension and the body force held at the trajectory fit's
+        (``GPdPHSConfig.trajectory_prior``: on 8 slices the evidence alone can settle on a string that
+        swings too slowly or sags too far), the trajectory fit's field GP conditioned with the model's
+        field-GP hyperparameters (``GPdPHSConfig.trajectory_field_gp``) on a 21-node string, the process
+        noise learned from 4 forecasts, and Chebyshev densities to a relative gradient error of 1e-4
+        (a fraction of a micrometre in the forecast, against millimetres of camera noise). The switch's calibration targets should be denoised the same way
+        (:meth:`GPdPHSForecaster.denoised`). Keyword ``overrides`` replace fields (of this config; pass
+        ``model=`` for the GP-dPHS options).
+
+        ``benchmarks/switch_latency.py`` measures its latency and forecast quality against the default's.
+        """
+        model = GPdPHSConfig(damping="structural", n_slices=15, n_opt_slices=8, n_nodes=12, max_iter=100,
+                             n_features=100, trajectory_grid=21, trajectory_prior="held",
+                             trajectory_field_gp="reuse")
+        try:
+            return cls(**{"model": model, "process_origins": 4, "cheb_tol": 1e-4, **overrides})
+        except TypeError as exc:
+            raise ConfigError(f"Unknown option of GPdPHSForecastConfig ({exc}).") from None
 
 
 class GPdPHSForecaster:
@@ -156,14 +187,45 @@ class GPdPHSForecaster:
             raise ConfigError("Give both `horizon` and `dt` (the CasADi back end's grid) or neither.")
         self.horizon, self.dt = horizon, dt
 
-    def fit(self, train: DeflectionField) -> GPdPHSForecaster:
+    def fit(self, train: DeflectionField, *, init: GPdPHS | dict | None = None) -> GPdPHSForecaster:
         """Learn the GP-dPHS from ``train`` (frames observed before the forecasts) and, with
-        ``config.process_noise``, its model error on the same frames; returns self."""
+        ``config.process_noise``, its model error on the same frames; returns self.
+
+        ``init`` warm-starts the hyperparameter fit (a fitted GPdPHS or a dict, see
+        :meth:`~piml_casadi.gp.GPdPHS.fit`). The process noise is scored against ``train`` denoised by
+        the model's own field GP (:meth:`denoised`), which is the field GP :func:`piml_casadi.motion.denoised`
+        fits for the default field-GP options, without learning it a second time.
+        """
         self._check_nodes(train.length)
-        self._prepare(GPdPHS(self.config.model).fit(train), z0=float(train.z[0]))
+        self._prepare(GPdPHS(self.config.model).fit(train, init=init), z0=float(train.z[0]))
         if self.config.process_noise:
-            self.learn_process_noise(train)
+            self.learn_process_noise(train, targets=self.denoised(train))
         return self
+
+    def denoised(self, field: DeflectionField, *, return_var: bool = False
+                 ) -> DeflectionField | tuple[DeflectionField, np.ndarray]:
+        """``field`` without the camera's noise, by a field GP with the hyperparameters of the model's.
+
+        What :func:`piml_casadi.motion.denoised` returns, except that the field GP is not learned again:
+        it takes the hyperparameters of the field GP the model was fitted with (same obstacle, same
+        camera) and only conditions on ``field``, a Kronecker solve instead of an optimisation. Fixed
+        ends (identically zero columns) are held at zero, with variance zero.
+
+        Raises
+        ------
+        ConfigError
+            If the model was not fitted here (a loaded model has no field GP).
+        """
+        gp0 = getattr(getattr(self, "model_", None), "field_gp_", None)
+        if gp0 is None:
+            raise ConfigError("`denoised` needs a model fitted by `fit` (a loaded model has no field GP); use "
+                              "piml_casadi.motion.denoised instead.")
+        gp = FieldGP(gp0.config).fit(field.without_pinned(), hyperparameters=gp0.hyperparameters())
+        s, var = gp.predict_grid(field.t, field.z, return_var=True)
+        s[:, field.pinned] = 0.0
+        var[:, field.pinned] = 0.0
+        out = field.replace(s=s, mask=np.ones_like(field.mask))
+        return (out, var) if return_var else out
 
     def from_model(self, model: GPdPHS, *, z0: float = 0.0) -> GPdPHSForecaster:
         """Use an already fitted model (``fit`` or :func:`~piml_casadi.gp.load_model`); returns self.
@@ -201,7 +263,7 @@ class GPdPHSForecaster:
 
             ex = export_functions(model, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n,
                                                       samples=cfg.samples, seed=cfg.seed,
-                                                      sample_form=cfg.sample_form))
+                                                      sample_form=cfg.sample_form, cheb_tol=cfg.cheb_tol))
             self.export_ = ex["forecast"]
             self.export_info_ = ex.manifest["forecast"]["approximation"]
         return self

@@ -24,8 +24,8 @@ from ._data import DerivativeData
 from ._dphs_config import GPdPHSConfig
 from ._optimizer import OptimizerStatus
 
-__all__ = ["Design", "StructureFit", "build_design", "fit_structure", "grad_cross", "grad_gram",
-           "initial_theta", "neg_log_evidence"]
+__all__ = ["INIT_KEYS", "Design", "StructureFit", "build_design", "fit_structure", "grad_cross", "grad_gram",
+           "initial_theta", "neg_log_evidence", "theta_from_init"]
 
 
 # eq=False on the dataclasses holding arrays: a generated __eq__ would compare arrays elementwise and
@@ -344,10 +344,37 @@ def neg_log_evidence(theta: np.ndarray, des: Design, with_grad: bool = True) -> 
     return float(nll), grad
 
 
+#: Hyperparameters a warm start may set (:func:`fit_structure`'s ``init``), and their places in ``theta``.
+INIT_KEYS = ("sigma_f2", "lengthscales", "noise_var", "force", "tension")
+
+
+def theta_from_init(theta0: np.ndarray, init: dict) -> np.ndarray:
+    """``theta0`` with the hyperparameters given in ``init`` (a subset of :data:`INIT_KEYS`, in the units of
+    :class:`~piml_casadi.gp.GPdPHS`'s attributes) put in its place (see :func:`neg_log_evidence`)."""
+    th = np.array(theta0, dtype=float)
+    if "sigma_f2" in init:
+        th[0] = math.log(float(init["sigma_f2"]))
+    if "lengthscales" in init:
+        th[1:3] = np.log(np.asarray(init["lengthscales"], dtype=float))
+    if "noise_var" in init:
+        th[4:7] = np.log(np.asarray(init["noise_var"], dtype=float))
+    if "force" in init:
+        th[7] = -float(init["force"])
+    if "tension" in init and float(init["tension"]) > 0:
+        th[8] = math.log(float(init["tension"]))
+    return th
+
+
 def fit_structure(data: DerivativeData, config: GPdPHSConfig, damping: str,
-                  c: float | None = None) -> StructureFit:
+                  c: float | None = None, init: dict | None = None, hold: tuple[str, ...] = ()) -> StructureFit:
     """Optimise the evidence of ``damping`` on ``config.n_opt_slices`` slices of ``data`` (with ``c``
-    given, the damping is held there) and return the fit with the posterior design of all slices."""
+    given, the damping is held there) and return the fit with the posterior design of all slices.
+
+    ``init`` (a dict with some of :data:`INIT_KEYS`) starts the optimiser there instead of at the data's
+    start (:func:`initial_theta`), clipped into the same bounds, which stay those of the data's start:
+    a warm start changes where L-BFGS begins, not the problem it solves. The keys in ``hold`` (each
+    given in ``init``) are held at their ``init`` values instead, as ``c`` is when given.
+    """
     n_s = data.t.size
     joint = config.data_covariance == "joint"
     opt_slices = np.unique(np.linspace(0, n_s - 1, min(config.n_opt_slices, n_s)).round().astype(int))
@@ -365,7 +392,13 @@ def fit_structure(data: DerivativeData, config: GPdPHSConfig, damping: str,
     if not des.prior:
         lo[8] = hi[8] = theta0[8]
     lo[3], hi[3] = (theta0[3], theta0[3]) if c is not None else (math.log(1e-8), math.log(1e3))
-    res = minimize(neg_log_evidence, theta0, args=(des,), jac=True, method="L-BFGS-B",
+    start = theta0 if not init else np.clip(theta_from_init(theta0, init), lo, hi)
+    places = {"sigma_f2": [0], "lengthscales": [1, 2], "noise_var": [4, 5, 6], "force": [7], "tension": [8]}
+    for key in hold:
+        idx = places[key]
+        start[idx] = theta_from_init(theta0, init)[idx]  # held where given, even outside the search box
+        lo[idx] = hi[idx] = start[idx]
+    res = minimize(neg_log_evidence, start, args=(des,), jac=True, method="L-BFGS-B",
                    bounds=list(zip(lo, hi)), options={"maxiter": config.max_iter})
     theta = res.x
     full = build_design(data, damping, np.arange(n_s), joint=joint, prior=des.prior, gauge_var=des.gauge_var,

@@ -66,7 +66,7 @@ from .._errors import ConfigError, DataError
 from ..field import DeflectionField
 from ..pde import DAMPING_STRUCTURES, StringPDE
 from ._data import DerivativeData
-from ._design import Design, StructureFit, build_design, fit_structure, grad_cross
+from ._design import INIT_KEYS, Design, StructureFit, build_design, fit_structure, grad_cross
 from ._dphs_config import GPdPHSConfig
 from ._expansion import RandomFourierFunction, SampleDensity, SEGradientExpansion
 from ._field_gp import FieldGP
@@ -74,6 +74,30 @@ from ._string_fit import fit_linear_string
 from ._optimizer import OptimizerStatus, warn_if_not_converged
 
 __all__ = ["GPdPHS"]
+
+def _init_dict(init: object) -> dict:
+    """The warm start of :meth:`GPdPHS.fit` as a dict of :data:`INIT_KEYS` (checked)."""
+    if init is None:
+        return {}
+    if isinstance(init, GPdPHS):
+        if not hasattr(init, "mean_"):
+            raise ConfigError("`init` must be a fitted GPdPHS (call `fit` first) or a dict of hyperparameters.")
+        return {"sigma_f2": init.sigma_f2_, "lengthscales": init.lengthscales_, "noise_var": init.noise_var_,
+                "force": init.force_, "tension": init.prior_tension_}
+    if not isinstance(init, dict):
+        raise ConfigError(f"`init` must be a fitted GPdPHS or a dict of hyperparameters; got {type(init).__name__}.")
+    unknown = set(init) - set(INIT_KEYS)
+    if unknown:
+        raise ConfigError(f"`init` has unknown keys {sorted(unknown)}; use some of {', '.join(INIT_KEYS)}.")
+    sizes = {"lengthscales": 2, "noise_var": 3}
+    for key, value in init.items():
+        v = np.asarray(value, dtype=float).ravel()
+        if v.size != sizes.get(key, 1) or not np.all(np.isfinite(v)):
+            raise ConfigError(f"`init[{key!r}]` must be {sizes.get(key, 1)} finite number(s); got {value!r}.")
+        if key != "force" and np.any(v <= 0) and not (key == "tension" and v[0] == 0):
+            raise ConfigError(f"`init[{key!r}]` must be positive; got {value!r}.")
+    return dict(init)
+
 
 class GPdPHS:
     """Gaussian-process distributed port-Hamiltonian model of a string-like obstacle.
@@ -147,7 +171,8 @@ class GPdPHS:
         self.config = config or GPdPHSConfig()
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, field: DeflectionField, *, field_gp: FieldGP | None = None) -> GPdPHS:
+    def fit(self, field: DeflectionField, *, field_gp: FieldGP | None = None,
+            init: GPdPHS | dict | None = None) -> GPdPHS:
         """Learn the posterior over ``h`` (and ``c``, and the damping structure) from a field.
 
         Parameters
@@ -156,6 +181,14 @@ class GPdPHS:
             Training frames.
         field_gp : FieldGP, optional
             An already fitted field GP of ``field`` (saves refitting it).
+        init : GPdPHS or dict, optional
+            Warm start of the evidence optimisation: a fitted GPdPHS (of the same obstacle, its
+            ``sigma_f2_``, ``lengthscales_``, ``noise_var_``, ``force_`` and ``prior_tension_``) or a dict
+            with some of these keys (without the trailing underscore: ``sigma_f2``, ``lengthscales``,
+            ``noise_var``, ``force``, ``tension``). The optimiser starts there (clipped into the bounds of
+            the data's start, which stay as they are) and, given enough iterations, ends at the optimum a
+            cold start finds when both start in its basin. ``c`` and the damping structure are not taken
+            from it.
 
         Returns
         -------
@@ -174,6 +207,7 @@ class GPdPHS:
             If L-BFGS did not converge for a damping structure (or for the field GP, when it is fitted
             here); see ``optimizer_success_``.
         """
+        self._init = _init_dict(init)
         with threadpool_limits(1):  # BLAS threads oversubscribe badly when the other core is busy
             statuses = self._fit(field, field_gp)
         # Every structure fitted is reported: with damping="auto" the rejected one's evidence decided the
@@ -212,10 +246,16 @@ class GPdPHS:
                                                   modal_share=cfg.modal_share)
         structures = DAMPING_STRUCTURES if cfg.damping == "auto" else (cfg.damping,)
         if cfg.dissipation == "trajectory":
-            traj = fit_linear_string(field, structures=structures)
+            reuse = gp.hyperparameters() if cfg.trajectory_field_gp == "reuse" else None
+            traj = fit_linear_string(field, grid=cfg.trajectory_grid, structures=structures,
+                                     field_gp_hyperparameters=reuse)
             self.trajectory_fit_ = {s: f.to_dict() for s, f in traj.items()}
             best = min(traj, key=lambda s: traj[s].rms)
-            fits = {best: self._fit_structure(best, c=traj[best].c)}
+            hold: tuple[str, ...] = ()
+            if cfg.trajectory_prior != "none":
+                self._init = {**self._init, "tension": traj[best].tension, "force": traj[best].force}
+                hold = ("tension", "force") if cfg.trajectory_prior == "held" else ()
+            fits = {best: self._fit_structure(best, c=traj[best].c, hold=hold)}
         else:
             self.trajectory_fit_ = None
             fits = {s: self._fit_structure(s) for s in structures}
@@ -228,9 +268,10 @@ class GPdPHS:
         """:func:`~piml_casadi.gp._design.build_design` on this model's derivative data and configuration."""
         return build_design(self.data_, damping, slices, joint=self.config.data_covariance == "joint", **kwargs)
 
-    def _fit_structure(self, damping: str, c: float | None = None) -> StructureFit:
-        """Optimise the evidence of ``damping`` (with ``c`` given, the damping is held there)."""
-        return fit_structure(self.data_, self.config, damping, c)
+    def _fit_structure(self, damping: str, c: float | None = None, hold: tuple[str, ...] = ()) -> StructureFit:
+        """Optimise the evidence of ``damping`` (with ``c`` given, the damping is held there; so are the
+        hyperparameters named in ``hold``, at the warm start's values)."""
+        return fit_structure(self.data_, self.config, damping, c, init=getattr(self, "_init", None), hold=hold)
 
     def _set_posterior(self, damping: str, fit: StructureFit) -> None:
         th = fit.theta

@@ -15,6 +15,8 @@ DampingChoice = Literal["auto", "viscous", "structural"]
 PriorMean = Literal["linear-string", "zero"]
 DataCovariance = Literal["joint", "independent"]
 Dissipation = Literal["trajectory", "evidence"]
+TrajectoryPrior = Literal["none", "start", "held"]
+TrajectoryFieldGP = Literal["fit", "reuse"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,6 +94,24 @@ class GPdPHSConfig:
         the true gradient.
     field_gp : FieldGPConfig
         Options of the field GP that supplies the derivative data.
+    trajectory_grid : int
+        Method-of-lines nodes of the trajectory fit's linear string (:func:`~piml_casadi.gp.fit_linear_string`
+        ``grid``); its cost grows with the cube (an eigendecomposition per residual).
+    trajectory_prior : {"none", "start", "held"}
+        What the evidence takes from the linear string fitted to the trajectories (only with
+        ``dissipation="trajectory"``, which fits it anyway): its tension (the prior mean's ``T``) and its
+        body force. ``"none"``: nothing, they start from the least squares of the momentum balance on the
+        derivative data (:func:`~piml_casadi.gp._design.initial_theta`). ``"start"``: the optimiser starts
+        at them, within the same bounds. ``"held"``: they are held there, as ``c`` is, and the evidence
+        learns the other hyperparameters (the GP models the departure from that linear string). Why:
+        on few slices (8 for the evidence) the evidence can have optima at a much lower ``T`` (a string
+        that swings too slowly) or at a body force several times the one the swing's centre shows, which
+        the trajectories rule out, since they see the period and the sag directly.
+    trajectory_field_gp : {"fit", "reuse"}
+        The field GP of the trajectory fit's initial state (:func:`~piml_casadi.gp.fit_linear_string`):
+        ``"fit"`` learns its hyperparameters on the first frames; ``"reuse"`` takes those of the model's
+        field GP (learned on all the training frames) and only conditions, which saves one
+        hyperparameter fit.
     """
 
     damping: DampingChoice = "auto"
@@ -108,6 +128,9 @@ class GPdPHSConfig:
     prior_mean: PriorMean = "linear-string"
     data_covariance: DataCovariance = "independent"
     field_gp: FieldGPConfig = FieldGPConfig()
+    trajectory_grid: int = 31
+    trajectory_prior: TrajectoryPrior = "none"
+    trajectory_field_gp: TrajectoryFieldGP = "fit"
 
     def __post_init__(self) -> None:
         if self.damping not in ("auto",) + DAMPING_STRUCTURES:
@@ -134,5 +157,20 @@ class GPdPHSConfig:
             raise ConfigError(f"`prior_mean` must be 'linear-string' or 'zero'; got {self.prior_mean!r}.")
         if self.data_covariance not in ("joint", "independent"):
             raise ConfigError(f"`data_covariance` must be 'joint' or 'independent'; got {self.data_covariance!r}.")
+        if not isinstance(self.field_gp, FieldGPConfig):
+            raise ConfigError(f"`field_gp` must be a FieldGPConfig; got {type(self.field_gp).__name__}.")
+        if self.trajectory_prior not in ("none", "start", "held"):
+            raise ConfigError(f"`trajectory_prior` must be 'none', 'start' or 'held'; got {self.trajectory_prior!r}.")
+        if self.trajectory_prior != "none" and self.dissipation != "trajectory":
+            raise ConfigError(f"`trajectory_prior={self.trajectory_prior!r}` needs `dissipation='trajectory'` (the "
+                              "trajectory fit supplies the tension and force); use `trajectory_prior='none'` with the "
+                              "evidence's damping.")
+        if self.trajectory_prior != "none" and self.prior_mean != "linear-string":
+            raise ConfigError(f"`trajectory_prior={self.trajectory_prior!r}` needs `prior_mean='linear-string'` (the "
+                              "tension is the prior mean's).")
+        if not (isinstance(self.trajectory_grid, int) and self.trajectory_grid >= 5):
+            raise ConfigError(f"`trajectory_grid` must be an integer >= 5; got {self.trajectory_grid!r}.")
+        if self.trajectory_field_gp not in ("fit", "reuse"):
+            raise ConfigError(f"`trajectory_field_gp` must be 'fit' or 'reuse'; got {self.trajectory_field_gp!r}.")
         if not (0 <= self.jitter < 1e-2):
             raise ConfigError(f"`jitter` must be in [0, 1e-2); got {self.jitter}.")

@@ -346,6 +346,13 @@ class FieldGP:
         )
 
     # ------------------------------------------------------------------ prediction
+    def hyperparameters(self) -> dict:
+        """The fitted hyperparameters, in the form :meth:`fit` takes as ``hyperparameters`` (to condition
+        another field of the same obstacle without learning them again)."""
+        self._check_fitted()
+        return {"lengthscales": tuple(float(v) for v in self.lengthscales_), "sigma_f2": float(self.sigma_f2_),
+                "noise_var": float(self.noise_var_), "frame_noise_var": float(self.frame_noise_var_)}
+
     def _check_fitted(self) -> None:
         if not hasattr(self, "sigma_f2_"):
             raise ConfigError("This FieldGP is not fitted yet; call `fit(field)` first.")

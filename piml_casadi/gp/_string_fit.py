@@ -48,7 +48,8 @@ class StringFit:
 
 
 def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 4, state_window: int = 40,
-                      structures: tuple[str, ...] = DAMPING_STRUCTURES) -> dict[str, StringFit]:
+                      structures: tuple[str, ...] = DAMPING_STRUCTURES,
+                      field_gp_hyperparameters: dict | None = None) -> dict[str, StringFit]:
     """Fit the linear string to the trajectories of ``train`` for each damping structure.
 
     Parameters
@@ -64,6 +65,9 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
         frames on one side only: 40 is 0.18 s at 226 fps).
     structures : tuple of str
         Damping structures to fit.
+    field_gp_hyperparameters : dict, optional
+        Hyperparameters of the initial state's field GP (:meth:`FieldGP.hyperparameters` of a field GP of
+        the same obstacle); given, the field GP only conditions on the first frames instead of learning them.
 
     Returns
     -------
@@ -80,7 +84,8 @@ def fit_linear_string(train: DeflectionField, *, grid: int = 31, n_modes: int = 
     L = train.length
     z0 = float(train.z[0])
     nodes = np.linspace(0.0, L, grid)
-    gp = FieldGP().fit(train.select_frames(0, min(train.n_frames, state_window)))
+    gp = FieldGP().fit(train.select_frames(0, min(train.n_frames, state_window)),
+                       hyperparameters=field_gp_hyperparameters)
     s0 = gp.predict_grid([train.t[0]], nodes + z0)[0]
     v0 = gp.predict_grid([train.t[0]], nodes + z0, dt=1)[0]
     modes = sine_modes(nodes, (0.0, L), n_modes)  # (K, grid)
