@@ -162,3 +162,29 @@ def test_the_fast_switch_preset():
 def test_config_validation(make, match):
     with pytest.raises(ConfigError, match=match):
         make()
+
+
+def test_the_state_estimators_flow_and_spreads_are_their_definitions(train):
+    from scipy.linalg import expm
+
+    from piml_casadi.forecast import equilibrium_and_jacobian
+
+    cfg = GPdPHSForecastConfig(model=SMALL, process_noise=False, backend="numpy")
+    mhe = GPdPHSForecaster(np.linspace(0.0, train.length, 10), cfg).fit(train).mhe_
+    _, A = equilibrium_and_jacobian(mhe.pde)
+    lead = np.array([0.0, 0.013, 0.1])
+    F = mhe._flow_matrices(lead)
+    # exp(A tau) through the eigenvectors against scipy's Pade expm: both to rounding, amplified by the
+    # eigenvectors' condition number (the string's modes are nearly orthogonal: 1e-10 of the unit entries).
+    for k, tau in enumerate(lead):
+        assert_allclose(F[k], expm(A * tau), rtol=0, atol=1e-10)
+    est = mhe.estimate(train)
+    M = mhe._D @ F
+    ref = np.sqrt(np.maximum(np.einsum("tij,jk,tik->it", M, est.state_cov, M), 0.0))
+    # Where the variance is rounding (the fixed end), its sqrt is sqrt(eps) of the largest std: atol
+    # 1e-7 of that; elsewhere the two sums differ by rounding.
+    assert_allclose(mhe.deflection_std(est, lead), ref, rtol=1e-10, atol=1e-7 * ref.max())
+    # The cached response is the one computed afresh, and a caller cannot change the cache.
+    first = mhe.process_response(lead)
+    first[:] = -1.0
+    assert_allclose(mhe.process_response(lead), mhe._process_response(lead), rtol=0, atol=0)

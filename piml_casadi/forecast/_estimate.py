@@ -194,6 +194,7 @@ class MovingHorizonEstimator:
         self.pde, self.window, self.n_modes, self.z0 = pde, window, n_modes, float(z0)
         self.noise = noise
         self._noise_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        self._response_cache: dict[bytes, np.ndarray] = {}  # process_response per lead grid
         self.nodes = pde.z + self.z0
         self.x_eq_, A = equilibrium_and_jacobian(pde)
         self._w, V = np.linalg.eig(A)
@@ -209,7 +210,8 @@ class MovingHorizonEstimator:
     def _flow_matrices(self, taus: np.ndarray) -> np.ndarray:
         """``exp(A tau)`` for each tau, shape (T, n_state, n_state) (real part: A is real)."""
         e = np.exp(np.multiply.outer(np.asarray(taus, dtype=float), self._w))  # (T, n)
-        return np.einsum("ij,tj,jk->tik", self._V, e, self._Vinv).real
+        # V diag(e_t) V^-1 as one batched matrix product (a three-operand einsum loops without BLAS).
+        return ((self._V[None, :, :] * e[:, None, :]) @ self._Vinv).real
 
     def _observation_matrix(self, z_obs: np.ndarray) -> np.ndarray:
         key = np.asarray(z_obs, dtype=float).tobytes()
@@ -325,6 +327,13 @@ class MovingHorizonEstimator:
         lead = np.asarray(lead_times, dtype=float)
         if np.any(lead < 0):
             raise DataError("Lead times must be >= 0 (after the estimate).")
+        # A function of the lead times alone, asked for the same grid at every forecast: computed once.
+        key = lead.tobytes() + str(lead.shape).encode()
+        if key not in self._response_cache:
+            self._response_cache[key] = self._process_response(lead)
+        return self._response_cache[key].copy()
+
+    def _process_response(self, lead: np.ndarray) -> np.ndarray:
         ni = self.pde.grid - 2
         Vg = self._Vinv[:, :ni]  # V^-1 G, G the momentum rows
         B = Vg @ Vg.conj().T
@@ -350,7 +359,7 @@ class MovingHorizonEstimator:
         if np.any(lead < 0):
             raise DataError("Lead times must be >= 0 (after the estimate).")
         M = self._D @ self._flow_matrices(lead)  # (T, n_points, n_state)
-        var = np.einsum("tij,jk,tik->it", M, estimate.state_cov, M)
+        var = np.sum((M @ estimate.state_cov) * M, axis=2).T  # diag(M Sigma M^T) per lead, (n_points, T)
         return np.sqrt(np.maximum(var, 0.0))
 
 

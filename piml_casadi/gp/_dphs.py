@@ -75,6 +75,7 @@ from ._optimizer import OptimizerStatus, warn_if_not_converged
 
 __all__ = ["GPdPHS"]
 
+
 def _init_dict(init: object) -> dict:
     """The warm start of :meth:`GPdPHS.fit` as a dict of :data:`INIT_KEYS` (checked)."""
     if init is None:
@@ -188,7 +189,8 @@ class GPdPHS:
             ``noise_var``, ``force``, ``tension``). The optimiser starts there (clipped into the bounds of
             the data's start, which stay as they are) and, given enough iterations, ends at the optimum a
             cold start finds when both start in its basin. ``c`` and the damping structure are not taken
-            from it.
+            from it; with ``config.trajectory_prior`` other than ``"none"`` neither are the tension and
+            the body force (they come from the trajectory fit).
 
         Returns
         -------
@@ -197,6 +199,9 @@ class GPdPHS:
 
         Raises
         ------
+        ConfigError
+            If ``init`` is neither a fitted GPdPHS nor a dict of known, finite (and, but for ``force``,
+            positive) hyperparameters.
         DataError
             If the field has too few frames for the configuration, or a covariance matrix is not positive
             definite.
