@@ -17,15 +17,17 @@ both shared recordings), with one BLAS thread as the MPC loop runs:
   the true motion inside the calibrated band ``mean +- kappa std``.
 
 Chains: ``today`` (``GPdPHSForecastConfig()``) and ``fast`` (``GPdPHSForecastConfig.fast_switch()``).
-Each stage's wall clock is recorded (inclusive: a stage called inside another counts in both). Writes
+Where the time goes: one more run of the first episode of each source under cProfile, each stage's
+inclusive time (a stage called inside another counts in both). Writes
 ``benchmarks/results/switch_latency.json`` and prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
+import cProfile
 import json
+import pstats
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -34,67 +36,45 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 import mpc_demo
-import piml_casadi.export as export_pkg
-import piml_casadi.forecast._gpdphs as gpdphs_mod
-import piml_casadi.gp._design as design_mod
-import piml_casadi.gp._dphs as dphs_mod
-import piml_casadi.motion as motion_mod
 from piml_casadi.conformal import calibrate_band
 from piml_casadi.files import atomic_write_text
 from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibration_forecasts, online_band
-from piml_casadi.gp import GPdPHS
-from piml_casadi.gp._data import DerivativeData
-from piml_casadi.gp._field_gp import FieldGP
+from piml_casadi.motion import denoised
 from piml_casadi.recordings import shared_data_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 HORIZON, DT, DELTA = 20, 0.01, 0.05
 
 
-class StageClock:
-    """Inclusive wall clock per stage, from wrappers put on the library's functions for one run."""
+#: The stages reported: (label, end of the source file's path, function name), as cProfile names them.
+STAGES = (
+    ("field GP fit", "gp/_field_gp.py", "fit"),
+    ("trajectory fit", "gp/_string_fit.py", "fit_linear_string"),
+    ("structure fit", "gp/_design.py", "fit_structure"),
+    ("evidence optimiser", "scipy/optimize/_minimize.py", "minimize"),
+    ("derivative data", "gp/_data.py", "from_field_gp"),
+    ("posterior", "gp/_dphs.py", "_set_posterior"),
+    ("sampling", "gp/_dphs.py", "sample"),
+    ("prepare", "forecast/_gpdphs.py", "_prepare"),
+    ("CasADi export", "export/_functions.py", "export_functions"),
+    ("process noise", "forecast/_gpdphs.py", "learn_process_noise"),
+    ("denoised", "piml_casadi/motion.py", "denoised"),
+    ("denoised (forecaster)", "forecast/_gpdphs.py", "denoised"),
+    ("calibration forecasts", "forecast/_calibrate.py", "calibration_forecasts"),
+)
 
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = defaultdict(float)
 
-    def wrap(self, name: str, fn):  # noqa: ANN001, ANN201 - any callable
-        def timed(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.seconds[name] += time.perf_counter() - t0
-        return timed
-
-    @contextlib.contextmanager
-    def patched(self):  # noqa: ANN201
-        """Wrap the stages; restore the originals on exit."""
-        targets = [
-            (FieldGP, "fit", "field GP fit"),
-            (dphs_mod, "fit_linear_string", "trajectory fit"),
-            (dphs_mod, "fit_structure", "structure fit"),
-            (design_mod, "minimize", "evidence optimiser"),
-            (DerivativeData, "from_field_gp", "derivative data"),
-            (GPdPHS, "_set_posterior", "posterior"),
-            (GPdPHS, "sample", "sampling"),
-            (GPdPHSForecaster, "_prepare", "prepare"),
-            (gpdphs_mod, "MovingHorizonEstimator", "state estimator"),
-            (export_pkg, "export_functions", "CasADi export"),
-            (GPdPHSForecaster, "learn_process_noise", "process noise"),
-            (motion_mod, "denoised", "denoised"),
-        ]
-        saved = []
-        for owner, attr, name in targets:
-            orig = owner.__dict__[attr] if isinstance(owner, type) else getattr(owner, attr)
-            fn = orig.__func__ if isinstance(orig, classmethod) else orig
-            wrapped = self.wrap(name, fn)
-            setattr(owner, attr, classmethod(wrapped) if isinstance(orig, classmethod) else wrapped)
-            saved.append((owner, attr, orig))
-        try:
-            yield self
-        finally:
-            for owner, attr, orig in saved:
-                setattr(owner, attr, orig)
+def stage_seconds(profile: cProfile.Profile) -> dict[str, float]:
+    """Inclusive seconds of each of :data:`STAGES` in a profiled run (a stage inside another counts in both;
+    ``evidence optimiser`` counts every scipy ``minimize``, the field GP's too)."""
+    stats = pstats.Stats(profile).stats
+    out: dict[str, float] = {}
+    for label, path, name in STAGES:
+        total = sum(v[3] for (file, _, func), v in stats.items()
+                    if func == name and file.replace("\\", "/").endswith(path))
+        if total > 0:
+            out[label] = total
+    return out
 
 
 def episodes(args: argparse.Namespace) -> list[tuple[str, mpc_demo.Episode]]:
@@ -106,35 +86,30 @@ def episodes(args: argparse.Namespace) -> list[tuple[str, mpc_demo.Episode]]:
     return out
 
 
-def run_chain(episode: mpc_demo.Episode, config: GPdPHSForecastConfig, args: argparse.Namespace
-              ) -> tuple[dict, GPdPHSForecaster]:
-    """One switch: fit, then calibrate; stage times, latency and forecast quality."""
+def run_chain(episode: mpc_demo.Episode, config: GPdPHSForecastConfig, args: argparse.Namespace, *,
+              fast: bool, profile: cProfile.Profile | None = None) -> tuple[dict, GPdPHSForecaster]:
+    """One switch: fit, then calibrate; wall clock, latency and forecast quality (stage times with ``profile``)."""
     obs = episode.observed
     fps = 1.0 / float(np.median(np.diff(obs.t)))
     n_fit, n_cal = args.fit_frames, args.fit_frames + args.cal_frames
     z_nodes = np.linspace(0.0, obs.length, mpc_demo.PlannerConfig().grid)
-    clock = StageClock()
-    with clock.patched():
-        t0 = time.perf_counter()
-        gp = GPdPHSForecaster(z_nodes, config, horizon=HORIZON, dt=DT).fit(obs.select_frames(0, n_fit))
-        t_fit = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        pre = obs.select_frames(0, n_cal)
-        if args.chain_name == "fast":  # the field GP with the model's hyperparameters, conditioned only
-            pre_clean, pre_var = gp.denoised(pre, return_var=True)
-        else:
-            pre_clean, pre_var = motion_mod.denoised(pre, return_var=True)
-        t2 = time.perf_counter()
-        cal = calibration_forecasts(gp, pre, first_origin=n_fit, last_target=n_cal, horizon=HORIZON, dt=DT,
-                                    stride=1, targets=pre_clean, target_var=pre_var)
-        t3 = time.perf_counter()
-        kappa = float(calibrate_band(*cal, delta=DELTA).kappa)
-        online_band(*cal, delta=DELTA, gamma=0.05, rule="quantile", form="forecast")
-        t4 = time.perf_counter()
-    stages = dict(clock.seconds)
-    stages.update({"fit (total)": t_fit, "denoised (calibration)": t2 - t1, "calibration forecasts": t3 - t2,
-                   "band": t4 - t3, "calibration (total)": t4 - t1})
-    latency = max(t_fit, args.cal_frames / fps) + (t4 - t1)
+    if profile is not None:
+        profile.enable()
+    t0 = time.perf_counter()
+    gp = GPdPHSForecaster(z_nodes, config, horizon=HORIZON, dt=DT).fit(obs.select_frames(0, n_fit))
+    t1 = time.perf_counter()
+    pre = obs.select_frames(0, n_cal)
+    # The fast chain denoises with the model's field-GP hyperparameters (conditioned only).
+    pre_clean, pre_var = gp.denoised(pre, return_var=True) if fast else denoised(pre, return_var=True)
+    cal = calibration_forecasts(gp, pre, first_origin=n_fit, last_target=n_cal, horizon=HORIZON, dt=DT,
+                                stride=1, targets=pre_clean, target_var=pre_var)
+    kappa = float(calibrate_band(*cal, delta=DELTA).kappa)
+    online_band(*cal, delta=DELTA, gamma=0.05, rule="quantile", form="forecast")
+    t2 = time.perf_counter()
+    if profile is not None:
+        profile.disable()
+    t_fit, t_cal = t1 - t0, t2 - t1
+    latency = max(t_fit, args.cal_frames / fps) + t_cal
     # Forecast quality after the calibration frames, against the truth.
     inside, total = 0, 0
     truths, means = [], []
@@ -149,9 +124,8 @@ def run_chain(episode: mpc_demo.Episode, config: GPdPHSForecastConfig, args: arg
         inside += int(np.sum(np.abs(truth[:, inner] - fc.mean[:, inner]) <= kappa * fc.std[:, inner]))
         total += truth[:, inner].size
     truths, means = np.array(truths), np.array(means)
-    err = float(np.mean((means - truths) ** 2))
-    nmse = err / float(np.var(truths))
-    return {"stages": stages, "fit": t_fit, "compute": t_fit + (t4 - t1), "latency": latency, "kappa": kappa,
+    nmse = float(np.mean((means - truths) ** 2)) / float(np.var(truths))
+    return {"fit": t_fit, "calibration": t_cal, "compute": t_fit + t_cal, "latency": latency, "kappa": kappa,
             "n_cal": int(cal[0].shape[0]), "nmse": nmse, "coverage": inside / total,
             "damping": gp.model_.damping_, "c": gp.model_.c_, "iterations": gp.model_.optimizer_iterations_}, gp
 
@@ -159,10 +133,8 @@ def run_chain(episode: mpc_demo.Episode, config: GPdPHSForecastConfig, args: arg
 def summary(rows: list[dict]) -> dict:
     def q(key: str, p: float) -> float:
         return float(np.percentile([r[key] for r in rows], p))
-    out = {k: {"median": q(k, 50), "p90": q(k, 90)} for k in ("latency", "fit", "compute", "nmse", "kappa", "coverage")}
-    names = sorted({s for r in rows for s in r["stages"]})
-    out["stages_median"] = {s: float(np.median([r["stages"].get(s, 0.0) for r in rows])) for s in names}
-    return out
+    return {k: {"median": q(k, 50), "p90": q(k, 90)}
+            for k in ("latency", "fit", "calibration", "compute", "nmse", "kappa", "coverage")}
 
 
 def main() -> None:
@@ -183,20 +155,28 @@ def main() -> None:
     chains = {k: chains[k] for k in args.chains.split(",")}
     eps = episodes(args)
     results: dict = {name: defaultdict(list) for name in chains}
+    stages: dict = {name: {} for name in chains}
     with threadpool_limits(1):
         for name, cfg in chains.items():
             for source, ep in eps:
-                args.chain_name = name
-                row, _ = run_chain(ep, cfg, args)
+                row, _ = run_chain(ep, cfg, args, fast=name == "fast")
                 row["label"] = ep.label
                 results[name][source].append(row)
                 print(f"{name:6s} {ep.label:28s} latency {row['latency']:6.2f} s  fit {row['fit']:6.2f} s  "
                       f"NMSE {row['nmse']:.4f}  kappa {row['kappa']:.2f}  cover {row['coverage']:.3f}", flush=True)
+            # Where the time goes: one profiled rerun of the first episode of each source (the profiler
+            # slows Python-heavy stages more than BLAS-heavy ones; the shares are the point).
+            for source in results[name]:
+                ep = next(e for s, e in eps if s == source)
+                prof = cProfile.Profile()
+                row, _ = run_chain(ep, cfg, args, fast=name == "fast", profile=prof)
+                stages[name][source] = {"profiled_fit": row["fit"], "profiled_calibration": row["calibration"],
+                                        **stage_seconds(prof)}
     report = {"protocol": {"fit_frames": args.fit_frames, "cal_frames": args.cal_frames,
                            "test_origins": args.test_origins, "horizon": HORIZON, "dt": DT, "delta": DELTA,
                            "blas_threads": 1, "seeds": [args.seed, args.sim, args.windows]},
-              "chains": {name: {src: {"summary": summary(rows), "episodes": rows} for src, rows in res.items()}
-                         for name, res in results.items()}}
+              "chains": {name: {src: {"summary": summary(rows), "episodes": rows, "stages_profiled": stages[name][src]}
+                                for src, rows in res.items()} for name, res in results.items()}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, json.dumps(report, indent=1))
     print(f"\n{'chain':6s} {'source':10s} {'latency med/p90 [s]':>20s} {'fit med':>8s} {'NMSE med/p90':>16s} "
@@ -207,10 +187,10 @@ def main() -> None:
             print(f"{name:6s} {src:10s} {s['latency']['median']:9.2f} / {s['latency']['p90']:6.2f} "
                   f"{s['fit']['median']:8.2f} {s['nmse']['median']:8.4f} / {s['nmse']['p90']:.4f} "
                   f"{s['kappa']['median']:9.2f} {s['coverage']['median']:9.3f}")
-    print("\nmedian stage times [s] (inclusive)")
+    print("\nstage times [s] of one profiled episode per source (inclusive)")
     for name, res in report["chains"].items():
         for src, r in res.items():
-            st = r["summary"]["stages_median"]
+            st = r["stages_profiled"]
             print(f"{name} {src}: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(st.items(), key=lambda kv: -kv[1])))
     print(f"wrote {args.out}")
 

@@ -99,7 +99,8 @@ def test_deflection_std_is_the_exact_linear_propagation(pde, estimator):
     eye = np.eye(pde.n_state)
     cols = [pde.solve(eye[i], np.r_[0.0, lead[1:]], rtol=1e-11, atol=1e-14).s for i in range(pde.n_state)]
     M = np.stack(cols, axis=-1)  # (T, n_points, n_state): deflection at the nodes per unit initial state
-    ref = np.sqrt(np.einsum("tij,jk,tik->it", M, est.state_cov, M))
+    # Clipped at 0 as the estimator clips: at the fixed ends the variance is rounding of either sign.
+    ref = np.sqrt(np.maximum(np.einsum("tij,jk,tik->it", M, est.state_cov, M), 0.0))
     assert got.shape == (pde.grid, lead.size)
     # rtol: the integrator's 1e-11 against the eigendecomposition's rounding; atol 1 nm: at the fixed ends
     # the reference is exactly 0 while the complex eigenvectors leave rounding of order 1e-10 m.

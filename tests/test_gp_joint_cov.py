@@ -195,5 +195,5 @@ def test_model_file_round_trip_and_version_4_refused(fits, which, tmp_path):
     meta["version"] = 4
     arrays["meta"] = np.array(json.dumps(meta))
     np.savez(tmp_path / "v4.npz", **arrays)
-    with pytest.raises(ModelFileError, match="version 4; this piml_casadi reads version 6, so refit"):
+    with pytest.raises(ModelFileError, match="version 4; this piml_casadi reads version 7, so refit"):
         load_model(tmp_path / "v4.npz")

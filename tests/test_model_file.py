@@ -178,7 +178,7 @@ FORGED = {
                                                              "frame_noise": True, "max_dropped_share": 0.05})),
                               "`config.field_gp`: `max_iter` must be >= 1"),
     "huge-design": (_with(config=_config(n_slices=10**6, n_opt_slices=10**6)), "GiB to load"),
-    "version-4": (_with(version=4), "version 4; this piml_casadi reads version 6"),
+    "version-4": (_with(version=4), "version 4; this piml_casadi reads version 7"),
     "version-string": (_with(version="6"), "version '6'"),
     "other-schema": (_with(schema="piml-casadi/field"), "schema is 'piml-casadi/field'"),
 }

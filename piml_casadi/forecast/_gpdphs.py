@@ -49,7 +49,8 @@ class GPdPHSForecastConfig:
         Options of the GP-dPHS fit. The default keeps the library's 30 time slices, 15 of them for the
         evidence, and 20 nodes, fits the structural damping only and trims the random features: about 6 s
         on 0.4 s of frames. Its 100 optimiser iterations are above the 40 to 64 that fits of 90 to 1182
-        frames of the shared recordings took (a fit that stops at the limit warns).
+        frames of the shared recordings took (a fit that stops at the limit warns). :meth:`fast_switch`
+        is the preset for a fit in flight, in a second or two.
     samples : int
         Pathwise sample Hamiltonians in the ensemble (the std).
     state_window : int
@@ -128,10 +129,25 @@ class GPdPHSForecastConfig:
         swings too slowly or sags too far), the trajectory fit's field GP conditioned with the model's
         field-GP hyperparameters (``GPdPHSConfig.trajectory_field_gp``) on a 21-node string, the process
         noise learned from 4 forecasts, and Chebyshev densities to a relative gradient error of 1e-4
-        (a fraction of a micrometre in the forecast, against millimetres of camera noise). The switch's calibration targets should be denoised the same way
-        (:meth:`GPdPHSForecaster.denoised`). Keyword ``overrides`` replace fields (of this config; pass
-        ``model=`` for the GP-dPHS options).
+        (a fraction of a micrometre in the forecast, against millimetres of camera noise). The switch's
+        calibration targets should be denoised the same way (:meth:`GPdPHSForecaster.denoised`).
 
+        Parameters
+        ----------
+        **overrides
+            Fields of this config that replace the preset's (``model=`` for the GP-dPHS options).
+
+        Returns
+        -------
+        GPdPHSForecastConfig
+
+        Raises
+        ------
+        ConfigError
+            On an unknown or invalid option.
+
+        Notes
+        -----
         ``benchmarks/switch_latency.py`` measures its latency and forecast quality against the default's.
         """
         model = GPdPHSConfig(damping="structural", n_slices=15, n_opt_slices=8, n_nodes=12, max_iter=100,
@@ -189,12 +205,25 @@ class GPdPHSForecaster:
 
     def fit(self, train: DeflectionField, *, init: GPdPHS | dict | None = None) -> GPdPHSForecaster:
         """Learn the GP-dPHS from ``train`` (frames observed before the forecasts) and, with
-        ``config.process_noise``, its model error on the same frames; returns self.
+        ``config.process_noise``, its model error on the same frames.
 
-        ``init`` warm-starts the hyperparameter fit (a fitted GPdPHS or a dict, see
-        :meth:`~piml_casadi.gp.GPdPHS.fit`). The process noise is scored against ``train`` denoised by
-        the model's own field GP (:meth:`denoised`), which is the field GP :func:`piml_casadi.motion.denoised`
-        fits for the default field-GP options, without learning it a second time.
+        Parameters
+        ----------
+        train : DeflectionField
+            Training frames; their span must match the forecast nodes.
+        init : GPdPHS or dict, optional
+            Warm start of the hyperparameter fit (see :meth:`~piml_casadi.gp.GPdPHS.fit`).
+
+        Returns
+        -------
+        GPdPHSForecaster
+            ``self``.
+
+        Notes
+        -----
+        The process noise is scored against ``train`` denoised with the model's own field-GP
+        hyperparameters (:meth:`denoised`): for the default field-GP options that is the field GP
+        :func:`piml_casadi.motion.denoised` would learn on the same frames, without learning it again.
         """
         self._check_nodes(train.length)
         self._prepare(GPdPHS(self.config.model).fit(train, init=init), z0=float(train.z[0]))

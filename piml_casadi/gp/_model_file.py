@@ -32,7 +32,7 @@ from ._expansion import SEGradientExpansion
 __all__ = ["MODEL_SCHEMA", "MODEL_VERSION", "save_model", "load_model"]
 
 MODEL_SCHEMA = "piml-casadi/gp-dphs"
-MODEL_VERSION = 6
+MODEL_VERSION = 7
 
 # The arrays of a model file besides `meta`, with the dtype kinds they may have (float, integer).
 # `coef_cov`, `basis` and `coef_index` rebuild the dense data covariance (see DerivativeData): the joint
@@ -41,7 +41,8 @@ MODEL_VERSION = 6
 # in the coordinates of the data's row bases, see `row_bases`). Empty (no columns) with
 # `data_covariance="independent"`. Version 5: the joint design's rows are those coordinates (version 4
 # held the node values). Version 6: the damping from the trajectory fit (`trajectory_fit`, the config's
-# `dissipation`).
+# `dissipation`). Version 7: the config's trajectory-fit options (`trajectory_grid`, `trajectory_prior`,
+# `trajectory_field_gp`).
 _ARRAY_KINDS = {"centres": "f", "weights": "f", "M": "f", "M_shape": "iu", "y": "f", "noise_diag": "f",
                 "coef_cov": "f", "basis": "f", "coef_index": "iu"}
 _HEADER_FIELDS = ("damping", "c", "force", "length", "z0", "prior_tension", "sigma_f2", "lengthscales",
