@@ -30,7 +30,6 @@ import numpy as np
 from piml_casadi import ConfigError, DataError, DeflectionField, PimlError
 from piml_casadi.conformal import calibrate_band
 from piml_casadi.forecast import Forecast, GPdPHSForecastConfig, GPdPHSForecaster, calibration_forecasts, online_band
-from piml_casadi.motion import denoised
 
 __all__ = ["PnPPlannerConfig", "PnPForecaster", "SwitchRecord", "MODES"]
 
@@ -54,13 +53,15 @@ class PnPPlannerConfig:
         Forecasts, one per frame after the fit, whose targets must have been observed before the band is
         calibrated (at least ``1 / delta`` for a finite split-conformal multiplier).
     forecast : GPdPHSForecastConfig
-        The GP-dPHS fit and forecasts of the switch.
+        The GP-dPHS fit and forecasts of the switch: by default the switch's preset
+        (:meth:`GPdPHSForecastConfig.fast_switch`, a smaller design with the tension and body force of the
+        trajectory fit), about a second and a quarter of fit and calibration on this machine.
     """
 
     min_fit_frames: int = 68
     fit_frames: int = 90
     calibration_forecasts: int = 40
-    forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
+    forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig.fast_switch)
 
     def __post_init__(self) -> None:
         for name, low in (("min_fit_frames", 20), ("fit_frames", 20), ("calibration_forecasts", 2)):
@@ -218,7 +219,7 @@ class PnPForecaster:
         t0 = self._clock()
         try:
             seen = obs.select_frames(0, n_end)
-            clean, var = denoised(seen, return_var=True)
+            clean, var = self.physics_.denoised(seen, return_var=True)  # the model's field GP: no second fit
             cal = calibration_forecasts(self.physics_, seen, first_origin=self._n_fit_end, last_target=n_end,
                                         horizon=self.horizon, dt=self.dt, targets=clean, target_var=var)
             kappa = float(calibrate_band(*cal, delta=self.delta).kappa)
