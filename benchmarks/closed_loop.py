@@ -1,12 +1,19 @@
 """Closed-loop benchmark of the MPC demo: every planner in the same seeded episodes.
 
-Simulated nonlinear string (``--episodes``, default 100) and replays of each shared recording
+Simulated nonlinear string (``--episodes``, default 100), replays of each shared recording
 (``--recording-episodes`` per recording, default 20; skipped with a message when the shared folder is
-absent). Prints a table per source, writes ``benchmarks/results/closed_loop.json`` and
+absent) and the swinging stick of the nominal model's data set seen through the same 1 mm camera noise
+(``--stick-episodes``, default 100; GP-dPHS models a string fixed at both ends, so its two planners are
+not flown past the stick). Prints a table per source, writes ``benchmarks/results/closed_loop.json`` and
 ``benchmarks/results/closed_loop.png`` (collisions, clearances, solve times) plus the figure of the first
 episode run (simulated unless ``--episodes 0``), and checks the targets:
 
-- zero collisions for ``gp-dphs`` and ``oracle``;
+- zero collisions for ``gp-dphs``, ``pnp`` and ``oracle``;
+- ``pnp`` on the stick (the nominal model's own world): declared out of distribution in at most
+  ``switch_delta`` (0.01) of the episodes, median time to goal within 5 % of the oracle's; on every string
+  source: switched in every episode within 20 frames of the start of monitoring, the median time from the
+  declaration to a planner-ready GP-dPHS at most 2 s, median time to goal (the hold included) within 15 %
+  of the oracle's;
 - ``gp-dphs`` median time to goal within 15 % of the oracle's, and window by window (the GP-dPHS/oracle
   ratio over the windows both reached, ``time_to_goal_paired``) a median ratio <= 1.05;
 - MPC solve time median <= 20 ms and 95th percentile <= 50 ms (20-step horizon);
@@ -41,13 +48,15 @@ from mpc_demo import (  # noqa: E402
     PlannerConfig,
     ScenarioConfig,
     details,
+    nominal_branch,
     recording_episode,
     recording_windows,
     run_episode,
     simulated_episode,
+    stick_episode,
     summarise,
 )
-from mpc_demo._cli import format_band, format_table  # noqa: E402
+from mpc_demo._cli import format_band, format_switch, format_table  # noqa: E402
 from mpc_demo._plots import plot_episode  # noqa: E402
 from piml_casadi.files import atomic_write_text  # noqa: E402
 from piml_casadi.nominal import load_monitor, load_nominal  # noqa: E402
@@ -56,6 +65,33 @@ from piml_casadi.recordings import shared_data_dir  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RECORDINGS = ("rightdown.mat", "leftdown.mat")
+
+
+def _ratio(p: dict, name: str, ref: str = "oracle") -> float | None:
+    """Median time to goal of ``name`` over ``ref``'s (None if either reached no goal)."""
+    if name in p and ref in p and p[name]["time_to_goal_s"] and p[ref]["time_to_goal_s"]:
+        return p[name]["time_to_goal_s"] / p[ref]["time_to_goal_s"]
+    return None
+
+
+def _pnp_targets(summary: dict, extra: dict, stick: bool, switch_delta: float) -> dict:
+    p = summary["planners"].get("pnp")
+    if p is None:
+        return {}
+    ratio = _ratio(summary["planners"], "pnp")
+    out = {"pnp_zero_collisions": p["collisions"] == 0, "pnp_time_to_goal_over_oracle": ratio}
+    if stick:
+        out["pnp_switch_rate_le_switch_delta"] = p["switched"] <= switch_delta * summary["episodes"]
+        out["pnp_time_to_goal_within_5pct"] = ratio is not None and ratio <= 1.05
+        return out
+    frames = [sw["switch_frame"] for sw in extra["switch"] if sw is not None and sw["switched"]]
+    out["pnp_switched_every_episode"] = p["switched"] == summary["episodes"]
+    out["pnp_switch_frame_max"] = max(frames) if frames else None
+    out["pnp_switch_within_20_frames"] = bool(frames) and max(frames) <= 20
+    lat = p["switch_latency_s_median"]
+    out["pnp_switch_latency_median_le_2s"] = lat is not None and lat <= 2.0
+    out["pnp_time_to_goal_within_15pct"] = ratio is not None and ratio <= 1.15
+    return out
 
 
 def _targets(summary: dict, paired: dict | None = None) -> dict:
@@ -99,11 +135,11 @@ def _paired_time(details: dict, name: str = "gp-dphs", ref: str = "oracle") -> d
             "ratio_max": float(r.max()), "windows_over_1.15": int((r > 1.15).sum())}
 
 
-def _run(source: str, episodes: list, scenario, cfg, planner, lstm, monitor, bar) -> list:
+def _run(episodes: list, scenario, cfg, planner, lstm, monitor, nominal, bar) -> list:
     results = []
     for ep in episodes:
         results.append(run_episode(ep(), scenario, cfg, planner=planner, lstm_model=lstm, monitor=monitor,
-                                   progress=lambda _n: bar.update(1)))
+                                   nominal=nominal, progress=lambda _n: bar.update(1)))
     return results
 
 
@@ -114,11 +150,14 @@ def _figure(blocks: dict, path: Path) -> None:
     for b, (source, block) in enumerate(blocks.items()):
         s = block["summary"]
         x = np.arange(len(names)) + b * width
-        coll = [s["planners"][n]["collisions"] / s["episodes"] for n in names]
+        coll = [s["planners"][n]["collisions"] / s["episodes"] if n in s["planners"] else np.nan for n in names]
         axes[0].bar(x, coll, width, label=source)
-        axes[1].bar(x, [1e3 * s["planners"][n]["min_clearance_m"] for n in names], width, label=source)
-        axes[2].bar(x, [s["planners"][n]["solve_ms_median"] for n in names], width, label=f"{source} median")
-        axes[2].scatter(x, [s["planners"][n]["solve_ms_p95"] for n in names], marker="_", s=200, color="k")
+        axes[1].bar(x, [1e3 * s["planners"][n]["min_clearance_m"] if n in s["planners"] else np.nan for n in names],
+                    width, label=source)
+        ms = {k: [np.nan if s["planners"].get(n, {}).get(k) is None else s["planners"][n][k] for n in names]
+              for k in ("solve_ms_median", "solve_ms_p95")}
+        axes[2].bar(x, ms["solve_ms_median"], width, label=f"{source} median")
+        axes[2].scatter(x, ms["solve_ms_p95"], marker="_", s=200, color="k")
     for ax, title in zip(axes, ("collision rate", "min clearance [mm]", "solve time [ms] (median bar, p95 tick)")):
         ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names, rotation=20)
         ax.set_title(title)
@@ -134,16 +173,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=100, help="simulated episodes (default 100; 0: recordings only)")
     ap.add_argument("--recording-episodes", type=int, default=20, help="episodes per shared recording (default 20)")
+    ap.add_argument("--stick-episodes", type=int, default=100, help="episodes past the nominal model's stick (default 100)")
     ap.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--planners", default=",".join(PLANNERS), help="comma-separated planners (default all)")
     ap.add_argument("--out", type=Path, default=RESULTS / "closed_loop.json", help="JSON output")
     args = ap.parse_args(argv)
     planners = tuple(p for p in args.planners.split(",") if p)
     scenario = ScenarioConfig()
+    stick_scenario = ScenarioConfig(obstacle="stick")
     cfg = ClosedLoopConfig(planners=planners, planner=PlannerConfig(horizon=20))
+    # GP-dPHS models a string fixed at both ends: its planners are not flown past the stick.
+    stick_planners = tuple(p for p in planners if p not in ("gp-dphs", "gp-dphs-mean"))
+    stick_cfg = ClosedLoopConfig(planners=stick_planners, planner=cfg.planner)
     planner = MPCPlanner(scenario, cfg.planner)
-    lstm = load_nominal() if "nominal-lstm" in planners else None
+    lstm = load_nominal() if "nominal-lstm" in planners or "pnp" in planners else None
     monitor = load_monitor()
+    nominal = nominal_branch(planner.z_nodes, cfg.planner, delta=cfg.delta, model=lstm) if "pnp" in planners else None
     horizon_s = cfg.planner.horizon * cfg.planner.dt
 
     sources: dict[str, list] = {}
@@ -167,29 +212,41 @@ def main(argv: list[str] | None = None) -> int:
             (lambda s=s, rec=rec: recording_episode(rec, s, t_run=cfg.t_run, horizon_s=horizon_s))
             for s in range(args.seed, args.seed + args.recording_episodes)
         ]
+    if args.stick_episodes > 0 and stick_planners:
+        sources["stick"] = [(lambda s=s: stick_episode(s, t_run=cfg.t_run, horizon_s=horizon_s))
+                            for s in range(args.seed, args.seed + args.stick_episodes)]
     if not sources:
-        print("error: nothing to run; give --episodes or --recording-episodes above 0 (and the shared recordings)",
-              file=sys.stderr)
+        print("error: nothing to run; give --episodes, --recording-episodes or --stick-episodes above 0 (and the "
+              "shared recordings)", file=sys.stderr)
         return 1
-    total = sum(len(v) for v in sources.values()) * len(planners)
+    total = sum(len(v) * len(stick_planners if k == "stick" else planners) for k, v in sources.items())
     bar = tqdm(total=total, desc="episodes x planners", unit="flight", file=sys.stderr)
     blocks = {}
     t0 = time.time()
     first = None
+    stick_planner = MPCPlanner(stick_scenario, cfg.planner) if "stick" in sources else None
     for source, eps in sources.items():
-        results = _run(source, eps, scenario, cfg, planner, lstm, monitor, bar)
+        stick = source == "stick"
+        names = stick_planners if stick else planners
+        results = _run(eps, stick_scenario if stick else scenario, stick_cfg if stick else cfg,
+                       stick_planner if stick else planner, lstm, monitor, nominal, bar)
         if first is None:
-            first = results[0]
-        summary = summarise(results, planners)
-        extra = details(results, planners)
+            first = (results[0], stick_scenario if stick else scenario)
+        summary = summarise(results, names)
+        extra = details(results, names)
         paired = _paired_time(extra)
-        blocks[source] = {"summary": summary, "details": extra, "targets": _targets(summary, paired),
-                          "time_to_goal_paired": paired}
+        targets = {**_targets(summary, paired), **_pnp_targets(summary, extra, stick, monitor.config.switch_delta)}
+        blocks[source] = {"summary": summary, "details": extra, "targets": targets,
+                          "time_to_goal_paired": paired,
+                          "pnp_time_to_goal_paired": _paired_time(extra, "pnp")}
         print(f"\n== {source} ==")
         print(format_table(summary, blocks[source]["details"]))
-        band = blocks[source]["details"].get("gp-dphs", {}).get("band")
-        if band:
-            print(format_band(band, cfg.delta))
+        for name in ("gp-dphs", "pnp"):
+            band = blocks[source]["details"].get(name, {}).get("band")
+            if band:
+                print(format_band(band, cfg.delta, name))
+        if "pnp" in summary["planners"]:
+            print(format_switch(summary["planners"]["pnp"], summary["episodes"]))
         print("targets:", json.dumps(blocks[source]["targets"]))
         if blocks[source]["time_to_goal_paired"]:
             print("gp-dphs / oracle time to goal per window (both reached):",
@@ -212,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     png = args.out.with_suffix(".png")
     _figure(blocks, png)
     ep_png = args.out.with_name(args.out.stem + "_episode.png")
-    plot_episode(first, scenario, ep_png)
+    plot_episode(*first, ep_png)
     print(f"\nwrote {args.out}, {png}, {ep_png} in {out['wall_s']:.0f} s")
     return 0
 

@@ -51,7 +51,9 @@ class PnPPlannerConfig:
         The newest frames the fit uses.
     calibration_forecasts : int
         Forecasts, one per frame after the fit, whose targets must have been observed before the band is
-        calibrated (at least ``1 / delta`` for a finite split-conformal multiplier).
+        calibrated (at least ``1 / delta - 1`` for a finite split-conformal multiplier). The band is
+        calibrated on the newest this many when the fit is done (more frames have been seen after a long
+        fit: their forecasts would only lengthen the calibration; the online rule goes on from there).
     forecast : GPdPHSForecastConfig
         The GP-dPHS fit and forecasts of the switch: by default the switch's preset
         (:meth:`GPdPHSForecastConfig.fast_switch`, a smaller design with the tension and body force of the
@@ -220,7 +222,8 @@ class PnPForecaster:
         try:
             seen = obs.select_frames(0, n_end)
             clean, var = self.physics_.denoised(seen, return_var=True)  # the model's field GP: no second fit
-            cal = calibration_forecasts(self.physics_, seen, first_origin=self._n_fit_end, last_target=n_end,
+            first = max(self._n_fit_end, n_end - (self._calibration_end() - self._n_fit_end))
+            cal = calibration_forecasts(self.physics_, seen, first_origin=first, last_target=n_end,
                                         horizon=self.horizon, dt=self.dt, targets=clean, target_var=var)
             kappa = float(calibrate_band(*cal, delta=self.delta).kappa)
             if not math.isfinite(kappa):
