@@ -17,11 +17,7 @@ from ._closed_loop import (
     ClosedLoopConfig as ClosedLoopConfig,
     EpisodeResult as EpisodeResult,
     PlannerRun as PlannerRun,
-    band_coverage as band_coverage,
-    details as details,
     run_episode as run_episode,
-    summarise as summarise,
-    switch_summary as switch_summary,
 )
 from ._collision import ClearanceResult as ClearanceResult, path_clearance as path_clearance, segment_distance as segment_distance
 from ._forecasters import (
@@ -30,6 +26,12 @@ from ._forecasters import (
     nominal_branch as nominal_branch,
 )
 from ._planner import MPCPlanner as MPCPlanner, PlannerConfig as PlannerConfig, PlanResult as PlanResult
+from ._report import (
+    band_coverage as band_coverage,
+    details as details,
+    summarise as summarise,
+    switch_summary as switch_summary,
+)
 from ._pnp import (
     MODES as MODES,
     PnPForecaster as PnPForecaster,

@@ -18,9 +18,10 @@ from piml_casadi.files import atomic_path, check_output
 
 from piml_casadi.forecast import GPdPHSForecastConfig
 
-from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, details, run_episode, summarise
+from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, run_episode
 from ._forecasters import nominal_branch
 from ._planner import MPCPlanner, PlannerConfig
+from ._report import details, summarise
 from ._scenario import OBSTACLES, ScenarioConfig, recording_episode, recording_windows, simulated_episode, stick_episode
 
 __all__ = ["build_parser", "main", "run_demo", "format_table"]
@@ -103,7 +104,7 @@ def format_table(summary: dict, extra: dict | None = None) -> str:
 
 
 def format_switch(pnp: dict, episodes: int) -> str:
-    """One line on the ``pnp`` planner's switch (:func:`mpc_demo._closed_loop.switch_summary`)."""
+    """One line on the ``pnp`` planner's switch (:func:`mpc_demo.switch_summary`)."""
     if not pnp["switched"]:
         return f"pnp: the monitor declared no episode out of distribution ({episodes} flown on the nominal LSTM)"
 

@@ -23,7 +23,8 @@ from piml_casadi import DataError  # noqa: E402
 from piml_casadi.files import atomic_path  # noqa: E402
 from piml_casadi.plots import save_figure  # noqa: E402
 
-from ._closed_loop import EpisodeResult, band_coverage  # noqa: E402
+from ._closed_loop import EpisodeResult  # noqa: E402
+from ._report import band_coverage  # noqa: E402
 from ._scenario import ScenarioConfig, obstacle_world_points  # noqa: E402
 
 __all__ = ["plot_episode", "animate_episode", "animation_suffix"]
