@@ -194,9 +194,13 @@ class PnPForecaster:
                 self._declared_at = self._pushed
             self._pushed += 1
 
+    def _fit_end(self) -> int:
+        """Frames the fit waits for: those up to the declaration, and at least ``min_fit_frames``."""
+        return max(self._declared_at + 1, self.config.min_fit_frames)
+
     def _fit(self) -> None:
         cfg, obs = self.config, self.observed
-        n_end = max(self._declared_at + 1, cfg.min_fit_frames)
+        n_end = self._fit_end()
         if n_end > obs.n_frames:
             self._message = "the episode ended before enough frames for the fit were seen"
             return
@@ -249,7 +253,7 @@ class PnPForecaster:
             return "nominal"
         if self._t_ready is None and not self._message:
             if self._t_fit is None:
-                if n_now >= max(self._declared_at + 1, self.config.min_fit_frames):
+                if n_now >= self._fit_end():
                     self._fit()
             if self.physics_ is not None and self._cal_seconds is None:
                 n_cal = max(self._calibration_end(), self._seen(self._t_fit + self._fit_seconds))
