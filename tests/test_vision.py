@@ -34,7 +34,8 @@ from piml_casadi.vision import (
     scene_geometry,
     smooth_field,
 )
-from piml_casadi.vision._centreline import fit_samples
+from piml_casadi.vision._centreline import extent_within, fit_samples, open_coil_end
+from piml_casadi.vision._coil import coil_scale
 
 LENGTH = 0.4191
 
@@ -429,6 +430,68 @@ def test_fit_samples_exact_on_quadratics():
         assert ok.all()
         # A local quadratic fit reproduces a quadratic exactly (up to rounding).
         np.testing.assert_allclose(vs, a + b * us + c * us * us, atol=1e-7)
+
+
+def _zigzag(u, ui, side, period, a, b, rng=None):
+    """Centroids of an open coil next to an end: a straight axis a + b d plus a sheared zig-zag."""
+    d = (u - ui) if side == 0 else (ui - u)
+    k = 2.0 * np.pi / period
+    return a + b * d + 15.0 * np.cos(k * d + 0.7) + 2.0 * np.sin(2 * k * d) - 0.8 * np.cos(3 * k * d + 0.2)
+
+
+@pytest.mark.parametrize("side", [0, 1])
+def test_open_coil_end_recovers_the_axis(side):
+    u = np.arange(-10.0, 400.0)
+    ui = 3.3 if side == 0 else 390.6
+    period, a, b = 32.5, -4.2, 0.6
+    v = _zigzag(u, ui, side, period, a, b)
+    ok = np.isfinite(v)
+    # The model holds exactly (three harmonics, straight axis): the intercept up to rounding.
+    assert open_coil_end(u, v, ok, ui, side, period) == pytest.approx(a, abs=1e-9)
+    # A tenth of the columns, all in the first turn, pulled 6 px aside (a background of another colour
+    # under the wire next to the end) and a gap of missing columns: the biweight gives the pulled
+    # columns no weight, the gap is not bridged.
+    rng = np.random.default_rng(0)
+    d = (u - ui) if side == 0 else (ui - u)
+    near = np.nonzero((d >= 1) & (d <= 2.5 * period))[0]
+    bad = rng.choice(near[d[near] <= period], near.size // 10, replace=False)
+    v2 = v.copy()
+    v2[bad] += 6.0
+    ok2 = ok.copy()
+    ok2[near[20:30]] = False
+    v2[near[20:30]] = np.nan
+    assert open_coil_end(u, v2, ok2, ui, side, period) == pytest.approx(a, abs=1e-6)
+    # The plain least-squares fit (no reweighting) is pulled: the test can tell the robust fit apart.
+    A = np.stack([np.ones(near.size), d[near] / period]
+                 + [f(h * 2 * np.pi / period * d[near]) for h in (1, 2, 3) for f in (np.cos, np.sin)], axis=1)
+    keep = ok2[near]
+    plain = np.linalg.lstsq(A[keep], v2[near][keep], rcond=None)[0][0]
+    assert abs(plain - a) > 0.1
+    # Too few columns: no answer rather than a guess.
+    assert open_coil_end(u, v, np.abs(d) < 10, ui, side, period) is None
+
+
+@pytest.mark.parametrize("bend", [0.0, 40.0, 120.0])
+def test_coil_scale_finds_the_turn_spacing_not_a_multiple(bend):
+    # A clean zig-zag peaks about as high at every multiple of its spacing (the old failure: the
+    # highest peak, the seventh, was taken for the spacing), on a string bent by up to 120 px.
+    u = np.arange(0.0, 960.0)
+    period = 32.47
+    v = bend * np.sin(np.pi * u / 960.0) + 15.0 * np.cos(2 * np.pi * u / period + 0.3)
+    sc = coil_scale(u, v, np.full(u.size, 4.5))
+    assert sc.period == pytest.approx(period, rel=2e-3)
+    assert sc.band == pytest.approx(4.5)
+    # A band (centroids that wander less than its width) has no turn spacing.
+    rng = np.random.default_rng(1)
+    assert coil_scale(u, bend * np.sin(np.pi * u / 960.0) + 0.3 * rng.standard_normal(u.size),
+                      np.full(u.size, 30.0)).period is None
+
+
+def test_extent_within_has_a_pixel_of_slack():
+    extent = np.array([1.7, 1.9, 4.0, 6.3, 6.5])
+    # Typical 4 px: [0.7 * 4 - 1, 1.35 * 4 + 1] = [1.8, 6.4].
+    np.testing.assert_array_equal(extent_within(extent, 4.0, 0.7, 1.35), [False, True, True, True, False])
+    np.testing.assert_array_equal(extent_within(extent, 4.0, 0.7), [False, True, True, True, True])
 
 
 def test_fit_samples_never_bridges_a_gap():

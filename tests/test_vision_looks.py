@@ -94,22 +94,32 @@ def test_scales_found_from_the_data(extracted, name):
         assert res.turn_spacing_px is None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="seed 6 puts dark clutter behind the wire next to the left end: that end is found 0.9 px off the "
-    "axis, and the axis RMS is 0.59 px (0.25 px with the true ends given)",
-)
-def test_open_coil_in_front_of_dark_clutter_at_an_end(tmp_path, field):
-    path = tmp_path / "seed6.mp4"
-    rr = render_video(field, path, RenderConfig(width=1280, height=720, noise_sigma=6.0, seed=6, clutter=True, **OPEN))
+@pytest.mark.parametrize(("seed", "look"), [
+    (6, {"clutter": True}),  # dark clutter behind the wire at the left end
+    (10, {"clutter": True}),  # cyan clutter at the left end: the wire's edges lose their hue there
+    (13, {"tilt_deg": 4.0, "clutter": True}),  # the wire is cut at the flat of a turn at both ends
+])
+def test_open_coil_ends_found_on_other_backgrounds(tmp_path, field, seed, look):
+    path = tmp_path / f"seed{seed}.mp4"
+    rr = render_video(field, path, RenderConfig(width=1280, height=720, noise_sigma=6.0, seed=seed, **OPEN, **look))
     res = extract_video(path, ExtractConfig(length_m=LENGTH))
     assert _axis_rms(res, rr, field) <= 0.5
+    assert 1.0 - res.field.mask.mean() <= 0.02
 
 
 def test_open_coil_ends(extracted):
     rr, res = extracted("open_tilt_clutter")
-    # The ends are found on the axis, not on the wire (which is up to a coil radius off it).
-    np.testing.assert_allclose(res.ends_px, rr.geometry.ends_px, atol=0.6)
+    truth = rr.geometry.ends_px
+    along = (truth[1] - truth[0]) / np.linalg.norm(truth[1] - truth[0])
+    across = np.array([-along[1], along[0]])
+    err = np.asarray(res.ends_px) - truth
+    # The ends are found on the axis, not on the wire (which is up to a coil radius, 16 px, off it):
+    # across the chord within 0.6 px (over 16 seeds of this look the error is 0.38 px RMS, most of
+    # it the bias the whole axis shares, which cancels in the deflection).
+    assert np.all(np.abs(err @ across) <= 0.6)
+    # Along the chord the end is where the red stops; the video's colour is stored at half resolution
+    # (4:2:0), so the cut is known to about a pixel (0.44 px RMS over the 16 seeds).
+    assert np.all(np.abs(err @ along) <= 1.0)
 
 
 def test_truth_of_the_looks(extracted, field):

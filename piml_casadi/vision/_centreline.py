@@ -15,7 +15,7 @@ averages out the coil's stripes without the bias a plain average has on a curved
 :func:`measure_columns` does the same across the chord itself (bilinear sampling), for locating the
 ends. For an open-pitch coil the column centroids follow the wire, which zig-zags about the axis with
 the turn spacing; :func:`fit_samples` then fits the axis through the zig-zag (harmonics of the spacing)
-and :func:`open_coil_end` finds the axis at a fixed end from averages over whole turns.
+and :func:`open_coil_end` finds the axis at a fixed end from a straight axis with the coil's zig-zag.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from .._errors import DataError
-from ._coil import CoilScale, box_axis, coil_scale
+from ._coil import CoilScale, coil_scale
 from ._segment import ColourRange
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "coarse_mask",
     "mask_centres",
     "coarse_curve",
+    "extent_within",
     "find_ends",
     "open_coil_end",
 ]
@@ -448,6 +449,16 @@ def clean_mask(score: np.ndarray, *, min_area: int = 30) -> np.ndarray:
     return largest_components(mask, min_area=min_area)
 
 
+def extent_within(extent: np.ndarray, typical: float, low: float, high: float = np.inf) -> np.ndarray:
+    """Columns whose colour extent lies within ``[low, high]`` times the ``typical`` one.
+
+    Each of a column's two soft edges may move by half a pixel (noise, compression, what lies behind:
+    a red wire's anti-aliased edge over a cyan background loses its hue and drops out of the score), so a
+    pixel of slack is added to the fractions; it matters for a thin wire only.
+    """
+    return (extent >= low * typical - 1.0) & (extent <= high * typical + 1.0)
+
+
 def rough_ends(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """The two ends of an elongated mask: the extremes along its principal axis.
 
@@ -476,42 +487,70 @@ def rough_ends(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return p1, p2
 
 
-def open_coil_end(u: np.ndarray, v: np.ndarray, ok: np.ndarray, ui: float, side: int, period: float) -> float | None:
-    """Where an open coil's axis meets a fixed end at ``u = ui``: a line through its turn averages.
+def open_coil_end(u: np.ndarray, v: np.ndarray, ok: np.ndarray, ui: float, side: int, period: float,
+                  *, turns: float = 2.5, harmonics: int = 3) -> float | None:
+    """Where an open coil's axis meets a fixed end at ``u = ui``: a straight axis plus the coil's zig-zag.
 
-    Averaged over exactly one turn along the chord, the zig-zag cancels (all its harmonics); the
-    averages over the first two turns' worth of whole windows inwards lie on a straight line (a string's
-    curvature vanishes at a fixed end), extrapolated half a turn to the end.
+    Next to a fixed end the axis is straight (a string's curvature vanishes there) and the wire winds
+    around it with the turn spacing ``period``, so over the first ``turns`` turns inwards the column
+    centroids are fitted by ``a + b d`` plus a Fourier series of ``harmonics`` harmonics of the turn
+    spacing (``d`` the distance from the end); the axis at the end is ``a``. The fit uses only the
+    columns that hold the wire (no gap is bridged) and is made robust by iteratively reweighted least
+    squares with Tukey's biweight (scale: 4.685 times the residuals' median absolute deviation / 0.6745),
+    so that columns whose centroid a background of another colour pulled aside weigh little or nothing.
 
     Parameters
     ----------
     u : ndarray (n,)
-        Column positions along the chord, a uniform grid [px].
+        Column positions along the chord [px].
     v : ndarray (n,)
         Per-column centroids across the chord [px].
     ok : ndarray of bool (n,)
-        Valid columns; a missing column is bridged from its neighbours (it would break the cancellation).
+        Columns that hold the wire.
     ui : float
         Position of the end along the chord [px].
     side : int
         0 for the end at the start of ``u`` (the coil lies at ``u > ui``), 1 for the other.
     period : float
         Turn spacing along the chord [px].
+    turns : float
+        Length of the fitted stretch, in turns.
+    harmonics : int
+        Harmonics of the zig-zag in the model (the centroid of a thick wire's crossing is not a pure
+        sinusoid).
 
     Returns
     -------
     float or None
-        The axis across the chord at the end [px], None without enough valid columns.
+        The axis across the chord at the end [px]; None with fewer than three columns per coefficient.
     """
     d = (u - ui) if side == 0 else (ui - u)
-    if ok.sum() < 5:
+    # One pixel off the end: that column mixes the wire with the clamp.
+    sel = ok & np.isfinite(v) & (d >= 1.0) & (d <= turns * period + 1.0)
+    n_coef = 2 + 2 * harmonics
+    if sel.sum() < 3 * n_coef:
         return None
-    filled = np.interp(u, u[ok], v[ok])
-    axis = box_axis(u, filled, (d >= 0).astype(float), period)
-    sel = (d >= 0.5 * period + 1.0) & (d <= 2.5 * period + 1.0) & np.isfinite(axis)
-    if sel.sum() < 5:
-        return None
-    return float(np.polyfit(u[sel] - ui, axis[sel], 1)[1])
+    ds, vs = d[sel], v[sel]
+    k = 2.0 * np.pi / period
+    cols = [np.ones_like(ds), ds / period]
+    for h in range(1, harmonics + 1):
+        cols += [np.cos(h * k * ds), np.sin(h * k * ds)]
+    A = np.stack(cols, axis=1)
+    w = np.ones(ds.size)
+    coef = np.zeros(n_coef)
+    for _ in range(10):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(A * sw[:, None], vs * sw, rcond=None)[0]
+        r = vs - A @ coef
+        # A floor of 0.05 px on the spread: a noise-free fit would otherwise weigh everything out.
+        scale = 4.685 * max(float(np.median(np.abs(r - np.median(r)))) / 0.6745, 0.05)
+        w_new = np.clip(1.0 - (r / scale) ** 2, 0.0, None) ** 2
+        if np.count_nonzero(w_new) < 3 * n_coef:
+            break
+        if np.allclose(w_new, w, atol=1e-6):
+            break
+        w = w_new
+    return float(coef[0])
 
 
 def find_ends(
@@ -520,6 +559,7 @@ def find_ends(
     *,
     blur: bool = True,
     min_area: int = 30,
+    min_extent: float = 0.7,
 ) -> tuple[np.ndarray, np.ndarray, CoilScale] | None:
     """Locate the two ends of the band in one frame with sub-pixel accuracy.
 
@@ -529,8 +569,11 @@ def find_ends(
     from the background's level to the band's at each end; the end lies where it is half-way (linear
     interpolation between columns). Across the chord, each end is where a straight line fitted to the
     column centroids next to it meets it: a string's curvature vanishes at a fixed end. For an open
-    coil (:func:`~piml_casadi.vision._coil.coil_scale` finds a turn spacing), the line is fitted through
-    the averages over whole turns next to the end (the zig-zag cancels in each). Two rounds.
+    coil (:func:`~piml_casadi.vision._coil.coil_scale` finds a turn spacing), the line is fitted together
+    with the wire's zig-zag about it (:func:`open_coil_end`), and the level the redness ramps to is the
+    one just inside the cut, since a wire's redness per column changes with its slope within a turn.
+    The columns used hold at least ``min_extent`` of the typical extent (:func:`extent_within`). Two
+    rounds.
 
     Returns
     -------
@@ -587,8 +630,17 @@ def find_ends(
             i0 = above[0]
             r = r_sum[order]
             n_ref = max(3, int(round(0.5 * diameter)))
-            inside = float(np.median(r[i0 + 2 : i0 + 2 + n_ref]))
             outside = float(np.median(r[max(0, i0 - 2 - n_ref) : i0 - 2]))
+            if scale.period is None:
+                inside = float(np.median(r[i0 + 2 : i0 + 2 + n_ref]))
+            else:
+                # A wire's red sum per column grows with its slope, which changes within a turn: the
+                # level it ramps to at the cut is the line through the few columns just inside, at the
+                # first column that holds the wire.
+                idx = np.arange(i0 + 2, min(r.size, i0 + 2 + max(3, int(round(scale.period / 8.0)))))
+                if idx.size < 3:
+                    return None
+                inside = float(np.polyval(np.polyfit(idx, r[idx], 1), i0))
             level = 0.5 * (inside + outside)
             if not inside > outside:
                 return None
@@ -604,9 +656,10 @@ def find_ends(
                 sel = (u >= ui + start) & (u <= ui + start + span)
             else:
                 sel = (u <= ui - start) & (u >= ui - start - span)
-            sel &= np.isfinite(prof.v) & (extent > 0.7 * diameter)
+            holds = np.isfinite(prof.v) & extent_within(extent, diameter, min_extent)
+            sel &= holds
             if scale.period is not None:
-                v_end = open_coil_end(u, prof.v, np.isfinite(prof.v) & (extent > 0.7 * diameter), ui, side, scale.period)
+                v_end = open_coil_end(u, prof.v, holds, ui, side, scale.period)
                 if v_end is None:
                     return None
                 new.append(chord.to_image(ui, v_end))

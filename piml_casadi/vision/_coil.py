@@ -108,10 +108,11 @@ def coil_scale(u: np.ndarray, v: np.ndarray, extent: np.ndarray) -> CoilScale | 
     -----
     Less their average over a tenth of the chord (the axis's bending), the centroids are dominated by
     the zig-zag for an open coil and by noise otherwise. A turn spacing is accepted when their
-    autocorrelation first swings below minus one half (a real oscillation) and then peaks above one
-    half, and when the zig-zag it implies is larger than the band's extent across the chord (a band's
-    centroid wanders far less than its own width). The spacing is refined from the furthest of the
-    peaks at its multiples, then by the drift of the zig-zag's phase along the axis.
+    autocorrelation first swings below minus one half (a real oscillation) and its first peak after
+    that lies above one half, and when the zig-zag it implies is larger than the band's extent across
+    the chord (a band's centroid wanders far less than its own width). The spacing is refined from the
+    furthest of the peaks at its multiples, then by the drift of the zig-zag's phase along the axis
+    (a correction of at most 5 %; a larger one is not taken).
     """
     fin = np.isfinite(v) & np.isfinite(extent) & (extent > 0)
     if fin.sum() < 20:
@@ -132,9 +133,13 @@ def coil_scale(u: np.ndarray, v: np.ndarray, extent: np.ndarray) -> CoilScale | 
     if neg.size == 0:
         return CoilScale.band_of(band)
     j0 = int(neg[0])
-    rest = ac[j0:]
-    j = j0 + int(np.argmax(rest))
-    if ac[j] < 0.5 or j >= max_lag:
+    # The first peak after the dip, not the highest: over a clean zig-zag every multiple of the turn
+    # spacing peaks about as high, and the highest may be the seventh.
+    peaks = np.nonzero((ac[j0 + 1 : -1] >= ac[j0:-2]) & (ac[j0 + 1 : -1] >= ac[j0 + 2 :]) & (ac[j0 + 1 : -1] > 0.5))[0]
+    if peaks.size == 0:
+        return CoilScale.band_of(band)
+    j = j0 + 1 + int(peaks[0])
+    if j >= max_lag:
         return CoilScale.band_of(band)
     step = float(u[1] - u[0])
     lag = _peak(ac, j)
@@ -151,7 +156,12 @@ def coil_scale(u: np.ndarray, v: np.ndarray, extent: np.ndarray) -> CoilScale | 
     period = lag * step
     w = fin.astype(float)
     for _ in range(3):
-        period = _refine_period(u, vi, w, inner, period)
+        refined = _refine_period(u, vi, w, inner, period)
+        # The drift corrects a spacing read off whole lags by a fraction of a column per turn; a larger
+        # change means the demodulated phase did not follow the zig-zag.
+        if abs(refined - period) > 0.05 * period:
+            break
+        period = refined
     axis = box_axis(u, vi, w, period)
     r = (vi - axis)[inner]
     r = r[np.isfinite(r)]

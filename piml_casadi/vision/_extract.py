@@ -41,6 +41,7 @@ from ._centreline import (
     Chord,
     coarse_curve,
     coarse_mask,
+    extent_within,
     find_ends,
     fit_samples,
     mask_centres,
@@ -82,7 +83,8 @@ class ExtractConfig:
     min_extent, max_extent : float
         A column is valid when the colour's extent in it (across the chord, corrected for its slope) is
         within these fractions of the typical extent: the band's diameter, or for an open coil the
-        wire's thickness (outside: occluded, cut, or merged with something of the same colour).
+        wire's thickness (outside: occluded, cut, or merged with something of the same colour). The
+        lower one also chooses the columns the ends are located from.
     """
 
     n_points: int = 20
@@ -332,10 +334,7 @@ class CentrelineTracker:
         valid = (
             fin
             & inside
-            # Each of a column's two soft edges may move by half a pixel (noise, compression, what lies
-            # behind): a pixel of slack on top of the fractions, which matters for a thin wire only.
-            & (extent >= self.config.min_extent * self.band - 1.0)
-            & (extent <= self.config.max_extent * self.band + 1.0)
+            & extent_within(extent, self.band, self.config.min_extent, self.config.max_extent)
         )
         xy = self._points(np.where(fin, centre, prior))
         u, v = self.chord.to_chord(xy)
@@ -541,7 +540,7 @@ def extract_frames(
                 buffered.append(fr)
             idx += 1
             scanned += 1
-            est = find_ends(crop(fr), colour, min_area=30)
+            est = find_ends(crop(fr), colour, min_area=30, min_extent=config.min_extent)
             if est is not None:
                 estimates.append(est)
         if not estimates:
