@@ -23,7 +23,10 @@ across the chord from the true axis (the curve the coil is wound around) in pixe
 pole does not hide: ``field`` treats each output position as fixed (as a deflection field does; the
 paper's points slide along the spring), ``curve`` scores each point at its own position along the chord
 (localisation only). For ``piml`` both are the error of its unmasked entries; the masked fractions of
-the visible and of the hidden positions are reported with it. The two cores of the machine are shared
+the visible and of the hidden positions are reported with it. Then, for accuracy only, each look is
+rendered again with other seeds (``--spread-seeds``, 60 frames each; the background, the clutter, the
+coil's phase, the noise differ) and the spread of ``piml``'s axis RMS is reported: its median and
+its maximum, with the worst seed. The two cores of the machine are shared
 with other work; the load average is recorded with the results.
 
 Run: ``.venv/bin/python benchmarks/vision.py`` (``--frames 120 --repeats 2`` for a quick run). Writes
@@ -67,13 +70,40 @@ EXTRAS = {"tilt_deg": 4.0, "clutter": True, "occluder": "pole", "occluder_span":
 LOOKS = ("closed", "open", "closed_all", "open_all")
 
 
-def look_config(name: str, frames: int) -> RenderConfig:
-    """The render configuration of a look; the pole crosses during 30 frames in the middle of the clip."""
+def look_config(name: str, frames: int, seed: int = 1) -> RenderConfig:
+    """The render configuration of a look; the pole crosses during 30 frames in the middle of the clip
+    (of at most a third of a short clip)."""
     kw: dict = dict(OPEN) if name.startswith("open") else {}
     if name.endswith("_all"):
-        start = max(0, frames // 2 - 15)
-        kw.update(EXTRAS, occlude=(start, min(frames, start + 30)))
-    return RenderConfig(width=SIZE[0], height=SIZE[1], noise_sigma=NOISE, seed=1, **kw)
+        span = min(30, frames // 3)
+        start = max(0, frames // 2 - span // 2)
+        kw.update(EXTRAS, occlude=(start, start + span))
+    return RenderConfig(width=SIZE[0], height=SIZE[1], noise_sigma=NOISE, seed=seed, **kw)
+
+
+def seed_spread(looks: list[str], seeds: int, frames: int, tmp: str) -> dict:
+    """Accuracy of ``piml`` over renders of other seeds of each look (background, clutter, coil phase,
+    noise and pole differ): the axis RMS of each and its median and maximum, the masked fractions."""
+    fld = simulate_string(StringConfig(n_points=20, fps=FPS, duration=(frames - 1) / FPS, seed=0)).clean
+    out = {}
+    for name in looks:
+        per_seed = []
+        for seed in range(seeds):
+            video = Path(tmp) / f"spread_{name}_{seed}.mp4"
+            rr = render_video(fld, video, look_config(name, frames, seed=seed))
+            sc = score_piml(extract_video(video, ExtractConfig(length_m=LENGTH)), fld, rr.geometry, rr)
+            per_seed.append({"seed": seed, "rms_field_px": sc["rms_field_px"], "visible_masked": sc["visible_masked"],
+                             "hidden_masked": sc["hidden_masked"]})
+            video.unlink()
+        rms = [r["rms_field_px"] for r in per_seed]
+        hidden = [r["hidden_masked"] for r in per_seed if r["hidden_masked"] is not None]
+        out[name] = {"frames": frames, "seeds": per_seed, "rms_median_px": statistics.median(rms),
+                     "rms_max_px": max(rms), "worst_seed": per_seed[int(np.argmax(rms))]["seed"],
+                     "seeds_at_most_0.5px": sum(r <= 0.5 for r in rms),
+                     "visible_masked_max": max(r["visible_masked"] for r in per_seed),
+                     "hidden_masked_min": min(hidden) if hidden else None}
+        print(f"  {name}: {seeds} seeds done", flush=True)
+    return out
 
 
 def timed(fn, *args, **kwargs):
@@ -213,6 +243,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
     ap.add_argument("--repeats", type=int, default=3, help="timing repeats, median reported (default 3)")
     ap.add_argument("--looks", default=",".join(LOOKS), help=f"comma-separated looks (default {','.join(LOOKS)})")
+    ap.add_argument("--spread-seeds", type=int, default=12,
+                    help="render seeds per look for the accuracy spread, 0 for none (default 12)")
+    ap.add_argument("--spread-frames", type=int, default=60, help="frames per spread video (default 60)")
     args = ap.parse_args()
     looks = [v for v in str(args.looks).split(",") if v]
     unknown = sorted(set(looks) - set(LOOKS))
@@ -281,6 +314,7 @@ def main() -> None:
                 frame = min(rr.n_frames - 1, (occ[0] + occ[1]) // 2 if occ else 40)
                 figure(RESULTS / "vision.png", video, fld, rr.geometry, res, paper_pts, frame)
             print(f"  {name}: done", flush=True)
+        spread = seed_spread(looks, args.spread_seeds, args.spread_frames, tmp) if args.spread_seeds > 0 else {}
     load_after = os.getloadavg()
     targets = {}
     for r in rows:
@@ -288,6 +322,11 @@ def main() -> None:
         targets[f"{r['look']}: throughput >= 226 fps (idle 2-core estimate)"] = r["piml_fps_idle_estimate"] >= 226.0
         targets[f"{r['look']}: RMS <= 1/5 paper-style (curve)"] = r["error_ratio_curve"] <= 0.2
         targets[f"{r['look']}: RMS <= 1/5 paper-style (field)"] = r["error_ratio_field"] <= 0.2
+    for name, sp in spread.items():
+        targets[f"{name}: axis RMS <= 0.5 px on each of {len(sp['seeds'])} seeds"] = sp["rms_max_px"] <= 0.5
+        targets[f"{name}: visible masked <= 2 % on each seed"] = sp["visible_masked_max"] <= 0.02
+        if sp["hidden_masked_min"] is not None:
+            targets[f"{name}: hidden masked >= 95 % on each seed"] = sp["hidden_masked_min"] >= 0.95
     out = {
         "benchmark": "vision",
         "command": "benchmarks/vision.py " + " ".join(f"--{k} {v}" for k, v in vars(args).items()),
@@ -295,6 +334,7 @@ def main() -> None:
                     "python": platform.python_version(), "opencv": cv2.__version__},
         "looks": looks,
         "rows": rows,
+        "seed_spread": spread,
         "targets_met": targets,
     }
     tmp_json = RESULTS / "vision.json.tmp"
@@ -319,6 +359,13 @@ def main() -> None:
               f"{r['paper']['rms_field_px']:>11.2f} {r['paper']['rms_curve_px']:>11.2f} "
               f"{r['error_ratio_curve']:>6.3f} {r['piml']['visible_masked']:>8.3f} "
               f"{'-' if hid is None else f'{hid:.3f}':>8}")
+    if spread:
+        print(f"axis RMS [px] over render seeds ({args.spread_frames} frames each): median / max (worst seed), "
+              "largest visible masked, smallest hidden masked")
+        for name, sp in spread.items():
+            hid = sp["hidden_masked_min"]
+            print(f"{name:>11} {len(sp['seeds']):>3} seeds  {sp['rms_median_px']:.3f} / {sp['rms_max_px']:.3f} "
+                  f"(seed {sp['worst_seed']})  {sp['visible_masked_max']:.3f}  {'-' if hid is None else f'{hid:.3f}'}")
     for k, v in targets.items():
         print(f"  target {k}: {'met' if v else 'NOT met'}")
     print(f"wrote {RESULTS / 'vision.json'} and {RESULTS / 'vision.png'}")
