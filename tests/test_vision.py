@@ -34,7 +34,8 @@ from piml_casadi.vision import (
     scene_geometry,
     smooth_field,
 )
-from piml_casadi.vision._centreline import extent_within, fit_samples, open_coil_end
+from piml_casadi.vision._centreline import extent_within, fit_samples
+from piml_casadi.vision._ends import axis_at_end
 from piml_casadi.vision._coil import coil_scale
 
 LENGTH = 0.4191
@@ -440,14 +441,15 @@ def _zigzag(u, ui, side, period, a, b, rng=None):
 
 
 @pytest.mark.parametrize("side", [0, 1])
-def test_open_coil_end_recovers_the_axis(side):
+def test_axis_at_end_recovers_an_open_coils_axis(side):
     u = np.arange(-10.0, 400.0)
     ui = 3.3 if side == 0 else 390.6
     period, a, b = 32.5, -4.2, 0.6
     v = _zigzag(u, ui, side, period, a, b)
     ok = np.isfinite(v)
     # The model holds exactly (three harmonics, straight axis): the intercept up to rounding.
-    assert open_coil_end(u, v, ok, ui, side, period) == pytest.approx(a, abs=1e-9)
+    fit = {"start": 1.0, "stop": 2.5 * period + 1.0, "period": period}
+    assert axis_at_end(u, v, ok, ui, side, **fit) == pytest.approx(a, abs=1e-9)
     # A tenth of the columns, all in the first turn, pulled 6 px aside (a background of another colour
     # under the wire next to the end) and a gap of missing columns: the biweight gives the pulled
     # columns no weight, the gap is not bridged.
@@ -460,7 +462,7 @@ def test_open_coil_end_recovers_the_axis(side):
     ok2 = ok.copy()
     ok2[near[20:30]] = False
     v2[near[20:30]] = np.nan
-    assert open_coil_end(u, v2, ok2, ui, side, period) == pytest.approx(a, abs=1e-6)
+    assert axis_at_end(u, v2, ok2, ui, side, **fit) == pytest.approx(a, abs=1e-6)
     # The plain least-squares fit (no reweighting) is pulled: the test can tell the robust fit apart.
     A = np.stack([np.ones(near.size), d[near] / period]
                  + [f(h * 2 * np.pi / period * d[near]) for h in (1, 2, 3) for f in (np.cos, np.sin)], axis=1)
@@ -468,7 +470,10 @@ def test_open_coil_end_recovers_the_axis(side):
     plain = np.linalg.lstsq(A[keep], v2[near][keep], rcond=None)[0][0]
     assert abs(plain - a) > 0.1
     # Too few columns: no answer rather than a guess.
-    assert open_coil_end(u, v, np.abs(d) < 10, ui, side, period) is None
+    assert axis_at_end(u, v, np.abs(d) < 10, ui, side, **fit) is None
+    # A band (no turn spacing): the straight line alone, to rounding.
+    line = a + b * d
+    assert axis_at_end(u, line, ok, ui, side, start=2.0, stop=70.0) == pytest.approx(a, abs=1e-9)
 
 
 @pytest.mark.parametrize("bend", [0.0, 40.0, 120.0])

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from ._centreline import Chord as Chord
 from ._extract import (
-    CentrelineTracker as CentrelineTracker,
     ExtractConfig as ExtractConfig,
     ExtractionResult as ExtractionResult,
     extract_frames as extract_frames,
@@ -41,6 +40,7 @@ from ._render import (
     scene_geometry as scene_geometry,
 )
 from ._segment import DEFAULT_RED as DEFAULT_RED, ColourRange as ColourRange
+from ._tracker import CentrelineTracker as CentrelineTracker
 from ._smooth import SmoothingResult as SmoothingResult, smooth_field as smooth_field
 from ._video import (
     VIDEO_SUFFIXES as VIDEO_SUFFIXES,

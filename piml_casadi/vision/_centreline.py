@@ -15,7 +15,7 @@ averages out the coil's stripes without the bias a plain average has on a curved
 :func:`measure_columns` does the same across the chord itself (bilinear sampling), for locating the
 ends. For an open-pitch coil the column centroids follow the wire, which zig-zags about the axis with
 the turn spacing; :func:`fit_samples` then fits the axis through the zig-zag (harmonics of the spacing)
-and :func:`open_coil_end` finds the axis at a fixed end from a straight axis with the coil's zig-zag.
+over two turns. The fixed ends are found from the same columns (:mod:`._ends`).
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import cv2
 import numpy as np
 
 from .._errors import DataError
-from ._coil import CoilScale, coil_scale
 from ._segment import ColourRange
 
 __all__ = [
@@ -39,8 +38,7 @@ __all__ = [
     "mask_centres",
     "coarse_curve",
     "extent_within",
-    "find_ends",
-    "open_coil_end",
+    "strip_maps",
 ]
 
 
@@ -106,7 +104,7 @@ class ColumnProfile:
     mass: np.ndarray
 
 
-def _strip_maps(chord: Chord, u: np.ndarray, base: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+def strip_maps(chord: Chord, u: np.ndarray, base: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
     k = np.arange(-half, half + 1, dtype=np.float32)[:, None]
     vv = base.astype(np.float32)[None, :] + k
     eu, ev = chord.eu.astype(np.float32), chord.ev.astype(np.float32)
@@ -156,7 +154,7 @@ def measure_columns(
     ColumnProfile
     """
     base = np.rint(v_prior).astype(np.int32)
-    mx, my = _strip_maps(chord, u, base, half)
+    mx, my = strip_maps(chord, u, base, half)
     strip = cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
     if blur:
         strip = cv2.GaussianBlur(strip, (1, 3), 0)
@@ -459,214 +457,3 @@ def extent_within(extent: np.ndarray, typical: float, low: float, high: float = 
     return (extent >= low * typical - 1.0) & (extent <= high * typical + 1.0)
 
 
-def rough_ends(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """The two ends of an elongated mask: the extremes along its principal axis.
-
-    Returns ``(p1, p2)`` (in the mask's pixel coordinates) ordered left to right (top to bottom for a
-    near-vertical obstacle), or None when the mask is empty or not elongated.
-    """
-    pts = cv2.findNonZero(mask)
-    if pts is None or len(pts) < 10:
-        return None
-    xy = pts.reshape(-1, 2).astype(float)
-    mean = xy.mean(axis=0)
-    d = xy - mean
-    cov = d.T @ d / len(d)
-    evals, evecs = np.linalg.eigh(cov)
-    if evals[1] <= 4.0 * max(evals[0], 1e-9):
-        return None
-    axis = evecs[:, 1]
-    if abs(axis[0]) >= abs(axis[1]):
-        axis = axis * np.sign(axis[0])
-    else:
-        axis = axis * np.sign(axis[1])
-    t = d @ axis
-    lo, hi = t.min(), t.max()
-    p1 = xy[t <= lo + 1.5].mean(axis=0)
-    p2 = xy[t >= hi - 1.5].mean(axis=0)
-    return p1, p2
-
-
-def open_coil_end(u: np.ndarray, v: np.ndarray, ok: np.ndarray, ui: float, side: int, period: float,
-                  *, turns: float = 2.5, harmonics: int = 3) -> float | None:
-    """Where an open coil's axis meets a fixed end at ``u = ui``: a straight axis plus the coil's zig-zag.
-
-    Next to a fixed end the axis is straight (a string's curvature vanishes there) and the wire winds
-    around it with the turn spacing ``period``, so over the first ``turns`` turns inwards the column
-    centroids are fitted by ``a + b d`` plus a Fourier series of ``harmonics`` harmonics of the turn
-    spacing (``d`` the distance from the end); the axis at the end is ``a``. The fit uses only the
-    columns that hold the wire (no gap is bridged) and is made robust by iteratively reweighted least
-    squares with Tukey's biweight (scale: 4.685 times the residuals' median absolute deviation / 0.6745),
-    so that columns whose centroid a background of another colour pulled aside weigh little or nothing.
-
-    Parameters
-    ----------
-    u : ndarray (n,)
-        Column positions along the chord [px].
-    v : ndarray (n,)
-        Per-column centroids across the chord [px].
-    ok : ndarray of bool (n,)
-        Columns that hold the wire.
-    ui : float
-        Position of the end along the chord [px].
-    side : int
-        0 for the end at the start of ``u`` (the coil lies at ``u > ui``), 1 for the other.
-    period : float
-        Turn spacing along the chord [px].
-    turns : float
-        Length of the fitted stretch, in turns.
-    harmonics : int
-        Harmonics of the zig-zag in the model (the centroid of a thick wire's crossing is not a pure
-        sinusoid).
-
-    Returns
-    -------
-    float or None
-        The axis across the chord at the end [px]; None with fewer than three columns per coefficient.
-    """
-    d = (u - ui) if side == 0 else (ui - u)
-    # One pixel off the end: that column mixes the wire with the clamp.
-    sel = ok & np.isfinite(v) & (d >= 1.0) & (d <= turns * period + 1.0)
-    n_coef = 2 + 2 * harmonics
-    if sel.sum() < 3 * n_coef:
-        return None
-    ds, vs = d[sel], v[sel]
-    k = 2.0 * np.pi / period
-    cols = [np.ones_like(ds), ds / period]
-    for h in range(1, harmonics + 1):
-        cols += [np.cos(h * k * ds), np.sin(h * k * ds)]
-    A = np.stack(cols, axis=1)
-    w = np.ones(ds.size)
-    coef = np.zeros(n_coef)
-    for _ in range(10):
-        sw = np.sqrt(w)
-        coef = np.linalg.lstsq(A * sw[:, None], vs * sw, rcond=None)[0]
-        r = vs - A @ coef
-        # A floor of 0.05 px on the spread: a noise-free fit would otherwise weigh everything out.
-        scale = 4.685 * max(float(np.median(np.abs(r - np.median(r)))) / 0.6745, 0.05)
-        w_new = np.clip(1.0 - (r / scale) ** 2, 0.0, None) ** 2
-        if np.count_nonzero(w_new) < 3 * n_coef:
-            break
-        if np.allclose(w_new, w, atol=1e-6):
-            break
-        w = w_new
-    return float(coef[0])
-
-
-def find_ends(
-    frame: np.ndarray,
-    colour: ColourRange,
-    *,
-    blur: bool = True,
-    min_area: int = 30,
-    min_extent: float = 0.7,
-) -> tuple[np.ndarray, np.ndarray, CoilScale] | None:
-    """Locate the two ends of the band in one frame with sub-pixel accuracy.
-
-    The rough ends (extremes of the cleaned half-resolution mask along its principal axis) define a
-    provisional chord, extended a little beyond each end. Along it, each column's summed redness
-    ``R - (G + B) / 2`` (linear in the pixel colours, so linear in the coverage of a mixed pixel) ramps
-    from the background's level to the band's at each end; the end lies where it is half-way (linear
-    interpolation between columns). Across the chord, each end is where a straight line fitted to the
-    column centroids next to it meets it: a string's curvature vanishes at a fixed end. For an open
-    coil (:func:`~piml_casadi.vision._coil.coil_scale` finds a turn spacing), the line is fitted together
-    with the wire's zig-zag about it (:func:`open_coil_end`), and the level the redness ramps to is the
-    one just inside the cut, since a wire's redness per column changes with its slope within a turn.
-    The columns used hold at least ``min_extent`` of the typical extent (:func:`extent_within`). Two
-    rounds.
-
-    Returns
-    -------
-    (p1, p2, scale) or None
-        The ends (image coordinates) and the obstacle's scales (:class:`CoilScale`), or None when the
-        frame shows no elongated band of the colour.
-    """
-    mask = coarse_mask(frame, colour, min_area=min_area)
-    ends = rough_ends(mask)
-    if ends is None:
-        return None
-    p1, p2 = 2.0 * ends[0] + 0.5, 2.0 * ends[1] + 0.5
-    vertical = abs(p2[1] - p1[1]) > abs(p2[0] - p1[0])
-    points = mask_centres(mask, vertical=vertical)
-    area = 4.0 * float(np.count_nonzero(mask))
-    diameter = None
-    scale = None
-    for _ in range(2):
-        chord = Chord(p1, p2)
-        ext = 8.0 if diameter is None else max(8.0, 0.5 * diameter)
-        u = np.arange(-ext, chord.length + ext + 0.5, 1.0)
-        prior = coarse_curve(points, chord, u)
-        if prior is None:
-            return None
-        thick = area / max(chord.length, 1.0)
-        half = int(np.ceil(1.5 * thick + 4.0))
-        prof = measure_columns(frame, chord, u, prior, half, colour, blur=blur)
-        fin = np.isfinite(prof.v)
-        if fin.sum() < 10:
-            return None
-        slope = np.gradient(np.interp(u, u[fin], prof.v[fin]), u)
-        extent = prof.mass / np.sqrt(1.0 + np.clip(slope, -5, 5) ** 2)
-        scale = coil_scale(u, prof.v, extent)
-        if scale is None or not np.isfinite(scale.band) or scale.band < 1.0:
-            return None
-        diameter = scale.band
-        # Redness R - (G + B) / 2 is linear in the colour, so across an end the column sums of the
-        # bilinearly sampled strip ramp linearly with the pixel coverage, unlike the (saturating) score.
-        base = np.rint(prior).astype(np.int32)
-        mx, my = _strip_maps(chord, u, base, half)
-        strip = cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-        red = strip[:, :, 2] - 0.5 * (strip[:, :, 0] + strip[:, :, 1])
-        k = np.arange(-half, half + 1, dtype=np.float32)[:, None]
-        centre = np.interp(u, u[fin], prof.v[fin]) - base
-        band = np.abs(k - centre[None, :]) <= 0.5 * diameter * np.sqrt(1.0 + slope**2)[None, :] + 2.0
-        r_sum = (red * band).sum(axis=0)
-        new = []
-        for side in (0, 1):
-            order = np.arange(u.size) if side == 0 else np.arange(u.size)[::-1]
-            e = extent[order]
-            above = np.nonzero(e >= 0.5 * diameter)[0]
-            if above.size == 0 or above[0] < 3:
-                return None
-            i0 = above[0]
-            r = r_sum[order]
-            n_ref = max(3, int(round(0.5 * diameter)))
-            outside = float(np.median(r[max(0, i0 - 2 - n_ref) : i0 - 2]))
-            if scale.period is None:
-                inside = float(np.median(r[i0 + 2 : i0 + 2 + n_ref]))
-            else:
-                # A wire's red sum per column grows with its slope, which changes within a turn: the
-                # level it ramps to at the cut is the line through the few columns just inside, at the
-                # first column that holds the wire.
-                idx = np.arange(i0 + 2, min(r.size, i0 + 2 + max(3, int(round(scale.period / 8.0)))))
-                if idx.size < 3:
-                    return None
-                inside = float(np.polyval(np.polyfit(idx, r[idx], 1), i0))
-            level = 0.5 * (inside + outside)
-            if not inside > outside:
-                return None
-            hits = np.nonzero(r[i0 - 2 : i0 + 3] >= level)[0]
-            j = max(1, i0 - 2 + int(hits[0])) if hits.size else i0
-            r0, r1 = r[j - 1], r[j]
-            frac = float(np.clip((level - r0) / max(r1 - r0, 1e-9), 0.0, 1.0))
-            ui = u[order[j - 1]] + (u[order[j]] - u[order[j - 1]]) * frac
-            # Straight-line fit of the centroids over the next two diameters inwards.
-            span = max(10.0, 2.0 * diameter)
-            start = 2.0
-            if side == 0:
-                sel = (u >= ui + start) & (u <= ui + start + span)
-            else:
-                sel = (u <= ui - start) & (u >= ui - start - span)
-            holds = np.isfinite(prof.v) & extent_within(extent, diameter, min_extent)
-            sel &= holds
-            if scale.period is not None:
-                v_end = open_coil_end(u, prof.v, holds, ui, side, scale.period)
-                if v_end is None:
-                    return None
-                new.append(chord.to_image(ui, v_end))
-                continue
-            if sel.sum() < 5:
-                return None
-            coef = np.polyfit(u[sel] - ui, prof.v[sel], 1)
-            new.append(chord.to_image(ui, coef[1]))
-        p1, p2 = new
-    return p1, p2, scale  # type: ignore[return-value]  # set in the first round
