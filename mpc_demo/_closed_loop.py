@@ -5,7 +5,7 @@ first ``fit_fraction`` (with its model error, :meth:`GPdPHSForecaster.learn_proc
 multipliers calibrated (split conformal) on forecasts whose targets lie in the rest of the window: one
 kappa for the whole horizon (:func:`calibrate_band`, reported) and, with ``online``, one per lead time
 that then adapts in flight (:func:`online_band`): before each control step the robot scores the forecasts
-made up to ``horizon`` steps earlier against the motion ``online_lag`` steps ago (:func:`recent_motion`,
+made up to ``horizon`` steps earlier against the motion ``online_lag`` steps ago (:class:`RecentMotion`,
 from the frames it has seen, so with frames on both sides of that time), the rule updates, and the new
 forecast is flown with the updated kappas. Offline, a score allows for the target's own error (a
 denoised frame inside the window): ``|target - mean| / sqrt(std^2 + target variance)``; online it does
@@ -37,7 +37,7 @@ from piml_casadi import ConfigError, DataError
 from piml_casadi.baselines import HoldLast
 from piml_casadi.conformal import calibrate_band
 from piml_casadi.forecast import GPdPHSForecastConfig, GPdPHSForecaster, calibration_forecasts, online_band
-from piml_casadi.motion import denoised, observed_motion_bounds, recent_motion
+from piml_casadi.motion import RecentMotion, denoised, observed_motion_bounds
 
 from ._collision import path_clearance
 from ._forecasters import LSTMForecaster, OracleForecaster, nominal_branch
@@ -475,6 +475,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
         rules = copy.deepcopy(adapt)  # every flight starts from the offline rules
         first_record = 0  # the first step the rules record a forecast at
         band_gp = gp if name == "gp-dphs" else None  # the GP-dPHS forecaster whose band the rules adapt
+        motion_of = None  # the motion the rules score against, once band_gp is known
         flown, modes, held, step_ms = [], [], 0, []
         for k in range(n_steps):
             t_now = episode.t_start + k * pc.dt
@@ -506,9 +507,11 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
             if rules is not None:
                 lag = cfg.online_lag
                 if k - lag >= first_record:  # the motion `lag` steps ago, from the frames seen: scores earlier forecasts
-                    seen = obs.select_frames(0, int(np.searchsorted(obs.t, t_now + 1e-9, side="right")))
-                    motion, motion_var = recent_motion(seen, t_now - lag * pc.dt, z_nodes,
-                                                       field_gp=band_gp.model_.field_gp_, return_var=True)
+                    if motion_of is None:
+                        motion_of = RecentMotion(band_gp.model_.field_gp_, z_nodes)
+                    n_seen = int(np.searchsorted(obs.t, t_now + 1e-9, side="right"))
+                    seen = obs.select_frames(max(0, n_seen - motion_of.window), n_seen)
+                    motion, motion_var = motion_of(seen, t_now - lag * pc.dt, return_var=True)
                     rules.observe(k - lag, motion, motion_var if cfg.online_target_var else None)
                 band = rules.kappa
                 if finite:

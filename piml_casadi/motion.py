@@ -2,7 +2,8 @@
 
 :func:`denoised` is the motion without the camera's noise (the field GP's posterior mean at the frames);
 :func:`recent_motion` is the same, causal and cheap, at one time from the last few frames (what a planner
-scores its earlier forecasts against in flight);
+scores its earlier forecasts against in flight), and :class:`RecentMotion` the same for a loop that asks
+every control step;
 :func:`observed_motion_bounds` bounds its speed near each node and its slope, which a planner's padding for
 motion between its collision points needs.
 """
@@ -15,7 +16,7 @@ from ._errors import DataError
 from .field import DeflectionField
 from .gp import FieldGP
 
-__all__ = ["denoised", "observed_motion_bounds", "recent_motion"]
+__all__ = ["RecentMotion", "denoised", "observed_motion_bounds", "recent_motion"]
 
 
 def denoised(field: DeflectionField, *, return_var: bool = False
@@ -46,32 +47,76 @@ def recent_motion(history: DeflectionField, t: float, z: np.ndarray, *, field_gp
     (columns identically zero, or the field's ``span`` ends) give 0; other positions outside the observed
     ones give NaN. With
     ``return_var`` also the estimate's posterior variance at ``z`` [m^2] (0 at the fixed ends), which a
-    score of a forecast against it must allow for.
+    score of a forecast against it must allow for. A loop that asks every control step keeps a
+    :class:`RecentMotion` instead, which gives the same and reuses the factorisation.
 
     Raises
     ------
     DataError
         If the recent frames are all masked, or ``t`` lies outside them.
     """
-    recent = history.select_frames(max(0, history.n_frames - int(window)), None)
-    if not recent.mask.any():
-        raise DataError("The most recent frames are all masked; no motion can be estimated.")
-    if not (recent.t[0] - 1e-12 <= t <= recent.t[-1] + 1e-12):
-        raise DataError(f"t = {t} lies outside the recent frames [{recent.t[0]}, {recent.t[-1]}]; the estimate "
-                        "interpolates, it does not forecast.")
-    hp = {"lengthscales": field_gp.lengthscales_, "sigma_f2": field_gp.sigma_f2_,
-          "noise_var": field_gp.noise_var_, "frame_noise_var": field_gp.frame_noise_var_}
-    measured = recent.without_pinned()
-    gp = FieldGP(field_gp.config).fit(measured, hyperparameters=hp)
-    z = np.asarray(z, dtype=float)
-    out, var = (a[0] for a in gp.predict_grid([t], z, return_var=True))
-    seen = recent.z[measured.mask.any(axis=0)]
-    outside = (z < seen[0] - 1e-12) | (z > seen[-1] + 1e-12)
-    out[outside], var[outside] = np.nan, np.nan
-    ends = np.append(recent.z[recent.pinned], recent.span)
-    pinned = np.isin(np.round(z, 12), np.round(ends, 12))
-    out[pinned], var[pinned] = 0.0, 0.0
-    return (out, var) if return_var else out
+    return RecentMotion(field_gp, z, window=window)(history, t, return_var=return_var)
+
+
+class RecentMotion:
+    """:func:`recent_motion` at fixed positions, for a loop that asks every control step.
+
+    The field GP is conditioned afresh only when the window's design changes: its frame times
+    relative to its first frame (to a nanosecond), its valid entries, its positions and fixed ends.
+    While frames arrive at a steady rate with the same mask, each call reconditions the GP of the
+    previous design on the new values (:meth:`~piml_casadi.gp.FieldGP.recondition`): the same
+    estimate as :func:`recent_motion`, without factorising anything.
+
+    Parameters
+    ----------
+    field_gp : FieldGP
+        A fitted field GP of the obstacle, whose hyperparameters are used.
+    z : ndarray
+        Positions of the estimate [m].
+    window : int
+        Frames conditioned on (the last ones of the history).
+    """
+
+    def __init__(self, field_gp: FieldGP, z: np.ndarray, *, window: int = 20) -> None:
+        self.field_gp = field_gp
+        self.z = np.asarray(z, dtype=float)
+        self.window = int(window)
+        self._hp = {"lengthscales": field_gp.lengthscales_, "sigma_f2": field_gp.sigma_f2_,
+                    "noise_var": field_gp.noise_var_, "frame_noise_var": field_gp.frame_noise_var_}
+        self._key: tuple | None = None
+        self._gp: FieldGP | None = None
+        self._outside = self._pinned = np.zeros(self.z.size, dtype=bool)
+
+    def __call__(self, history: DeflectionField, t: float, *, return_var: bool = False
+                 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """The motion at time ``t`` from the last ``window`` frames of ``history`` (see
+        :func:`recent_motion`, which documents the outputs and errors)."""
+        n = history.n_frames
+        recent = history if n <= self.window else history.select_frames(n - self.window, None)
+        if not recent.mask.any():
+            raise DataError("The most recent frames are all masked; no motion can be estimated.")
+        if not (recent.t[0] - 1e-12 <= t <= recent.t[-1] + 1e-12):
+            raise DataError(f"t = {t} lies outside the recent frames [{recent.t[0]}, {recent.t[-1]}]; the estimate "
+                            "interpolates, it does not forecast.")
+        pinned_cols = recent.pinned
+        measured_mask = recent.mask & ~pinned_cols[None, :]
+        key = (np.round((recent.t - recent.t[0]) * 1e9).astype(np.int64).tobytes(), measured_mask.tobytes(),
+               recent.z.tobytes(), pinned_cols.tobytes(), recent.span)
+        if key == self._key and self._gp is not None:
+            gp = self._gp.recondition(recent.s, t0=float(recent.t[0]))
+        else:
+            measured = recent.without_pinned()
+            gp = FieldGP(self.field_gp.config).fit(measured, hyperparameters=self._hp)
+            seen = recent.z[measured.mask.any(axis=0)]
+            self._outside = (self.z < seen[0] - 1e-12) | (self.z > seen[-1] + 1e-12)
+            ends = np.append(recent.z[pinned_cols], recent.span)
+            self._pinned = np.isin(np.round(self.z, 12), np.round(ends, 12))
+            self._key = key
+        self._gp = gp
+        out, var = (a[0] for a in gp.predict_grid([t], self.z, return_var=True))
+        out[self._outside], var[self._outside] = np.nan, np.nan
+        out[self._pinned], var[self._pinned] = 0.0, 0.0
+        return (out, var) if return_var else out
 
 
 def observed_motion_bounds(field: DeflectionField, z_nodes: np.ndarray) -> tuple[np.ndarray, float]:

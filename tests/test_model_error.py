@@ -15,7 +15,7 @@ from scipy.linalg import expm
 from piml_casadi import ConfigError, DataError, DeflectionField
 from piml_casadi.forecast import MovingHorizonEstimator, ObservationNoise, ProcessNoise, fit_process_noise
 from piml_casadi.gp import FieldGP
-from piml_casadi.motion import recent_motion
+from piml_casadi.motion import RecentMotion, recent_motion
 from piml_casadi.pde import StringPDE
 
 FPS = 226.0  # the camera rate of the recordings [Hz]
@@ -145,6 +145,65 @@ def test_recent_motion_removes_the_noise_causally(pde):
     assert_allclose(recent_motion(future.select_frames(0, 75), t_q, pde.z, field_gp=gp), got, rtol=0, atol=0)
     with pytest.raises(DataError, match="outside the recent frames"):
         recent_motion(hist, float(t[76]), pde.z, field_gp=gp)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_recondition_is_a_fresh_fit(pde, masked):
+    t, s = _trajectory(pde, 40)
+    rng = np.random.default_rng(11)
+    noisy = s + 0.002 * rng.standard_normal(s.shape)
+    mask = np.ones(s.shape, bool)
+    if masked:  # a few missing entries: the dense path
+        mask[[3, 8, 15], [4, 9, 2]] = False
+    a = DeflectionField(t=t[:20], z=pde.z, s=noisy[:20], mask=mask[:20])
+    b = DeflectionField(t=t[20:], z=pde.z, s=noisy[20:], mask=mask[:20])  # same design, later frames
+    gp_a = FieldGP().fit(a)
+    hp = gp_a.hyperparameters()
+    fresh = FieldGP().fit(b, hyperparameters=hp)
+    again = gp_a.recondition(b.s, t0=float(b.t[0]))
+    assert again.complete_ is not masked
+    tq = np.linspace(b.t[2], b.t[-3], 5)
+    m1, v1 = fresh.predict_grid(tq, pde.z, dt=1, return_var=True)
+    m2, v2 = again.predict_grid(tq, pde.z, dt=1, return_var=True)
+    # Both solve the same small systems; what is left is rounding in a different order.
+    assert_allclose(m2, m1, rtol=1e-9, atol=1e-12)
+    assert_allclose(v2, v1, rtol=1e-9, atol=1e-15)
+    assert again.log_marginal_likelihood_ == pytest.approx(fresh.log_marginal_likelihood_, rel=1e-10)
+    # The original is untouched.
+    refit = FieldGP().fit(a, hyperparameters=hp)
+    assert_allclose(gp_a.predict_grid(a.t[5:6], pde.z), refit.predict_grid(a.t[5:6], pde.z), rtol=1e-12, atol=1e-15)
+    with pytest.raises(ConfigError, match="shape"):
+        gp_a.recondition(b.s[:5], t0=0.0)
+    bad = b.s.copy()
+    bad[1, 1] = np.nan
+    with pytest.raises(DataError, match="non-finite"):
+        gp_a.recondition(bad, t0=0.0)
+
+
+def test_recent_motion_in_a_loop_is_the_fresh_estimate(pde):
+    t, s = _trajectory(pde, 90)
+    rng = np.random.default_rng(12)
+    noisy = s + 0.002 * rng.standard_normal(s.shape)
+    noisy[:, [0, -1]] = 0.0
+    mask = np.ones(s.shape, bool)
+    mask[50:53, 6] = False  # a short dropout: the design changes for a while, then comes back
+    field = DeflectionField(t=t, z=pde.z, s=noisy, mask=mask)
+    gp = FieldGP().fit(field.select_frames(0, 40))
+    z = np.linspace(0.0, pde.length, 9)
+    loop = RecentMotion(gp, z)
+    refits = 0
+    for n in range(40, 90):
+        hist = field.select_frames(0, n)
+        tq = float(hist.t[-1] - 2.5 / FPS)
+        key = loop._key
+        got, var = loop(hist, tq, return_var=True)
+        refits += key != loop._key
+        want, want_var = recent_motion(hist, tq, z, field_gp=gp, return_var=True)
+        assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+        assert_allclose(var, want_var, rtol=1e-9, atol=1e-15)
+    # Conditioned afresh at the start, when the dropout enters and when it has left the window (and
+    # while it moves through it, since the masked entries' place in the window changes).
+    assert 3 <= refits <= 2 + 20 + 3
 
 
 def test_recent_motion_variance_and_calibration_target_variance(pde):

@@ -23,6 +23,7 @@ With masked entries the exact dense path (Cholesky on the valid entries) is used
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -205,7 +206,12 @@ class FieldGP:
         ConvergenceWarning
             If L-BFGS did not converge (see ``optimizer_success_``).
         """
-        with threadpool_limits(1):  # see GPdPHS.fit: BLAS threads oversubscribe on busy cores
+        if hyperparameters is None:
+            with threadpool_limits(1):  # see GPdPHS.fit: BLAS threads oversubscribe on busy cores
+                status = self._fit(field, hyperparameters)
+        else:
+            # Conditioning alone, which a planner does every control step: threadpoolctl's scan of the
+            # loaded libraries (about 2 ms) would cost more than the conditioning itself.
             status = self._fit(field, hyperparameters)
         if status is not None:
             warn_if_not_converged(status, "The field GP's hyperparameter fit",
@@ -228,6 +234,7 @@ class FieldGP:
         rows[np.flatnonzero(rows)[~keep_r]] = False
         cols[np.flatnonzero(cols)[~keep_c]] = False
         mask = field.mask[rows][:, cols]
+        self._design = (field.s.shape, rows, cols)  # what recondition() needs to read new values alike
         t = field.t[rows] - self.t0_
         z = field.z[cols]
         self.complete_ = bool(mask.all())
@@ -397,6 +404,51 @@ class FieldGP:
             f"l_t = {lt:.3g} s, l_z = {lz:.3g} m, sigma_f2 = {sf2:.3g} m^2, noise_var = {sn2:.3g} m^2, "
             f"frame_noise_var = {sw2:.3g} m^2; {advice}."
         )
+
+    def recondition(self, s: np.ndarray, *, t0: float) -> FieldGP:
+        """A copy conditioned on new values at the same design, without factorising anything again.
+
+        The design is the fitted field's frame times relative to its first frame, its positions and
+        its valid entries; the copy's first frame is at ``t0`` and its observations are ``s``. It is
+        exactly what :meth:`fit` with the same hyperparameters gives on the field with these times and
+        values, at the cost of two small products (complete grid) or two triangular solves (masked
+        entries): what a loop that conditions on a sliding window of frames at a steady rate needs.
+
+        Parameters
+        ----------
+        s : ndarray (n_frames, n_points)
+            New values, in the shape of the fitted field; only the entries the fit used are read.
+        t0 : float
+            Time of the first frame [s].
+
+        Raises
+        ------
+        ConfigError
+            If the GP is not fitted, or ``s`` has another shape.
+        DataError
+            If a value the fit used is not finite.
+        """
+        self._check_fitted()
+        shape, rows, cols = self._design
+        s = np.asarray(s, dtype=float)
+        if s.shape != shape:
+            raise ConfigError(f"`s` must have the fitted field's shape {shape}; got {s.shape}.")
+        y = np.where(self._mask, s[rows][:, cols], 0.0)
+        if not np.all(np.isfinite(y)):
+            raise DataError("`s` holds non-finite values at valid entries; mask them and fit again.")
+        new = copy.copy(self)
+        new.t0_, new._y = float(t0), y
+        # The evidence from the stored factorisation, as _nll computes it from a fresh one.
+        if self.complete_:
+            Yt = self._Qt.T @ y @ self._Qz
+            new._alpha = self._Qt @ (Yt * self._W) @ self._Qz.T
+            nll = 0.5 * np.sum(Yt**2 * self._W) - 0.5 * np.sum(np.log(self._W))
+        else:
+            a = np.linalg.solve(self._L, y[self._mask])
+            new._alpha_v = np.linalg.solve(self._L.T, a)
+            nll = 0.5 * a @ a + np.log(np.diag(self._L)).sum()
+        new.log_marginal_likelihood_ = -float(nll + 0.5 * self._mask.sum() * np.log(2 * np.pi))
+        return new
 
     # ------------------------------------------------------------------ prediction
     def hyperparameters(self) -> dict:
