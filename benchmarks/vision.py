@@ -24,8 +24,8 @@ pole does not hide: ``field`` treats each output position as fixed (as a deflect
 paper's points slide along the spring), ``curve`` scores each point at its own position along the chord
 (localisation only). For ``piml`` both are the error of its unmasked entries; the masked fractions of
 the visible and of the hidden positions are reported with it. Then, for accuracy only, each look is
-rendered again with other seeds (``--spread-seeds``, 60 frames each; the background, the clutter, the
-coil's phase, the noise differ) and the spread of ``piml``'s axis RMS is reported: its median and
+rendered again with other seeds (``--spread-seeds``, 60 frames each; the string's pluck point and
+amplitude, 2-9 cm either way, the background, the clutter, the coil's phase, the noise differ) and the spread of ``piml``'s axis RMS is reported: its median and
 its maximum, with the worst seed. The two cores of the machine are shared
 with other work; the load average is recorded with the results.
 
@@ -81,19 +81,30 @@ def look_config(name: str, frames: int, seed: int = 1) -> RenderConfig:
     return RenderConfig(width=SIZE[0], height=SIZE[1], noise_sigma=NOISE, seed=seed, **kw)
 
 
+def spread_string(seed: int, frames: int):
+    """The string of one spread seed: plucked at 0.3-0.8 of its length to 2-9 cm either way."""
+    rng = np.random.default_rng([seed, 0x5B])
+    amplitude = float(rng.uniform(0.02, 0.09) * rng.choice([-1.0, 1.0]))
+    pluck_at = float(rng.uniform(0.3, 0.8))
+    cfg = StringConfig(n_points=20, fps=FPS, duration=(frames - 1) / FPS, amplitude=amplitude, pluck_at=pluck_at)
+    return simulate_string(cfg).clean, {"amplitude_m": amplitude, "pluck_at": pluck_at}
+
+
 def seed_spread(looks: list[str], seeds: int, frames: int, tmp: str) -> dict:
-    """Accuracy of ``piml`` over renders of other seeds of each look (background, clutter, coil phase,
-    noise and pole differ): the axis RMS of each and its median and maximum, the masked fractions."""
-    fld = simulate_string(StringConfig(n_points=20, fps=FPS, duration=(frames - 1) / FPS, seed=0)).clean
+    """Accuracy of ``piml`` over renders of other seeds of each look (the string's pluck and amplitude,
+    background, clutter, coil phase, noise and pole differ): the axis RMS of each and its median and
+    maximum, the masked fractions."""
+    strings = [spread_string(seed, frames) for seed in range(seeds)]
     out = {}
     for name in looks:
         per_seed = []
         for seed in range(seeds):
+            fld, pluck = strings[seed]
             video = Path(tmp) / f"spread_{name}_{seed}.mp4"
             rr = render_video(fld, video, look_config(name, frames, seed=seed))
             sc = score_piml(extract_video(video, ExtractConfig(length_m=LENGTH)), fld, rr.geometry, rr)
-            per_seed.append({"seed": seed, "rms_field_px": sc["rms_field_px"], "visible_masked": sc["visible_masked"],
-                             "hidden_masked": sc["hidden_masked"]})
+            per_seed.append({"seed": seed, **pluck, "rms_field_px": sc["rms_field_px"],
+                             "visible_masked": sc["visible_masked"], "hidden_masked": sc["hidden_masked"]})
             video.unlink()
         rms = [r["rms_field_px"] for r in per_seed]
         hidden = [r["hidden_masked"] for r in per_seed if r["hidden_masked"] is not None]
