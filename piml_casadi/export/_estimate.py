@@ -42,17 +42,109 @@ def _finite(values: ca.MX) -> ca.MX:
     return ca.fmin(ca.fmax(values, -_HUGE), _HUGE)
 
 
+def _tree_sum(terms: list):
+    """The sum of ``terms`` by pairs, then pairs of pairs: log2(n) dependent additions instead of n. In
+    generated C a running sum waits for each addition in turn; the tree's additions overlap."""
+    if not terms:
+        return ca.SX(0)
+    while len(terms) > 1:
+        terms = [a + b for a, b in zip(terms[0::2], terms[1::2])] + terms[len(terms) - len(terms) % 2:]
+    return terms[0]
+
+
+def _product(A, X: ca.SX) -> ca.SX:
+    """``A X`` for a constant (numpy) or SX matrix ``A`` and an SX matrix ``X``, each entry a tree sum over the
+    nonzero entries of ``A``'s row."""
+    dense = isinstance(A, np.ndarray)
+    out = ca.SX.zeros(A.shape[0], X.shape[1])
+    for i in range(A.shape[0]):
+        ks = np.flatnonzero(A[i]) if dense else range(A.shape[1])
+        for c in range(X.shape[1]):
+            out[i, c] = _tree_sum([(float(A[i, k]) if dense else A[i, k]) * X[k, c] for k in ks])
+    return out
+
+
+def _square(x: ca.SX) -> ca.SX:
+    """``x * x`` as a product. CasADi otherwise writes a square as a call of its helper ``sq``, which the C of a
+    shared library (``-fPIC``) does not inline: a call through the PLT, every floating-point register saved."""
+    simplify = ca.GlobalOptions.getSimplificationOnTheFly()
+    ca.GlobalOptions.setSimplificationOnTheFly(False)
+    try:
+        return x * x
+    finally:
+        ca.GlobalOptions.setSimplificationOnTheFly(simplify)
+
+
+def _upper_gram(X: ca.SX, Y: ca.SX | None = None) -> ca.SX:
+    """The upper triangle of ``X^T Y`` (default ``X^T X``), row-major (``numpy.triu_indices``): each distinct
+    entry once, for ``X^T Y`` symmetric."""
+    def term(k: int, i: int, j: int) -> ca.SX:
+        return _square(X[k, i]) if Y is None and i == j else X[k, i] * (X if Y is None else Y)[k, j]
+    return ca.vertcat(*[_tree_sum([term(k, i, j) for k in range(X.shape[0])])
+                        for i, j in zip(*np.triu_indices(X.shape[1]))])
+
+
+def _symmetric(upper: ca.SX, n: int) -> ca.SX:
+    """The symmetric n x n SX matrix whose upper triangle, row-major (``numpy.triu_indices``), is ``upper``."""
+    A = ca.SX.zeros(n, n)
+    for e, (i, j) in enumerate(zip(*np.triu_indices(n))):
+        A[i, j] = A[j, i] = upper[e]
+    return A
+
+
+def _cholesky(M: ca.SX) -> ca.SX:
+    """The lower triangular ``L``, ``L L^T = M``, of a symmetric positive definite SX matrix, entry by entry."""
+    n = M.shape[0]
+    L = ca.SX.zeros(n, n)
+    for j in range(n):
+        L[j, j] = ca.sqrt(M[j, j] - _tree_sum([_square(L[j, k]) for k in range(j)]))
+        inv = 1 / L[j, j]  # one division per column; the column's entries multiply by it
+        for i in range(j + 1, n):
+            L[i, j] = (M[i, j] - _tree_sum([L[i, k] * L[j, k] for k in range(j)])) * inv
+    return L
+
+
 def _back_substitution(T: ca.SX, rhs: ca.SX, *, lower: bool) -> ca.SX:
     """``T^-1 rhs`` for a triangular SX matrix ``T``, written out row by row (a few operations per entry;
     CasADi's general ``solve`` on a symbolic matrix expands a QR into a far larger expression)."""
     n = T.shape[0]
     rows: list = [None] * n
     for i in (range(n) if lower else range(n - 1, -1, -1)):
-        acc = rhs[i, :]
-        for j in (range(i) if lower else range(i + 1, n)):
-            acc = acc - T[i, j] * rows[j]
-        rows[i] = acc / T[i, i]
+        done = range(i) if lower else range(i + 1, n)
+        rows[i] = (rhs[i, :] - _tree_sum([T[i, j] * rows[j] for j in done])) / T[i, i]
     return ca.vertcat(*rows)
+
+
+def _frame_sums(n_points: int, n_coef: int, noise_factor: np.ndarray | None) -> ca.Function:
+    """One frame's terms of the normal equations, ``(w, r, H_f) -> (upper(H_f^T W H_f), H_f^T r[, upper(H_f^T
+    W R W H_f)])``, ``w`` the frame's 0/1 weights, ``r`` its weighted residuals at the equilibrium; the last,
+    with the camera's noise, as ``|U W H_f|^2`` for ``noise_factor = U`` (``U^T U = R``, upper triangular)."""
+    w, r, Hf = ca.SX.sym("w", n_points), ca.SX.sym("r", n_points), ca.SX.sym("H", n_points, n_coef)
+    G = Hf * ca.repmat(w, 1, n_coef)
+    # H_f^T W H_f as G^T H_f, G = W H_f: the same products for 0/1 weights (w^2 = w), and no squares.
+    outs = [_upper_gram(G, Hf), _product(Hf.T, r)]
+    if noise_factor is not None:
+        outs.append(_upper_gram(_product(noise_factor, G)))
+    return ca.Function("estimate_frame", [w, r, Hf], outs)
+
+
+def _frame_residual(n_points: int, n_coef: int, R: np.ndarray | None) -> ca.Function:
+    """One frame's squared residual norm, ``(w, r, H_f, theta) -> |e|^2`` with ``e = r - W H_f theta``, or with
+    the camera's noise ``R`` its chi^2 ``e_v^T R_vv^-1 e_v`` over the valid points ``v`` (the inverse of the
+    valid block of ``R`` is that of ``W R W + I - W``, by its Cholesky factor)."""
+    w, r, Hf = ca.SX.sym("w", n_points), ca.SX.sym("r", n_points), ca.SX.sym("H", n_points, n_coef)
+    theta = ca.SX.sym("theta", n_coef)
+    e = r - w * _product(Hf, theta)
+    if R is not None:
+        # W R W + I - W entry by entry; on the diagonal R_ii w_i + 1 - w_i (w_i^2 = w_i for 0/1 weights).
+        Rm = ca.SX.zeros(n_points, n_points)
+        for i in range(n_points):
+            Rm[i, i] = float(R[i, i]) * w[i] + (1 - w[i])
+            for j in range(i):
+                Rm[i, j] = Rm[j, i] = float(R[i, j]) * (w[i] * w[j])
+        e = _back_substitution(_cholesky(Rm), e, lower=True)
+    return ca.Function("estimate_chi2" if R is not None else "estimate_rss", [w, r, Hf, theta],
+                       [_tree_sum([_square(e[i]) for i in range(n_points)])])
 
 
 def estimator_for(model: GPdPHS, pde: StringPDE, cfg: ExportConfig) -> MovingHorizonEstimator:
@@ -86,57 +178,51 @@ def estimate_function(model: GPdPHS, pde: StringPDE, cfg: ExportConfig) -> tuple
     H = H_all.reshape(W * P, K2)
     scale = np.linalg.norm(H, axis=0)
     scale[scale == 0] = 1.0
-    Hs = ca.DM(H / scale)
     Phi = F[-1] @ mhe.basis_.T / scale  # (n, 2K) in the scaled parameters
     frames, mask = ca.MX.sym("frames", W, P), ca.MX.sym("mask", W, P)
-    # Row-major flattening (frame by frame) as in H: vec of the transpose.
-    # A masked entry has weight 0 and its value, made finite first, is multiplied by that 0: it never
-    # reaches the result, even as a NaN.
-    y = _finite(ca.vec(frames.T))
-    mk = ca.vec(mask.T) > 0.5
-    w_obs = mk * ca.DM(np.tile(informative, W))
-    r = w_obs * (y - ca.DM(np.tile(C @ mhe.x_eq_, W)))
+    # Only the informative points enter the sums (the others have zero rows in H); frame f is column f of
+    # y, w and r. A masked entry has weight 0 and its value, made finite first, is multiplied by that 0:
+    # it never reaches the result, even as a NaN.
+    keep = np.flatnonzero(informative)
+    Pi = keep.size
+    cols = [int(i) for i in keep]
+    y = _finite(frames[:, cols].T)
+    w_obs = mask[:, cols].T > 0.5
+    r = w_obs * (y - ca.repmat(ca.DM((C @ mhe.x_eq_)[keep]), 1, W))
+    H_frames = ca.DM(np.concatenate(list(H_all[:, keep, :] / scale), axis=1))  # (Pi, W 2K): frame f's H_f
     # The package refuses fewer than 4 valid observations per fitted coefficient pair (all points counted);
     # then the normal matrix is replaced by the identity, so that the result is finite (and flagged).
-    n_given = ca.sum1(mk)
+    n_given = ca.sum1(ca.vec(mask) > 0.5)
     valid = n_given >= 4 * mhe.n_modes
-    # H^T W H from its upper triangle, pairs^T w (the products h_a h_b of each row, fixed), and H^T r, as
-    # row vectors times the stored matrices: the loops generated C runs fastest.
-    iu, ju = np.triu_indices(K2)
-    upper = ca.mtimes(w_obs.T, ca.DM(H[:, iu] * H[:, ju] / (scale[iu] * scale[ju]))).T
-    Htr = ca.mtimes(r.T, Hs).T
+    R = mhe.noise.covariance(z_obs[keep]) if mhe.noise is not None else None
+    # Everything that grows with the window is a sum over frames of one frame's flat SX terms (mapped, the
+    # sum taken by the map): straight-line C, which runs several times faster per operation than CasADi's
+    # dense matrix products (a dot-product loop whose every addition waits for the previous one).
+    sums = _frame_sums(Pi, K2, None if R is None else np.linalg.cholesky(R).T)
+    A_upper, Htr, *meat_upper = sums.map("estimate_sums", "serial", W, [], list(range(sums.n_out())))(
+        w_obs, r, H_frames)
     # The normal equations by one Cholesky factor and substitutions, written out (flat SX, a few thousand
     # operations); with too few observations the identity stands in, so that the result stays finite.
+    iu, ju = np.triu_indices(K2)
     up, bs, ok = ca.SX.sym("upper", iu.size), ca.SX.sym("b", K2), ca.SX.sym("valid")
-    A = ca.SX.zeros(K2, K2)
-    for e, (i, j) in enumerate(zip(iu, ju)):
-        A[i, j] = A[j, i] = up[e]
-    U = ca.chol(ca.if_else(ok, A, ca.DM.eye(K2)))  # U^T U = H^T W H
+    U = _cholesky(ca.if_else(ok, _symmetric(up, K2), ca.DM.eye(K2))).T  # U^T U = H^T W H
     solve = lambda rhs: _back_substitution(U, _back_substitution(U.T, rhs, lower=True), lower=False)  # noqa: E731
     normal = ca.Function("estimate_normal", [up, bs, ok], [solve(bs), solve(ca.SX.eye(K2))])
-    theta, inv_HtWH = normal(upper, Htr, valid)
-    n_valid = ca.sum1(w_obs)
+    theta, inv_HtWH = normal(A_upper, Htr, valid)
+    n_valid = ca.sum1(ca.sum2(w_obs))
     dof = ca.fmax(1, n_valid - K2)
-    resid = r - w_obs * ca.mtimes(Hs, theta)  # zero on the masked rows
-    if mhe.noise is None:
-        cov_theta = (ca.sumsqr(resid) / dof) * inv_HtWH
+    # The residuals' squared norm (white noise) or chi^2 (the camera's noise), frame by frame.
+    resid = _frame_residual(Pi, K2, R)
+    ss = resid.map("estimate_residual", "serial", W, [3], [0])(w_obs, r, H_frames, theta)
+    if R is None:
+        cov_theta = (ss / dof) * inv_HtWH
     else:
-        R = mhe.noise.covariance(z_obs)
-        # The meat sum_f (W_f H_f)^T R (W_f H_f) = Y^T Y, Y the frames' W_f H_f each multiplied by U^T
-        # (R = U U^T): one product with a P x P matrix for all frames at once (the reshape to P rows puts
-        # frame f's column c in column c W + f).
-        G = Hs * ca.repmat(w_obs, 1, K2)
-        Y = ca.reshape(ca.mtimes(ca.DM(np.linalg.cholesky(R).T), ca.reshape(G, P, W * K2)), W * P, K2)
-        meat = ca.mtimes(Y.T, Y)
-        # chi^2 needs the inverse of each frame's valid block of R: a Cholesky factor per frame (flat SX).
-        wf, ef = ca.SX.sym("w", P), ca.SX.sym("e", P)
-        Rm = ca.DM(R) * ca.mtimes(wf, wf.T) + ca.diag(1 - wf)  # the valid block of R, the identity elsewhere
-        frame = ca.Function("frame_chi2", [wf, ef], [ca.sumsqr(_back_substitution(ca.chol(Rm).T, ef, lower=True))])
-        chi2 = ca.sum2(frame.map(W)(ca.reshape(w_obs, P, W), ca.reshape(resid, P, W)))  # column f: frame f
-        cov_theta = ca.fmax(1, chi2 / dof) * ca.mtimes([inv_HtWH, meat, inv_HtWH])
+        m = ca.SX.sym("m", iu.size)
+        meat = ca.Function("estimate_meat", [m], [_symmetric(m, K2)])(meat_upper[0])
+        cov_theta = ca.fmax(1, ss / dof) * ca.mtimes([inv_HtWH, meat, inv_HtWH])
     cov_theta = 0.5 * (cov_theta + cov_theta.T)
     a = ca.SX.sym("a", K2, K2)
-    chol = ca.Function("chol", [a], [ca.chol(a).T])  # lower L, L L^T = a
+    chol = ca.Function("chol", [a], [_cholesky(a)])  # lower L, L L^T = a
     x0 = ca.DM(mhe.x_eq_) + ca.mtimes(ca.DM(Phi), theta)
     x0_chol = ca.horzcat(ca.mtimes(ca.DM(Phi), chol(cov_theta)), ca.DM.zeros(n, n - K2))
     f = ca.Function("estimate", [frames, mask], [x0, x0_chol, valid], ["frames", "mask"], ["x0", "x0_chol", "valid"])
