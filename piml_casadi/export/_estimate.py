@@ -42,7 +42,20 @@ def _finite(values: ca.MX) -> ca.MX:
     return ca.fmin(ca.fmax(values, -_HUGE), _HUGE)
 
 
-def _tree_sum(terms: list):
+# The per-frame terms below are flat SX built entry by entry on lists of scalars (indexing an SX matrix from
+# Python is slow). Their sums are trees and their squares products, which the generated C runs several times
+# faster than CasADi's dense matrix products (a dot-product loop whose every addition waits for the previous
+# one) or its helper ``sq`` (a call the C of a shared library does not inline: every floating-point register
+# saved around it).
+
+
+def _entries(X: ca.SX) -> list[list[ca.SX]]:
+    """The entries of ``X``, row by row."""
+    cols = ca.horzsplit(X, 1)
+    return [list(row) for row in zip(*[ca.vertsplit(c, 1) for c in cols])] if X.numel() else []
+
+
+def _tree_sum(terms: list) -> ca.SX:
     """The sum of ``terms`` by pairs, then pairs of pairs: log2(n) dependent additions instead of n. In
     generated C a running sum waits for each addition in turn; the tree's additions overlap."""
     if not terms:
@@ -52,21 +65,8 @@ def _tree_sum(terms: list):
     return terms[0]
 
 
-def _product(A, X: ca.SX) -> ca.SX:
-    """``A X`` for a constant (numpy) or SX matrix ``A`` and an SX matrix ``X``, each entry a tree sum over the
-    nonzero entries of ``A``'s row."""
-    dense = isinstance(A, np.ndarray)
-    out = ca.SX.zeros(A.shape[0], X.shape[1])
-    for i in range(A.shape[0]):
-        ks = np.flatnonzero(A[i]) if dense else range(A.shape[1])
-        for c in range(X.shape[1]):
-            out[i, c] = _tree_sum([(float(A[i, k]) if dense else A[i, k]) * X[k, c] for k in ks])
-    return out
-
-
 def _square(x: ca.SX) -> ca.SX:
-    """``x * x`` as a product. CasADi otherwise writes a square as a call of its helper ``sq``, which the C of a
-    shared library (``-fPIC``) does not inline: a call through the PLT, every floating-point register saved."""
+    """``x * x`` as a product (CasADi otherwise writes a square as a call of its helper ``sq``)."""
     simplify = ca.GlobalOptions.getSimplificationOnTheFly()
     ca.GlobalOptions.setSimplificationOnTheFly(False)
     try:
@@ -75,13 +75,26 @@ def _square(x: ca.SX) -> ca.SX:
         ca.GlobalOptions.setSimplificationOnTheFly(simplify)
 
 
-def _upper_gram(X: ca.SX, Y: ca.SX | None = None) -> ca.SX:
-    """The upper triangle of ``X^T Y`` (default ``X^T X``), row-major (``numpy.triu_indices``): each distinct
-    entry once, for ``X^T Y`` symmetric."""
-    def term(k: int, i: int, j: int) -> ca.SX:
-        return _square(X[k, i]) if Y is None and i == j else X[k, i] * (X if Y is None else Y)[k, j]
-    return ca.vertcat(*[_tree_sum([term(k, i, j) for k in range(X.shape[0])])
-                        for i, j in zip(*np.triu_indices(X.shape[1]))])
+def _product(A, X: list) -> list:
+    """``A X`` for a constant (numpy) matrix or the SX entries of a matrix ``A`` and the entries ``X`` of an SX
+    matrix; each entry a tree sum over the nonzero entries of ``A``'s row."""
+    out = []
+    for a in A:
+        if isinstance(a, np.ndarray):
+            row = [(float(a[k]), X[k]) for k in np.flatnonzero(a)]
+        else:
+            row = [(a[k], X[k]) for k in range(len(a)) if not a[k].is_zero()]
+        out.append([_tree_sum([c * x[j] for c, x in row]) for j in range(len(X[0]))])
+    return out
+
+
+def _upper_gram(X: list, Y: list | None = None) -> list:
+    """The upper triangle of ``X^T Y`` (default ``X^T X``), row-major (``numpy.triu_indices``), for the
+    entries of SX matrices: each distinct entry once, for ``X^T Y`` symmetric."""
+    Y = X if Y is None else Y
+    def term(x: list, y: list, i: int, j: int) -> ca.SX:
+        return _square(x[i]) if x is y and i == j else x[i] * y[j]
+    return [_tree_sum([term(x, y, i, j) for x, y in zip(X, Y)]) for i, j in zip(*np.triu_indices(len(X[0])))]
 
 
 def _symmetric(upper: ca.SX, n: int) -> ca.SX:
@@ -92,59 +105,90 @@ def _symmetric(upper: ca.SX, n: int) -> ca.SX:
     return A
 
 
-def _cholesky(M: ca.SX) -> ca.SX:
-    """The lower triangular ``L``, ``L L^T = M``, of a symmetric positive definite SX matrix, entry by entry."""
-    n = M.shape[0]
-    L = ca.SX.zeros(n, n)
+def _cholesky(M: list) -> tuple[list, list]:
+    """The lower triangular ``L``, ``L L^T = M``, of a symmetric positive definite matrix (its SX entries),
+    entry by entry, and the reciprocals of its diagonal (one division per column; its entries multiply by it)."""
+    n = len(M)
+    L: list = [[ca.SX(0)] * n for _ in range(n)]
+    inv: list = [None] * n
     for j in range(n):
-        L[j, j] = ca.sqrt(M[j, j] - _tree_sum([_square(L[j, k]) for k in range(j)]))
-        inv = 1 / L[j, j]  # one division per column; the column's entries multiply by it
+        L[j][j] = ca.sqrt(M[j][j] - _tree_sum([_square(L[j][k]) for k in range(j)]))
+        inv[j] = 1 / L[j][j]
         for i in range(j + 1, n):
-            L[i, j] = (M[i, j] - _tree_sum([L[i, k] * L[j, k] for k in range(j)])) * inv
-    return L
+            L[i][j] = (M[i][j] - _tree_sum([L[i][k] * L[j][k] for k in range(j)])) * inv[j]
+    return L, inv
 
 
-def _back_substitution(T: ca.SX, rhs: ca.SX, *, lower: bool) -> ca.SX:
-    """``T^-1 rhs`` for a triangular SX matrix ``T``, written out row by row (a few operations per entry;
-    CasADi's general ``solve`` on a symbolic matrix expands a QR into a far larger expression)."""
-    n = T.shape[0]
+def _back_substitution(T: list, rhs: list, *, lower: bool, inv_diag: list | None = None) -> list:
+    """``T^-1 rhs`` for a triangular matrix ``T`` and a right-hand side (their SX entries), row by row (a few
+    operations per entry; CasADi's general ``solve`` on a symbolic matrix expands a QR into a far larger
+    expression); with ``inv_diag``, the reciprocals of ``T``'s diagonal, multiplications stand for divisions."""
+    n = len(T)
     rows: list = [None] * n
     for i in (range(n) if lower else range(n - 1, -1, -1)):
         done = range(i) if lower else range(i + 1, n)
-        rows[i] = (rhs[i, :] - _tree_sum([T[i, j] * rows[j] for j in done])) / T[i, i]
-    return ca.vertcat(*rows)
+        rows[i] = []
+        for c in range(len(rhs[i])):
+            acc = rhs[i][c] - _tree_sum([T[i][j] * rows[j][c] for j in done])
+            rows[i].append(acc / T[i][i] if inv_diag is None else acc * inv_diag[i])
+    return rows
 
 
-def _frame_sums(n_points: int, n_coef: int, noise_factor: np.ndarray | None) -> ca.Function:
-    """One frame's terms of the normal equations, ``(w, r, H_f) -> (upper(H_f^T W H_f), H_f^T r[, upper(H_f^T
-    W R W H_f)])``, ``w`` the frame's 0/1 weights, ``r`` its weighted residuals at the equilibrium; the last,
-    with the camera's noise, as ``|U W H_f|^2`` for ``noise_factor = U`` (``U^T U = R``, upper triangular)."""
+def _matrix(entries: list) -> ca.SX:
+    """The SX matrix of ``entries``, row by row."""
+    return ca.vertcat(*[ca.horzcat(*row) for row in entries])
+
+
+def _frame_sums(n_points: int, n_coef: int, R: np.ndarray | None) -> ca.Function:
+    """One frame's terms of the normal equations, ``(w, r, H_f) -> (upper(H_f^T W H_f), H_f^T r)``, ``w`` the
+    frame's 0/1 weights, ``r`` its weighted residuals at the equilibrium; with the camera's noise ``R`` also
+    ``upper(H_f^T W R W H_f)`` and the Cholesky factor ``L`` of the frame's valid block of ``R`` (of ``W R W +
+    I - W``: its strict lower triangle row by row, then the reciprocals of its diagonal), which the frame's
+    chi^2 needs and by which the middle term is ``|L^T W H_f|^2``."""
     w, r, Hf = ca.SX.sym("w", n_points), ca.SX.sym("r", n_points), ca.SX.sym("H", n_points, n_coef)
-    G = Hf * ca.repmat(w, 1, n_coef)
+    ws, rs, H = ca.vertsplit(w, 1), ca.vertsplit(r, 1), _entries(Hf)
+    G = [[wa * h for h in row] for wa, row in zip(ws, H)]
+    HT = [list(col) for col in zip(*H)]
     # H_f^T W H_f as G^T H_f, G = W H_f: the same products for 0/1 weights (w^2 = w), and no squares.
-    outs = [_upper_gram(G, Hf), _product(Hf.T, r)]
-    if noise_factor is not None:
-        outs.append(_upper_gram(_product(noise_factor, G)))
-    return ca.Function("estimate_frame", [w, r, Hf], outs)
+    outs = [_upper_gram(G, H), [row[0] for row in _product(HT, [[x] for x in rs])]]
+    if R is not None:
+        L, inv = _cholesky(_masked_covariance(R, ws))
+        outs += [_upper_gram(_product([list(col) for col in zip(*L)], G)),
+                 [L[i][j] for i, j in zip(*np.tril_indices(n_points, -1))] + inv]
+    return ca.Function("estimate_frame", [w, r, Hf], [ca.vertcat(*o) for o in outs])
 
 
-def _frame_residual(n_points: int, n_coef: int, R: np.ndarray | None) -> ca.Function:
+def _masked_covariance(R: np.ndarray, w: list) -> list:
+    """``W R W + I - W`` for 0/1 weights ``w`` (SX scalars), entry by entry (on the diagonal
+    ``R_ii w_i + 1 - w_i``)."""
+    n = R.shape[0]
+    Rm: list = [[None] * n for _ in range(n)]
+    for i in range(n):
+        Rm[i][i] = float(R[i, i]) * w[i] + (1 - w[i])
+        for j in range(i):
+            Rm[i][j] = Rm[j][i] = float(R[i, j]) * (w[i] * w[j])
+    return Rm
+
+
+def _frame_residual(n_points: int, n_coef: int, noise: bool) -> ca.Function:
     """One frame's squared residual norm, ``(w, r, H_f, theta) -> |e|^2`` with ``e = r - W H_f theta``, or with
-    the camera's noise ``R`` its chi^2 ``e_v^T R_vv^-1 e_v`` over the valid points ``v`` (the inverse of the
-    valid block of ``R`` is that of ``W R W + I - W``, by its Cholesky factor)."""
+    the camera's noise (``(w, r, H_f, theta, factor)``, the factor as :func:`_frame_sums` gives it) its chi^2
+    ``e_v^T R_vv^-1 e_v`` over the valid points ``v``, ``|L^-1 e|^2``."""
     w, r, Hf = ca.SX.sym("w", n_points), ca.SX.sym("r", n_points), ca.SX.sym("H", n_points, n_coef)
     theta = ca.SX.sym("theta", n_coef)
-    e = r - w * _product(Hf, theta)
-    if R is not None:
-        # W R W + I - W entry by entry; on the diagonal R_ii w_i + 1 - w_i (w_i^2 = w_i for 0/1 weights).
-        Rm = ca.SX.zeros(n_points, n_points)
-        for i in range(n_points):
-            Rm[i, i] = float(R[i, i]) * w[i] + (1 - w[i])
-            for j in range(i):
-                Rm[i, j] = Rm[j, i] = float(R[i, j]) * (w[i] * w[j])
-        e = _back_substitution(_cholesky(Rm), e, lower=True)
-    return ca.Function("estimate_chi2" if R is not None else "estimate_rss", [w, r, Hf, theta],
-                       [_tree_sum([_square(e[i]) for i in range(n_points)])])
+    fit = _product(_entries(Hf), [[t] for t in ca.vertsplit(theta, 1)])
+    e = [[ri - wi * f[0]] for ri, wi, f in zip(ca.vertsplit(r, 1), ca.vertsplit(w, 1), fit)]
+    ins = [w, r, Hf, theta]
+    if noise:
+        il, jl = np.tril_indices(n_points, -1)
+        factor = ca.SX.sym("factor", il.size + n_points)
+        f = ca.vertsplit(factor, 1)
+        L: list = [[ca.SX(0)] * n_points for _ in range(n_points)]
+        for k, (i, j) in enumerate(zip(il, jl)):
+            L[i][j] = f[k]
+        e = _back_substitution(L, e, lower=True, inv_diag=f[il.size:])
+        ins.append(factor)
+    return ca.Function("estimate_chi2" if noise else "estimate_rss", ins, [_tree_sum([_square(x[0]) for x in e])])
 
 
 def estimator_for(model: GPdPHS, pde: StringPDE, cfg: ExportConfig) -> MovingHorizonEstimator:
@@ -198,31 +242,33 @@ def estimate_function(model: GPdPHS, pde: StringPDE, cfg: ExportConfig) -> tuple
     # Everything that grows with the window is a sum over frames of one frame's flat SX terms (mapped, the
     # sum taken by the map): straight-line C, which runs several times faster per operation than CasADi's
     # dense matrix products (a dot-product loop whose every addition waits for the previous one).
-    sums = _frame_sums(Pi, K2, None if R is None else np.linalg.cholesky(R).T)
-    A_upper, Htr, *meat_upper = sums.map("estimate_sums", "serial", W, [], list(range(sums.n_out())))(
+    sums = _frame_sums(Pi, K2, R)
+    A_upper, Htr, *noise_terms = sums.map("estimate_sums", "serial", W, [], [0, 1] if R is None else [0, 1, 2])(
         w_obs, r, H_frames)
     # The normal equations by one Cholesky factor and substitutions, written out (flat SX, a few thousand
     # operations); with too few observations the identity stands in, so that the result stays finite.
     iu, ju = np.triu_indices(K2)
     up, bs, ok = ca.SX.sym("upper", iu.size), ca.SX.sym("b", K2), ca.SX.sym("valid")
-    U = _cholesky(ca.if_else(ok, _symmetric(up, K2), ca.DM.eye(K2))).T  # U^T U = H^T W H
-    solve = lambda rhs: _back_substitution(U, _back_substitution(U.T, rhs, lower=True), lower=False)  # noqa: E731
+    L, inv = _cholesky(_entries(ca.if_else(ok, _symmetric(up, K2), ca.DM.eye(K2))))  # L L^T = H^T W H
+    LT = [list(col) for col in zip(*L)]
+    solve = lambda rhs: _matrix(_back_substitution(  # noqa: E731
+        LT, _back_substitution(L, _entries(rhs), lower=True, inv_diag=inv), lower=False, inv_diag=inv))
     normal = ca.Function("estimate_normal", [up, bs, ok], [solve(bs), solve(ca.SX.eye(K2))])
     theta, inv_HtWH = normal(A_upper, Htr, valid)
     n_valid = ca.sum1(ca.sum2(w_obs))
     dof = ca.fmax(1, n_valid - K2)
     # The residuals' squared norm (white noise) or chi^2 (the camera's noise), frame by frame.
-    resid = _frame_residual(Pi, K2, R)
-    ss = resid.map("estimate_residual", "serial", W, [3], [0])(w_obs, r, H_frames, theta)
+    resid = _frame_residual(Pi, K2, R is not None)
+    ss = resid.map("estimate_residual", "serial", W, [3], [0])(w_obs, r, H_frames, theta, *noise_terms[1:])
     if R is None:
         cov_theta = (ss / dof) * inv_HtWH
     else:
         m = ca.SX.sym("m", iu.size)
-        meat = ca.Function("estimate_meat", [m], [_symmetric(m, K2)])(meat_upper[0])
+        meat = ca.Function("estimate_meat", [m], [_symmetric(m, K2)])(noise_terms[0])
         cov_theta = ca.fmax(1, ss / dof) * ca.mtimes([inv_HtWH, meat, inv_HtWH])
     cov_theta = 0.5 * (cov_theta + cov_theta.T)
     a = ca.SX.sym("a", K2, K2)
-    chol = ca.Function("chol", [a], [_cholesky(a)])  # lower L, L L^T = a
+    chol = ca.Function("chol", [a], [_matrix(_cholesky(_entries(a))[0])])  # lower L, L L^T = a
     x0 = ca.DM(mhe.x_eq_) + ca.mtimes(ca.DM(Phi), theta)
     x0_chol = ca.horzcat(ca.mtimes(ca.DM(Phi), chol(cov_theta)), ca.DM.zeros(n, n - K2))
     f = ca.Function("estimate", [frames, mask], [x0, x0_chol, valid], ["frames", "mask"], ["x0", "x0_chol", "valid"])
