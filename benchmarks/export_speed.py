@@ -21,7 +21,17 @@ side in one run, median over ``--repeats``:
 - the time CasADi takes to build the Jacobian of ``rollout`` (``jacobian`` + ``Function``) and to
   evaluate it once.
 
-Targets: default C build <= 10 s; C forecast <= 2 ms and >= 20x faster than the package's forecast;
+``estimate`` (the default window of 40 frames, 20 points, 6 modes and the camera's noise) is timed on the
+last 40 frames of the recording, interpolated to the grid nodes with a tenth of the entries masked: the
+generated C called directly (``ctypes``, what a C planner pays), through ``casadi.external`` from Python
+(with ``casadi.DM`` inputs, and with numpy inputs, whose conversion CasADi's Python layer charges), the
+function in CasADi's virtual machine, and the package's ``MovingHorizonEstimator.estimate(initial="zero")``,
+median over ``--estimate-repeats``, with the largest difference between the C and the package.
+``--estimate-only`` times only that (written to ``export_speed_estimate.json``); ``--models DIR`` loads each
+fitted model from ``DIR/NAME.npz`` if it is there and saves it there otherwise.
+
+Targets: default C build <= 10 s; C forecast <= 2 ms and >= 20x faster than the package's forecast; C
+``estimate`` <= 0.2 ms;
 ``rhs`` graph below 20000 SX instructions. The machine's load average is recorded: timings under load
 are pessimistic. Writes ``benchmarks/results/export_speed.json`` and prints a table.
 """
@@ -29,6 +39,7 @@ are pessimistic. Writes ``benchmarks/results/export_speed.json`` and prints a ta
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import resource
@@ -40,10 +51,11 @@ import casadi as ca
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from piml_casadi.export import CodegenConfig, export_functions, write_export
-from piml_casadi.forecast import ensemble_statistics, rk4_step
+from piml_casadi.export import CodegenConfig, ExportConfig, export_functions, write_export
+from piml_casadi.field import DeflectionField
+from piml_casadi.forecast import MovingHorizonEstimator, ObservationNoise, ensemble_statistics, rk4_step
 from piml_casadi.files import atomic_write_text
-from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig
+from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig, load_model, save_model
 from piml_casadi.recordings import import_points, shared_data_dir
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -124,8 +136,13 @@ def main() -> None:
                         help="model(s) to time: fitted on the real recordings (both, the default, or real) or on "
                              "a simulated string (sim; also when the recordings are missing)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results", help="output folder")
+    parser.add_argument("--estimate-repeats", type=int, default=2000, help="timed calls of estimate (default 2000)")
+    parser.add_argument("--estimate-only", action="store_true", help="time only estimate, on the shared recordings")
+    parser.add_argument("--models", type=Path, help="folder of fitted models (NAME.npz): loaded if there, else saved")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.estimate_only:
+        return _estimate_main(args)
     runs = []
     with threadpool_limits(1):
         for field, source in _training_fields(args.source):
@@ -228,6 +245,7 @@ def _run(field, source: str, args) -> dict:
         "rhs_point_graph_under_20000_sx_instructions":
             sizes["mean_grad_point (SX, called per point by rhs)"]["n_instructions"] < 20000,
     },
+    "estimate": _estimate_speed(model, field, args.estimate_repeats, ex),
     "repeats": {"fast": args.repeats, "slow": args.slow_repeats, "build": args.build_repeats},
     "load_average_before_builds": load_before,
     "load_average": list(os.getloadavg()),
@@ -272,6 +290,130 @@ def _print(r: dict) -> None:
     print(f"export build {r['export_build_s']:.1f} s; load average {r['load_average_before_builds']} before the "
           f"builds, {r['load_average']} after")
     print(f"targets: {r['targets']}")
+    _print_estimate(r["estimate"])
+
+
+# ---------------------------------------------------------------------- estimate
+def _c_call(lib: str, symbol: str, inputs: list, out_sizes: list):
+    """A call of ``symbol`` of a CasADi-generated library straight through its C interface (``ctypes``): the
+    inputs copied once, column-major, into buffers the returned function and its ``outputs`` keep."""
+    so = ctypes.CDLL(lib)
+    fn, work = getattr(so, symbol), getattr(so, symbol + "_work")
+    cint, dp = ctypes.c_longlong, ctypes.POINTER(ctypes.c_double)  # casadi_int is long long by default
+    sizes = [cint() for _ in range(4)]
+    if work(*[ctypes.byref(x) for x in sizes]):
+        raise RuntimeError(f"{symbol}_work failed")
+    n_arg, n_res, n_iw, n_w = (x.value for x in sizes)
+    ins = [np.asarray(x, dtype=float).ravel(order="F").copy() for x in inputs]
+    outs = [np.zeros(n) for n in out_sizes]
+    arg = (dp * n_arg)(*[x.ctypes.data_as(dp) for x in ins])
+    res = (dp * n_res)(*[x.ctypes.data_as(dp) for x in outs])
+    iw, w = (cint * max(n_iw, 1))(), (ctypes.c_double * max(n_w, 1))()
+    fn.argtypes = [ctypes.POINTER(dp), ctypes.POINTER(dp), ctypes.POINTER(cint), ctypes.POINTER(ctypes.c_double),
+                   ctypes.c_int]
+
+    def call() -> None:
+        if fn(arg, res, iw, w, 0):
+            raise RuntimeError(f"{symbol} failed")
+    call.buffers = (ins, arg, res, iw, w)  # the pointers above point into these
+    return call, outs
+
+
+def _estimate_speed(model, field, repeats: int, ex=None) -> dict:
+    """``estimate`` of ``ex`` (default: an export with the default estimate options) as generated C (the
+    package's C build of it alone), in CasADi's virtual machine and the package's estimator, on the
+    recording's last frames at the export's window and positions."""
+    cfg = ExportConfig()
+    if ex is None:
+        ex = export_functions(model, horizon=1, samples=2, grid=GRID, dt=DT)  # estimate does not depend on them
+    f = ex["estimate"]
+    man = ex.manifest["estimate"]
+    W, z_obs, frame_dt = man["window"], np.asarray(man["observed_z"]), man["frame_dt"]
+    pde = model.pde(GRID)
+    last = field.select_frames(field.n_frames - W, None)
+    frames = np.array([np.interp(z_obs, last.z, row) for row in last.s])
+    mask = np.random.default_rng(0).random(frames.shape) > 0.1  # a tenth missing, NaN as a tracker gives them
+    frames[~mask] = np.nan
+    mhe = MovingHorizonEstimator(pde, window=W, n_modes=man["modes"], z0=cfg.z0,
+                                 noise=ObservationNoise.from_model(model))
+    history = DeflectionField(t=frame_dt * np.arange(W), z=z_obs, s=frames, mask=mask)
+    m = mask.astype(float)
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        cg = json.loads(write_export(ex, Path(tmp) / "exp", codegen=CodegenConfig(functions=("estimate",)))
+                        .read_text())["codegen"]
+        t_build = time.perf_counter() - t
+        lib = str(Path(tmp) / "exp" / cg["library"])
+        f_c = ca.external(cg["functions"]["estimate"], lib)
+        direct, (x0_c, chol_c, valid_c) = _c_call(lib, cg["functions"]["estimate"], [frames, m],
+                                                  [f.nnz_out(i) for i in range(3)])
+        direct()
+        ref = mhe.estimate(history, initial="zero")
+        frames_dm, mask_dm = ca.DM(frames), ca.DM(m)
+        times = {
+            "c_direct": _median_time(direct, repeats),
+            "c_external_dm_inputs": _median_time(lambda: f_c(frames_dm, mask_dm), repeats // 4),
+            "c_external_numpy_inputs": _median_time(lambda: f_c(frames, m), repeats // 4),
+            "casadi_vm": _median_time(lambda: f(frames_dm, mask_dm), max(3, repeats // 20)),
+            "package_mhe": _median_time(lambda: mhe.estimate(history, initial="zero"), max(3, repeats // 10)),
+        }
+    cov_c = chol_c.reshape(pde.n_state, pde.n_state, order="F")
+    cov_c = cov_c @ cov_c.T
+    return {
+        "window": W, "points": int(z_obs.size), "modes": man["modes"], "noise": man["noise"],
+        "masked_fraction": float(1 - m.mean()), "c_build_estimate_alone_s": t_build, "median_s": times,
+        "speedup_c_vs_package": times["package_mhe"] / times["c_direct"],
+        "c_vs_package_max_abs_diff": {"x0": float(np.abs(x0_c - ref.x).max()),
+                                      "cov_rel": float(np.abs(cov_c - ref.state_cov).max()
+                                                       / np.abs(ref.state_cov).max())},
+        "valid": float(valid_c[0]),
+        "target_c_at_most_0.2ms": times["c_direct"] <= 2e-4,
+        "repeats": repeats, "load_average": list(os.getloadavg()),
+    }
+
+
+def _print_estimate(e: dict) -> None:
+    ms = {k: 1e3 * v for k, v in e["median_s"].items()}
+    print(f"estimate: window {e['window']}, {e['points']} points, {e['modes']} modes, "
+          f"{100 * e['masked_fraction']:.0f} % masked; median of {e['repeats']} calls [ms]")
+    for label, key, target in (("generated C, called directly", "c_direct", "<= 0.2 ms"),
+                               ("generated C by casadi.external, DM inputs", "c_external_dm_inputs", ""),
+                               ("generated C by casadi.external, numpy inputs", "c_external_numpy_inputs", ""),
+                               ("CasADi virtual machine", "casadi_vm", ""),
+                               ("package MovingHorizonEstimator (initial='zero')", "package_mhe", "")):
+        print(f"  {label:52s} {ms[key]:10.4f}  {target}")
+    d = e["c_vs_package_max_abs_diff"]
+    print(f"  C vs package: max |x0 diff| {d['x0']:.1e}, covariance {d['cov_rel']:.1e} of its largest entry; "
+          f"{e['speedup_c_vs_package']:.0f}x faster; C build of estimate alone {e['c_build_estimate_alone_s']:.1f} s; "
+          f"load average {e['load_average']}")
+
+
+def _estimate_main(args) -> None:
+    """``--estimate-only``: ``estimate`` on models fitted with the default commands on each shared recording."""
+    data = shared_data_dir()
+    runs = []
+    with threadpool_limits(1):
+        for name in RECORDINGS:
+            rec = data / f"{name}.mat" if data else None
+            if rec is None or not rec.is_file():
+                print(f"shared recording {rec or name + '.mat'} not found (set PIML_SHARED_DIR): skipping it")
+                continue
+            field = import_points(rec)
+            cached = args.models / f"{name}.npz" if args.models else None
+            if cached is not None and cached.is_file():
+                model = load_model(cached)
+            else:
+                model = GPdPHS(GPdPHSConfig()).fit(field)
+                if cached is not None:
+                    args.models.mkdir(parents=True, exist_ok=True)
+                    save_model(model, cached, provenance={"recording": rec.name, "commands": "default fit"})
+            runs.append({"source": f"{name}, default import-points and fit (every frame)",
+                         "estimate": _estimate_speed(model, field, args.estimate_repeats)})
+            print(f"\nmodel: {runs[-1]['source']}")
+            _print_estimate(runs[-1]["estimate"])
+    path = atomic_write_text(args.out / "export_speed_estimate.json",
+                             json.dumps({"runs": runs, "casadi_version": ca.__version__}, indent=2) + "\n")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
