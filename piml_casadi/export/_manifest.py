@@ -79,10 +79,16 @@ def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) 
         "schema": MANIFEST_SCHEMA, "version": MANIFEST_VERSION,
         "casadi_version": ca.__version__,
         "serialization": {"written_by": f"casadi {ca.__version__}",
-                          "readers": "Function.load of this CasADi version; older versions may refuse the "
-                                     "files (3.6 refuses files written by 3.8) and Function.save has no option "
-                                     "to write an older format. The generated C library is plain C that links "
-                                     "no CasADi library."},
+                          "readers": "the .casadi files: Function.load of this CasADi version or a newer one; "
+                                     "an older one may refuse them (3.6.7 refuses files written by 3.8.2: 'Object "
+                                     "written in version 9 but can only read version 1...6') and Function.save "
+                                     "cannot write an older format, so acados_model.py and do_mpc_template.py, "
+                                     "which load them, need it too. The generated C library links no CasADi "
+                                     "library: casadi.external loads it in older versions as well (3.6.7 loads "
+                                     "the C of a 3.8.2 export, with the same values, and with codegen "
+                                     "derivatives the same Jacobians, in Opti and nlpsol). For .casadi files an "
+                                     "older CasADi reads, export with that version installed (with 3.6.7 the "
+                                     "files, the bundle and the C give the values 3.8.2's do)."},
         "memory_order": _MEMORY_ORDER,
         "model_hash": model_hash(model),
         "model": {"damping": model.damping_, "c": model.c_, "force": model.force_, "length": model.length_,
