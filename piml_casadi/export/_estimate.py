@@ -16,6 +16,13 @@ observations ``y`` and of the mask ``w`` (1 valid, 0 missing):
 - ``x0_chol = [Phi L, 0]``, ``Phi = exp(A t_{W-1}) B^T`` and ``L`` the Cholesky factor of that
   covariance: ``x0_chol x0_chol^T`` is the estimator's ``state_cov`` (rank ``2 K``, so the factor is
   square but not triangular).
+
+Everything that grows with the window is a sum over frames (``H^T W H``, ``H^T W r``, the sandwich's middle
+term, chi^2), so each frame's part is one flat SX function, mapped over the frames with the sum taken by the
+map, and only the points that say something about the state enter it (a point at a fixed end has a zero row
+in ``H``). With the camera's noise a frame's part holds the Cholesky factor ``L_f`` of ``W_f R W_f + I -
+W_f``, from which come both its chi^2 (``|L_f^-1 e_f|^2``) and its middle term (``|L_f^T W_f H_f|^2``, since
+``W_f H_f`` is zero where ``W_f R W_f`` and ``R`` differ). For 0/1 weights ``H_f^T W_f H_f = (W_f H_f)^T H_f``.
 """
 
 from __future__ import annotations
