@@ -392,6 +392,23 @@ def test_planner_loop_from_the_files_alone(model, planner, planner_dir, tmp_path
     assert got["do_mpc_states"].item() == pde.n_state
 
 
+def test_generated_c_needs_only_the_c_library(planner_dir):
+    """The C build includes no CasADi header and links no CasADi library, so ``casadi.external`` of any CasADi
+    version loads it (unlike the ``.casadi`` files, whose format is the writing version's)."""
+    import re
+    import shutil
+
+    cg = json.loads((planner_dir / "manifest.json").read_text())["codegen"]
+    source = (planner_dir / cg["source"]).read_text()
+    assert set(re.findall(r"#include\s*[<\"]([^>\"]+)", source)) <= {"math.h", "stdlib.h", "string.h", "stdio.h"}
+    readelf = shutil.which("readelf")
+    if readelf is None:
+        pytest.skip("readelf not found: the library's dependencies are not listed")
+    dynamic = subprocess.run([readelf, "-d", str(planner_dir / cg["library"])], capture_output=True, text=True).stdout
+    needed = set(re.findall(r"\(NEEDED\)\s+Shared library: \[([^\]]+)\]", dynamic))
+    assert needed and all(re.fullmatch(r"lib(c|m)\.so(\.\d+)*", n) for n in needed), needed
+
+
 def test_bundle_of_a_parametric_export_takes_the_weights_as_p(model, tmp_path):
     import importlib.util
 
