@@ -26,7 +26,8 @@ last 40 frames of the recording, interpolated to the grid nodes with a tenth of 
 generated C called directly (``ctypes``, what a C planner pays), through ``casadi.external`` from Python
 (with ``casadi.DM`` inputs, and with numpy inputs, whose conversion CasADi's Python layer charges), the
 function in CasADi's virtual machine, and the package's ``MovingHorizonEstimator.estimate(initial="zero")``,
-median over ``--estimate-repeats``, with the largest difference between the C and the package.
+the smallest of the medians of 5 blocks of ``--estimate-repeats / 5`` calls (the machine is shared), with
+the largest difference between the C and the package.
 ``--estimate-only`` times only that (written to ``export_speed_estimate.json``); ``--models DIR`` loads each
 fitted model from ``DIR/NAME.npz`` if it is there and saves it there otherwise.
 
@@ -319,6 +320,12 @@ def _c_call(lib: str, symbol: str, inputs: list, out_sizes: list):
     return call, outs
 
 
+def _block_medians(fn, repeats: int, blocks: int = 5) -> list[float]:
+    """Medians of ``blocks`` blocks of ``repeats / blocks`` timed calls each: on a shared machine a block that
+    overlaps another process's burst is slower, and the smallest median is the function's own time."""
+    return [_median_time(fn, max(1, repeats // blocks)) for _ in range(blocks)]
+
+
 def _estimate_speed(model, field, repeats: int, ex=None) -> dict:
     """``estimate`` of ``ex`` (default: an export with the default estimate options) as generated C (the
     package's C build of it alone), in CasADi's virtual machine and the package's estimator, on the
@@ -350,18 +357,20 @@ def _estimate_speed(model, field, repeats: int, ex=None) -> dict:
         direct()
         ref = mhe.estimate(history, initial="zero")
         frames_dm, mask_dm = ca.DM(frames), ca.DM(m)
-        times = {
-            "c_direct": _median_time(direct, repeats),
-            "c_external_dm_inputs": _median_time(lambda: f_c(frames_dm, mask_dm), repeats // 4),
-            "c_external_numpy_inputs": _median_time(lambda: f_c(frames, m), repeats // 4),
-            "casadi_vm": _median_time(lambda: f(frames_dm, mask_dm), max(3, repeats // 20)),
-            "package_mhe": _median_time(lambda: mhe.estimate(history, initial="zero"), max(3, repeats // 10)),
+        blocks = {
+            "c_direct": _block_medians(direct, repeats),
+            "c_external_dm_inputs": _block_medians(lambda: f_c(frames_dm, mask_dm), repeats // 4),
+            "c_external_numpy_inputs": _block_medians(lambda: f_c(frames, m), repeats // 4),
+            "casadi_vm": _block_medians(lambda: f(frames_dm, mask_dm), max(5, repeats // 20)),
+            "package_mhe": _block_medians(lambda: mhe.estimate(history, initial="zero"), max(5, repeats // 10)),
         }
+        times = {k: min(v) for k, v in blocks.items()}
     cov_c = chol_c.reshape(pde.n_state, pde.n_state, order="F")
     cov_c = cov_c @ cov_c.T
     return {
         "window": W, "points": int(z_obs.size), "modes": man["modes"], "noise": man["noise"],
         "masked_fraction": float(1 - m.mean()), "c_build_estimate_alone_s": t_build, "median_s": times,
+        "block_medians_s": blocks,
         "speedup_c_vs_package": times["package_mhe"] / times["c_direct"],
         "c_vs_package_max_abs_diff": {"x0": float(np.abs(x0_c - ref.x).max()),
                                       "cov_rel": float(np.abs(cov_c - ref.state_cov).max()
@@ -375,7 +384,7 @@ def _estimate_speed(model, field, repeats: int, ex=None) -> dict:
 def _print_estimate(e: dict) -> None:
     ms = {k: 1e3 * v for k, v in e["median_s"].items()}
     print(f"estimate: window {e['window']}, {e['points']} points, {e['modes']} modes, "
-          f"{100 * e['masked_fraction']:.0f} % masked; median of {e['repeats']} calls [ms]")
+          f"{100 * e['masked_fraction']:.0f} % masked; smallest median of 5 blocks of {e['repeats'] // 5} calls [ms]")
     for label, key, target in (("generated C, called directly", "c_direct", "<= 0.2 ms"),
                                ("generated C by casadi.external, DM inputs", "c_external_dm_inputs", ""),
                                ("generated C by casadi.external, numpy inputs", "c_external_numpy_inputs", ""),
