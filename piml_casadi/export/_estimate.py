@@ -73,7 +73,9 @@ def _tree_sum(terms: list) -> ca.SX:
 
 
 def _square(x: ca.SX) -> ca.SX:
-    """``x * x`` as a product (CasADi otherwise writes a square as a call of its helper ``sq``)."""
+    """``x * x`` as a product (CasADi otherwise writes a square as a call of its helper ``sq``): CasADi's
+    on-the-fly simplification is off for this one product and restored at once (an expression built meanwhile
+    elsewhere is only less simplified, never different in value)."""
     simplify = ca.GlobalOptions.getSimplificationOnTheFly()
     ca.GlobalOptions.setSimplificationOnTheFly(False)
     try:
