@@ -58,6 +58,38 @@ def test_recovers_a_clean_modal_trajectory(pde, estimator):
     assert ahead.state_cov.shape == (pde.n_state, pde.n_state) and ahead.x.shape == (pde.n_state,)
 
 
+@pytest.mark.parametrize("noise", [False, True])
+def test_estimates_in_a_loop_equal_a_fresh_estimators(pde, noise):
+    from piml_casadi.forecast import ObservationNoise
+
+    t, s = _trajectory(pde, _modal_state(pde), 80)
+    rng = np.random.default_rng(3)
+    mask = np.ones(s.shape, bool)
+    mask[40:43, 5] = False  # the design changes while the dropout passes through the window
+    field = DeflectionField(t=t, z=pde.z, s=s + 0.001 * rng.standard_normal(s.shape), mask=mask)
+    kw = {"window": 20, "n_modes": 4,
+          "noise": ObservationNoise(white_var=1e-6, frame_var=4e-6, frame_lengthscale=0.1) if noise else None}
+    loop = MovingHorizonEstimator(pde, **kw)
+    reused = 0
+    for n in range(25, 80, 3):
+        hist = field.select_frames(0, n)
+        at = float(t[n - 1] + 0.004)
+        before = loop._last_design
+        got = loop.estimate(hist, initial="zero", at=at)
+        reused += before is not None and loop._last_design is before
+        want = MovingHorizonEstimator(pde, **kw).estimate(hist, initial="zero", at=at)
+        # The loop reuses a design whose frame times relative to the first agree to a nanosecond; what
+        # differs is the rounding of t - t_a in the flow (1e-16 relative), which the least squares
+        # amplifies by its condition number: 1e-10 of each output's largest entry holds it (an entry
+        # that cancels to nearly zero carries that rounding absolutely).
+        for name in ("s", "v", "x", "cov", "state_cov"):
+            ref = getattr(want, name)
+            assert_allclose(getattr(got, name), ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+        assert got.noise_var == pytest.approx(want.noise_var, rel=1e-10)
+    # Rebuilt while the dropout is in the window (7 of the 19 windows), reused otherwise.
+    assert reused >= 10
+
+
 def test_field_gp_initial_guess_agrees_on_clean_data(pde, estimator):
     t, s = _trajectory(pde, _modal_state(pde), 30)
     hist = DeflectionField(t=t, z=pde.z, s=s)

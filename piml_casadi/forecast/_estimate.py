@@ -149,6 +149,19 @@ def fundamental_mode(pde: StringPDE) -> tuple[float, float]:
     return float(slowest.imag / (2 * np.pi)), float(-slowest.real)
 
 
+@dataclass(frozen=True)
+class _Design:
+    """What a moving-horizon estimate needs besides the observed values (:meth:`MovingHorizonEstimator._design`)."""
+
+    C: np.ndarray  # observations from the state
+    CF: np.ndarray  # (W, N_obs, n_state): C exp(A tau_f)
+    m: np.ndarray  # valid entries that say something about the state
+    H: np.ndarray  # the least-squares matrix over them
+    HtH_inv: np.ndarray
+    frames: list  # (frame, L^-1 of its noise block, its rows of H), with a noise model
+    sandwich: np.ndarray | None  # (H^T H)^-1 H^T R H (H^T H)^-1, with a noise model
+
+
 class MovingHorizonEstimator:
     """Moving-horizon estimate of a string's state with a model linearised about its equilibrium.
 
@@ -206,6 +219,7 @@ class MovingHorizonEstimator:
         self._P = np.zeros((pde.grid, pde.n_state))  # velocity at the nodes (= e_p = p)
         self._P[1:-1, : pde.grid - 2] = np.eye(pde.grid - 2)
         self._obs_map: tuple[bytes, np.ndarray] | None = None
+        self._last_design: tuple[tuple, _Design] | None = None
 
     def _flow_matrices(self, taus: np.ndarray) -> np.ndarray:
         """``exp(A tau)`` for each tau, shape (T, n_state, n_state) (real part: A is real)."""
@@ -264,42 +278,65 @@ class MovingHorizonEstimator:
             x_a0 = pde.state_from_deflection(s_a, v_a) - self.x_eq_
         else:
             x_a0 = np.zeros(pde.n_state)
-        C = self._observation_matrix(recent.z)
-        F = self._flow_matrices(np.concatenate([recent.t - ta, [t_b - ta]]))  # frames, then the estimate time
-        CF = C @ F[:-1]  # (W, N_obs, n_state)
-        # Points at the fixed ends (a zero row of C) say nothing about the state; counting them would
-        # shrink the residual variance's degrees of freedom estimate.
-        m = recent.mask & (np.abs(C).sum(axis=1) > 0)[None, :]
-        H_all = CF @ self.basis_.T  # (W, N_obs, 2K)
-        r_all = recent.s - C @ self.x_eq_ - CF @ x_a0
-        H, r = H_all[m], r_all[m]
-        theta, *_ = np.linalg.lstsq(H, r, rcond=None)
+        d = self._design(recent)
+        r_all = recent.s - d.C @ self.x_eq_ - d.CF @ x_a0
+        r = r_all[d.m]
+        theta, *_ = np.linalg.lstsq(d.H, r, rcond=None)
         dof = max(1, r.size - theta.size)
-        HtH_inv = np.linalg.pinv(H.T @ H)
         if self.noise is None:
-            sigma2 = float(np.sum((r - H @ theta) ** 2) / dof)
-            cov_theta = sigma2 * HtH_inv
+            sigma2 = float(np.sum((r - d.H @ theta) ** 2) / dof)
+            cov_theta = sigma2 * d.HtH_inv
         else:
             # The least-squares estimate's covariance under noise shared by the points of a frame (the
             # frames independent): (H^T H)^-1 (sum_f H_f^T R_f H_f) (H^T H)^-1, scaled up when the
             # whitened residuals exceed what that noise allows.
-            meat = np.zeros((theta.size, theta.size))
             chi2 = 0.0
-            for f in range(recent.n_frames):
-                if m[f].any():
-                    R, Li = self._frame_noise(recent.z, m[f])
-                    Hf = H_all[f][m[f]]
-                    meat += Hf.T @ R @ Hf
-                    chi2 += float(np.sum((Li @ (r_all[f][m[f]] - Hf @ theta)) ** 2))
-            cov_theta = max(1.0, chi2 / dof) * (HtH_inv @ meat @ HtH_inv)
+            for f, Li, Hf in d.frames:
+                chi2 += float(np.sum((Li @ (r_all[f][d.m[f]] - Hf @ theta)) ** 2))
+            cov_theta = max(1.0, chi2 / dof) * d.sandwich
             sigma2 = self.noise.point_var
-        x_b = self.x_eq_ + F[-1] @ (x_a0 + theta @ self.basis_)
-        Phi_b = F[-1] @ self.basis_.T  # (n_state, 2K)
+        F_b = self._flow_matrices([t_b - ta])[0]
+        x_b = self.x_eq_ + F_b @ (x_a0 + theta @ self.basis_)
+        Phi_b = F_b @ self.basis_.T  # (n_state, 2K)
         state_cov = Phi_b @ cov_theta @ Phi_b.T
         G = np.vstack([self._D, self._P])
         cov = G @ state_cov @ G.T
         return StateEstimate(t=t_b, z=self.nodes, s=self._D @ x_b, v=self._P @ x_b, cov=0.5 * (cov + cov.T),
                              noise_var=sigma2, state_cov=0.5 * (state_cov + state_cov.T), x=x_b)
+
+    def _design(self, recent: DeflectionField) -> _Design:
+        """The parts of the least-squares problem that do not depend on the observed values.
+
+        They depend on the window's frame times relative to its first one (to a nanosecond), the
+        observed positions and the valid entries, which repeat from one control step to the next at a
+        steady frame rate: the last design is kept and reused while they do.
+        """
+        taus = recent.t - float(recent.t[0])
+        key = (np.round(taus * 1e9).astype(np.int64).tobytes(), np.asarray(recent.z, dtype=float).tobytes(),
+               recent.mask.tobytes())
+        if self._last_design is not None and self._last_design[0] == key:
+            return self._last_design[1]
+        C = self._observation_matrix(recent.z)
+        CF = C @ self._flow_matrices(taus)  # (W, N_obs, n_state)
+        # Points at the fixed ends (a zero row of C) say nothing about the state; counting them would
+        # shrink the residual variance's degrees of freedom estimate.
+        m = recent.mask & (np.abs(C).sum(axis=1) > 0)[None, :]
+        H_all = CF @ self.basis_.T  # (W, N_obs, 2K)
+        H = H_all[m]
+        HtH_inv = np.linalg.pinv(H.T @ H)
+        frames, sandwich = [], None
+        if self.noise is not None:
+            meat = np.zeros((H.shape[1], H.shape[1]))
+            for f in range(recent.n_frames):
+                if m[f].any():
+                    R, Li = self._frame_noise(recent.z, m[f])
+                    Hf = H_all[f][m[f]]
+                    meat += Hf.T @ R @ Hf
+                    frames.append((f, Li, Hf))
+            sandwich = HtH_inv @ meat @ HtH_inv
+        design = _Design(C=C, CF=CF, m=m, H=H, HtH_inv=HtH_inv, frames=frames, sandwich=sandwich)
+        self._last_design = (key, design)
+        return design
 
     def _frame_noise(self, z_obs: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The noise covariance ``R`` of one frame's valid points and ``L^-1`` (``L L^T = R``), cached per mask."""
