@@ -129,7 +129,8 @@ def find_ends(
 
     The rough ends (extremes of the cleaned half-resolution mask along its principal axis) define a
     provisional chord, extended a little beyond each end. Along it, each column's summed redness
-    ``R - (G + B) / 2`` (linear in the pixel colours, so linear in the coverage of a mixed pixel) ramps
+    ``max(R - (G + B) / 2, 0)`` (linear in the coverage of a pixel mixing the band with a background
+    without red) ramps
     from the background's level to the band's at each end; the end lies where it is half-way (linear
     interpolation between columns). Across the chord, each end is where a straight line fitted robustly
     to the column centroids next to it meets it (:func:`axis_at_end`): a string's curvature vanishes at
@@ -176,10 +177,12 @@ def find_ends(
         diameter = scale.band
         # Redness R - (G + B) / 2 is linear in the colour, so across an end the column sums of the
         # bilinearly sampled strip ramp linearly with the pixel coverage, unlike the (saturating) score.
+        # Clipped at zero: a background of the opposite hue (cyan: -200 a pixel) next to the end would
+        # otherwise set the ramp's foot; over grey or any background without red it stays linear.
         base = np.rint(prior).astype(np.int32)
         mx, my = strip_maps(chord, u, base, half)
         strip = cv2.remap(frame, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-        red = strip[:, :, 2] - 0.5 * (strip[:, :, 0] + strip[:, :, 1])
+        red = np.maximum(strip[:, :, 2] - 0.5 * (strip[:, :, 0] + strip[:, :, 1]), 0.0)
         k = np.arange(-half, half + 1, dtype=np.float32)[:, None]
         centre = np.interp(u, u[fin], prof.v[fin]) - base
         band = np.abs(k - centre[None, :]) <= 0.5 * diameter * np.sqrt(1.0 + slope**2)[None, :] + 2.0
