@@ -114,11 +114,11 @@ def test_open_coil_ends(extracted):
     across = np.array([-along[1], along[0]])
     err = np.asarray(res.ends_px) - truth
     # The ends are found on the axis, not on the wire (which is up to a coil radius, 16 px, off it):
-    # across the chord within 0.6 px (over 16 seeds of this look the error is 0.38 px RMS, most of
-    # it the bias the whole axis shares, which cancels in the deflection).
+    # across the chord within 0.6 px, which leaves room for the offset the whole measured axis shares
+    # (the colour score of the wire's shaded edges), which cancels in the deflection.
     assert np.all(np.abs(err @ across) <= 0.6)
-    # Along the chord the end is where the red stops; the video's colour is stored at half resolution
-    # (4:2:0), so the cut is known to about a pixel (0.44 px RMS over the 16 seeds).
+    # Along the chord the end is where the red stops; the video stores the colour at half resolution
+    # (4:2:0), so the cut is known to about a pixel.
     assert np.all(np.abs(err @ along) <= 1.0)
 
 
