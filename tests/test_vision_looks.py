@@ -98,10 +98,12 @@ def test_scales_found_from_the_data(extracted, name):
     (6, {"clutter": True}),  # dark clutter behind the wire at the left end
     (10, {"clutter": True}),  # cyan clutter at the left end: the wire's edges lose their hue there
     (13, {"tilt_deg": 4.0, "clutter": True}),  # the wire is cut at the flat of a turn at both ends
+    # A 2.5 mm wire: about as thick as the mask's opening kernel, which breaks it into its turns.
+    (1, {"tilt_deg": 4.0, "clutter": True, "wire_m": 0.0025}),
 ])
-def test_open_coil_ends_found_on_other_backgrounds(tmp_path, field, seed, look):
+def test_open_coil_on_other_backgrounds_and_wires(tmp_path, field, seed, look):
     path = tmp_path / f"seed{seed}.mp4"
-    rr = render_video(field, path, RenderConfig(width=1280, height=720, noise_sigma=6.0, seed=seed, **OPEN, **look))
+    rr = render_video(field, path, RenderConfig(width=1280, height=720, noise_sigma=6.0, seed=seed, **{**OPEN, **look}))
     res = extract_video(path, ExtractConfig(length_m=LENGTH))
     assert _axis_rms(res, rr, field) <= 0.5
     assert 1.0 - res.field.mask.mean() <= 0.02

@@ -437,14 +437,15 @@ def largest_components(
 def clean_mask(score: np.ndarray, *, min_area: int = 30) -> np.ndarray:
     """Hard mask of a score image: threshold at one half, open (3 x 3), keep the large elongated components.
 
-    The opening removes specks of noise; when it removes most of the mask, the obstacle itself is
-    thinner than the kernel (the wire of an open coil), and the mask is kept unopened.
+    The opening removes specks of noise. When the components it leaves hold less than half of what
+    the unopened mask's hold, the obstacle itself is about as thin as the kernel (the wire of an open
+    coil: a thin one vanishes, a thicker one falls apart into its turns, each too short to keep), and
+    the unopened mask is used.
     """
     mask = np.where(score >= 128, np.uint8(255), np.uint8(0))
-    opened = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-    if 2 * cv2.countNonZero(opened) >= cv2.countNonZero(mask):
-        mask = opened
-    return largest_components(mask, min_area=min_area)
+    kept = largest_components(cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)), min_area=min_area)
+    raw = largest_components(mask, min_area=min_area)
+    return kept if 2 * cv2.countNonZero(kept) >= cv2.countNonZero(raw) else raw
 
 
 def extent_within(extent: np.ndarray, typical: float, low: float, high: float = np.inf) -> np.ndarray:
