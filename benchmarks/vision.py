@@ -26,7 +26,8 @@ paper's points slide along the spring), ``curve`` scores each point at its own p
 the visible and of the hidden positions are reported with it. Then, for accuracy only, each look is
 rendered again with other seeds (``--spread-seeds``, 60 frames each; the string's pluck point and
 amplitude, 2-9 cm either way, the background, the clutter, the coil's phase, the noise differ) and the spread of ``piml``'s axis RMS is reported: its median and
-its maximum, with the worst seed. The two cores of the machine are shared
+its maximum, with the worst seed; and open coils of other pitches and wires in the ``open_all`` look
+are reported alongside (``--geometry-seeds``, no target). The two cores of the machine are shared
 with other work; the load average is recorded with the results.
 
 Run: ``.venv/bin/python benchmarks/vision.py`` (``--frames 120 --repeats 2`` for a quick run). Writes
@@ -48,6 +49,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from piml_casadi import DataError
 from piml_casadi.sim import StringConfig, simulate_string
 from piml_casadi.vision import (
     DEFAULT_RED,
@@ -88,6 +90,36 @@ def spread_string(seed: int, frames: int):
     pluck_at = float(rng.uniform(0.3, 0.8))
     cfg = StringConfig(n_points=20, fps=FPS, duration=(frames - 1) / FPS, amplitude=amplitude, pluck_at=pluck_at)
     return simulate_string(cfg).clean, {"amplitude_m": amplitude, "pluck_at": pluck_at}
+
+
+def geometry_spread(seeds: int, frames: int, tmp: str) -> dict:
+    """Accuracy of ``piml`` on open coils of other geometries in the ``open_all`` look (tilt, clutter,
+    pole): per seed a pitch of 1.0-2.0 cm (0.7-1.4 coil diameters) and a wire of 1.2-2.5 mm, with the
+    seed's string (:func:`spread_string`). Reported, not a target: the looks the targets are for have
+    the one pitch and wire of ``open``."""
+    per_seed = []
+    for seed in range(seeds):
+        fld, pluck = spread_string(seed, frames)
+        rng = np.random.default_rng([seed, 0x6E])
+        pitch, wire = float(rng.uniform(0.010, 0.020)), float(rng.uniform(0.0012, 0.0025))
+        base = look_config("open_all", frames, seed=seed)
+        cfg = RenderConfig(**{**{k: v for k, v in vars(base).items() if not k.startswith("_")},
+                              "pitch_m": pitch, "wire_m": wire})
+        video = Path(tmp) / f"geometry_{seed}.mp4"
+        rr = render_video(fld, video, cfg)
+        try:
+            sc = score_piml(extract_video(video, ExtractConfig(length_m=LENGTH)), fld, rr.geometry, rr)
+            row = {"rms_field_px": sc["rms_field_px"], "visible_masked": sc["visible_masked"],
+                   "hidden_masked": sc["hidden_masked"]}
+        except DataError as exc:  # reported as a failure of the look, not a crash of the benchmark
+            row = {"rms_field_px": float("inf"), "visible_masked": 1.0, "hidden_masked": None, "error": str(exc)}
+        video.unlink()
+        per_seed.append({"seed": seed, "pitch_m": pitch, "wire_m": wire, **pluck, **row})
+        print(f"  geometry seed {seed}: done", flush=True)
+    rms = [r["rms_field_px"] for r in per_seed]
+    return {"look": "open_all", "frames": frames, "seeds": per_seed, "rms_median_px": statistics.median(rms),
+            "rms_max_px": max(rms), "worst_seed": per_seed[int(np.argmax(rms))]["seed"],
+            "seeds_at_most_0.5px": sum(r <= 0.5 for r in rms)}
 
 
 def seed_spread(looks: list[str], seeds: int, frames: int, tmp: str) -> dict:
@@ -257,6 +289,8 @@ def main() -> None:
     ap.add_argument("--spread-seeds", type=int, default=12,
                     help="render seeds per look for the accuracy spread, 0 for none (default 12)")
     ap.add_argument("--spread-frames", type=int, default=60, help="frames per spread video (default 60)")
+    ap.add_argument("--geometry-seeds", type=int, default=8,
+                    help="open coils of other pitches and wires, reported (default 8; 0 for none)")
     args = ap.parse_args()
     looks = [v for v in str(args.looks).split(",") if v]
     unknown = sorted(set(looks) - set(LOOKS))
@@ -326,6 +360,7 @@ def main() -> None:
                 figure(RESULTS / "vision.png", video, fld, rr.geometry, res, paper_pts, frame)
             print(f"  {name}: done", flush=True)
         spread = seed_spread(looks, args.spread_seeds, args.spread_frames, tmp) if args.spread_seeds > 0 else {}
+        geometry = geometry_spread(args.geometry_seeds, args.spread_frames, tmp) if args.geometry_seeds > 0 else None
     load_after = os.getloadavg()
     targets = {}
     for r in rows:
@@ -346,6 +381,7 @@ def main() -> None:
         "looks": looks,
         "rows": rows,
         "seed_spread": spread,
+        "geometry_spread": geometry,
         "targets_met": targets,
     }
     tmp_json = RESULTS / "vision.json.tmp"
@@ -377,6 +413,10 @@ def main() -> None:
             hid = sp["hidden_masked_min"]
             print(f"{name:>11} {len(sp['seeds']):>3} seeds  {sp['rms_median_px']:.3f} / {sp['rms_max_px']:.3f} "
                   f"(seed {sp['worst_seed']})  {sp['visible_masked_max']:.3f}  {'-' if hid is None else f'{hid:.3f}'}")
+    if geometry is not None:
+        print(f"open_all with other pitches (1.0-2.0 cm) and wires (1.2-2.5 mm), {len(geometry['seeds'])} seeds: "
+              f"axis RMS median {geometry['rms_median_px']:.3f} / max {geometry['rms_max_px']:.3f} px "
+              f"(seed {geometry['worst_seed']}), {geometry['seeds_at_most_0.5px']} at most 0.5 px")
     for k, v in targets.items():
         print(f"  target {k}: {'met' if v else 'NOT met'}")
     print(f"wrote {RESULTS / 'vision.json'} and {RESULTS / 'vision.png'}")
