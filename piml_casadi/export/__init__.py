@@ -24,6 +24,7 @@ from ._functions import export_functions as export_functions, forecast_function 
 from ._manifest import model_hash as model_hash
 from ._write import check_export_target as check_export_target, write_export as write_export
 from ._symbolic import ChebyshevDensity as ChebyshevDensity, fit_chebyshev as fit_chebyshev
+from ._symbolic import ChebyshevSplineDensity as ChebyshevSplineDensity, fit_chebyshev_spline as fit_chebyshev_spline
 
 __all__ = [
     "C_EXCLUDED_BY_DEFAULT",
@@ -32,6 +33,7 @@ __all__ = [
     "MANIFEST_VERSION",
     "ApproximationWarning",
     "ChebyshevDensity",
+    "ChebyshevSplineDensity",
     "CodegenConfig",
     "ExportConfig",
     "ExportedModel",
@@ -39,6 +41,7 @@ __all__ = [
     "export_functions",
     "forecast_function",
     "fit_chebyshev",
+    "fit_chebyshev_spline",
     "model_hash",
     "write_export",
 ]

@@ -39,12 +39,16 @@ class ExportConfig:
     seed : int
         Seed of the sample draw (non-negative; the ensemble is fixed at export time).
     sample_form : {"chebyshev", "exact"}
-        Compact polynomial samples (default; fast, approximation measured) or the exact closed-form
+        Compact samples (default; fast, approximation measured): each member a Chebyshev polynomial in
+        ``p`` times cubic splines in ``q`` (:class:`ChebyshevSplineDensity`), or the exact closed-form
         samples (slow: for checks).
     cheb_max_degree : int
-        Highest total degree the Chebyshev rule may pick.
+        Highest degree in ``p`` the rule may pick.
     cheb_tol : float
-        Target relative RMS gradient error of the Chebyshev samples on the data region.
+        Target relative RMS gradient error of the compact samples on the data region.
+    spline_max_knots : int
+        Most knots in ``q`` the rule may pick (>= 16); the coefficient tables, not the work per
+        evaluation, grow with the knots.
     region_margin : float
         The fit region is the bounding box of the model's data points widened by this fraction of its
         span on each side.
@@ -96,6 +100,7 @@ class ExportConfig:
     sample_form: SampleForm = "chebyshev"
     cheb_max_degree: int = 12
     cheb_tol: float = 1e-6
+    spline_max_knots: int = 1024
     region_margin: float = 0.1
     parametric: bool = False
     state_std: StdForm = "sampled"
@@ -117,6 +122,7 @@ class ExportConfig:
             ("samples", 2, None, "(an ensemble std needs two members)"),
             ("seed", 0, None, ""),
             ("cheb_max_degree", 2, 30, ""),
+            ("spline_max_knots", 16, 1 << 16, ""),
             ("window", 5, None, "(frames)"),
             ("stage_points", 1, None, ""),
             ("estimate_modes", 1, None, ""),

@@ -16,12 +16,14 @@ Layout of the exported graphs:
   inside a solver), whose spread is the std -- the definition of
   :func:`~piml_casadi.forecast.ensemble_statistics`. Each exact member costs thousands of operations per
   point (random Fourier features plus the kernel correction); the default **compact form** replaces
-  each by a Chebyshev polynomial fitted to its gradient on the region the data visit, with the degree
-  chosen by a documented rule (the smallest degree whose relative RMS gradient error is below
+  each by a :class:`~._symbolic.ChebyshevSplineDensity` (a Chebyshev polynomial in ``p`` times cubic
+  splines in ``q``) interpolating it on the region the data visit, with the degree and knots chosen
+  by a documented rule (the smallest whose relative RMS gradient error is below
   ``ExportConfig.cheb_tol`` for every member), measured against the exact densities and reported in
-  the manifest. Outside that region a member's gradient is held at its value on the region's boundary
-  (a polynomial would explode there); the forecast is only as good as the data coverage anyway. All
-  members share one SX step function whose coefficients are inputs, mapped over the ensemble.
+  the manifest. Outside that region a member's gradient is held at its value on the region's boundary;
+  the forecast is only as good as the data coverage anyway. All members share one step function whose
+  coefficient table is an input, mapped over the ensemble; the step calls one rhs function four times,
+  and the N steps of a member are unrolled, so each reads its table in place.
   With ``state_std="linearised"`` the members all start from ``x0`` and the state's covariance is carried
   along the mean member's trajectory by its step's Jacobian instead (no sampling error in that part).
 - ``deflection_stage`` interpolates one column (the deflection at the nodes and its std) at positions
@@ -51,7 +53,9 @@ from ._bundle import bundle_files
 from ._config import ExportConfig, ExportedModel
 from ._estimate import conserved_quantities, estimate_function
 from ._manifest import _graph_size, _manifest
-from ._symbolic import ChebyshevDensity, chebyshev_grid_grads, expansion_grad, expansion_h, fit_chebyshev, fit_nodes, rff_h
+from ._symbolic import (ChebyshevSplineDensity, expansion_grad, expansion_h, fit_chebyshev_spline, rff_h,
+                        spline_combine, spline_knot_index, spline_p_basis, spline_record,
+                        spline_q_parts)
 
 __all__ = ["export_functions", "forecast_function"]
 
@@ -161,39 +165,81 @@ def _region(model: GPdPHS, margin: float) -> np.ndarray:
     return np.stack([lo - margin * span, hi + margin * span], axis=1)
 
 
-def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig) -> tuple[list[ChebyshevDensity], dict]:
-    """Fit the posterior mean and every sample (``exact``, the mean first) at the smallest degree meeting
-    ``cheb_tol`` for all of them (or the maximum degree)."""
+def _knot_counts(max_knots: int) -> list[int]:
+    """The knot counts the rule tries: 16, 32, ... (doubling) below ``max_knots``, then ``max_knots``."""
+    out, n = [], 16
+    while n < max_knots:
+        out.append(n)
+        n *= 2
+    return [*out, max_knots]
+
+
+def _rel_rms(fit, exact_grad: tuple[np.ndarray, np.ndarray], P: np.ndarray, Q: np.ndarray) -> float:
+    """Relative RMS gradient error of ``fit`` against ``exact_grad`` at ``(P, Q)``, the worse component."""
+    ap, aq = fit.grad(P, Q)
+    gp, gq = exact_grad
+    return float(max(np.sqrt(np.mean((ap - gp) ** 2) / max(np.mean(gp**2), 1e-300)),
+                     np.sqrt(np.mean((aq - gq) ** 2) / max(np.mean(gq**2), 1e-300))))
+
+
+def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig,
+                       states: np.ndarray) -> tuple[list[ChebyshevSplineDensity], dict]:
+    """Fit the posterior mean and every sample (``exact``, the mean first) by Chebyshev-spline densities.
+
+    The rule: the smallest degree in ``p`` (1 .. ``cheb_max_degree``) whose relative RMS gradient error
+    with the finest knots (``spline_max_knots``) is within ``cheb_tol`` for all of them, then the fewest
+    knots (:func:`_knot_counts`) meeting it at that degree; if none does, the largest of both (``met``
+    false). The errors are measured at 1000 uniform points of the box and reported there and at
+    ``states`` (the model's data points, where the states the model has seen lie).
+    """
     rng = np.random.default_rng(12345)  # fixed validation points, independent of the fit nodes
     P = rng.uniform(box[0, 0], box[0, 1], 1000)
     Q = rng.uniform(box[1, 0], box[1, 1], 1000)
+    Ps, Qs = states[:, 0], states[:, 1]
     val = [s.grad(P, Q) for s in exact]  # the exact samples are costly: evaluate each point set once
-    n_fit = max(3 * (cfg.cheb_max_degree + 1), 24)  # one node set, enough for every degree tried
-    at_nodes = [s.grad(*fit_nodes(box, cfg.cheb_max_degree, n_fit)) for s in exact]
-    tried = {}
-    for degree in range(2, cfg.cheb_max_degree + 1):
-        fits = [fit_chebyshev(s, box, degree, n_fit=n_fit, grads=g) for s, g in zip(exact, at_nodes)]
-        errs = []
-        for f, (gp, gq) in zip(fits, val):
-            ap, aq = f.grad(P, Q)
-            errs.append(float(max(np.sqrt(np.mean((ap - gp) ** 2) / np.mean(gp**2)),
-                                  np.sqrt(np.mean((aq - gq) ** 2) / np.mean(gq**2)))))
-        tried[degree] = max(errs)
+    at_states = [s.grad(Ps, Qs) for s in exact]
+
+    def errors(degree: int, knots: int) -> tuple[list, list[float]]:
+        fits = [fit_chebyshev_spline(s, box, degree, knots) for s in exact]
+        return fits, [_rel_rms(f, g, P, Q) for f, g in zip(fits, val)]
+
+    n_max = cfg.spline_max_knots
+    by_degree, by_knots = {}, {}
+    for degree in range(1, cfg.cheb_max_degree + 1):
+        fits, errs = errors(degree, n_max)
+        by_degree[degree] = max(errs)
         if max(errs) <= cfg.cheb_tol:
             break
+    if by_degree[degree] <= cfg.cheb_tol:
+        for knots in _knot_counts(n_max):
+            fits, errs = errors(degree, knots) if knots < n_max else (fits, errs)
+            by_knots[knots] = max(errs)
+            if max(errs) <= cfg.cheb_tol:
+                break
+    else:
+        knots = n_max
+        by_knots[knots] = by_degree[degree]
+    errs_states = [_rel_rms(f, g, Ps, Qs) for f, g in zip(fits, at_states)]
     max_abs = []
     for f, (gp, gq) in zip(fits, val):
         ap, aq = f.grad(P, Q)
         max_abs.append([float(np.max(np.abs(ap - gp))), float(np.max(np.abs(aq - gq)))])
     info = {
-        "form": "chebyshev", "degree": degree, "tolerance": cfg.cheb_tol, "met": bool(tried[degree] <= cfg.cheb_tol),
-        "rule": "smallest total degree d <= cheb_max_degree whose relative RMS gradient error (each component, "
-                "1000 uniform points of the region) is <= tolerance for the posterior mean and every sample",
-        "rel_rms_grad_error_by_degree": {str(k): v for k, v in tried.items()},
+        "form": "chebyshev", "basis": "Chebyshev polynomial of `degree` in p times cubic Hermite splines in q on "
+                                      "`knots` equally spaced knots (ChebyshevSplineDensity)",
+        "degree": degree, "knots": knots, "tolerance": cfg.cheb_tol,
+        "met": bool(by_knots[knots] <= cfg.cheb_tol),
+        "rule": "smallest degree d <= cheb_max_degree in p whose relative RMS gradient error (each component, 1000 "
+                "uniform points of the region) with spline_max_knots knots is <= tolerance for the posterior mean "
+                "and every sample, then the fewest knots (16, 32, ... doubling, spline_max_knots) meeting it at d",
+        "rel_rms_grad_error_by_degree": {str(k): v for k, v in by_degree.items()},
+        "rel_rms_grad_error_by_knots": {str(k): v for k, v in by_knots.items()},
         "rel_rms_grad_error_mean": errs[0],
         "max_abs_grad_error_mean": max_abs[0],
         "rel_rms_grad_error_per_sample": errs[1:],
         "max_abs_grad_error_per_sample": max_abs[1:],
+        "rel_rms_grad_error_at_data_mean": errs_states[0],
+        "rel_rms_grad_error_at_data_per_sample": errs_states[1:],
         "region": {"p": box[0].tolist(), "q": box[1].tolist()},
         "outside_region": "gradient held at its value on the nearest boundary point (bounded, not energy-consistent)",
     }
@@ -240,24 +286,30 @@ def _forecast(model: GPdPHS, cfg: ExportConfig, pde: StringPDE, x: ca.MX) -> _Fo
     exact = model.sample(K, seed=cfg.seed)
     box = _region(model, cfg.region_margin)
     if cfg.sample_form == "chebyshev":
-        dens, approx_info = _chebyshev_samples([model.mean_, *exact], box, cfg)
+        dens, approx_info = _chebyshev_samples([model.mean_, *exact], box, cfg, np.asarray(model.mean_.centres))
         warn_if_missed(approx_info)
-        deg = dens[0].degree
-        n_g = dens[0].grad_coef.shape[1]
-        cp, cq = ca.SX.sym("cp", n_g), ca.SX.sym("cq", n_g)
-        # One flat SX step per member (a few dozen operations per point), coefficients as inputs.
-        xs = ca.SX.sym("x", n_state)
-        rhs_s = ca.Function("rhs_sample", [xs, cp, cq], [_rhs_cheb_sx(xs, pde, box, deg, cp, cq)])
-        step_s = ca.Function("step_sample", [xs, cp, cq], [rk4_step(lambda y: rhs_s(y, cp, cq), xs, cfg.dt)],
-                             ["x", "cp", "cq"], ["x_next"])
-        Cp = np.stack([d.grad_coef[0] for d in dens], axis=1)
-        Cq = np.stack([d.grad_coef[1] for d in dens], axis=1)
-        roll_acc = step_s.mapaccum("member_acc", N, [0], [0])
-        x0m, cpm, cqm = ca.MX.sym("x0", n_state), ca.MX.sym("cp", n_g), ca.MX.sym("cq", n_g)
-        member = ca.Function("member", [x0m, cpm, cqm],
-                             [_deflection(roll_acc(x0m, ca.repmat(cpm, 1, N), ca.repmat(cqm, 1, N)), M, pde.dz)])
-        S_all = member.map(K + 1)(starts, ca.DM(Cp), ca.DM(Cq))  # (M, N (1 + K))
-        mean_step = ca.Function("mean_step", [xs], [step_s(xs, ca.DM(Cp[:, 0]), ca.DM(Cq[:, 0]))])
+        deg, knots = dens[0].degree, dens[0].knots
+        tables = np.stack([d.table for d in dens], axis=1)  # (table length, 1 + K)
+        # One step per member whose coefficient table is an input. Its rhs is an MX function called by
+        # the four RK4 stages (not inlined): flat SX for the knot intervals of the cells, one MX gather
+        # of the intervals' coefficients (the one operation that needs MX's symbolic indexing), and
+        # flat SX for the rest.
+        tab = ca.MX.sym("coef", tables.shape[0])
+        xs = ca.MX.sym("x", n_state)
+        rhs_s = ca.Function("rhs_sample", [xs, tab], [_rhs_spline(xs, pde, box, deg, knots, tab)], ["x", "coef"],
+                            ["dxdt"])
+        step_s = ca.Function("step_sample", [xs, tab], [rk4_step(lambda y: rhs_s(y, tab), xs, cfg.dt)],
+                             ["x", "coef"], ["x_next"])
+        # The N steps unrolled (each call reads the member's table in place; mapaccum would copy the
+        # table once per step).
+        x0m, tabm = ca.MX.sym("x0", n_state), ca.MX.sym("coef", tables.shape[0])
+        traj, xk = [], x0m
+        for _ in range(N):
+            xk = step_s(xk, tabm)
+            traj.append(xk)
+        member = ca.Function("member", [x0m, tabm], [_deflection(ca.horzcat(*traj), M, pde.dz)])
+        S_all = member.map(K + 1)(starts, ca.DM(tables))  # (M, N (1 + K))
+        mean_step = ca.Function("mean_step", [xs], [step_s(xs, ca.DM(tables[:, 0]))])
         members = [S_all[:, k * N : (k + 1) * N] for k in range(K + 1)]
         inner_sizes = {"step_sample": _graph_size(step_s), "rhs_sample": _graph_size(rhs_s)}
     else:
@@ -417,14 +469,26 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
                          exact_samples=exact, state_draws=xi, files=bundle_files())
 
 
-def _rhs_cheb_sx(x: ca.SX, pde: StringPDE, box: np.ndarray, degree: int, cp: ca.SX, cq: ca.SX) -> ca.SX:
-    """Flat SX right-hand side of one ensemble member with a Chebyshev density (coefficients symbolic)."""
+def _rhs_spline(x: ca.MX, pde: StringPDE, box: np.ndarray, degree: int, knots: int, table: ca.MX) -> ca.MX:
+    """Right-hand side of one ensemble member with a Chebyshev-spline density (coefficient table symbolic).
+
+    The knot interval of every cell (flat SX), the gather of each interval's record of ``7 d + 3``
+    coefficients from ``table`` (MX: one column of the reshaped table per cell), then flat SX: the ``p`` basis once per node, the splines once per
+    cell, their products on the ``2 (N-1)`` (node, cell) pairs and the staggered dynamics.
+    """
     n = pde.grid
-    p_nodes = [0.0] + [x[i] for i in range(n - 2)] + [0.0]
-    q = [x[n - 2 + k] for k in range(n - 1)]
-    gl, gr = chebyshev_grid_grads(p_nodes, q, box, degree, cp, cq)
-    row = lambda grads, i: ca.horzcat(*[g[i] for g in grads])  # noqa: E731 - one component on every cell
-    return _staggered_column(row(gl, 0), row(gl, 1), row(gr, 0), row(gr, 1), pde)
+    xs = ca.SX.sym("x", pde.n_state)
+    q_row = xs[n - 2 :].T
+    k = spline_record(degree)
+    index = ca.Function("knot_index", [xs], [spline_knot_index(q_row, box, knots)], {"cse": True})
+    G = ca.SX.sym("G", k, n - 1)  # column c: the record of cell c's knot interval
+    p_nodes = ca.vertcat(0, xs[: n - 2], 0).T  # (1, N): the fixed ends have zero momentum
+    T = spline_p_basis(p_nodes, box, degree)
+    parts = spline_q_parts(q_row, box, degree, knots, [G[r, :] for r in range(k)])
+    hp_l, hq_l = spline_combine([Ta[:, : n - 1] for Ta in T], parts)
+    hp_r, hq_r = spline_combine([Ta[:, 1:] for Ta in T], parts)
+    core = ca.Function("rhs_sample_core", [xs, G], [_staggered_column(hp_l, hq_l, hp_r, hq_r, pde)], {"cse": True})
+    return core(x, ca.reshape(table, k, knots - 1)[:, index(x)])
 
 
 def _linearised_state_var(mean_step: ca.Function, x: ca.MX, chol: ca.MX, N: int, M: int, dz: float) -> ca.MX:

@@ -12,6 +12,15 @@ Three building blocks, each a plain function of arrays so that it can be tested 
   built from it is still a port-Hamiltonian system (energy conserved with ``c = 0``); on a staggered grid
   it costs a few dozen operations per point (:func:`chebyshev_grid_grads`) whatever the number of kernel
   centres or Fourier features.
+- :class:`ChebyshevSplineDensity` -- ``h(p, q) = sum_a T_a(u) g_a(q)``: a Chebyshev polynomial of low
+  degree in the scaled momentum ``u`` times cubic Hermite splines in the strain on equally spaced knots
+  (:func:`fit_chebyshev_spline`). A learned density varies slowly in ``p`` (its length scale in ``p``
+  is typically many times the range the data span) and on short scales in ``q``; a spline resolves the
+  short scales at a cost per evaluation that does not grow with the number of knots (one table look-up),
+  where a global polynomial needs a degree that grows with the number of length scales in the box. Its
+  gradient is the exact derivative of ``h`` inside the box; on a staggered grid the work is split into
+  a part per node, per cell and per (node, cell) pair, evaluated on CasADi SX or numpy arrays by the
+  same code; only the look-up of a cell's coefficients needs MX's symbolic indexing.
 """
 
 from __future__ import annotations
@@ -27,7 +36,9 @@ from .._errors import ConfigError
 from ..gp import rff_terms, se_expansion_terms
 
 __all__ = ["expansion_h", "expansion_grad", "rff_h", "ChebyshevDensity", "fit_chebyshev", "fit_nodes",
-           "chebyshev_grid_grads", "total_degree_terms"]
+           "chebyshev_grid_grads", "total_degree_terms", "ChebyshevSplineDensity", "fit_chebyshev_spline",
+           "spline_grid_grads", "spline_record", "spline_knot_index", "spline_gather", "spline_q_parts",
+           "spline_p_basis", "spline_combine"]
 
 
 class _Density(Protocol):
@@ -267,3 +278,210 @@ def chebyshev_grid_grads(p_nodes: list, q_cells: list, box: np.ndarray, degree: 
             out.append((sum(T[a] * Ap[a] for a in range(1, d + 1)) + Ap[0],
                         sum(T[a] * Aq[a] for a in range(1, d + 1)) + Aq[0]))
     return left, right
+
+
+# ---------------------------------------------------------------------- Chebyshev (p) x cubic spline (q)
+@dataclass(frozen=True, eq=False)
+class ChebyshevSplineDensity:
+    """``h(p, q) = sum_{a<=d} T_a(u) g_a(q)``: Chebyshev degree ``d`` in ``p``, cubic Hermite splines in ``q``.
+
+    ``u`` is ``p`` scaled from the box's ``p`` side to [-1, 1]; each ``g_a`` is the cubic Hermite
+    spline through ``values[a]`` with slopes ``slopes[a]`` at ``knots`` equally spaced knots spanning
+    the box's ``q`` side, so ``h`` is continuously differentiable and its gradient is the exact
+    derivative of ``h`` inside the box.
+
+    Attributes
+    ----------
+    degree : int
+        Degree ``d`` in ``p``.
+    knots : int
+        Number of knots in ``q`` (>= 2), the box's ``q`` ends included.
+    box : ndarray (2, 2)
+        ``[[p_lo, p_hi], [q_lo, q_hi]]``, the region of the fit.
+    values, slopes : ndarray (d + 1, knots)
+        ``g_a`` and ``dg_a/dq`` at the knots.
+    """
+
+    degree: int
+    knots: int
+    box: np.ndarray
+    values: np.ndarray
+    slopes: np.ndarray
+
+    @property
+    def spacing(self) -> float:
+        """Knot spacing in ``q``."""
+        (q0, q1) = self.box[1]
+        return float(q1 - q0) / (self.knots - 1)
+
+    @property
+    def table(self) -> np.ndarray:
+        """The flat coefficient vector :func:`spline_q_parts` reads: a record of ``k = 7 d + 3`` coefficients
+        for each of the ``knots - 1`` knot intervals, one after the other.
+
+        On knot interval ``i`` with ``t`` in [0, 1] its position, each of the ``d`` splines of ``dh/dp``
+        (the Chebyshev derivative in ``p`` of the ``g_a``) is the cubic ``c0 + c1 t + c2 t^2 + c3 t^3``
+        (rows ``4 a .. 4 a + 3``), and each of the ``d + 1`` splines of ``dh/dq`` (``g_a'``) the quadratic
+        ``b0 + b1 t + b2 t^2`` (rows ``4 d + 3 a .. 4 d + 3 a + 2``); entry ``k i + r`` is row ``r`` on
+        interval ``i``, so the table reshaped to ``(k, knots - 1)`` (column-major) has one column per interval.
+        """
+        (p0, p1) = self.box[0]
+        dq = self.spacing
+        scale = 2.0 / (p1 - p0)
+
+        def cubic(v: np.ndarray, s: np.ndarray) -> list[np.ndarray]:  # Hermite data -> power form in t
+            v0, v1, s0, s1 = v[:-1], v[1:], dq * s[:-1], dq * s[1:]
+            return [v0, s0, 3 * (v1 - v0) - 2 * s0 - s1, 2 * (v0 - v1) + s0 + s1]
+
+        dp_v = npcheb.chebder(self.values, axis=0) * scale
+        dp_s = npcheb.chebder(self.slopes, axis=0) * scale
+        rows = []
+        for v, sl in zip(dp_v, dp_s):
+            rows += cubic(v, sl)
+        for v, sl in zip(self.values, self.slopes):
+            c0, c1, c2, c3 = cubic(v, sl)
+            rows += [c1 / dq, 2 * c2 / dq, 3 * c3 / dq]
+        return np.stack(rows).ravel(order="F")  # interval-major: interval i's record is entries k i .. k i + k - 1
+
+    def h(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """Energy density at each ``(p, q)`` inside the box (outside it: at the nearest box point)."""
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        T = _cheb_basis(_box_u(p, self.box, np), self.degree)
+        i, t = _knot_interval(q, self.box, self.knots, np)
+        h00, h10 = (1 + 2 * t) * (1 - t) ** 2, t * (1 - t) ** 2
+        h01, h11 = t * t * (3 - 2 * t), t * t * (t - 1)
+        dq, j = self.spacing, i.astype(np.intp)
+        g = [h00 * v[j] + dq * h10 * s[j] + h01 * v[j + 1] + dq * h11 * s[j + 1]
+             for v, s in zip(self.values, self.slopes)]
+        return sum(Ta * ga for Ta, ga in zip(T, g))
+
+    def grad(self, p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dh/dp, dh/dq)`` at each ``(p, q)``; outside the box, the value at the nearest box point.
+
+        Holding the gradient at the box boundary keeps an ensemble member bounded where the data never
+        went; there the field is not a gradient any more. The formula is the symbolic export's
+        (:func:`spline_grid_grads`).
+        """
+        p, q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(q, dtype=float))
+        return spline_grid_grads(p, q, self.box, self.degree, self.knots, self.table)
+
+
+def _box_u(p, box: np.ndarray, lib):  # noqa: ANN001, ANN202 - numpy arrays or CasADi MX
+    (p0, p1) = np.asarray(box, dtype=float)[0]
+    u = p * (2.0 / (p1 - p0)) - (p0 + p1) / (p1 - p0)
+    return np.minimum(np.maximum(u, -1.0), 1.0) if lib is np else ca.fmin(ca.fmax(u, -1.0), 1.0)
+
+
+def _cheb_basis(u, degree: int) -> list:  # noqa: ANN001 - numpy arrays or CasADi MX
+    T = [1.0 + 0 * u, u]
+    for _ in range(2, degree + 1):
+        T.append(2 * u * T[-1] - T[-2])
+    return T[: degree + 1]
+
+
+def _knot_interval(q, box: np.ndarray, knots: int, lib):  # noqa: ANN001, ANN202
+    """Index ``i`` (a float holding an integer, ``0 <= i <= knots - 2``) of the knot interval of the clamped
+    ``q`` and the position ``t`` in [0, 1] within it."""
+    (q0, q1) = np.asarray(box, dtype=float)[1]
+    inv = (knots - 1) / float(q1 - q0)
+    if lib is np:
+        s = np.minimum(np.maximum(q * inv - q0 * inv, 0.0), knots - 1.0)
+        i = np.minimum(np.floor(s), knots - 2.0)
+    else:
+        s = ca.fmin(ca.fmax(q * inv - q0 * inv, 0.0), knots - 1.0)
+        i = ca.fmin(ca.floor(s), knots - 2.0)
+    return i, s - i
+
+
+def spline_grid_grads(p, q, box: np.ndarray, degree: int, knots: int, table):  # noqa: ANN001, ANN201
+    """Gradient ``(dh/dp, dh/dq)`` of a :class:`ChebyshevSplineDensity` at the pairs ``(p, q)``.
+
+    ``p`` and ``q`` are numpy arrays of one shape; ``table`` is :attr:`ChebyshevSplineDensity.table`.
+    Coordinates are clamped to the box. The symbolic export combines the same pieces itself
+    (:func:`spline_p_basis` per node, the record of each cell's knot interval gathered per cell,
+    :func:`spline_q_parts`, :func:`spline_combine` per pair), so that both evaluate one formula.
+    """
+    rows = spline_gather(table, q, box, degree, knots)
+    return spline_combine(spline_p_basis(p, box, degree), spline_q_parts(q, box, degree, knots, rows))
+
+
+def spline_p_basis(p, box: np.ndarray, degree: int) -> list:  # noqa: ANN001
+    """``T_0 .. T_d`` of the scaled, clamped ``p`` (the work per node)."""
+    lib = np if isinstance(p, (np.ndarray, np.generic, float)) else ca
+    return _cheb_basis(_box_u(p, box, lib), degree)
+
+
+def spline_record(degree: int) -> int:
+    """Number ``k = 7 d + 3`` of coefficients per knot interval in :attr:`ChebyshevSplineDensity.table`."""
+    return 7 * degree + 3
+
+
+def spline_knot_index(q, box: np.ndarray, knots: int):  # noqa: ANN001, ANN201
+    """Index of the knot interval of the clamped ``q`` (a float holding an integer in ``[0, knots - 2]``)."""
+    lib = np if isinstance(q, (np.ndarray, np.generic, float)) else ca
+    return _knot_interval(q, box, knots, lib)[0]
+
+
+def spline_gather(table: np.ndarray, q: np.ndarray, box: np.ndarray, degree: int, knots: int) -> list[np.ndarray]:
+    """The rows :func:`spline_q_parts` reads, from a numpy ``table`` at the knot intervals of ``q``."""
+    k = spline_record(degree)
+    i = spline_knot_index(q, box, knots).astype(np.intp)
+    table = np.asarray(table, dtype=float)
+    return [table[k * i + r] for r in range(k)]
+
+
+def spline_q_parts(q, box: np.ndarray, degree: int, knots: int, rows: list) -> tuple[list, list]:  # noqa: ANN001
+    """The splines of ``dh/dp`` (``d`` of them) and of ``dh/dq`` (``d + 1``) at the clamped ``q`` (the work per
+    cell), by Horner's rule from the coefficients ``rows`` of its knot interval (the record of
+    :attr:`ChebyshevSplineDensity.table`: numpy arrays from :func:`spline_gather`, or CasADi rows gathered
+    by the caller)."""
+    lib = np if isinstance(q, (np.ndarray, np.generic, float)) else ca
+    _, t = _knot_interval(q, box, knots, lib)
+    d = degree
+    e_p = [rows[4 * a] + t * (rows[4 * a + 1] + t * (rows[4 * a + 2] + t * rows[4 * a + 3])) for a in range(d)]
+    e_q = [rows[4 * d + 3 * a] + t * (rows[4 * d + 3 * a + 1] + t * rows[4 * d + 3 * a + 2]) for a in range(d + 1)]
+    return e_p, e_q
+
+
+def spline_combine(T: list, parts: tuple[list, list]):  # noqa: ANN201
+    """``(dh/dp, dh/dq)`` from the ``p`` basis at the nodes and the ``q`` parts at the cells (same shapes)."""
+    e_p, e_q = parts
+    g_p = T[0] * e_p[0] if e_p else 0 * T[0]
+    for Ta, ga in zip(T[1:], e_p[1:]):
+        g_p = g_p + Ta * ga
+    g_q = T[0] * e_q[0]
+    for Ta, ga in zip(T[1:], e_q[1:]):
+        g_q = g_q + Ta * ga
+    return g_p, g_q
+
+
+def fit_chebyshev_spline(density: _Density, box: np.ndarray, degree: int, knots: int) -> ChebyshevSplineDensity:
+    """Interpolate ``density`` by a :class:`ChebyshevSplineDensity` of ``degree`` in ``p`` and ``knots`` knots in ``q``.
+
+    At every knot ``q_j`` the energy ``density.h`` and its slope ``dh/dq`` (from ``density.grad``) are
+    interpolated in ``p`` at the ``d + 1`` Chebyshev points of the first kind of the box's ``p`` side
+    (the near-best polynomial of degree ``d``); between knots the cubic Hermite spline through those
+    values and slopes. The error in ``q`` falls as the fourth power of the knot spacing for ``h`` and
+    its ``p`` derivative, the third for ``dh/dq``; in ``p`` as fast as the Chebyshev coefficients of
+    ``h`` decay.
+
+    Raises
+    ------
+    ConfigError
+        If ``degree < 1``, ``knots < 2``, or the density has no ``h`` (the fit interpolates energies).
+    """
+    if degree < 1:
+        raise ConfigError(f"Chebyshev `degree` must be >= 1; got {degree}.")
+    if knots < 2:
+        raise ConfigError(f"`knots` must be >= 2; got {knots}.")
+    if not hasattr(density, "h"):
+        raise ConfigError("`density` must have an energy `h(p, q)`: the spline fit interpolates energies.")
+    box = np.asarray(box, dtype=float)
+    (p0, p1), (q0, q1) = box
+    u = np.cos(np.pi * (np.arange(degree + 1) + 0.5) / (degree + 1))
+    P, Q = np.meshgrid((u * (p1 - p0) + (p0 + p1)) / 2, np.linspace(q0, q1, knots), indexing="ij")
+    H = np.asarray(density.h(P.ravel(), Q.ravel()), dtype=float).reshape(P.shape)
+    Hq = np.asarray(density.grad(P.ravel(), Q.ravel())[1], dtype=float).reshape(P.shape)
+    V = npcheb.chebvander(u, degree)
+    return ChebyshevSplineDensity(degree=degree, knots=knots, box=box.copy(),
+                                  values=np.linalg.solve(V, H), slopes=np.linalg.solve(V, Hq))
