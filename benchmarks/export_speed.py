@@ -1,7 +1,8 @@
 """Speed of the CasADi export: forecast as SX/MX function, as generated C, and the package's own forecast.
 
 Run: ``.venv/bin/python benchmarks/export_speed.py`` (several minutes: one model fit and a few C builds
-per model).
+per model; ``--model-cache DIR`` keeps each fitted model, ``save_model``, and its initial state there and
+reuses them on the next run).
 
 Models: GP-dPHS fitted with the default commands (``piml-casadi import-points REC.mat`` then ``fit``:
 every frame, default ``GPdPHSConfig``) on each shared recording, ``rightdown`` and ``leftdown``, when
@@ -13,7 +14,8 @@ side in one run, median over ``--repeats``:
   but ``hamiltonian_var``, gcc -O2), median over ``--build-repeats`` builds; and once the build of
   ``forecast`` and ``deflection_at`` with first-order derivatives (what an NLP needs);
 - ``forecast`` evaluated by CasADi's virtual machine (the MX/SX function as exported);
-- ``forecast`` as generated C (loaded with ``casadi.external``);
+- ``forecast`` as generated C (loaded with ``casadi.external``), wall time and the CPU time of the
+  calling thread (less sensitive to the machine's load);
 - the package's own forecast: the same ensemble (the posterior mean and the 16 exact sample densities),
   each integrated with ``StringPDE.solve`` (scipy DOP853, rtol 1e-8), mean and std at the grid nodes;
 - the same ensemble with a numpy fixed-step RK4 over ``StringPDE.rhs`` (batched over samples is not
@@ -21,8 +23,12 @@ side in one run, median over ``--repeats``:
 - the time CasADi takes to build the Jacobian of ``rollout`` (``jacobian`` + ``Function``) and to
   evaluate it once.
 
+Accuracy: the C forecast against the package's (mean and std, relative to the largest mean and to the
+largest std), split into the compact members' part (same RK4, exact samples) and the integrator's, and
+the compact members' gradient errors from the manifest (uniform over the fit region and at the data).
+
 Targets: default C build <= 10 s; C forecast <= 2 ms and >= 20x faster than the package's forecast;
-``rhs`` graph below 20000 SX instructions. The machine's load average is recorded: timings under load
+the straight-line SX the compiler sees for the posterior mean's gradient below 20000 instructions. The machine's load average is recorded: timings under load
 are pessimistic. Writes ``benchmarks/results/export_speed.json`` and prints a table.
 """
 
@@ -43,7 +49,7 @@ from threadpoolctl import threadpool_limits
 from piml_casadi.export import CodegenConfig, export_functions, write_export
 from piml_casadi.forecast import ensemble_statistics, rk4_step
 from piml_casadi.files import atomic_write_text
-from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig
+from piml_casadi.gp import DerivativeData, GPdPHS, GPdPHSConfig, load_model, save_model
 from piml_casadi.recordings import import_points, shared_data_dir
 from piml_casadi.sim import StringConfig, simulate_string
 
@@ -52,31 +58,31 @@ GRID, HORIZON, DT, SAMPLES = 20, 50, 0.005, 16
 RECORDINGS = ("rightdown", "leftdown")
 
 
-def _median_time(fn, repeats: int, warm_up: bool = True) -> float:
+def _median_time(fn, repeats: int, warm_up: bool = True, clock=time.perf_counter) -> float:
     if warm_up:
         fn()
     ts = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t = clock()
         fn()
-        ts.append(time.perf_counter() - t)
+        ts.append(clock() - t)
     return float(np.median(ts))
 
 
 def _training_fields(which: str) -> list:
-    """(field, label) pairs: each shared recording (if present) and/or a simulated string."""
+    """(field, label, cache key) triples: each shared recording (if present) and/or a simulated string."""
     out = []
     data = shared_data_dir()
-    if which in ("both", "real"):
+    if which in ("both", "real", "all"):
         for name in RECORDINGS:
             rec = data / f"{name}.mat" if data else None
             if rec is not None and rec.is_file():
-                out.append((import_points(rec), f"{name}, default import-points and fit (every frame)"))
+                out.append((import_points(rec), f"{name}, default import-points and fit (every frame)", name))
             else:
                 print(f"shared recording {rec or name + '.mat'} not found (set PIML_SHARED_DIR): skipping it")
-    if which == "sim" or not out:
+    if which in ("sim", "all") or not out:
         sim = simulate_string(StringConfig(n_points=20, duration=160 / 226, noise_std=0.001, seed=1))
-        out.append((sim.field, "simulated string (160 frames at 226 fps)"))
+        out.append((sim.field, "simulated string (160 frames at 226 fps)", "sim"))
     return out
 
 
@@ -120,23 +126,28 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20, help="timed repeats of the fast variants (default 20)")
     parser.add_argument("--slow-repeats", type=int, default=3, help="repeats of the scipy/numpy forecasts")
     parser.add_argument("--build-repeats", type=int, default=3, help="default C builds timed (default 3)")
-    parser.add_argument("--source", choices=("both", "real", "sim"), default="both",
-                        help="model(s) to time: fitted on the real recordings (both, the default, or real) or on "
-                             "a simulated string (sim; also when the recordings are missing)")
+    parser.add_argument("--source", choices=("both", "real", "sim", "all"), default="both",
+                        help="model(s) to time: fitted on the real recordings (both, the default, or real), on "
+                             "a simulated string (sim; also when the recordings are missing), or all three")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results", help="output folder")
+    parser.add_argument("--model-cache", type=Path, default=None,
+                        help="folder for the fitted models and initial states: reused if present, else written")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     runs = []
     with threadpool_limits(1):
-        for field, source in _training_fields(args.source):
-            runs.append(_run(field, source, args))
+        for field, source, key in _training_fields(args.source):
+            runs.append(_run(field, source, key, args))
             _print(runs[-1])
     path = atomic_write_text(args.out / "export_speed.json",
                              json.dumps({"runs": runs, "casadi_version": ca.__version__}, indent=2) + "\n")
     print(f"wrote {path}")
 
 
-def _run(field, source: str, args) -> dict:
+def _fit(field, key: str, cache: Path | None) -> tuple[GPdPHS, np.ndarray, float | None]:
+    """The default model of ``field`` and the initial state, from ``cache`` if it holds them (fit time None)."""
+    if cache is not None and (cache / f"{key}.npz").is_file() and (cache / f"{key}_x0.npy").is_file():
+        return load_model(cache / f"{key}.npz"), np.load(cache / f"{key}_x0.npy"), None
     t = time.perf_counter()
     model = GPdPHS(GPdPHSConfig()).fit(field)
     t_fit = time.perf_counter() - t
@@ -149,6 +160,17 @@ def _run(field, source: str, args) -> dict:
     p0 = DerivativeData.from_field_gp(model.field_gp_, np.array([t_last]), pde.z).p[0]
     q0 = DerivativeData.from_field_gp(model.field_gp_, np.array([t_last]), z_cells).q[0]
     x0 = np.concatenate([p0[1:-1], q0 - q0.mean()])
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        save_model(model, cache / f"{key}.npz")
+        np.save(cache / f"{key}_x0.npy", x0)
+    return model, x0, t_fit
+
+
+def _run(field, source: str, key: str, args) -> dict:
+    model, x0, t_fit = _fit(field, key, args.model_cache)
+    pde = model.pde(GRID)
+    q0 = pde.split_state(x0)[1]
 
     t = time.perf_counter()
     ex = export_functions(model, horizon=HORIZON, dt=DT, grid=GRID, samples=SAMPLES, seed=0)
@@ -170,6 +192,7 @@ def _run(field, source: str, args) -> dict:
         times = {
             "forecast_casadi_vm": _median_time(lambda: f_sx(x0, 0), max(3, args.repeats // 4)),
             "forecast_c": _median_time(lambda: f_c(x0, 0), args.repeats),
+            "forecast_c_thread_cpu": _median_time(lambda: f_c(x0, 0), args.repeats, clock=time.thread_time),
             "forecast_package_scipy": _median_time(
                 lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats, False),
             "forecast_numpy_rk4": _median_time(
@@ -189,6 +212,8 @@ def _run(field, source: str, args) -> dict:
     t_jac_eval = time.perf_counter() - t
 
     sizes = ex.manifest["graph_sizes"]
+    # the posterior mean's gradient: an MX loop over blocks of centres, each one straight-line SX function
+    mean_block_sx = max(int(g.n_instructions()) for g in ex["rhs"].find_functions() if g.is_a("SXFunction"))
     approx = ex.manifest["forecast"]["approximation"]
     scale = float(np.abs(ref_mean).max())
     result = {
@@ -203,13 +228,16 @@ def _run(field, source: str, args) -> dict:
     "speedup_c_vs_package_scipy": times["forecast_package_scipy"] / times["forecast_c"],
     "speedup_c_vs_numpy_rk4": times["forecast_numpy_rk4"] / times["forecast_c"],
     "jacobian_rollout_build_s": t_jac_build, "jacobian_rollout_first_eval_s": t_jac_eval,
-    "graph_sizes": sizes,
-    "chebyshev": {k: approx[k] for k in ("degree", "tolerance", "met", "rel_rms_grad_error_mean",
-                                         "rel_rms_grad_error_per_sample")},
+    "graph_sizes": sizes, "mean_grad_largest_sx_function_instructions": mean_block_sx,
+    "model_from_cache": t_fit is None,
+    "compact_members": {k: approx.get(k) for k in (
+        "basis", "degree", "knots", "tolerance", "met", "rel_rms_grad_error_mean", "rel_rms_grad_error_per_sample",
+        "rel_rms_grad_error_at_data_mean", "rel_rms_grad_error_at_data_per_sample", "region")},
     "c_vs_casadi_vm_max_abs_diff": float(max(np.abs(mean_c - mean_sx).max(), np.abs(std_c - std_sx).max())),
     "forecast_vs_package_max_abs_diff_rel": {
         "mean": float(np.abs(mean_c - ref_mean).max()) / scale,
         "std": float(np.abs(std_c - ref_std).max()) / scale,
+        "std_rel_to_max_std": float(np.abs(std_c - ref_std).max() / ref_std.max()),
     },
     "chebyshev_vs_exact_samples_same_rk4_max_abs_diff_rel": {
         "mean": float(np.abs(mean_c - rk_mean).max()) / scale,
@@ -225,8 +253,7 @@ def _run(field, source: str, args) -> dict:
         "c_build_default_at_most_10s": t_build["wall_s"] <= 10.0,
         "c_forecast_at_most_2ms": times["forecast_c"] <= 2e-3,
         "c_forecast_20x_faster_than_package": times["forecast_package_scipy"] / times["forecast_c"] >= 20,
-        "rhs_point_graph_under_20000_sx_instructions":
-            sizes["mean_grad_point (SX, called per point by rhs)"]["n_instructions"] < 20000,
+        "rhs_point_graph_under_20000_sx_instructions": mean_block_sx < 20000,
     },
     "repeats": {"fast": args.repeats, "slow": args.slow_repeats, "build": args.build_repeats},
     "load_average_before_builds": load_before,
@@ -237,12 +264,15 @@ def _run(field, source: str, args) -> dict:
 
 def _print(r: dict) -> None:
     ms = {k: 1e3 * v for k, v in r["median_s"].items()}
-    sizes, approx = r["graph_sizes"], r["chebyshev"]
+    sizes, approx = r["graph_sizes"], r["compact_members"]
     print(f"\nmodel: {r['source']}; {r['n_centres']} centres, {r['damping']} damping, c = {r['c']:.4g}")
-    print(f"forecast: {HORIZON} steps x {DT} s, grid {GRID}, {SAMPLES} samples (Chebyshev degree "
-          f"{approx['degree']}, rel. RMS grad error <= {max(approx['rel_rms_grad_error_per_sample']):.1e})")
+    print(f"forecast: {HORIZON} steps x {DT} s, grid {GRID}, {SAMPLES} samples (compact members: degree "
+          f"{approx['degree']} in p, {approx['knots']} knots in q; rel. RMS grad error <= "
+          f"{max(approx['rel_rms_grad_error_per_sample']):.1e} uniform, "
+          f"{max(approx['rel_rms_grad_error_at_data_per_sample']):.1e} at the data; met: {approx['met']})")
     print(f"{'variant':52s} {'median [ms]':>12s}  target")
     rows = [("forecast, generated C", "forecast_c", "<= 2 ms"),
+            ("forecast, generated C (thread CPU time)", "forecast_c_thread_cpu", ""),
             ("forecast, CasADi virtual machine", "forecast_casadi_vm", ""),
             ("forecast, package (StringPDE.solve, scipy DOP853)", "forecast_package_scipy", ""),
             ("forecast, numpy fixed-step RK4 (exact samples)", "forecast_numpy_rk4", ""),
@@ -259,17 +289,17 @@ def _print(r: dict) -> None:
           f"(vs numpy RK4: {r['speedup_c_vs_numpy_rk4']:.0f}x)")
     print(f"Jacobian of rollout: build {r['jacobian_rollout_build_s']:.2f} s, first evaluation "
           f"{r['jacobian_rollout_first_eval_s']:.3f} s")
-    print(f"rhs: MX graph {sizes['rhs']['n_instructions']} instructions calling a "
-          f"{sizes['mean_grad_point (SX, called per point by rhs)']['n_instructions']}-instruction SX gradient "
-          f"{2 * (GRID - 1)} times; ensemble member step (SX) "
-          f"{sizes['step_sample (SX, per ensemble member)']['n_instructions']} instructions")
+    print(f"rhs: MX graph {sizes['rhs']['n_instructions']} instructions; largest SX function of the mean's gradient "
+          f"{r['mean_grad_largest_sx_function_instructions']} instructions; ensemble member rhs "
+          f"{sizes['rhs_sample (SX, per ensemble member)']['n_instructions']} MX instructions")
     for label, key in (("C forecast vs package (scipy, exact samples)", "forecast_vs_package_max_abs_diff_rel"),
                        ("  of which Chebyshev vs exact samples (same RK4)", "chebyshev_vs_exact_samples_same_rk4_max_abs_diff_rel"),
                        ("  of which RK4 vs scipy (exact samples)", "rk4_vs_scipy_exact_samples_max_abs_diff_rel")):
         d = r[key]
-        print(f"{label}: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)")
+        print(f"{label}: max |diff| / max|mean| = {d['mean']:.1e} (mean), {d['std']:.1e} (std)"
+              + (f"; std: max |diff| / max std = {d['std_rel_to_max_std']:.1e}" if "std_rel_to_max_std" in d else ""))
     print(f"forecast max |mean| {r['forecast_max_abs_mean_m']:.4f} m, max std {r['forecast_max_std_m']:.2e} m (model spread only: x0_chol = 0)")
-    print(f"export build {r['export_build_s']:.1f} s; load average {r['load_average_before_builds']} before the "
+    print(f"export build {r['export_build_s']:.1f} s (model {'from the cache' if r['model_from_cache'] else 'fitted'}); load average {r['load_average_before_builds']} before the "
           f"builds, {r['load_average']} after")
     print(f"targets: {r['targets']}")
 

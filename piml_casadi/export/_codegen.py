@@ -1,8 +1,10 @@
 """C code generation of an export: which functions, under which C names, with which derivatives.
 
 Every function goes into the C build under the symbol ``PREFIX_NAME`` (the ``.casadi`` files keep the
-plain ``NAME``), in ``PREFIX.c``/``PREFIX.h``, compiled to ``libPREFIX.so`` whose SONAME is the same
-file name. With derivatives, CasADi's directional derivatives of each function are generated beside
+plain ``NAME``), declared in ``PREFIX.h``, compiled to ``libPREFIX.so`` whose SONAME is the same file
+name. The C is split into up to ``CodegenConfig.jobs`` sources of similar compile cost (``PREFIX.c``,
+``PREFIX_1.c``, ...; functions that share a large called function stay in one source, so it is
+generated once), compiled in parallel and linked into the one library. With derivatives, CasADi's directional derivatives of each function are generated beside
 it under the names :func:`casadi.external` looks for (``fwd1_PREFIX_NAME``, ``adj1_PREFIX_NAME``), so
 that an external function can be used inside Opti or ``nlpsol``: CasADi assembles Jacobians (and, at
 order 2, Hessians) from them.
@@ -62,12 +64,18 @@ class CodegenConfig:
         Also generate ``jac_SYMBOL`` (the full Jacobian as one function). CasADi does not need it (it
         assembles Jacobians from the directional derivatives); for the horizon functions it is many
         times the size of everything else, so it is off by default.
+    jobs : int
+        Most C sources the build is split into, compiled by as many compiler processes at once (1: one
+        source, ``PREFIX.c``). The compiler's time grows with the straight-line code of the density's
+        point functions, which the grid functions of the posterior mean share; splitting lets two cores
+        work on it.
     """
 
     prefix: str | None = None
     functions: tuple[str, ...] | None = None
     derivatives: int = 0
     jacobians: bool = False
+    jobs: int = 2
 
     def __post_init__(self) -> None:
         if self.prefix is not None:
@@ -87,6 +95,8 @@ class CodegenConfig:
         value = check_int(self.derivatives, "derivatives", minimum=0, maximum=2,
                           reason="(0: none, 1: first order, 2: second order)")
         object.__setattr__(self, "derivatives", value)
+        object.__setattr__(self, "jobs", check_int(self.jobs, "jobs", minimum=1, maximum=64,
+                                                   reason="(C sources compiled in parallel)"))
         if not isinstance(self.jacobians, bool):
             raise ConfigError(f"`jacobians` must be True or False; got {self.jacobians!r}.")
 
@@ -148,6 +158,58 @@ def _with_derivatives(f: ca.Function, order: int, jacobian: bool) -> list[ca.Fun
     return out
 
 
+#: A called function of at least this many instructions is generated once: the functions calling it share
+#: a source. Smaller ones are cheap to generate in every source that needs them.
+_SHARED_INSTRUCTIONS = 1000
+
+
+def _n_instructions(f: ca.Function) -> int:
+    """Instructions of an SX or MX function; 0 for the others (a map, a mapaccum: their body is counted apart)."""
+    return int(f.n_instructions()) if f.is_a("SXFunction") or f.is_a("MXFunction") else 0
+
+
+def _cost(f: ca.Function) -> dict[str, int]:
+    """Instructions of ``f`` and of every function it calls, by name (the compiler's work, roughly)."""
+    return {f.name(): _n_instructions(f), **{g.name(): _n_instructions(g) for g in f.find_functions()}}
+
+
+def compile_units(functions: dict[str, ca.Function], jobs: int) -> list[list[str]]:
+    """Split the names of ``functions`` into at most ``jobs`` groups of similar compile cost.
+
+    Functions calling one large function (:data:`_SHARED_INSTRUCTIONS` or more) are kept in one group,
+    which then generates it once; the groups are filled largest first into the cheapest group so far
+    (longest-processing-time rule). Names keep their order within a group; empty groups are dropped.
+    """
+    names = list(functions)
+    costs = {n: _cost(functions[n]) for n in names}
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            n = parent[n]
+        return n
+
+    owner: dict[str, str] = {}
+    for n in names:
+        for dep, size in costs[n].items():
+            if size >= _SHARED_INSTRUCTIONS and dep != n:
+                if dep in owner:
+                    parent[root(n)] = root(owner[dep])
+                else:
+                    owner[dep] = n
+    clusters: dict[str, list[str]] = {}
+    for n in names:
+        clusters.setdefault(root(n), []).append(n)
+    weight = {r: sum({d: s for n in ms for d, s in costs[n].items()}.values()) for r, ms in clusters.items()}
+    units: list[list[str]] = [[] for _ in range(min(jobs, len(clusters)))]
+    load = [0] * len(units)
+    for r in sorted(clusters, key=lambda r: -weight[r]):
+        k = load.index(min(load))
+        units[k] += clusters[r]
+        load[k] += weight[r]
+    return [sorted(u, key=names.index) for u in sorted(units, key=lambda u: names.index(u[0])) if u]
+
+
 def generate_c(exported: ExportedModel, work: Path, config: CodegenConfig, compiler: str,
                cflags: tuple[str, ...]) -> dict:
     """Generate the C of ``config`` in ``work`` and compile it there; return the manifest's ``codegen`` entry.
@@ -160,32 +222,51 @@ def generate_c(exported: ExportedModel, work: Path, config: CodegenConfig, compi
     cc = find_compiler(compiler)
     prefix, names = config.resolve(exported)
     files = codegen_files(prefix)
-    cg = ca.CodeGenerator(files["source"], {"with_header": True})
-    symbols, derivative_names = {}, []
-    for name in names:
-        generated = _with_derivatives(_renamed(exported.functions[name], f"{prefix}_{name}"),
-                                      config.derivatives, config.jacobians)
-        for g in generated:
-            cg.add(g)
-        symbols[name] = generated[0].name()
-        derivative_names += [g.name() for g in generated[1:]]
-    cg.generate(str(work) + os.sep)
+    units = compile_units({n: exported.functions[n] for n in names}, config.jobs)
+    sources = [files["source"]] + [f"{prefix}_{k}.c" for k in range(1, len(units))]
+    symbols, derivative_names, headers = {}, [], []
+    for unit, source in zip(units, sources):
+        cg = ca.CodeGenerator(source, {"with_header": True})
+        for name in unit:
+            generated = _with_derivatives(_renamed(exported.functions[name], f"{prefix}_{name}"),
+                                          config.derivatives, config.jacobians)
+            for g in generated:
+                cg.add(g)
+            symbols[name] = generated[0].name()
+            derivative_names += [g.name() for g in generated[1:]]
+        cg.generate(str(work) + os.sep)
+        header = work / (source[:-2] + ".h")
+        headers.append(header.read_text())
+        if source != files["source"]:
+            header.unlink()
+    (work / files["header"]).write_text("\n".join(headers))
+    symbols = {n: symbols[n] for n in names}
     lib = work / files["library"]
-    cmd = [cc, "-fPIC", "-shared", *cflags, f"-Wl,-soname,{files['library']}", str(work / files["source"]),
-           "-o", str(lib), "-lm"]
-    try:
-        res = subprocess.run(cmd, capture_output=True, text=True, errors="replace")
-    except OSError as exc:
-        raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was written; "
-                          f"give a working C compiler or drop --codegen.") from None
-    if res.returncode != 0 or not lib.is_file():
-        # One line for the CLI: the compiler's output squeezed and cut.
-        said = " ".join(res.stderr.split())[:400] or "no message"
-        raise ConfigError(f"C compilation with `{compiler}` failed (exit {res.returncode}: {said}), so nothing was "
-                          f"written; fix the compiler or drop --codegen.")
+    objects = [work / (s[:-2] + ".o") for s in sources]
+    steps = [[[cc, "-fPIC", "-c", *cflags, str(work / s), "-o", str(o)] for s, o in zip(sources, objects)],
+             [[cc, "-shared", f"-Wl,-soname,{files['library']}", *map(str, objects), "-o", str(lib), "-lm"]]]
+    for step in steps:
+        try:
+            procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      errors="replace") for cmd in step]
+        except OSError as exc:
+            raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was written; "
+                              f"give a working C compiler or drop --codegen.") from None
+        results = [(p, *p.communicate()) for p in procs]
+        for p, _, err in results:
+            if p.returncode != 0:
+                # One line for the CLI: the compiler's output squeezed and cut.
+                said = " ".join(err.split())[:400] or "no message"
+                raise ConfigError(f"C compilation with `{compiler}` failed (exit {p.returncode}: {said}), so nothing "
+                                  f"was written; fix the compiler or drop --codegen.")
+    for o in objects:
+        o.unlink(missing_ok=True)
+    if not lib.is_file():
+        raise ConfigError(f"C compilation with `{compiler}` wrote no library, so nothing was written; fix the compiler "
+                          f"or drop --codegen.")
     return {
-        **files, "prefix": prefix, "soname": files["library"], "compiler": compiler, "flags": list(cflags),
-        "functions": symbols, "derivatives": config.derivatives, "jacobians": config.jacobians,
+        **files, "sources": sources, "prefix": prefix, "soname": files["library"], "compiler": compiler,
+        "flags": list(cflags), "functions": symbols, "derivatives": config.derivatives, "jacobians": config.jacobians,
         "derivative_functions": derivative_names,
         "load": f"casadi.external('{prefix}_NAME', 'DIR/{files['library']}')",
     }

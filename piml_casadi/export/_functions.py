@@ -46,14 +46,14 @@ from scipy.linalg import solve_triangular
 
 from .._errors import ConfigError
 from ..forecast import ensemble_variance, equilibrium_and_jacobian, rk4_step
-from ..gp import GPdPHS
+from ..gp import GPdPHS, se_expansion_terms
 from ..pde import StringPDE, sine_modes, staggered_rhs
 from ._approximation import warn_if_missed
 from ._bundle import bundle_files
 from ._config import ExportConfig, ExportedModel
 from ._estimate import conserved_quantities, estimate_function
 from ._manifest import _graph_size, _manifest
-from ._symbolic import (ChebyshevSplineDensity, expansion_grad, expansion_h, fit_chebyshev_spline, rff_h,
+from ._symbolic import (ChebyshevSplineDensity, expansion_h, fit_chebyshev_spline, rff_h,
                         spline_combine, spline_knot_index, spline_p_basis, spline_record,
                         spline_q_parts)
 
@@ -62,12 +62,23 @@ __all__ = ["export_functions", "forecast_function"]
 STD_FLOOR = 1e-12  # [m]: the least std deflection_at gives at k = 0 (1 pm, far below any measurement)
 
 
-def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """SX functions of the posterior mean at one point.
+#: Kernel centres per block of the posterior mean's grid functions: a block is one flat SX function,
+#: mapped over the blocks with the sum taken in the loop. Larger blocks are straight-line code the C
+#: compiler spends longer on; 16 evaluates as fast as one straight-line sum over every centre.
+CENTRE_BLOCK = 16
 
-    ``hamiltonian`` gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (the exact
-    derivative of the exported ``h``); ``mean_grad`` is the closed-form gradient (:func:`expansion_grad`, half the instructions of
-    the AD graph), which ``rhs`` calls at every grid point; ``mean_h`` is ``h`` alone for ``energy``.
+
+def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """Functions of the posterior mean at one point.
+
+    ``hamiltonian`` (SX) gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (the exact
+    derivative of the exported ``h``). ``mean_grad``, the closed-form gradient (the package's formula,
+    :func:`~piml_casadi.gp.se_expansion_terms`, half the instructions of the AD graph) that ``rhs`` calls
+    at every grid point, and ``mean_h``, ``h`` alone for ``energy``, sum over the centres in blocks of
+    :data:`CENTRE_BLOCK`: an SX function of one block (its centres and weights as inputs) mapped over the
+    blocks with the sum reduced in the loop, so the generated C is a loop over a short body whatever the
+    number of centres (the compiler's time grows with straight-line code), at the speed of one flat sum.
+    With ``w_sym`` the weights are an input ``w`` (MX, ``2 n``) of ``mean_grad`` and ``mean_h``.
     """
     p, q = ca.SX.sym("p"), ca.SX.sym("q")
     e = model.mean_
@@ -75,9 +86,34 @@ def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, c
     h = expansion_h(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
     ins, names = ([p, q], ["p", "q"]) if w_sym is None else ([p, q, w_sym], ["p", "q", "w"])
     f_h = ca.Function("hamiltonian", ins, [h, ca.gradient(h, p), ca.gradient(h, q)], names, ["h", "e_p", "e_q"])
-    g_p, g_q = expansion_grad(p, q, e.centres, weights, e.lengthscales, e.sigma_f2, e.quadratic)
-    f_g = ca.Function("mean_grad", ins, [g_p, g_q], names, ["e_p", "e_q"])
-    return f_h, f_g, ca.Function("mean_h", ins, [h], names, ["h"])
+
+    B = CENTRE_BLOCK
+    C = np.asarray(e.centres, dtype=float)
+    n = C.shape[0]
+    nb = -(-n // B)
+    lp, lq = (float(v) for v in np.asarray(e.lengthscales, dtype=float))
+    cb, wb = ca.SX.sym("c", 2, B), ca.SX.sym("w", 2, B)
+    ru, rv = (p - cb[0, :].T) / lp, (q - cb[1, :].T) / lq
+    val, g_p, g_q = se_expansion_terms(ru, rv, wb[0, :].T / lp, wb[1, :].T / lq, e.sigma_f2, (lp, lq), exp=ca.exp,
+                                       total=ca.sum1)
+    grad_block = ca.Function("mean_grad_block", [p, q, cb, wb], [g_p, g_q]).map(nb, [False, False, False, False],
+                                                                                [True, True])
+    h_block = ca.Function("mean_h_block", [p, q, cb, wb], [val]).map(nb, [False, False, False, False], [True])
+    # Padding: the last block's spare centres repeat the first centre with zero weight (they add exact zeros).
+    Cp = np.concatenate([C, np.repeat(C[:1], nb * B - n, axis=0)]).T  # (2, nb B)
+    pm, qm = ca.MX.sym("p"), ca.MX.sym("q")
+    if w_sym is None:
+        W = np.concatenate([np.asarray(e.weights, dtype=float), np.zeros((nb * B - n, 2))]).T
+        w_blocks, m_ins, m_names = ca.DM(W), [pm, qm], ["p", "q"]
+    else:
+        w_mx = ca.MX.sym("w", 2 * n)
+        w_blocks = ca.horzcat(ca.reshape(w_mx, 2, n), ca.MX.zeros(2, nb * B - n))  # rows w_p, w_q (C order in)
+        m_ins, m_names = [pm, qm, w_mx], ["p", "q", "w"]
+    a_p, a_q = (0.0, 0.0) if e.quadratic is None else (float(v) for v in np.asarray(e.quadratic, dtype=float))
+    gp_m, gq_m = grad_block(pm, qm, ca.DM(Cp), w_blocks)
+    f_g = ca.Function("mean_grad", m_ins, [gp_m + a_p * pm, gq_m + a_q * qm], m_names, ["e_p", "e_q"])
+    h_m = h_block(pm, qm, ca.DM(Cp), w_blocks) + 0.5 * (a_p * pm * pm + a_q * qm * qm)
+    return f_h, f_g, ca.Function("mean_h", m_ins, [h_m], m_names, ["h"])
 
 
 def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:

@@ -125,6 +125,9 @@ def _export_files(manifest_path: Path) -> set[str] | None:
         names.update(v for v in files.values() if isinstance(v, str))
     if isinstance(cg, dict):  # only its file entries: "compiler" names no file of the directory
         names.update(v for k, v in cg.items() if k in _CODEGEN_FILE_KEYS and isinstance(v, str))
+        sources = cg.get("sources")
+        if isinstance(sources, list):  # the C sources of a build split into several
+            names.update(v for v in sources if isinstance(v, str))
     return names
 
 
