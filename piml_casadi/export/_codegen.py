@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import subprocess
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -246,19 +247,21 @@ def generate_c(exported: ExportedModel, work: Path, config: CodegenConfig, compi
     steps = [[[cc, "-fPIC", "-c", *cflags, str(work / s), "-o", str(o)] for s, o in zip(sources, objects)],
              [[cc, "-shared", f"-Wl,-soname,{files['library']}", *map(str, objects), "-o", str(lib), "-lm"]]]
     for step in steps:
-        try:
-            procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                      errors="replace") for cmd in step]
-        except OSError as exc:
-            raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was written; "
-                              f"give a working C compiler or drop --codegen.") from None
-        results = [(p, *p.communicate()) for p in procs]
-        for p, _, err in results:
-            if p.returncode != 0:
+        # One thread per compiler process: each waits on its own subprocess.run, so the compiles overlap.
+        with ThreadPoolExecutor(max_workers=len(step)) as pool:
+            futures = [pool.submit(subprocess.run, cmd, capture_output=True, text=True, errors="replace")
+                       for cmd in step]
+            try:
+                results = [fut.result() for fut in futures]
+            except OSError as exc:
+                raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was "
+                                  f"written; give a working C compiler or drop --codegen.") from None
+        for res in results:
+            if res.returncode != 0:
                 # One line for the CLI: the compiler's output squeezed and cut.
-                said = " ".join(err.split())[:400] or "no message"
-                raise ConfigError(f"C compilation with `{compiler}` failed (exit {p.returncode}: {said}), so nothing "
-                                  f"was written; fix the compiler or drop --codegen.")
+                said = " ".join(res.stderr.split())[:400] or "no message"
+                raise ConfigError(f"C compilation with `{compiler}` failed (exit {res.returncode}: {said}), so "
+                                  f"nothing was written; fix the compiler or drop --codegen.")
     for o in objects:
         o.unlink(missing_ok=True)
     if not lib.is_file():
