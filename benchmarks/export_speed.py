@@ -291,7 +291,7 @@ def _print(r: dict) -> None:
           f"{r['jacobian_rollout_first_eval_s']:.3f} s")
     print(f"rhs: MX graph {sizes['rhs']['n_instructions']} instructions; largest SX function of the mean's gradient "
           f"{r['mean_grad_largest_sx_function_instructions']} instructions; ensemble member rhs "
-          f"{sizes['rhs_sample (SX, per ensemble member)']['n_instructions']} MX instructions")
+          f"{sizes['rhs_sample (per ensemble member)']['n_instructions']} MX instructions")
     for label, key in (("C forecast vs package (scipy, exact samples)", "forecast_vs_package_max_abs_diff_rel"),
                        ("  of which Chebyshev vs exact samples (same RK4)", "chebyshev_vs_exact_samples_same_rk4_max_abs_diff_rel"),
                        ("  of which RK4 vs scipy (exact samples)", "rk4_vs_scipy_exact_samples_max_abs_diff_rel")):

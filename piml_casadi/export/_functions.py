@@ -68,7 +68,7 @@ STD_FLOOR = 1e-12  # [m]: the least std deflection_at gives at k = 0 (1 pm, far 
 CENTRE_BLOCK = 16
 
 
-def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function]:
+def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, ca.Function, ca.Function, dict]:
     """Functions of the posterior mean at one point.
 
     ``hamiltonian`` (SX) gives ``(h, e_p, e_q)`` with the gradient from CasADi's AD of ``h`` (the exact
@@ -78,7 +78,8 @@ def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, c
     :data:`CENTRE_BLOCK`: an SX function of one block (its centres and weights as inputs) mapped over the
     blocks with the sum reduced in the loop, so the generated C is a loop over a short body whatever the
     number of centres (the compiler's time grows with straight-line code), at the speed of one flat sum.
-    With ``w_sym`` the weights are an input ``w`` (MX, ``2 n``) of ``mean_grad`` and ``mean_h``.
+    With ``w_sym`` the weights are an input ``w`` (MX, ``2 n``) of ``mean_grad`` and ``mean_h``. The last
+    value returned is the SX work of ``mean_grad`` per point (nodes and instructions over all blocks).
     """
     p, q = ca.SX.sym("p"), ca.SX.sym("q")
     e = model.mean_
@@ -96,8 +97,8 @@ def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, c
     ru, rv = (p - cb[0, :].T) / lp, (q - cb[1, :].T) / lq
     val, g_p, g_q = se_expansion_terms(ru, rv, wb[0, :].T / lp, wb[1, :].T / lq, e.sigma_f2, (lp, lq), exp=ca.exp,
                                        total=ca.sum1)
-    grad_block = ca.Function("mean_grad_block", [p, q, cb, wb], [g_p, g_q]).map(nb, [False, False, False, False],
-                                                                                [True, True])
+    grad_sx = ca.Function("mean_grad_block", [p, q, cb, wb], [g_p, g_q])
+    grad_block = grad_sx.map(nb, [False, False, False, False], [True, True])
     h_block = ca.Function("mean_h_block", [p, q, cb, wb], [val]).map(nb, [False, False, False, False], [True])
     # Padding: the last block's spare centres repeat the first centre with zero weight (they add exact zeros).
     Cp = np.concatenate([C, np.repeat(C[:1], nb * B - n, axis=0)]).T  # (2, nb B)
@@ -113,7 +114,9 @@ def _point_functions(model: GPdPHS, w_sym: ca.SX | None) -> tuple[ca.Function, c
     gp_m, gq_m = grad_block(pm, qm, ca.DM(Cp), w_blocks)
     f_g = ca.Function("mean_grad", m_ins, [gp_m + a_p * pm, gq_m + a_q * qm], m_names, ["e_p", "e_q"])
     h_m = h_block(pm, qm, ca.DM(Cp), w_blocks) + 0.5 * (a_p * pm * pm + a_q * qm * qm)
-    return f_h, f_g, ca.Function("mean_h", m_ins, [h_m], m_names, ["h"])
+    point_size = {"n_nodes": nb * int(grad_sx.n_nodes()), "n_instructions": nb * int(grad_sx.n_instructions()),
+                  "blocks": nb, "centres_per_block": B}
+    return f_h, f_g, ca.Function("mean_h", m_ins, [h_m], m_names, ["h"]), point_size
 
 
 def _pairs(x: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
@@ -439,7 +442,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
 
     # --- posterior mean: point functions (SX) ---------------------------------------------------
     w_sym = ca.SX.sym("w", 2 * n_cent) if cfg.parametric else None
-    f_h, f_g, f_h_only = _point_functions(model, w_sym)
+    f_h, f_g, f_h_only, point_size = _point_functions(model, w_sym)
     fns["hamiltonian"] = f_h
     w_mx = [ca.MX.sym("w", 2 * n_cent)] if cfg.parametric else []
     w_names = ["w"] if cfg.parametric else []
@@ -491,7 +494,7 @@ def export_functions(model: GPdPHS, config: ExportConfig | None = None, **overri
     # --- estimate: the moving-horizon estimate from raw frames -------------------------------------
     fns["estimate"], estimate_info = estimate_function(model, pde, cfg)
 
-    manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, Rq.shape[0])
+    manifest = _manifest(model, cfg, pde, fns, approx_info, inner_sizes, point_size, f_khg, Rq.shape[0])
     # Also the bound for the dt given to `step`; null for a model without dynamics (JSON has no infinity).
     manifest["horizon"]["dt_max_stable"] = dt_max if math.isfinite(dt_max) else None
     _describe(manifest, pde, cfg, estimate_info, x_eq, jac_eq)

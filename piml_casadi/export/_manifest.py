@@ -68,12 +68,13 @@ _UNITS = {
 }
 
 
-def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, f_g, f_khg, rank) -> dict:
+def _manifest(model, cfg, pde, fns, approx_info, inner_sizes, point_size, f_khg, rank) -> dict:
     sizes = {name: _graph_size(f) for name, f in fns.items()}
-    sizes["mean_grad_point (SX, called per point by rhs)"] = _graph_size(f_g)
-    sizes.update({f"{k} (SX, per ensemble member)": v for k, v in inner_sizes.items()})
+    # the SX work per point of the mean's gradient, summed over its blocks of centres
+    sizes["mean_grad_point (SX, called per point by rhs)"] = point_size
+    sizes.update({f"{k} (per ensemble member)": v for k, v in inner_sizes.items()})
     n_pts = 2 * (pde.grid - 1)
-    sizes["rhs_sx_instructions_per_call"] = int(f_g.n_instructions()) * n_pts + int(fns["rhs"].n_instructions())
+    sizes["rhs_sx_instructions_per_call"] = point_size["n_instructions"] * n_pts + int(fns["rhs"].n_instructions())
     functions = {name: _io_spec(name, f) for name, f in fns.items()}
     out = {
         "schema": MANIFEST_SCHEMA, "version": MANIFEST_VERSION,

@@ -366,10 +366,17 @@ class ChebyshevSplineDensity:
         return spline_grid_grads(p, q, self.box, self.degree, self.knots, self.table)
 
 
-def _box_u(p, box: np.ndarray, lib):  # noqa: ANN001, ANN202 - numpy arrays or CasADi MX
+def _clamp(x, lo: float, hi: float, lib):  # noqa: ANN001, ANN202 - numpy arrays or CasADi SX/MX
+    """``x`` clamped to ``[lo, hi]`` (NaN stays NaN). CasADi gets comparisons and selections, which the
+    generated C inlines (its ``fmin``/``fmax`` are calls into the C library)."""
+    if lib is np:
+        return np.clip(x, lo, hi)
+    return ca.if_else(x < lo, lo, ca.if_else(x > hi, hi, x))
+
+
+def _box_u(p, box: np.ndarray, lib):  # noqa: ANN001, ANN202 - numpy arrays or CasADi
     (p0, p1) = np.asarray(box, dtype=float)[0]
-    u = p * (2.0 / (p1 - p0)) - (p0 + p1) / (p1 - p0)
-    return np.minimum(np.maximum(u, -1.0), 1.0) if lib is np else ca.fmin(ca.fmax(u, -1.0), 1.0)
+    return _clamp(p * (2.0 / (p1 - p0)) - (p0 + p1) / (p1 - p0), -1.0, 1.0, lib)
 
 
 def _cheb_basis(u, degree: int) -> list:  # noqa: ANN001 - numpy arrays or CasADi MX
@@ -384,12 +391,12 @@ def _knot_interval(q, box: np.ndarray, knots: int, lib):  # noqa: ANN001, ANN202
     ``q`` and the position ``t`` in [0, 1] within it."""
     (q0, q1) = np.asarray(box, dtype=float)[1]
     inv = (knots - 1) / float(q1 - q0)
+    s = _clamp(q * inv - q0 * inv, 0.0, knots - 1.0, lib)
     if lib is np:
-        s = np.minimum(np.maximum(q * inv - q0 * inv, 0.0), knots - 1.0)
         i = np.minimum(np.floor(s), knots - 2.0)
     else:
-        s = ca.fmin(ca.fmax(q * inv - q0 * inv, 0.0), knots - 1.0)
-        i = ca.fmin(ca.floor(s), knots - 2.0)
+        fl = ca.floor(s)
+        i = ca.if_else(fl > knots - 2.0, knots - 2.0, fl)
     return i, s - i
 
 
