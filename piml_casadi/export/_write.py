@@ -156,8 +156,9 @@ def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
     """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
 
     ``directory`` must be new, empty, or an earlier export (see :func:`check_export_target`). Everything
-    -- the ``.casadi`` files, the manifest and, with ``codegen``, the C sources ``DIR/PREFIX.c`` and
-    ``.h`` and the shared library ``DIR/libPREFIX.so`` built with ``compiler`` -- is written into one
+    -- the ``.casadi`` files, the manifest and, with ``codegen``, the C sources ``DIR/PREFIX.c`` (and
+    ``PREFIX_1.c``, ... when the build is split, :class:`CodegenConfig`'s ``jobs``), the header
+    ``DIR/PREFIX.h`` and the shared library ``DIR/libPREFIX.so`` built with ``compiler`` -- is written into one
     temporary directory ``.DIR.piml-export-PID.XXXX`` beside ``directory``, which then takes its place
     by a rename. An error or interrupt at any point leaves ``directory`` as it was (or absent);
     temporary directories of a killed export are removed by the next export to the same directory.
