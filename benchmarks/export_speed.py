@@ -11,7 +11,7 @@ the shared data are present, else on a simulated string with the same config. Fo
 side in one run, median over ``--repeats``:
 
 - the default C build, ``write_export(codegen=True)`` (the ``.casadi`` files, the C of every function
-  but ``hamiltonian_var``, gcc -O2), median over ``--build-repeats`` builds; and once the build of
+  but ``hamiltonian_var``, gcc -O3), median over ``--build-repeats`` builds; and once the build of
   ``forecast`` and ``deflection_at`` with first-order derivatives (what an NLP needs);
 - ``forecast`` evaluated by CasADi's virtual machine (the MX/SX function as exported);
 - ``forecast`` as generated C (loaded with ``casadi.external``), wall time and the CPU time of the

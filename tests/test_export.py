@@ -471,7 +471,7 @@ def test_round_trip_in_a_process_without_the_package_and_generated_c(model, expo
             if name in C_EXCLUDED_BY_DEFAULT:  # not in the default C build
                 assert f"c_{name}{i}" not in got
                 continue
-            # generated C evaluates the same operations (compiled with -O2, no fast-math), possibly
+            # generated C evaluates the same operations (compiled with -O3, no fast-math), possibly
             # contracted into fused multiply-adds: rounding-level differences only
             assert_allclose(got[f"c_{name}{i}"].reshape(ref.shape), ref, rtol=1e-12,
                             atol=1e-12 * max(1.0, np.abs(ref).max()))

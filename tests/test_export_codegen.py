@@ -139,11 +139,45 @@ def test_functions_limit_the_c_symbols_and_the_library_has_its_soname(lib_a, lib
     assert set(_codegen(lib_b)["functions"]) == {"deflection_at"}
 
 
+def test_split_build_puts_each_function_in_one_source_and_declares_all_in_one_header(exported, tmp_path, fake_cc):
+    write_export(exported, tmp_path / "one", codegen=CodegenConfig(jobs=1), compiler=str(fake_cc))
+    write_export(exported, tmp_path / "two", codegen=CodegenConfig(jobs=2), compiler=str(fake_cc))
+    one, two = _codegen(tmp_path / "one"), _codegen(tmp_path / "two")
+    assert one["sources"] == [one["source"]]
+    assert two["sources"][0] == two["source"] and len(two["sources"]) == 2
+    assert two["sources"][1] == f"{two['prefix']}_1.c"
+    header = (tmp_path / "two" / two["header"]).read_text()
+    for symbol in two["functions"].values():
+        defined = [s for s in two["sources"] if re.search(rf"^CASADI_SYMBOL_EXPORT int {symbol}\(",
+                                                           (tmp_path / "two" / s).read_text(), re.M)]
+        assert len(defined) == 1, symbol  # in exactly one source
+        assert re.search(rf"\bint {symbol}\(", header), symbol
+    # only the listed files: no second header, no objects
+    assert {p.name for p in (tmp_path / "two").iterdir() if p.suffix in (".c", ".h", ".o")} == {
+        *two["sources"], two["header"]}
+
+
+def test_compile_units_keep_functions_sharing_a_large_function_together():
+    from piml_casadi.export._codegen import compile_units
+
+    x = ca.SX.sym("x")
+    big = ca.Function("big", [x], [sum(ca.sin(k * x) for k in range(1, 600))])  # > 1000 instructions
+    small = ca.Function("small", [x], [x * x])
+    X = ca.MX.sym("X")
+    fs = {"a": ca.Function("a", [X], [big(X)]), "b": ca.Function("b", [X], [big(X) + small(X)]),
+          "c": ca.Function("c", [X], [small(X)]), "d": ca.Function("d", [X], [2 * small(X)])}
+    units = compile_units(fs, 2)
+    assert len(units) == 2 and sorted(sum(units, [])) == ["a", "b", "c", "d"]
+    assert any({"a", "b"} <= set(u) for u in units)  # they share `big`: generated once
+    assert compile_units(fs, 1) == [["a", "b", "c", "d"]]
+    assert len(compile_units({"c": fs["c"]}, 4)) == 1
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"prefix": ""}, "prefix"), ({"prefix": "1obs"}, "prefix"), ({"prefix": "obs-a"}, "prefix"),
     ({"prefix": "casadi_obs"}, "casadi"), ({"prefix": "x" * 41}, "prefix"), ({"functions": ()}, "functions"),
     ({"functions": ("rhs", "rhs")}, "twice"), ({"derivatives": 3}, "derivatives"), ({"derivatives": -1}, "derivatives"),
-    ({"jacobians": 1}, "jacobians"),
+    ({"jacobians": 1}, "jacobians"), ({"jobs": 0}, "jobs"),
 ])
 def test_bad_codegen_options_raise_config_error(kwargs, match):
     with pytest.raises(ConfigError, match=match):
@@ -243,7 +277,7 @@ def test_external_jacobians_equal_the_casadi_functions_jacobians(client):
         # Finite everywhere, the right end included (its deflection dz * sum(q) is conserved, so its
         # variance is exactly zero, and the square root is kept off zero).
         assert np.all(np.isfinite(ext)) and np.all(np.isfinite(ref))
-        # The C evaluates the same derivative graph as CasADi's virtual machine (-O2, no fast-math): only
+        # The C evaluates the same derivative graph as CasADi's virtual machine (-O3, no fast-math): only
         # rounding differs, a few ulps of the largest entry per operation chain.
         assert_allclose(ext, ref, rtol=0, atol=1e-10 * np.nanmax(np.abs(ref)))
 

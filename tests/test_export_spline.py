@@ -137,6 +137,13 @@ def test_outside_the_box_the_gradient_is_held_at_the_boundary():
                         np.ravel(fit.grad(np.array([pi]), np.array([qi]))), rtol=0, atol=0)
 
 
+def test_a_nan_coordinate_gives_a_nan_gradient():
+    # not a clamped value: a diverged state must show as NaN (the forecaster falls back on it)
+    fit = fit_chebyshev_spline(Bumps(), BOX, 2, 64)
+    for p, q in ((0.1, np.nan), (np.nan, 0.1)):
+        assert all(np.isnan(g).all() for g in fit.grad(np.array([p]), np.array([q])))
+
+
 def test_symbolic_rhs_equals_numpy_in_the_vm_and_in_c(tmp_path):
     fit = fit_chebyshev_spline(Bumps(), BOX, 2, 96)
     pde = StringPDE(fit, grid=12, length=0.5, damping="structural", c=0.02, force=0.0)

@@ -392,11 +392,8 @@ def _knot_interval(q, box: np.ndarray, knots: int, lib):  # noqa: ANN001, ANN202
     (q0, q1) = np.asarray(box, dtype=float)[1]
     inv = (knots - 1) / float(q1 - q0)
     s = _clamp(q * inv - q0 * inv, 0.0, knots - 1.0, lib)
-    if lib is np:
-        i = np.minimum(np.floor(s), knots - 2.0)
-    else:
-        fl = ca.floor(s)
-        i = ca.if_else(fl > knots - 2.0, knots - 2.0, fl)
+    # the last knot belongs to the last interval (t = 1 there); a comparison is 1.0 or 0.0 in both libraries
+    i = (np.floor(s) - (s >= knots - 1.0)) if lib is np else (ca.floor(s) - (s >= knots - 1.0))
     return i, s - i
 
 
@@ -432,9 +429,11 @@ def spline_knot_index(q, box: np.ndarray, knots: int):  # noqa: ANN001, ANN201
 def spline_gather(table: np.ndarray, q: np.ndarray, box: np.ndarray, degree: int, knots: int) -> list[np.ndarray]:
     """The rows :func:`spline_q_parts` reads, from a numpy ``table`` at the knot intervals of ``q``."""
     k = spline_record(degree)
-    i = spline_knot_index(q, box, knots).astype(np.intp)
+    i = spline_knot_index(q, box, knots)
+    bad = np.isnan(i)  # a NaN coordinate gives NaN coefficients, as CasADi's gather does
+    j = np.where(bad, 0, i).astype(np.intp)
     table = np.asarray(table, dtype=float)
-    return [table[k * i + r] for r in range(k)]
+    return [np.where(bad, np.nan, table[k * j + r]) for r in range(k)]
 
 
 def spline_q_parts(q, box: np.ndarray, degree: int, knots: int, rows: list) -> tuple[list, list]:  # noqa: ANN001

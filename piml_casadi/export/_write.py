@@ -151,7 +151,7 @@ def _remove_stale(target: Path) -> None:
 
 
 def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
-                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = ("-O2",),
+                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = ("-O3",),
                  inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
     """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
 
@@ -181,7 +181,9 @@ def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
     compiler : str
         C compiler for ``codegen``.
     cflags : tuple of str
-        Compiler flags besides ``-fPIC -shared`` and the SONAME.
+        Compiler flags besides ``-fPIC -shared`` and the SONAME. The default ``-O3`` (no fast-math: the
+        C evaluates the operations CasADi's virtual machine does) makes the compact forecast faster than
+        ``-O2`` for about the same compile time.
     inputs : iterable of path-like
         Files the export was made from (the model file); ``directory`` may not contain them.
 
