@@ -106,7 +106,7 @@ def test_short_q_length_scale_needs_the_spline():
     assert spline < 1e-6
 
 
-def test_rule_picks_the_smallest_degree_then_the_fewest_knots():
+def test_rule_picks_the_smallest_degree_and_for_it_the_fewest_knots():
     exact = [Bumps(0), Bumps(1), Bumps(2)]
     cfg = ExportConfig(cheb_tol=1e-5, spline_max_knots=1024)
     states = np.stack(_uniform(300, 5), axis=1)
@@ -117,6 +117,8 @@ def test_rule_picks_the_smallest_degree_then_the_fewest_knots():
     assert by_knots[info["knots"]] <= cfg.cheb_tol
     assert all(v > cfg.cheb_tol for k, v in by_knots.items() if k < info["knots"])
     assert all(f.knots == info["knots"] and f.degree == 2 for f in fits)
+    # degree 1 cannot hold p^2 / 2: its error stalls as the knots double, and the search moves on early
+    assert info["rel_rms_grad_error_by_degree"]["1"] > 0.1
     # the reported errors are the fitted densities' (uniform points and the given states)
     P, Q = states[:, 0], states[:, 1]
     at_states = max(_rel_rms(a, b) for a, b in zip(fits[0].grad(P, Q), exact[0].grad(P, Q)))

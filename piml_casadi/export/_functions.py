@@ -204,6 +204,11 @@ def _region(model: GPdPHS, margin: float) -> np.ndarray:
     return np.stack([lo - margin * span, hi + margin * span], axis=1)
 
 
+#: A doubling of the knots that divides the compact members' error by less than this leaves the degree in
+#: ``p`` as what limits it (a cubic spline's own error falls about eightfold per doubling).
+KNOT_STALL = 2.0
+
+
 def _knot_counts(max_knots: int) -> list[int]:
     """The knot counts the rule tries: 16, 32, ... (doubling) below ``max_knots``, then ``max_knots``."""
     out, n = [], 16
@@ -225,11 +230,14 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig,
                        states: np.ndarray) -> tuple[list[ChebyshevSplineDensity], dict]:
     """Fit the posterior mean and every sample (``exact``, the mean first) by Chebyshev-spline densities.
 
-    The rule: the smallest degree in ``p`` (1 .. ``cheb_max_degree``) whose relative RMS gradient error
-    with the finest knots (``spline_max_knots``) is within ``cheb_tol`` for all of them, then the fewest
-    knots (:func:`_knot_counts`) meeting it at that degree; if none does, the largest of both (``met``
-    false). The errors are measured at 1000 uniform points of the box and reported there and at
-    ``states`` (the model's data points, where the states the model has seen lie).
+    The rule: for each degree in ``p`` (1 .. ``cheb_max_degree``) the knots in ``q`` are doubled from 16
+    (:func:`_knot_counts`, up to ``spline_max_knots``) until the relative RMS gradient error is within
+    ``cheb_tol`` for all of them -- the first degree and knot count that meet it are taken -- or until a
+    doubling no longer divides the error by :data:`KNOT_STALL` (a cubic spline's error falls about
+    eightfold per doubling; when it does not, the degree is what limits it), then the next degree is
+    tried. If none meets it, the last degree with its last knot count (``met`` false). The errors are
+    measured at 1000 uniform points of the box and reported there and at ``states`` (the model's data
+    points, where the states the model has seen lie).
     """
     rng = np.random.default_rng(12345)  # fixed validation points, independent of the fit nodes
     P = rng.uniform(box[0, 0], box[0, 1], 1000)
@@ -242,22 +250,19 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig,
         fits = [fit_chebyshev_spline(s, box, degree, knots) for s in exact]
         return fits, [_rel_rms(f, g, P, Q) for f, g in zip(fits, val)]
 
-    n_max = cfg.spline_max_knots
-    by_degree, by_knots = {}, {}
+    by_degree, by_knots, met = {}, {}, False
     for degree in range(1, cfg.cheb_max_degree + 1):
-        fits, errs = errors(degree, n_max)
-        by_degree[degree] = max(errs)
-        if max(errs) <= cfg.cheb_tol:
-            break
-    if by_degree[degree] <= cfg.cheb_tol:
-        for knots in _knot_counts(n_max):
-            fits, errs = errors(degree, knots) if knots < n_max else (fits, errs)
+        by_knots = {}
+        for knots in _knot_counts(cfg.spline_max_knots):
+            fits, errs = errors(degree, knots)
             by_knots[knots] = max(errs)
-            if max(errs) <= cfg.cheb_tol:
+            met = by_knots[knots] <= cfg.cheb_tol
+            previous = by_knots.get(knots // 2)
+            if met or (previous is not None and by_knots[knots] * KNOT_STALL > previous):
                 break
-    else:
-        knots = n_max
-        by_knots[knots] = by_degree[degree]
+        by_degree[degree] = by_knots[knots]
+        if met:
+            break
     errs_states = [_rel_rms(f, g, Ps, Qs) for f, g in zip(fits, at_states)]
     max_abs = []
     for f, (gp, gq) in zip(fits, val):
@@ -267,12 +272,13 @@ def _chebyshev_samples(exact: list, box: np.ndarray, cfg: ExportConfig,
         "form": "chebyshev", "basis": "Chebyshev polynomial of `degree` in p times cubic Hermite splines in q on "
                                       "`knots` equally spaced knots (ChebyshevSplineDensity)",
         "degree": degree, "knots": knots, "tolerance": cfg.cheb_tol,
-        "met": bool(by_knots[knots] <= cfg.cheb_tol),
-        "rule": "smallest degree d <= cheb_max_degree in p whose relative RMS gradient error (each component, 1000 "
-                "uniform points of the region) with spline_max_knots knots is <= tolerance for the posterior mean "
-                "and every sample, then the fewest knots (16, 32, ... doubling, spline_max_knots) meeting it at d",
-        "rel_rms_grad_error_by_degree": {str(k): v for k, v in by_degree.items()},
-        "rel_rms_grad_error_by_knots": {str(k): v for k, v in by_knots.items()},
+        "met": bool(met),
+        "rule": "for d = 1, 2, ... <= cheb_max_degree in p, knots 16, 32, ... (doubling, at most spline_max_knots) "
+                "until the relative RMS gradient error (each component, 1000 uniform points of the region) is <= "
+                f"tolerance for the posterior mean and every sample, or a doubling divides it by less than {KNOT_STALL:g} "
+                "(then the next d); the first (d, knots) meeting it",
+        "rel_rms_grad_error_by_degree": {str(k): v for k, v in by_degree.items()},  # at its last knots
+        "rel_rms_grad_error_by_knots": {str(k): v for k, v in by_knots.items()},  # at the degree taken
         "rel_rms_grad_error_mean": errs[0],
         "max_abs_grad_error_mean": max_abs[0],
         "rel_rms_grad_error_per_sample": errs[1:],
