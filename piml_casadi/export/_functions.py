@@ -2,12 +2,13 @@
 
 Layout of the exported graphs:
 
-- The posterior-mean density is exported **exactly**: ``h`` is one SX expression (a sum over the
-  kernel centres), its gradient comes from CasADi's AD of it, and the grid functions (``energy``,
-  ``rhs``) are small MX graphs that call that SX function once per cell side through ``map`` -- so the
-  graph size is that of one point (a few thousand SX instructions for a few hundred centres), not of
-  the whole grid, and the values equal :class:`~piml_casadi.pde.StringPDE` to rounding (both are built
-  on :func:`~piml_casadi.pde.staggered_rhs`).
+- The posterior-mean density is exported **exactly**: ``hamiltonian`` is one SX expression (a sum over
+  the kernel centres) with its gradient from CasADi's AD, and the grid functions (``energy``, ``rhs``)
+  are small MX graphs that call the point functions ``mean_h``/``mean_grad`` once per cell side through
+  ``map``; those sum over the centres in blocks (an SX function of :data:`CENTRE_BLOCK` centres mapped
+  over the blocks), so the generated C is a loop over a short body, not one straight-line sum, and the
+  values equal :class:`~piml_casadi.pde.StringPDE` to rounding (both are built on
+  :func:`~piml_casadi.pde.staggered_rhs`).
 - ``step`` is one classical RK4 step (:func:`~piml_casadi.forecast.rk4_step`: explicit, fixed step,
   fourth order; it does not conserve the energy exactly, its drift with ``c = 0`` is ``O(dt^4)`` per
   unit time), ``rollout`` iterates it with ``mapaccum``.

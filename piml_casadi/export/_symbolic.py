@@ -1,6 +1,6 @@
 """Symbolic (CasADi SX) forms of the learned energy densities, and their compact Chebyshev stand-ins.
 
-Three building blocks, each a plain function of arrays so that it can be tested on its own:
+Four building blocks, each a plain function of arrays so that it can be tested on its own:
 
 - :func:`expansion_h` -- the SE gradient-kernel expansion ``sum_i k(x, c_i) (x - c_i)^T Lambda^-1 w_i``
   (the posterior mean and every sample's correction) as one SX expression of ``(p, q)``; the weights may
@@ -14,8 +14,9 @@ Three building blocks, each a plain function of arrays so that it can be tested 
   centres or Fourier features.
 - :class:`ChebyshevSplineDensity` -- ``h(p, q) = sum_a T_a(u) g_a(q)``: a Chebyshev polynomial of low
   degree in the scaled momentum ``u`` times cubic Hermite splines in the strain on equally spaced knots
-  (:func:`fit_chebyshev_spline`). A learned density varies slowly in ``p`` (its length scale in ``p``
-  is typically many times the range the data span) and on short scales in ``q``; a spline resolves the
+  (:func:`fit_chebyshev_spline`), the export's forecast members. The fitted densities vary slowly in
+  ``p`` (on the shared recordings and the simulated string their length scale in ``p`` is many times the
+  range the data span) and on short scales in ``q``; a spline resolves the
   short scales at a cost per evaluation that does not grow with the number of knots (one table look-up),
   where a global polynomial needs a degree that grows with the number of length scales in the box. Its
   gradient is the exact derivative of ``h`` inside the box; on a staggered grid the work is split into
