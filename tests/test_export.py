@@ -301,6 +301,23 @@ def test_forecast_close_to_the_exact_samples(model, exported):
     assert np.abs(std - ref_std).max() < 1e-4 * scale
 
 
+def test_compact_members_gradients_at_the_data(model, exported):
+    """The compact members against the exact densities at the model's data points (inside the region)."""
+    info = exported.manifest["forecast"]["approximation"]
+    P, Q = (np.asarray(model.mean_.centres)[:, k] for k in (0, 1))
+    dens = [exported.mean_density, *exported.samples]
+    exact = [model.mean_, *exported.exact_samples]
+    reported = [info["rel_rms_grad_error_at_data_mean"], *info["rel_rms_grad_error_at_data_per_sample"]]
+    for fit, ex, rep in zip(dens, exact, reported):
+        (ap, aq), (gp, gq) = fit.grad(P, Q), ex.grad(P, Q)
+        err = max(np.sqrt(np.mean((ap - gp) ** 2) / np.mean(gp**2)), np.sqrt(np.mean((aq - gq) ** 2) / np.mean(gq**2)))
+        assert err == pytest.approx(rep, rel=1e-9)  # the manifest reports what the members do
+        # the rule bounds the error over the region (1e-6); at the data it may differ by the ratio of the
+        # gradients' sizes there to the region's, a few times here: 1e-5 is the margin, 1e-4 of a
+        # forecast's size the budget of test_forecast_close_to_the_exact_samples
+        assert err < 1e-5
+
+
 def test_exact_sample_forecast_matches_reference(model):
     ex = export_functions(model, horizon=3, grid=GRID, samples=2, seed=1, sample_form="exact")
     x0 = _x0(model.pde(GRID), seed=2)
