@@ -125,6 +125,9 @@ def _export_files(manifest_path: Path) -> set[str] | None:
         names.update(v for v in files.values() if isinstance(v, str))
     if isinstance(cg, dict):  # only its file entries: "compiler" names no file of the directory
         names.update(v for k, v in cg.items() if k in _CODEGEN_FILE_KEYS and isinstance(v, str))
+        sources = cg.get("sources")
+        if isinstance(sources, list):  # the C sources of a build split into several
+            names.update(v for v in sources if isinstance(v, str))
     return names
 
 
@@ -148,13 +151,14 @@ def _remove_stale(target: Path) -> None:
 
 
 def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
-                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = ("-O2",),
+                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = ("-O3",),
                  inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
     """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
 
     ``directory`` must be new, empty, or an earlier export (see :func:`check_export_target`). Everything
-    -- the ``.casadi`` files, the manifest and, with ``codegen``, the C sources ``DIR/PREFIX.c`` and
-    ``.h`` and the shared library ``DIR/libPREFIX.so`` built with ``compiler`` -- is written into one
+    -- the ``.casadi`` files, the manifest and, with ``codegen``, the C sources ``DIR/PREFIX.c`` (and
+    ``PREFIX_1.c``, ... when the build is split, :class:`CodegenConfig`'s ``jobs``), the header
+    ``DIR/PREFIX.h`` and the shared library ``DIR/libPREFIX.so`` built with ``compiler`` -- is written into one
     temporary directory ``.DIR.piml-export-PID.XXXX`` beside ``directory``, which then takes its place
     by a rename. An error or interrupt at any point leaves ``directory`` as it was (or absent);
     temporary directories of a killed export are removed by the next export to the same directory.
@@ -177,7 +181,9 @@ def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
     compiler : str
         C compiler for ``codegen``.
     cflags : tuple of str
-        Compiler flags besides ``-fPIC -shared`` and the SONAME.
+        Compiler flags besides ``-fPIC -shared`` and the SONAME. The default ``-O3`` (no fast-math: the
+        C evaluates the operations CasADi's virtual machine does) makes the compact forecast faster than
+        ``-O2`` for about the same compile time.
     inputs : iterable of path-like
         Files the export was made from (the model file); ``directory`` may not contain them.
 
