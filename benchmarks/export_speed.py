@@ -15,7 +15,8 @@ side in one run, median over ``--repeats``:
   ``forecast`` and ``deflection_at`` with first-order derivatives (what an NLP needs);
 - ``forecast`` evaluated by CasADi's virtual machine (the MX/SX function as exported);
 - ``forecast`` as generated C (loaded with ``casadi.external``), wall time and the CPU time of the
-  calling thread (less sensitive to the machine's load);
+  calling thread (less sensitive to the machine's load); and the same built for this machine's
+  processor (``NATIVE_CFLAGS``, ``-march=native``: what ``export --codegen --native`` builds);
 - the package's own forecast: the same ensemble (the posterior mean and the 16 exact sample densities),
   each integrated with ``StringPDE.solve`` (scipy DOP853, rtol 1e-8), mean and std at the grid nodes;
 - the same ensemble with a numpy fixed-step RK4 over ``StringPDE.rhs`` (batched over samples is not
@@ -36,7 +37,8 @@ Accuracy: the C forecast against the package's (mean and std, relative to the la
 largest std), split into the compact members' part (same RK4, exact samples) and the integrator's, and
 the compact members' gradient errors from the manifest (uniform over the fit region and at the data).
 
-Targets: default C build <= 10 s; C forecast <= 2 ms and >= 20x faster than the package's forecast; C
+Targets: default C build <= 10 s; C forecast <= 2 ms (default and native build) and >= 20x faster than the
+package's forecast; C
 ``estimate`` <= 0.2 ms; the straight-line SX the compiler sees for the posterior mean's gradient below
 20000 instructions. The machine's load average is recorded: timings under load
 are pessimistic. Writes ``benchmarks/results/export_speed.json`` and prints a table.
@@ -57,7 +59,7 @@ import casadi as ca
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from piml_casadi.export import CodegenConfig, ExportConfig, export_functions, write_export
+from piml_casadi.export import NATIVE_CFLAGS, CodegenConfig, ExportConfig, export_functions, write_export
 from piml_casadi.field import DeflectionField
 from piml_casadi.forecast import MovingHorizonEstimator, ObservationNoise, ensemble_statistics, rk4_step
 from piml_casadi.files import atomic_write_text
@@ -203,11 +205,18 @@ def _run(field, source: str, key: str, args) -> dict:
         f_c = ca.external(cg["functions"]["forecast"], lib)
         rhs_c = ca.external(cg["functions"]["rhs"], lib)
         f_sx = ex["forecast"]
+        # The same forecast built for this machine's processor (NATIVE_CFLAGS), timed alongside.
+        native = write_export(ex, Path(tmp) / "native", codegen=CodegenConfig(functions=("forecast",)),
+                              cflags=NATIVE_CFLAGS)
+        cg_n = json.loads(native.read_text())["codegen"]
+        f_native = ca.external(cg_n["functions"]["forecast"], str(Path(tmp) / "native" / cg_n["library"]))
         mean_c, std_c = (np.array(a) for a in f_c(x0, 0))
+        native_diff = max(float(np.abs(np.array(a) - b).max()) for a, b in zip(f_native(x0, 0), (mean_c, std_c)))
         mean_sx, std_sx = (np.array(a) for a in f_sx(x0, 0))
         times = {
             "forecast_casadi_vm": _median_time(lambda: f_sx(x0, 0), max(3, args.repeats // 4)),
             "forecast_c": _median_time(lambda: f_c(x0, 0), args.repeats),
+            "forecast_c_native": _median_time(lambda: f_native(x0, 0), args.repeats),
             "forecast_c_thread_cpu": _median_time(lambda: f_c(x0, 0), args.repeats, clock=time.thread_time),
             "forecast_package_scipy": _median_time(
                 lambda: _package_forecast(model, ex.exact_samples, x0, "scipy"), args.slow_repeats, False),
@@ -249,6 +258,7 @@ def _run(field, source: str, key: str, args) -> dict:
     "compact_members": {k: approx.get(k) for k in (
         "basis", "degree", "knots", "tolerance", "met", "rel_rms_grad_error_mean", "rel_rms_grad_error_per_sample",
         "rel_rms_grad_error_at_data_mean", "rel_rms_grad_error_at_data_per_sample", "region")},
+    "c_native_vs_c_max_abs_diff": native_diff,
     "c_vs_casadi_vm_max_abs_diff": float(max(np.abs(mean_c - mean_sx).max(), np.abs(std_c - std_sx).max())),
     "forecast_vs_package_max_abs_diff_rel": {
         "mean": float(np.abs(mean_c - ref_mean).max()) / scale,
@@ -268,6 +278,7 @@ def _run(field, source: str, key: str, args) -> dict:
     "targets": {
         "c_build_default_at_most_10s": t_build["wall_s"] <= 10.0,
         "c_forecast_at_most_2ms": times["forecast_c"] <= 2e-3,
+        "c_forecast_native_at_most_2ms": times["forecast_c_native"] <= 2e-3,
         "c_forecast_20x_faster_than_package": times["forecast_package_scipy"] / times["forecast_c"] >= 20,
         "rhs_point_graph_under_20000_sx_instructions": mean_block_sx < 20000,
     },
@@ -289,6 +300,7 @@ def _print(r: dict) -> None:
           f"{max(approx['rel_rms_grad_error_at_data_per_sample']):.1e} at the data; met: {approx['met']})")
     print(f"{'variant':52s} {'median [ms]':>12s}  target")
     rows = [("forecast, generated C", "forecast_c", "<= 2 ms"),
+            ("forecast, generated C for this processor (-march=native)", "forecast_c_native", "<= 2 ms"),
             ("forecast, generated C (thread CPU time)", "forecast_c_thread_cpu", ""),
             ("forecast, CasADi virtual machine", "forecast_casadi_vm", ""),
             ("forecast, package (StringPDE.solve, scipy DOP853)", "forecast_package_scipy", ""),

@@ -26,6 +26,8 @@ from piml_casadi import ConfigError
 from piml_casadi.cli import main
 from piml_casadi.export import (
     C_EXCLUDED_BY_DEFAULT,
+    DEFAULT_CFLAGS,
+    NATIVE_CFLAGS,
     ApproximationWarning,
     CodegenConfig,
     export_functions,
@@ -392,12 +394,28 @@ def test_cli_codegen_options(model, tmp_path, capsys, fake_cc):
     assert cg["functions"] == {"deflection_at": "obs_deflection_at", "forecast": "obs_forecast"}
     assert cg["derivatives"] == 1 and "fwd1_obs_forecast" in cg["derivative_functions"]
     assert "libobs.so" in data["files"] and (out / "obs.h").is_file()
-    for argv, match in ((["--name", "obs"], "--name.*add --codegen"),
+    assert main(["export", str(model_file), "-o", str(tmp_path / "nat"), *small, "--codegen", "--compiler", str(fake_cc),
+                 "--functions", "forecast", "--native"]) == 0
+    capsys.readouterr()
+    assert _codegen(tmp_path / "nat")["flags"] == list(NATIVE_CFLAGS)
+    assert _codegen(out)["flags"] == list(DEFAULT_CFLAGS)
+    for argv, match in ((["--name", "obs"], "--name.*add --codegen"), (["--native"], "--native.*add --codegen"),
                         (["--codegen", "--compiler", str(fake_cc), "--name", "9x"], "`--name`"),
                         (["--codegen", "--compiler", str(fake_cc), "--functions", "nope"], "'nope'")):
         assert main(["export", str(model_file), "-o", str(tmp_path / "bad"), *small, *argv]) == 1
         assert re.search(match, capsys.readouterr().err)
         assert not (tmp_path / "bad").exists()
+
+
+def test_native_build_gives_the_virtual_machines_values(exported, tmp_path):
+    path = write_export(exported, tmp_path / "exp", codegen=CodegenConfig(functions=("forecast",)), cflags=NATIVE_CFLAGS)
+    cg = json.loads(path.read_text())["codegen"]
+    f = ca.external(cg["functions"]["forecast"], str(tmp_path / "exp" / cg["library"]))
+    x0 = np.linspace(-0.02, 0.02, exported["forecast"].size1_in(0))
+    # The processor's fused multiply-adds round differently from separate ones: the forecast's members
+    # agree to rounding carried through the horizon, far below the 1e-9 m tested.
+    for got, want in zip(f(x0, 0), exported["forecast"](x0, 0)):
+        assert_allclose(np.array(got), np.array(want), rtol=1e-9, atol=1e-12)
 
 
 def test_manifest_records_version_memory_order_and_a_description_per_function(exported, tmp_path):

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from .._errors import ConfigError
-from ..export import C_EXCLUDED_BY_DEFAULT, ExportConfig
+from ..export import C_EXCLUDED_BY_DEFAULT, DEFAULT_CFLAGS, NATIVE_CFLAGS, ExportConfig
 from ._common import CommandResult, add_json_flag, config_default, warnings_to_stderr
 
 __all__ = ["register"]
@@ -68,6 +68,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--jacobians", action="store_true",
                    help="with --codegen, also each function's full Jacobian as jac_PREFIX_NAME (large C; CasADi "
                         "does not need it)")
+    p.add_argument("--native", action="store_true",
+                   help="with --codegen, compile for this machine's processor (-march=native): the library is "
+                        "faster but runs only on processors with the same instruction set; the C sources stay "
+                        "portable")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -116,7 +120,7 @@ def run(args: argparse.Namespace) -> CommandResult:
     exported.manifest["model_file"] = {"name": Path(args.model).name,
                                        "sha256": hashlib.sha256(Path(args.model).read_bytes()).hexdigest()}
     manifest_path = write_export(exported, args.output, codegen=codegen, compiler=args.compiler,
-                                 inputs=[args.model])
+                                 cflags=NATIVE_CFLAGS if args.native else DEFAULT_CFLAGS, inputs=[args.model])
     manifest = json.loads(manifest_path.read_text())
     approx = manifest["forecast"]["approximation"]
     sizes = manifest["graph_sizes"]
@@ -142,7 +146,8 @@ def _codegen_config(args: argparse.Namespace):
     from ..export import CodegenConfig
 
     given = [flag for flag, on in (("--name", args.name is not None), ("--functions", args.functions is not None),
-                                   ("--derivatives", args.derivatives != 0), ("--jacobians", args.jacobians)) if on]
+                                   ("--derivatives", args.derivatives != 0), ("--jacobians", args.jacobians),
+                                   ("--native", args.native)) if on]
     if not args.codegen:
         if given:
             raise ConfigError(f"{', '.join(given)} choose{'s' if len(given) == 1 else ''} what the C build holds, but "

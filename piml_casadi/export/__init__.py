@@ -19,7 +19,12 @@ from ._config import (
     ExportedModel as ExportedModel,
 )
 from ._approximation import ApproximationWarning as ApproximationWarning
-from ._codegen import C_EXCLUDED_BY_DEFAULT as C_EXCLUDED_BY_DEFAULT, CodegenConfig as CodegenConfig
+from ._codegen import (
+    C_EXCLUDED_BY_DEFAULT as C_EXCLUDED_BY_DEFAULT,
+    DEFAULT_CFLAGS as DEFAULT_CFLAGS,
+    NATIVE_CFLAGS as NATIVE_CFLAGS,
+    CodegenConfig as CodegenConfig,
+)
 from ._functions import export_functions as export_functions, forecast_function as forecast_function
 from ._manifest import model_hash as model_hash
 from ._write import check_export_target as check_export_target, write_export as write_export
@@ -28,6 +33,8 @@ from ._symbolic import ChebyshevSplineDensity as ChebyshevSplineDensity, fit_che
 
 __all__ = [
     "C_EXCLUDED_BY_DEFAULT",
+    "DEFAULT_CFLAGS",
+    "NATIVE_CFLAGS",
     "FUNCTION_NAMES",
     "MANIFEST_SCHEMA",
     "MANIFEST_VERSION",

@@ -28,7 +28,7 @@ from .._errors import ConfigError
 from .._validate import check_int
 from ._config import ExportedModel
 
-__all__ = ["CodegenConfig", "C_EXCLUDED_BY_DEFAULT"]
+__all__ = ["CodegenConfig", "C_EXCLUDED_BY_DEFAULT", "DEFAULT_CFLAGS", "NATIVE_CFLAGS"]
 
 #: Functions left out of the C build unless named in ``CodegenConfig.functions``: the point functions
 #: of the density, which a planner does not call and whose straight-line C takes most of the compile
@@ -36,6 +36,13 @@ __all__ = ["CodegenConfig", "C_EXCLUDED_BY_DEFAULT"]
 #: generated C; ``hamiltonian``'s value and gradient over every centre take longer to compile than all
 #: the grid functions together).
 C_EXCLUDED_BY_DEFAULT = ("hamiltonian", "hamiltonian_var")
+
+#: Compiler flags of the C build by default: a library that runs on any processor of the architecture.
+DEFAULT_CFLAGS = ("-O3",)
+#: The same for this machine's processor: its vector instructions (AVX2 and FMA on most current x86
+#: processors) make the forecast markedly faster; the library then runs only on processors with the
+#: same instruction set (the C sources stay portable).
+NATIVE_CFLAGS = ("-O3", "-march=native")
 
 _PREFIX = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,39}")
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from .._errors import ConfigError
 from .._io import check_parent
-from ._codegen import CodegenConfig, find_compiler, generate_c
+from ._codegen import DEFAULT_CFLAGS, CodegenConfig, find_compiler, generate_c
 from ._config import MANIFEST_SCHEMA, ExportedModel
 
 __all__ = ["check_export_target", "write_export"]
@@ -151,7 +151,7 @@ def _remove_stale(target: Path) -> None:
 
 
 def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
-                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = ("-O3",),
+                 codegen: bool | CodegenConfig = False, compiler: str = "gcc", cflags: tuple[str, ...] = DEFAULT_CFLAGS,
                  inputs: Iterable[str | os.PathLike[str] | None] = ()) -> Path:
     """Write ``DIR/NAME.casadi`` for every function and ``DIR/manifest.json``; return the manifest path.
 
@@ -183,7 +183,9 @@ def write_export(exported: ExportedModel, directory: str | os.PathLike[str], *,
     cflags : tuple of str
         Compiler flags besides ``-fPIC -shared`` and the SONAME. The default ``-O3`` (no fast-math: the
         C evaluates the operations CasADi's virtual machine does) makes the compact forecast faster than
-        ``-O2`` for about the same compile time.
+        ``-O2`` for about the same compile time. :data:`~piml_casadi.export.NATIVE_CFLAGS` adds ``-march=native``: vector
+        instructions of this machine's processor, a faster library that runs only on processors with
+        the same instruction set.
     inputs : iterable of path-like
         Files the export was made from (the model file); ``directory`` may not contain them.
 
