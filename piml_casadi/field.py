@@ -307,6 +307,15 @@ class DeflectionField:
             raise DataError("No complete frame observed yet; a frame with every position unmasked is needed.")
         return np.array(self.s[ok[-1]], dtype=float)
 
+    def layout_key(self, mask: np.ndarray | None = None) -> tuple:
+        """What fixes a fit's linear algebra on this field whatever its values, as a hashable key: the
+        frame times relative to the first (to a nanosecond), the positions, the span and the valid
+        entries (``mask``, default the field's own). Estimators that keep the factorisation of the last
+        window compare keys to reuse it."""
+        m = self.mask if mask is None else np.asarray(mask, dtype=bool)
+        return (np.round((self.t - self.t[0]) * 1e9).astype(np.int64).tobytes(), self.z.tobytes(),
+                tuple(float(v) for v in self.span), m.tobytes())
+
     def select_frames(self, start: int | None = None, stop: int | None = None, step: int = 1) -> DeflectionField:
         """Frames ``start:stop:step`` by position (0-based, Python slice semantics).
 

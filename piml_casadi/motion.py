@@ -100,8 +100,7 @@ class RecentMotion:
                             "interpolates, it does not forecast.")
         pinned_cols = recent.pinned
         measured_mask = recent.mask & ~pinned_cols[None, :]
-        key = (np.round((recent.t - recent.t[0]) * 1e9).astype(np.int64).tobytes(), measured_mask.tobytes(),
-               recent.z.tobytes(), pinned_cols.tobytes(), recent.span)
+        key = (recent.layout_key(measured_mask), pinned_cols.tobytes())
         if key == self._key and self._gp is not None:
             gp = self._gp.recondition(recent.s, t0=float(recent.t[0]))
         else:

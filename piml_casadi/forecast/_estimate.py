@@ -311,13 +311,11 @@ class MovingHorizonEstimator:
         observed positions and the valid entries, which repeat from one control step to the next at a
         steady frame rate: the last design is kept and reused while they do.
         """
-        taus = recent.t - float(recent.t[0])
-        key = (np.round(taus * 1e9).astype(np.int64).tobytes(), np.asarray(recent.z, dtype=float).tobytes(),
-               recent.mask.tobytes())
+        key = recent.layout_key()
         if self._last_design is not None and self._last_design[0] == key:
             return self._last_design[1]
         C = self._observation_matrix(recent.z)
-        CF = C @ self._flow_matrices(taus)  # (W, N_obs, n_state)
+        CF = C @ self._flow_matrices(recent.t - float(recent.t[0]))  # (W, N_obs, n_state)
         # Points at the fixed ends (a zero row of C) say nothing about the state; counting them would
         # shrink the residual variance's degrees of freedom estimate.
         m = recent.mask & (np.abs(C).sum(axis=1) > 0)[None, :]

@@ -381,9 +381,8 @@ class FieldGP:
                 raise self._failed(hyp, f"cannot be decomposed ({exc})",
                                    "give hyperparameters of the data's scale") from None
             self._Qt, self._Qz, self._W = Qt, Qz, 1.0 / D
-            self._alpha = Qt @ ((Qt.T @ self._y @ Qz) * self._W) @ Qz.T  # (nt, nz)
         else:
-            K, yv = self._dense_gram(*hyp)
+            K, _ = self._dense_gram(*hyp)
             try:
                 self._L = np.linalg.cholesky(K)
             except np.linalg.LinAlgError:
@@ -393,7 +392,21 @@ class FieldGP:
                     "duplicate frames, frames much closer than l_t) and the noise is too small to tell them "
                     "apart: mask repeated frames, or raise the noise floor (`noise_var` when the "
                     "hyperparameters are given, `FieldGPConfig.min_noise_ratio` when they are learned)") from None
-            self._alpha_v = np.linalg.solve(self._L.T, np.linalg.solve(self._L, yv))
+        self._solve()
+
+    def _solve(self) -> float:
+        """Condition on ``_y`` with the stored factorisation: the weights ``_alpha`` (complete grid, (nt,
+        nz)) or ``_alpha_v`` (the valid entries); returns the negative log evidence (as :meth:`_nll`
+        computes it from a fresh factorisation)."""
+        if self.complete_:
+            Yt = self._Qt.T @ self._y @ self._Qz
+            self._alpha = self._Qt @ (Yt * self._W) @ self._Qz.T
+            nll = 0.5 * np.sum(Yt**2 * self._W) - 0.5 * np.sum(np.log(self._W))
+        else:
+            a = np.linalg.solve(self._L, self._y[self._mask])
+            self._alpha_v = np.linalg.solve(self._L.T, a)
+            nll = 0.5 * a @ a + np.log(np.diag(self._L)).sum()
+        return float(nll + 0.5 * self._mask.sum() * np.log(2 * np.pi))
 
     def _failed(self, hyp: tuple[float, float, float, float, float], problem: str, advice: str) -> DataError:
         """The error of a kernel matrix the linear algebra cannot factorise, naming the hyperparameters."""
@@ -438,16 +451,7 @@ class FieldGP:
             raise DataError("`s` holds non-finite values at valid entries; mask them and fit again.")
         new = copy.copy(self)
         new.t0_, new._y = float(t0), y
-        # The evidence from the stored factorisation, as _nll computes it from a fresh one.
-        if self.complete_:
-            Yt = self._Qt.T @ y @ self._Qz
-            new._alpha = self._Qt @ (Yt * self._W) @ self._Qz.T
-            nll = 0.5 * np.sum(Yt**2 * self._W) - 0.5 * np.sum(np.log(self._W))
-        else:
-            a = np.linalg.solve(self._L, y[self._mask])
-            new._alpha_v = np.linalg.solve(self._L.T, a)
-            nll = 0.5 * a @ a + np.log(np.diag(self._L)).sum()
-        new.log_marginal_likelihood_ = -float(nll + 0.5 * self._mask.sum() * np.log(2 * np.pi))
+        new.log_marginal_likelihood_ = -new._solve()
         return new
 
     # ------------------------------------------------------------------ prediction
