@@ -81,8 +81,7 @@ class RecentMotion:
         self.field_gp = field_gp
         self.z = np.asarray(z, dtype=float)
         self.window = int(window)
-        self._hp = {"lengthscales": field_gp.lengthscales_, "sigma_f2": field_gp.sigma_f2_,
-                    "noise_var": field_gp.noise_var_, "frame_noise_var": field_gp.frame_noise_var_}
+        self._hp = field_gp.hyperparameters()
         self._key: tuple | None = None
         self._gp: FieldGP | None = None
         self._outside = self._pinned = np.zeros(self.z.size, dtype=bool)
@@ -101,7 +100,7 @@ class RecentMotion:
         pinned_cols = recent.pinned
         measured_mask = recent.mask & ~pinned_cols[None, :]
         key = (recent.layout_key(measured_mask), pinned_cols.tobytes())
-        if key == self._key and self._gp is not None:
+        if key == self._key:  # set with the GP it keys
             gp = self._gp.recondition(recent.s, t0=float(recent.t[0]))
         else:
             measured = recent.without_pinned()
