@@ -160,8 +160,10 @@ def _run(episodes: list, scenario, cfgs: dict, planners: dict, lstm, monitor, no
     return results
 
 
-def _solver_comparison(per_solver: dict, reference: str, name: str = "gp-dphs") -> dict:
-    """Each back end against ``reference`` for planner ``name``: the targets of the real-time planner."""
+def _solver_comparison(per_solver: dict, reference: str, built: dict, name: str = "gp-dphs") -> dict:
+    """Each back end against ``reference`` for planner ``name``: the targets of the real-time planner, and the
+    seconds each back end's build took (``built``: the planners by back end) and the GP-dPHS forecast's C
+    build per episode."""
     out = {}
     ref = per_solver[reference]
     for solver, block in per_solver.items():
@@ -174,6 +176,8 @@ def _solver_comparison(per_solver: dict, reference: str, name: str = "gp-dphs") 
         row = {k: p[k] for k in ("collisions", "time_to_goal_s", "solve_ms_median", "solve_ms_p95", "solve_ms_max",
                                  "step_ms_median", "step_ms_p95", "step_ms_max", "failed_solves")}
         row["reached"] = block["details"][name]["reached"]
+        row["planner_build_s"] = built[solver].build_s
+        row["forecast_build_s_median"] = block["summary"]["forecast_build_s_median"]
         row["time_to_goal_paired"] = paired
         row["solve_median_over_reference"] = (p["solve_ms_median"] / r["solve_ms_median"]
                                               if p["solve_ms_median"] and r["solve_ms_median"] else None)
@@ -195,7 +199,7 @@ def format_solvers(comparison: dict) -> str:
         return "-" if v is None else format(v, spec)
 
     head = (f"{'solver':8s} {'coll':>4s} {'reached':>7s} {'t goal':>6s} {'paired':>6s} {'solve med/p95/max [ms]':>22s} "
-            f"{'step med/p95/max [ms]':>22s} {'failed':>6s} {'solve/ref':>9s}")
+            f"{'step med/p95/max [ms]':>22s} {'failed':>6s} {'solve/ref':>9s} {'build s':>7s}")
     lines = [head, "-" * len(head)]
     for sv, r in comparison.items():
         paired = r["time_to_goal_paired"]
@@ -204,7 +208,7 @@ def format_solvers(comparison: dict) -> str:
             f"{f(paired['ratio_median'] if paired else None, '.3f'):>6s} "
             f"{f(r['solve_ms_median']) + ' / ' + f(r['solve_ms_p95']) + ' / ' + f(r['solve_ms_max']):>22s} "
             f"{f(r['step_ms_median']) + ' / ' + f(r['step_ms_p95']) + ' / ' + f(r['step_ms_max']):>22s} "
-            f"{r['failed_solves']:>6d} {f(r['solve_median_over_reference'], '.2f'):>9s}")
+            f"{r['failed_solves']:>6d} {f(r['solve_median_over_reference'], '.2f'):>9s} {f(r['planner_build_s']):>7s}")
     return "\n".join(lines)
 
 
@@ -244,6 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solvers", default="ipopt",
                     help="comma-separated planner back ends (ipopt, fatrop, sqp-rti), each flying the same episodes "
                          "and forecasts; the first is the reference (default ipopt)")
+    ap.add_argument("--compile", action="store_true",
+                    help="every back end's problem functions and each episode's GP-dPHS forecast as compiled C "
+                         "(PlannerConfig.jit, ClosedLoopConfig.compile_forecast); the builds' seconds are reported "
+                         "apart from the steps")
     ap.add_argument("--out", type=Path, default=RESULTS / "closed_loop.json", help="JSON output")
     args = ap.parse_args(argv)
     planners = tuple(p for p in args.planners.split(",") if p)
@@ -254,10 +262,11 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     scenario = ScenarioConfig()
     stick_scenario = ScenarioConfig(obstacle="stick")
-    cfg = ClosedLoopConfig(planners=planners, planner=PlannerConfig(horizon=20))
+    cfg = ClosedLoopConfig(planners=planners, planner=PlannerConfig(horizon=20, jit=args.compile),
+                           compile_forecast=args.compile)
     # GP-dPHS models a string fixed at both ends: its planners are not flown past the stick.
     stick_planners = tuple(p for p in planners if p not in ("gp-dphs", "gp-dphs-mean"))
-    stick_cfg = ClosedLoopConfig(planners=stick_planners, planner=cfg.planner)
+    stick_cfg = ClosedLoopConfig(planners=stick_planners, planner=cfg.planner, compile_forecast=args.compile)
     cfgs = {sv: dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, solver=sv)) for sv in solvers}
     stick_cfgs = {sv: dataclasses.replace(stick_cfg, planner=c.planner) for sv, c in cfgs.items()}
     built = {sv: MPCPlanner(scenario, c.planner) for sv, c in cfgs.items()}  # each back end built once
@@ -323,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = blocks[source]["summary"]
         if len(solvers) > 1:
             blocks[source]["solvers"] = per_solver
-            blocks[source]["solver_comparison"] = _solver_comparison(per_solver, solvers[0])
+            blocks[source]["solver_comparison"] = _solver_comparison(per_solver, solvers[0],
+                                                                     stick_built if stick else built)
             for sv in solvers[1:]:
                 print(f"\n== {source}, solver {sv} ==")
                 print(format_table(per_solver[sv]["summary"], per_solver[sv]["details"]))
@@ -350,7 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                      "a_max": scenario.robot.a_max, "box_lower": scenario.box_lower, "box_upper": scenario.box_upper,
                      "start": scenario.start, "goal": scenario.goal},
         "planner": {"horizon": cfg.planner.horizon, "dt": cfg.planner.dt, "grid": cfg.planner.grid,
-                    "subdivide": cfg.planner.subdivide},
+                    "subdivide": cfg.planner.subdivide, "compiled": args.compile},
+        "planner_build_s": {sv: p.build_s for sv, p in built.items()},
         "solvers": list(solvers),
         "skipped_recordings": skipped,
         "sources": blocks,

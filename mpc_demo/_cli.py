@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
             "nominal LSTM with its calibrated band while its conformal monitor says in distribution, a safe "
             "hold from the monitor's declaration until GP-dPHS is fitted and calibrated, GP-dPHS after that. "
             "Prints a table, writes JSON "
-            '{"episodes", "solver", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
+            '{"episodes", "solver", "planner_build_s", "forecast_build_s_median", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
             '"solve_ms_median", "solve_ms_p95", "solve_ms_max", "step_ms_median", "step_ms_p95", "step_ms_max", '
             '"failed_solves"}}} (gp-dphs and pnp also "band": {"delta", '
             '"forecasts", "forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run", ...}; pnp '
@@ -83,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--nodes is the same option)")
     p.add_argument("--solver", choices=SOLVERS, default=PlannerConfig().solver,
                    help=f"back end of the MPC solves (default {PlannerConfig().solver}): IPOPT, fatrop (structure-"
-                        "exploiting interior point) or sqp-rti (one SQP iteration per control step on OSQP)")
+                        "exploiting interior point) or sqp-rti (one SQP iteration per control step on HPIPM)")
+    p.add_argument("--compile", action="store_true",
+                   help="generate C of the MPC problem's functions (once) and of the GP-dPHS forecast (once per "
+                        "episode) and compile it with gcc; the build's seconds are reported apart from the steps")
     p.add_argument("--subdivide", type=int, default=2,
                    help="collision points per segment near the corridor (default 2; 1: the nodes alone)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -145,8 +148,10 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     if args.recording is not None and args.obstacle != "string":
         raise ConfigError("`--recording` replays a string; it cannot be combined with `--obstacle stick`.")
     scenario = ScenarioConfig(obstacle=args.obstacle)
-    pc = PlannerConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, subdivide=args.subdivide, solver=args.solver)
-    cfg = ClosedLoopConfig(planners=tuple(args.planners), t_run=args.t_run, planner=pc, forecast=GPdPHSForecastConfig())
+    pc = PlannerConfig(horizon=args.horizon, dt=args.dt, grid=args.grid, subdivide=args.subdivide, solver=args.solver,
+                       jit=args.compile)
+    cfg = ClosedLoopConfig(planners=tuple(args.planners), t_run=args.t_run, planner=pc, forecast=GPdPHSForecastConfig(),
+                           compile_forecast=args.compile)
     planner = MPCPlanner(scenario, pc)  # built once for all episodes
     horizon_s = pc.horizon * pc.dt
     rec = recording_windows(args.recording) if args.recording is not None else None
@@ -171,6 +176,7 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
     finally:
         bar.close()
     summary = summarise(results, cfg.planners)
+    summary["planner_build_s"] = planner.build_s
     extra = details(results, cfg.planners)
     kappas = ", ".join(f"{k:.2f}" for k in extra["kappa"] if k is not None)
     notes = []
@@ -179,6 +185,10 @@ def run_demo(args: argparse.Namespace) -> tuple[dict, list[EpisodeResult], str]:
         notes.append(f"nominal monitor declared OOD (physics branch) in {n_ood} of {len(results)} observation windows")
     if kappas:
         notes.append(f"GP-dPHS kappa per episode: {kappas}")
+    if args.compile:
+        build = summary["forecast_build_s_median"]
+        notes.append(f"C builds (not in the step times): the MPC problem's functions {planner.build_s:.1f} s once"
+                     + ("" if build is None else f", the GP-dPHS forecast {build:.1f} s per episode (median)"))
     text = format_table(summary, extra) + ("\n" + "; ".join(notes) if notes else "")
     for name in ("gp-dphs", "pnp"):
         if extra.get(name, {}).get("band"):

@@ -100,6 +100,12 @@ class ClosedLoopConfig:
         GP-dPHS options.
     pnp : PnPPlannerConfig
         Options of the plug-and-play planner (its switch to GP-dPHS).
+    compile_forecast : bool
+        Compile the GP-dPHS forecaster's ``forecast`` to C once per episode, after its fit
+        (:meth:`piml_casadi.forecast.GPdPHSForecaster.compile`; needs ``gcc``): the same forecasts,
+        computed in a fraction of the virtual machine's time at each control step. The build's seconds are
+        :attr:`EpisodeResult.forecast_build_s`, not part of any step. The ``pnp`` planner's model, fitted
+        in flight, is not compiled: the compiler's seconds would delay its switch.
     """
 
     planners: tuple[str, ...] = PLANNERS
@@ -118,6 +124,7 @@ class ClosedLoopConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     forecast: GPdPHSForecastConfig = field(default_factory=GPdPHSForecastConfig)
     pnp: PnPPlannerConfig = field(default_factory=PnPPlannerConfig)
+    compile_forecast: bool = False
 
     def __post_init__(self) -> None:
         planners = tuple(self.planners)
@@ -145,8 +152,9 @@ class ClosedLoopConfig:
             raise ConfigError(f"`online_form` must be 'forecast' or 'lead'; got {self.online_form!r}.")
         if isinstance(self.online_lag, bool) or not isinstance(self.online_lag, int) or self.online_lag < 1:
             raise ConfigError(f"`online_lag` must be an integer >= 1; got {self.online_lag!r}.")
-        if not isinstance(self.online_target_var, bool):
-            raise ConfigError(f"`online_target_var` must be True or False; got {self.online_target_var!r}.")
+        for name in ("online_target_var", "compile_forecast"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"`{name}` must be True or False; got {getattr(self, name)!r}.")
         if not (isinstance(self.calibration_stride, int) and self.calibration_stride >= 1):
             raise ConfigError(f"`calibration_stride` must be an integer >= 1; got {self.calibration_stride!r}.")
         if not isinstance(self.pnp, PnPPlannerConfig):
@@ -275,6 +283,9 @@ class EpisodeResult:
         What the ``pnp`` planner's monitor and switch did (None if it was not run).
     solver : str
         The planner's back end (:attr:`PlannerConfig.solver`).
+    forecast_build_s : float or None
+        Seconds the GP-dPHS forecast's C build took (:attr:`ClosedLoopConfig.compile_forecast`; None: not
+        compiled).
     """
 
     episode: Episode
@@ -291,6 +302,7 @@ class EpisodeResult:
     level: float | None = None
     switch: SwitchRecord | None = None
     solver: str = "ipopt"
+    forecast_build_s: float | None = None
 
     def forecast_times(self, step: int, horizon: int) -> np.ndarray:
         """Times [s] of the horizon steps of the forecast made at control step ``step``."""
@@ -398,7 +410,7 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
 
     forecasters: dict[str, object] = {}
     kappas: dict[str, float] = {}
-    kappa_gp, n_cal = None, 0
+    kappa_gp, n_cal, gp = None, 0, None
     online = None  # the gp-dphs band's online rules
     names = cfg.planners
     if "oracle" in names:
@@ -408,6 +420,8 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
         if "gp" not in shared:
             shared["gp"] = GPdPHSForecaster(z_nodes, cfg.forecast, horizon=pc.horizon,
                                             dt=pc.dt).fit(obs.select_frames(0, n_fit))
+            if cfg.compile_forecast:
+                shared["gp"].compile()
         gp = shared["gp"]
         forecasters["gp-dphs"] = forecasters["gp-dphs-mean"] = gp
         if "gp-dphs" in names:
@@ -566,4 +580,5 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
                          obstacle_speed=planner.obstacle_speed, obstacle_slope=planner.obstacle_slope,
                          forecasts=named_cache, z_nodes=z_nodes, ood=ood, dt=pc.dt, delta=cfg.delta,
                          level=None if online is None else float(np.max(online.alpha)),
-                         switch=None if pnp is None else pnp.record(), solver=pc.solver)
+                         switch=None if pnp is None else pnp.record(), solver=pc.solver,
+                         forecast_build_s=None if gp is None else gp.compile_s_)

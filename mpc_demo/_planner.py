@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +51,8 @@ __all__ = ["PlannerConfig", "PlanResult", "MPCPlanner", "double_integrator_step"
 
 #: The planner's back ends (:attr:`PlannerConfig.solver`).
 SOLVERS = ("ipopt", "fatrop", "sqp-rti")
+#: The QP solvers of the real-time iteration (:attr:`PlannerConfig.rti_qp`).
+RTI_QPS = ("hpipm", "osqp", "qrqp")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -94,15 +97,23 @@ class PlannerConfig:
         Back end of every solve, built once and warm-started from the previous plan shifted by a step:
         IPOPT (general sparse interior point), fatrop (CasADi's structure-exploiting interior point for
         optimal control, which finds the stages of the problem's layout) or a real-time iteration
-        (``sqp-rti``: ``rti_iterations`` steps of CasADi's ``sqpmethod`` on the OSQP QP solver, its
-        iterate accepted when it clears every collision constraint within 0.1 mm, the fallback flown
-        otherwise).
+        (``sqp-rti``: ``rti_iterations`` full steps of CasADi's ``sqpmethod``, each one QP on
+        ``rti_qp``, its iterate accepted when it clears every collision constraint within 0.1 mm and keeps
+        the speed limit within 0.1 %, the fallback flown otherwise).
     rti_iterations : int
         SQP iterations per control step of ``sqp-rti``.
-    rti_qp : {"osqp", "qrqp"}
-        QP solver of ``sqp-rti``: OSQP (first-order, warm-started, at most 1000 iterations) finishes the
-        QPs whose active set changes from step to step, where qrqp's active set often did not; qrqp is
-        much faster on the QPs it finishes.
+    rti_qp : {"hpipm", "osqp", "qrqp"}
+        QP solver of ``sqp-rti``. HPIPM (default): a structure-exploiting interior point for optimal
+        control QPs, which finds the stages of the problem's layout; it solves each QP to its tolerance,
+        so the step keeps the linearised collision constraints, and since each squared distance is convex
+        in the robot's position its linearisation bounds it from below: the step keeps the nonlinear
+        constraints too. OSQP (first-order, warm-started, at most 1000 iterations) and qrqp (an active
+        set) are the general sparse alternatives.
+    jit : bool
+        Generate C of the problem's functions (cost, constraints, their Jacobians and the Lagrangian's
+        Hessian) and compile it when the planner is built (:attr:`MPCPlanner.build_s`, seconds of a
+        C compiler; needs ``gcc`` on PATH); the back end then evaluates them as machine code instead of
+        CasADi's virtual machine. The same numbers to rounding.
     max_iter : int
         Iteration limit per solve of ``ipopt`` and ``fatrop``. 30 by default: on the rightdown replays the solves that converge take
         a median 6-9 iterations and 99 % of them about 30 or fewer, while the ones that cannot (a band that
@@ -124,7 +135,8 @@ class PlannerConfig:
     retreat_speed: float = 0.2
     solver: str = "ipopt"
     rti_iterations: int = 1
-    rti_qp: str = "osqp"
+    rti_qp: str = "hpipm"
+    jit: bool = False
     max_iter: int = 30
 
     def __post_init__(self) -> None:
@@ -145,8 +157,10 @@ class PlannerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"`{name}` must be an integer >= 1; got {v!r}.")
-        if self.rti_qp not in ("osqp", "qrqp"):
-            raise ConfigError(f"`rti_qp` must be 'osqp' or 'qrqp'; got {self.rti_qp!r}.")
+        if self.rti_qp not in RTI_QPS:
+            raise ConfigError(f"`rti_qp` must be one of {', '.join(RTI_QPS)}; got {self.rti_qp!r}.")
+        if not isinstance(self.jit, bool):
+            raise ConfigError(f"`jit` must be True or False; got {self.jit!r}.")
         if self.solver not in SOLVERS:
             raise ConfigError(f"`solver` must be one of {', '.join(SOLVERS)}; got {self.solver!r}.")
 
@@ -175,14 +189,18 @@ def _solver_options(cfg: PlannerConfig) -> tuple[str, dict, dict]:
                            "debug": False, "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": 1e-6,
                                                       "mu_init": 1e-3}}, {})
     # The collision constraints make the Lagrangian's Hessian indefinite, and a convex QP solver needs it
-    # convex: each Hessian block has its negative eigenvalues clipped.
-    qp = ({"error_on_fail": False, "warm_start_primal": True,
-           "osqp": {"verbose": False, "max_iter": 1000, "eps_abs": 1e-5, "eps_rel": 1e-5, "polish": True}}
-          if cfg.rti_qp == "osqp" else
-          {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False, "max_iter": 100})
+    # convex: each Hessian block has its negative eigenvalues clipped. Bounds on single variables (the
+    # accelerations, the slacks) go to the QP as bounds, not rows; no line search: a real-time iteration
+    # takes the QP's step, which keeps the collision constraints (``PlannerConfig.rti_qp``).
+    qp = {"hpipm": {"error_on_fail": False, "hpipm": {"mode": "speed_abs"}},
+          "osqp": {"error_on_fail": False, "warm_start_primal": True,
+                   "osqp": {"verbose": False, "max_iter": 1000, "eps_abs": 1e-5, "eps_rel": 1e-5, "polish": True}},
+          "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+                   "max_iter": 100}}[cfg.rti_qp]
     return ("sqpmethod", {"expand": True, "print_time": False, "qpsol": cfg.rti_qp, "max_iter": cfg.rti_iterations,
                           "convexify_strategy": "eigen-clip", "print_header": False, "print_iteration": False,
-                          "print_status": False, "qpsol_options": qp}, {})
+                          "print_status": False, "detect_simple_bounds": True, "max_iter_ls": 0,
+                          "qpsol_options": qp}, {})
 
 
 @dataclass(frozen=True, eq=False)
@@ -286,17 +304,26 @@ class MPCPlanner:
         for _ in range(N):
             U.append(opti.variable(4))
             X.append(opti.variable(7))
-        opti.subject_to(X[0] == ca.vertcat(x0, 0))
         cost = 0
         for k in range(N + 1):  # stage k: the dynamics to stage k + 1, then its own constraints
             if k < N:
                 p, v, u = X[k][:3], X[k][3:6], U[k][:3]
                 opti.subject_to(X[k + 1] == ca.vertcat(p + v * dt + 0.5 * u * dt * dt, v + u * dt, U[k][3]))
+                if k == 0:  # the initial state is one of stage 0's constraints, after its dynamics (HPIPM's layout)
+                    opti.subject_to(X[0] == ca.vertcat(x0, 0))
                 opti.subject_to(opti.bounded(-rob.a_max, u, rob.a_max))
                 cost += cfg.w_control * ca.sumsqr(u)
             if k > 0:
                 p, v, e = X[k][:3], X[k][3:6], X[k][6]
-                opti.subject_to(ca.sumsqr(v) <= rob.v_max**2)
+                if cfg.solver == "sqp-rti":
+                    # The speed as a norm, smoothed at rest by 1 % of v_max (which takes 5e-5 of v_max off the
+                    # limit): a norm's linearisation is its tangent plane wherever it is taken, while the
+                    # squared speed's, about a slower guess, lets one SQP step far past the limit. The
+                    # interior-point back ends keep the squared speed, a polynomial (measured: IPOPT's
+                    # median solve about 1 ms slower with the norm).
+                    opti.subject_to(ca.sqrt(ca.sumsqr(v) + (0.01 * rob.v_max) ** 2) <= rob.v_max)
+                else:
+                    opti.subject_to(ca.sumsqr(v) <= rob.v_max**2)
                 # The corridor is a soft constraint (slack e >= 0, exact L1 penalty): leaving it is not a
                 # collision, and a hard box made every later solve infeasible once a fallback had braked
                 # the robot outside it.
@@ -317,14 +344,25 @@ class MPCPlanner:
         # Opti's own solve adds its bookkeeping to every call, as much as a warm IPOPT solve takes.
         plugin, opts, plugin_opts = _solver_options(cfg)
         # Opti moves parameters into the bounds (x_0 == x0 becomes x_0 in [x0, x0]): they are computed
-        # with the parameters of each step.
-        self._bounds = ca.Function("bounds", [opti.p], [opti.p, opti.lbg, opti.ubg])
-        self._p_fun = ca.Function("parameters", [reach, x0, mean, std, kappa], [opti.p])
+        # with the parameters of each step, by one call (Opti's parameter vector is made of these symbols).
+        self._data = ca.Function("data", [reach, x0, mean, std, kappa], [opti.p, opti.lbg, opti.ubg])
         opts = {**opts, "error_on_fail": False, **({plugin: plugin_opts} if plugin_opts else {})}
+        if cfg.jit:
+            cc = shutil.which("gcc")
+            if cc is None:
+                raise ConfigError("`jit` compiles the problem's functions with gcc, which is not on PATH; install it "
+                                  "or set jit=False.")
+            # -O1: the functions are small and straight-line; higher levels take several times as long to
+            # compile for no measurable gain in the solve.
+            opts.update({"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
+                         "jit_options": {"compiler": cc, "flags": ["-O1"], "verbose": False}})
+        t_build = time.perf_counter()
         if plugin == "fatrop":
-            _, lbg, ubg = self._bounds(np.zeros(opti.p.numel()))
+            _, lbg, ubg = self._data(np.zeros(P), np.zeros(6), np.zeros((J, N)), np.zeros((J, N)), 0.0)
             opts["equality"] = [bool(v) for v in np.asarray(ca.DM(lbg == ubg), dtype=bool).ravel()]
         self._nlp = ca.nlpsol("planner", plugin, {"x": opti.x, "p": opti.p, "f": opti.f, "g": opti.g}, opts)
+        #: Seconds the back end took to build (with ``jit``: mostly the C compiler's).
+        self.build_s = time.perf_counter() - t_build
         # Where each state, acceleration and slack sits in the decision vector (declaration order: x_k at
         # 11 k, its slack at 11 k + 6, u_k at 11 k + 7, the next slack at 11 k + 10).
         self._ix = 11 * np.arange(N + 1)[None, :] + np.arange(6)[:, None]
@@ -407,9 +445,19 @@ class MPCPlanner:
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         N = self.config.horizon
         if self._prev is None:
-            Xg = np.repeat(x0[:, None], N + 1, axis=1)
-            Xg[3:] = 0.0
-            return Xg, np.zeros((3, N))
+            # A cold start: full acceleration towards the goal, the speed capped at v_max. A guess at rest
+            # would leave the speed limit's linearisation without a direction, and one SQP step unbounded.
+            rob, dt = self.scenario.robot, self.config.dt
+            to_goal = np.array(self.scenario.goal) - x0[:3]
+            heading = to_goal / max(float(np.linalg.norm(to_goal)), 1e-9)
+            X, U = [x0.copy()], []
+            for _ in range(N):
+                v_next = X[-1][3:] + rob.a_max * dt * heading
+                speed = float(np.linalg.norm(v_next))
+                v_next = v_next * min(1.0, rob.v_max / speed) if speed > 0 else v_next
+                U.append(np.clip((v_next - X[-1][3:]) / dt, -rob.a_max, rob.a_max))
+                X.append(double_integrator_step(X[-1], U[-1], dt))
+            return np.array(X).T, np.array(U).T
         Xp, Up, _ = self._prev
         Xg = np.concatenate([Xp[:, 1:], Xp[:, -1:]], axis=1)
         Xg[:, 0] = x0
@@ -473,7 +521,7 @@ class MPCPlanner:
         rti = cfg.solver == "sqp-rti"
         t0 = time.perf_counter()
         try:
-            par, lbg, ubg = self._bounds(self._p_fun(self._reach, x0, mean, std, float(kappa)))
+            par, lbg, ubg = self._data(self._reach, x0, mean, std, float(kappa))
             out = self._nlp(x0=guess, p=par, lbg=lbg, ubg=ubg, lam_g0=lam0)
         except RuntimeError as exc:  # a back end that failed before it returned an iterate
             msg = str(exc).strip().splitlines()
@@ -485,19 +533,30 @@ class MPCPlanner:
         z = np.asarray(out["x"], dtype=float).ravel()
         lam = np.asarray(out["lam_g"], dtype=float).ravel()
         Xs, Us = z[self._ix], z[self._iu]
+        finite = True
         if rti:
             # A real-time iteration stops at its iteration limit by design: its iterate is what it has,
-            # and it is flown if it clears every collision constraint.
+            # and it is flown if it clears every collision constraint and keeps the speed limit (whose
+            # linearisation, unlike the distances', bounds the convex speed from below, so one step may
+            # exceed it by a term second order in the step).
             finite = bool(np.all(np.isfinite(z)) and np.all(np.isfinite(lam)))
             gap = self._collision_gap(Xs[:3, 1:], mean, std, float(kappa)) if finite else -np.inf
-            ok = gap >= -1e-4
+            speed = float(np.max(np.linalg.norm(Xs[3:6, 1:], axis=0))) if finite else np.inf
+            over = speed / self.scenario.robot.v_max - 1.0
+            ok = gap >= -1e-4 and over <= 1e-3
             message = (f"rti_accepted ({message})" if ok
-                       else f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})")
+                       else f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})" if gap < -1e-4
+                       else f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})")
         if ok:
             self._prev = (Xs, Us, lam)
             self._plan_left = Us.T.copy()
             return PlanResult(True, message, Us[:, 0].copy(), Xs.T.copy(), Us.T.copy(), solve_ms)
-        return self._fallback(x0, message, solve_ms)
+        res = self._fallback(x0, message, solve_ms)
+        if rti and finite:
+            # The fallback is flown, but the iteration goes on from its iterate: linearised again about the
+            # plan it left, the next step is a further SQP step instead of a first one from the same guess.
+            self._prev = (Xs, Us, lam)
+        return res
 
     def _collision_gap(self, positions: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> float:
         """Smallest distance beyond the required one between planned positions (3, N) and the collision

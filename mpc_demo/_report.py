@@ -28,7 +28,9 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     ``solve_ms_median``, ``solve_ms_p95`` and ``solve_ms_max`` (over all solver runs), ``step_ms_median``,
     ``step_ms_p95`` and ``step_ms_max`` (over all control steps: forecast with its state estimate, band
     and solve or fallback), ``failed_solves`` (total failed steps, those shown infeasible before solving
-    included). At the top level, ``solver``: the planner's back end. ``gp-dphs`` also has ``band``: ``delta``,
+    included). At the top level, ``solver``: the planner's back end, and ``forecast_build_s_median``: the
+    median seconds of the GP-dPHS forecast's C build per episode (None when it was not compiled,
+    :attr:`ClosedLoopConfig.compile_forecast`). ``gp-dphs`` also has ``band``: ``delta``,
     ``forecasts``, ``forecast_miss_rate``, ``entry_miss_rate``, ``kappa_median``, ``longest_miss_run`` and
     ``rolling_coverage_min`` of :func:`band_coverage` and ``kappa_offline_median`` (the episodes'
     split-conformal kappas before the flights); None if no finite forecast was flown.
@@ -36,7 +38,8 @@ def summarise(results: Sequence[EpisodeResult], names: Sequence[str] | None = No
     if not results:
         raise DataError("No episode results to summarise.")
     names = list(names or results[0].runs)
-    out: dict = {"episodes": len(results), "solver": results[0].solver, "planners": {}}
+    out: dict = {"episodes": len(results), "solver": results[0].solver,
+                 "forecast_build_s_median": _median_or_none([r.forecast_build_s for r in results]), "planners": {}}
     for name in names:
         runs = [r.runs[name] for r in results]
         ms = np.concatenate([r.solve_ms for r in runs])

@@ -30,6 +30,7 @@ from piml_casadi.export import (
     NATIVE_CFLAGS,
     ApproximationWarning,
     CodegenConfig,
+    compile_function,
     export_functions,
     write_export,
 )
@@ -426,3 +427,42 @@ def test_manifest_records_version_memory_order_and_a_description_per_function(ex
     for name, spec in man["functions"].items():
         desc = spec["description"]
         assert desc and "\n" not in desc and len(desc) <= 200, name
+
+
+def test_a_compiled_function_gives_the_virtual_machines_values_and_jacobians(exported, tmp_path):
+    # The deflection query as machine code gives the same values, and its Jacobian function compiled the
+    # same way the same Jacobian (the compiled library carries no derivatives of its own). Plain -O3 keeps
+    # the virtual machine's operations (no fused multiply-adds): 1e-12 and 1e-10 of the largest value
+    # are rounding.
+    f = exported.functions["deflection_stage"]
+    rng = np.random.default_rng(0)
+    args = [rng.normal(size=f.size_in(i)) for i in range(f.n_in())]
+    compiled = compile_function(f, cflags=DEFAULT_CFLAGS)
+    assert compiled.name() == f.name() and compiled.name_in() == f.name_in() and compiled.name_out() == f.name_out()
+    for a, b in zip(f(*args), compiled(*args)):
+        scale = max(1.0, float(np.abs(np.asarray(a)).max()))
+        assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12 * scale)
+    jac = f.jacobian()
+    jac_c = compile_function(jac)
+    ins = args + [np.zeros(jac.size_in(i)) for i in range(len(args), jac.n_in())]
+    for a, b in zip(jac(*ins), jac_c(*ins)):
+        a, b = np.asarray(ca.DM(a)), np.asarray(ca.DM(b))
+        assert_allclose(b, a, rtol=0, atol=1e-10 * max(1.0, float(np.abs(a).max())))
+
+
+def test_compile_function_leaves_no_files_and_refuses_bad_input(tmp_path, monkeypatch):
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", None)  # re-read TMPDIR
+    x = ca.SX.sym("x", 2)
+    g = compile_function(ca.Function("g", [x], [ca.sin(x)]))
+    assert_allclose(np.asarray(g([0.5, 1.0])).ravel(), np.sin([0.5, 1.0]), rtol=0, atol=1e-15)
+    assert list(tmp_path.iterdir()) == []  # the sources, objects and library are gone; the library stays mapped
+    with pytest.raises(ConfigError, match="casadi.Function"):
+        compile_function("not a function")
+    with pytest.raises(ConfigError, match="not found on PATH"):
+        compile_function(ca.Function("g", [x], [x]), compiler="no-such-cc-here")
+    with pytest.raises(ConfigError, match="C compilation with `false` failed.*was not compiled"):
+        compile_function(ca.Function("g", [x], [x]), compiler="false")
+    assert list(tmp_path.iterdir()) == []  # a failed build leaves nothing behind either

@@ -242,3 +242,23 @@ def test_process_noise_on_the_grid_and_on_the_frames_agree(numpy_fc, train):
     assert learned("grid", "numpy") == learned("frames", "numpy")
     with pytest.raises(ConfigError, match="process_leads"):
         GPdPHSForecastConfig(process_leads="every frame")
+
+
+def test_a_compiled_forecast_is_the_virtual_machines_to_rounding(numpy_fc, train, history, grid_times):
+    vm = _forecaster(train, "casadi", model=numpy_fc.model_)
+    compiled = _forecaster(train, "casadi", model=numpy_fc.model_).compile()
+    assert vm.compile_s_ is None and compiled.compile_s_ > 0
+    a, b = vm.forecast(history, grid_times), compiled.forecast(history, grid_times)
+    assert b.backend == "casadi" and "fallback" not in b.info
+    # The same SX graph as machine code with -O3 -march=native, whose fused multiply-adds round
+    # differently from the virtual machine's separate ones: 1e-9 of the largest value is rounding over
+    # the horizon's 32 RK4 stages.
+    assert_allclose(b.mean, a.mean, rtol=0, atol=1e-9 * np.abs(a.mean).max())
+    assert_allclose(b.std, a.std, rtol=0, atol=1e-9 * a.std.max())
+
+
+def test_compile_needs_a_fitted_forecaster_with_the_casadi_forecast(numpy_fc, history):
+    with pytest.raises(ConfigError, match="before compile"):
+        GPdPHSForecaster(np.linspace(0.0, history.length, NODES), horizon=HORIZON, dt=DT).compile()
+    with pytest.raises(ConfigError, match="backend='casadi'"):
+        numpy_fc.compile()

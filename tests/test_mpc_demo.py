@@ -543,8 +543,9 @@ def test_cli_json_has_documented_keys(tmp_path):
         code = main(argv)
     assert code == 0
     data = json.loads(out.getvalue())
-    assert set(data) == {"episodes", "solver", "planners"} and data["episodes"] == 1
-    assert data["solver"] == "ipopt"  # the default back end
+    assert set(data) == {"episodes", "solver", "planner_build_s", "forecast_build_s_median", "planners"}
+    assert data["episodes"] == 1 and data["solver"] == PlannerConfig().solver  # the default back end
+    assert data["planner_build_s"] > 0 and data["forecast_build_s_median"] is None  # nothing compiled
     assert set(data["planners"]) == {"oracle", "hold-last"}
     keys = {"collisions", "min_clearance_m", "time_to_goal_s", "solve_ms_median", "solve_ms_p95", "solve_ms_max",
             "step_ms_median", "step_ms_p95", "step_ms_max", "failed_solves"}
@@ -554,6 +555,19 @@ def test_cli_json_has_documented_keys(tmp_path):
         assert m["step_ms_max"] >= m["solve_ms_max"] >= m["solve_ms_p95"] >= m["solve_ms_median"] > 0
         assert m["step_ms_max"] >= m["step_ms_p95"] >= m["step_ms_median"] > 0
     assert json.loads((tmp_path / "s.json").read_text()) == data
+
+
+def test_cli_compile_builds_the_problem_as_c_and_reports_the_build_apart(tmp_path):
+    # --compile: the MPC problem's functions as C, built once (seconds of gcc, not in any step); no
+    # GP-dPHS planner is flown, so no forecast is compiled.
+    argv = ["--episodes", "1", "--planners", "oracle", "--t-obs", "0.4", "--t-run", "0.3", "--horizon", "8",
+            "--nodes", "6", "--no-plot", "--json", "--no-progress", "--compile"]
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert main(argv) == 0
+    data = json.loads(out.getvalue())
+    assert data["planner_build_s"] > 0.1 and data["forecast_build_s_median"] is None
+    assert data["planners"]["oracle"]["collisions"] == 0
 
 
 def test_cli_bad_input_is_one_line_error(tmp_path, capsys):

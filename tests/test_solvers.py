@@ -96,17 +96,59 @@ def test_the_back_ends_first_plans_agree_where_they_converge():
     assert np.min(np.linalg.norm(pts - res.states[1:, :3][None], axis=-1) - need) >= -1e-4
 
 
-def test_a_real_time_iterate_that_misses_a_constraint_is_not_flown():
-    # One SQP step from a cold start (the robot held where it is), 0.12 m before a string sagging 20 mm
-    # into the corridor and closing in at 0.8 m/s: the linearised collision constraints do not hold for
-    # the nonlinear ones after the step (measured: missed by 3 mm), so the planner says so and flies the
-    # fallback instead of the iterate. Run to convergence (IPOPT) the same problem has a plan.
+def test_a_real_time_iterate_over_the_speed_limit_is_not_flown_and_the_iteration_goes_on_from_it():
+    # 0.12 m before a string sagging 20 mm into the corridor at 0.8 m/s, from a cold start: the first SQP
+    # step climbs over the string and, the speed limit being linearised, exceeds it (measured: by 8.9 %).
+    # The planner does not fly it; each later step on the same problem is a further SQP step from the
+    # last iterate (measured: 0.9 %, then 0.1 %), and it is flown once it keeps the limit within 0.1 %.
+    # Run to convergence (IPOPT) the same problem has a plan.
     x0 = np.array([0.08, -0.12, 0.0, 0.0, 0.8, 0.0])
     mean, std = _sag(0.02), np.zeros((GRID, HORIZON))
-    res = _planner("sqp-rti").solve(x0, mean, std, 0.0)
-    assert not res.success and res.solved and res.message.startswith("rti_rejected")
+    planner = _planner("sqp-rti")
+    res = planner.solve(x0, mean, std, 0.0)
+    assert not res.success and res.solved and res.message.startswith("rti_rejected: the speed limit")
     assert res.fallback in ("shifted", "retreat")
+    excess = [float(res.message.split("by ")[1].split("%")[0])]
+    for _ in range(6):
+        res = planner.solve(x0, mean, std, 0.0)
+        if res.success:
+            break
+        excess.append(float(res.message.split("by ")[1].split("%")[0]))
+    assert res.success and res.message.startswith("rti_accepted")
+    assert all(b < a for a, b in zip(excess, excess[1:]))  # each further step gets closer
+    assert np.linalg.norm(res.states[1:, 3:], axis=1).max() <= SCENARIO.robot.v_max * (1 + 1e-3)
     assert _planner("ipopt").solve(x0, mean, std, 0.0).success
+
+
+def test_a_real_time_step_on_hpipm_keeps_the_collision_constraints():
+    # Each squared distance is convex in the robot's position, so its linearisation bounds it from below:
+    # a QP step that keeps the linearised constraints keeps the nonlinear ones. Random strings (depth,
+    # swing, band) and robot states 5-9 cm before the string; one cold-start step on each problem IPOPT
+    # finds a plan for (on the others the linearised constraints may have no solution, and the planner
+    # rejects the step: measured, by 9-11 mm). Every such step clears every collision point by at least
+    # its required distance less 1e-6 m: HPIPM's tolerance on the QP's constraints is far below that, a
+    # micrometre against the robot's 30 mm radius.
+    rng = np.random.default_rng(7)
+    z = np.linspace(0.0, SCENARIO.length, GRID)
+    t = 0.01 * np.arange(1, HORIZON + 1)
+    gaps, binding = [], 0
+    for _ in range(16):
+        depth, amp, freq = rng.uniform(0.0, 0.03), rng.uniform(0.0, 0.03), rng.uniform(2.0, 5.0)
+        mean = -np.sin(np.pi * z / SCENARIO.length)[:, None] * (depth + amp * np.cos(2 * np.pi * freq * t))[None, :]
+        std = np.full_like(mean, rng.uniform(0.0, 2e-3))
+        x0 = np.array([0.08 + rng.uniform(-0.02, 0.02), rng.uniform(-0.09, -0.05), rng.uniform(0.0, 0.03),
+                       0.0, rng.uniform(0.0, 0.8), 0.0])
+        reference = _planner("ipopt")
+        converged = reference.solve(x0, mean, std, 2.0)
+        if not converged.success:
+            continue
+        binding += reference._collision_gap(converged.states[1:, :3].T, mean, std, 2.0) < 1e-4
+        planner = _planner("sqp-rti")
+        planner.solve(x0, mean, std, 2.0)
+        states = planner._prev[0]  # the iterate, flown or not (the iteration goes on from it)
+        gaps.append(planner._collision_gap(states[:3, 1:], mean, std, 2.0))
+    assert len(gaps) >= 8 and min(gaps) >= -1e-6, gaps
+    assert binding >= 3  # the optimum is held at a collision constraint: the obstacle is in the way
 
 
 def test_an_unknown_back_end_is_a_config_error():
@@ -115,7 +157,7 @@ def test_an_unknown_back_end_is_a_config_error():
     with pytest.raises(ConfigError, match="rti_iterations"):
         PlannerConfig(rti_iterations=0)
     with pytest.raises(ConfigError, match="rti_qp"):
-        PlannerConfig(rti_qp="hpipm")
+        PlannerConfig(rti_qp="qpoases")
 
 
 @pytest.mark.filterwarnings("ignore::piml_casadi.gp.ConvergenceWarning")  # the tiny fit stops early on purpose
@@ -141,3 +183,18 @@ def test_back_ends_fly_the_same_fit_and_band_when_they_share_it():
     k = min(a.forecasts["gp-dphs"])
     np.testing.assert_array_equal(a.forecasts["gp-dphs"][k][0], b.forecasts["gp-dphs"][k][0])
     assert a.runs["gp-dphs"].step_ms.size == a.runs["gp-dphs"].times.size - 1
+
+
+def test_a_compiled_problem_gives_the_same_plan():
+    # jit: the problem's functions as C compiled with -O1 instead of CasADi's virtual machine. The same
+    # arithmetic in another order: the same IPOPT iterations, the plans equal to 1e-9 m (a converged
+    # solve's tolerance is 1e-6, so rounding alone separates them).
+    x0 = np.array([0.08, -0.2, 0.0, 0.0, 0.6, 0.0])
+    mean, std = _sag(0.015), np.full((GRID, HORIZON), 1e-3)
+    vm, compiled = _planner("ipopt"), _planner("ipopt", jit=True)
+    assert compiled.build_s > vm.build_s  # the compiler ran
+    a, b = vm.solve(x0, mean, std, 2.0), compiled.solve(x0, mean, std, 2.0)
+    assert a.success and b.success
+    np.testing.assert_allclose(b.states, a.states, rtol=0, atol=1e-9)
+    with pytest.raises(ConfigError, match="jit"):
+        PlannerConfig(jit=1)

@@ -172,10 +172,17 @@ class _ForecastStream:
         self._last_observe = t
         return t, y, np.nan_to_num(var)
 
-    @staticmethod
-    def _score(y: np.ndarray, var: np.ndarray, mean: np.ndarray, std: np.ndarray) -> float:
-        """``max |y - mean| / sqrt(std^2 + var)`` over the points (NaN if none is valid)."""
-        return float(_max_scores(y[None, :], mean[None, :], np.sqrt(std**2 + var)[None, :], n_keep=1)[0])
+    def _lead_scores(self, t: int, y: np.ndarray, var: np.ndarray) -> dict[int, float]:
+        """``{s: score}`` of each pending forecast made at ``s = t - tau`` (``tau = 1..H``): ``max |y - mean| /
+        sqrt(std^2 + var)`` over the points of its lead ``tau`` (NaN if none is valid), all in one array
+        operation."""
+        made = [s for s in sorted(self._pending) if 1 <= t - s <= self.n_horizon]
+        if not made:
+            return {}
+        mean = np.stack([self._pending[s]["mean"][t - s - 1] for s in made])
+        std = np.stack([self._pending[s]["std"][t - s - 1] for s in made])
+        scores = _max_scores(np.broadcast_to(y, mean.shape), mean, np.sqrt(std**2 + var), n_keep=1)
+        return dict(zip(made, scores.tolist()))
 
 
 class HorizonConformal(_ForecastStream):
@@ -352,12 +359,8 @@ class HorizonConformal(_ForecastStream):
         h = self.n_horizon
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
-        for tau in range(1, h + 1):
-            rec = self._pending.get(t - tau)
-            if rec is None:
-                continue
-            i = tau - 1
-            score = self._score(y, var, rec["mean"][i], rec["std"][i])
+        for s, score in sorted(self._lead_scores(t, y, var).items(), reverse=True):  # lead 1 first
+            rec, i = self._pending[s], t - s - 1
             if math.isnan(score):
                 continue
             rule = self.rules[i]
@@ -581,13 +584,10 @@ class ForecastConformal(_ForecastStream):
         scores = np.full(h, np.nan)
         misses = np.zeros(h, dtype=bool)
         done = []
-        for s in sorted(self._pending):
+        for s, score in self._lead_scores(t, y, var).items():
             tau = t - s
-            if not 1 <= tau <= h:
-                continue
             rec = self._pending[s]
             i = tau - 1
-            score = self._score(y, var, rec["mean"][i], rec["std"][i])
             if not math.isnan(score):
                 scores[i] = rec["scores"][i] = score
                 misses[i] = score > rec["threshold"]

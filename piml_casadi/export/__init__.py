@@ -6,7 +6,8 @@
 ``write_export`` saves them as ``DIR/NAME.casadi`` with a JSON manifest, an acados-style model and a do-mpc
 template that build on them (and, with ``codegen=True`` or a :class:`CodegenConfig`, C sources and a
 shared library ``libPREFIX.so`` whose symbols are ``PREFIX_NAME``, optionally with derivatives for NLP
-solvers). ``check_export_target`` says, before any work, whether a directory may receive an export: a new
+solvers); ``compile_function`` compiles one function (a forecaster's ``forecast``) to C and loads it into
+the running process. ``check_export_target`` says, before any work, whether a directory may receive an export: a new
 or empty one, or an earlier export and nothing else. A missed tolerance of the Chebyshev samples warns
 with :class:`ApproximationWarning`.
 """
@@ -24,6 +25,7 @@ from ._codegen import (
     DEFAULT_CFLAGS as DEFAULT_CFLAGS,
     NATIVE_CFLAGS as NATIVE_CFLAGS,
     CodegenConfig as CodegenConfig,
+    compile_function as compile_function,
 )
 from ._functions import export_functions as export_functions, forecast_function as forecast_function
 from ._manifest import model_hash as model_hash
@@ -45,6 +47,7 @@ __all__ = [
     "ExportConfig",
     "ExportedModel",
     "check_export_target",
+    "compile_function",
     "export_functions",
     "forecast_function",
     "fit_chebyshev",

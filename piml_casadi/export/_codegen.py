@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import subprocess
+import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from .._errors import ConfigError
 from .._validate import check_int
 from ._config import ExportedModel
 
-__all__ = ["CodegenConfig", "C_EXCLUDED_BY_DEFAULT", "DEFAULT_CFLAGS", "NATIVE_CFLAGS"]
+__all__ = ["CodegenConfig", "C_EXCLUDED_BY_DEFAULT", "DEFAULT_CFLAGS", "NATIVE_CFLAGS", "compile_function"]
 
 #: Functions left out of the C build unless named in ``CodegenConfig.functions``: the point functions
 #: of the density, which a planner does not call and whose straight-line C takes most of the compile
@@ -249,10 +250,32 @@ def generate_c(exported: ExportedModel, work: Path, config: CodegenConfig, compi
             header.unlink()
     (work / files["header"]).write_text("\n".join(headers))
     symbols = {n: symbols[n] for n in names}
-    lib = work / files["library"]
+    compile_library(work, sources, files["library"], cc, compiler, cflags)
+    return {
+        **files, "sources": sources, "prefix": prefix, "soname": files["library"], "compiler": compiler,
+        "flags": list(cflags), "functions": symbols, "derivatives": config.derivatives, "jacobians": config.jacobians,
+        "derivative_functions": derivative_names,
+        "load": f"casadi.external('{prefix}_NAME', 'DIR/{files['library']}')",
+    }
+
+
+def compile_library(work: Path, sources: list[str], library: str, cc: str, compiler: str,
+                    cflags: tuple[str, ...], *, failed: str = "nothing was written", remedy: str = "drop --codegen"
+                    ) -> Path:
+    """Compile the C ``sources`` in ``work`` in parallel and link them into ``work / library``.
+
+    The objects are removed afterwards; the library's SONAME is its file name. ``failed`` and ``remedy``
+    complete the error messages (what the failure means, the alternative to a working compiler).
+
+    Raises
+    ------
+    ConfigError
+        If the compiler cannot run, fails, or writes no library.
+    """
+    lib = work / library
     objects = [work / (s[:-2] + ".o") for s in sources]
     steps = [[[cc, "-fPIC", "-c", *cflags, str(work / s), "-o", str(o)] for s, o in zip(sources, objects)],
-             [[cc, "-shared", f"-Wl,-soname,{files['library']}", *map(str, objects), "-o", str(lib), "-lm"]]]
+             [[cc, "-shared", f"-Wl,-soname,{library}", *map(str, objects), "-o", str(lib), "-lm"]]]
     for step in steps:
         # One thread per compiler process: each waits on its own subprocess.run, so the compiles overlap.
         with ThreadPoolExecutor(max_workers=len(step)) as pool:
@@ -261,25 +284,64 @@ def generate_c(exported: ExportedModel, work: Path, config: CodegenConfig, compi
             try:
                 results = [fut.result() for fut in futures]
             except OSError as exc:
-                raise ConfigError(f"`codegen` could not run `{compiler}` ({exc.strerror or exc}), so nothing was "
-                                  f"written; give a working C compiler or drop --codegen.") from None
+                raise ConfigError(f"Could not run the C compiler `{compiler}` ({exc.strerror or exc}), so {failed}; "
+                                  f"give a working C compiler or {remedy}.") from None
         for res in results:
             if res.returncode != 0:
                 # One line for the CLI: the compiler's output squeezed and cut.
                 said = " ".join(res.stderr.split())[:400] or "no message"
                 raise ConfigError(f"C compilation with `{compiler}` failed (exit {res.returncode}: {said}), so "
-                                  f"nothing was written; fix the compiler or drop --codegen.")
+                                  f"{failed}; fix the compiler or {remedy}.")
     for o in objects:
         o.unlink(missing_ok=True)
     if not lib.is_file():
-        raise ConfigError(f"C compilation with `{compiler}` wrote no library, so nothing was written; fix the compiler "
-                          f"or drop --codegen.")
-    return {
-        **files, "sources": sources, "prefix": prefix, "soname": files["library"], "compiler": compiler,
-        "flags": list(cflags), "functions": symbols, "derivatives": config.derivatives, "jacobians": config.jacobians,
-        "derivative_functions": derivative_names,
-        "load": f"casadi.external('{prefix}_NAME', 'DIR/{files['library']}')",
-    }
+        raise ConfigError(f"C compilation with `{compiler}` wrote no library, so {failed}; fix the compiler "
+                          f"or {remedy}.")
+    return lib
+
+
+def compile_function(function: ca.Function, *, cflags: tuple[str, ...] = DEFAULT_CFLAGS,
+                     compiler: str = "gcc") -> ca.Function:
+    """``function`` as generated C, compiled now and loaded: the same inputs and outputs, run as machine code.
+
+    The C is written to a temporary directory this call creates and removes again; the loaded library
+    stays mapped in the process. Its symbol is unique to the function's serialisation, so several compiled
+    functions live side by side.
+
+    Parameters
+    ----------
+    function : casadi.Function
+        An SX or MX function (a forecaster's ``forecast``, say).
+    cflags : tuple of str
+        Compiler flags (:data:`DEFAULT_CFLAGS`, or :data:`NATIVE_CFLAGS` for this machine's processor).
+    compiler : str
+        The C compiler on PATH.
+
+    Returns
+    -------
+    casadi.Function
+        A :func:`casadi.external` of the compiled library, under ``function``'s name.
+
+    Raises
+    ------
+    ConfigError
+        If ``function`` is not a CasADi function, or the compiler is missing or fails.
+    """
+    if not isinstance(function, ca.Function):
+        raise ConfigError(f"`function` must be a casadi.Function; got {type(function).__name__}.")
+    cc = find_compiler(compiler)
+    digest = hashlib.sha256(function.serialize().encode() + " ".join(cflags).encode()).hexdigest()
+    symbol = f"piml_{digest[:16]}"
+    with tempfile.TemporaryDirectory(prefix="piml_casadi_c_") as tmp:
+        work = Path(tmp)
+        cg = ca.CodeGenerator(f"{symbol}.c")
+        cg.add(_renamed(function, symbol))
+        cg.generate(str(work) + os.sep)
+        lib = compile_library(work, [f"{symbol}.c"], f"lib{symbol}.so", cc, compiler, cflags,
+                              failed="the function was not compiled", remedy="run it in CasADi's virtual machine")
+        loaded = ca.external(symbol, str(lib))
+    ins = loaded.mx_in()
+    return ca.Function(function.name(), ins, loaded.call(ins), function.name_in(), function.name_out())
 
 
 def codegen_files(prefix: str) -> dict[str, str]:

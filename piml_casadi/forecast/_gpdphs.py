@@ -19,6 +19,7 @@ Chebyshev fit covers and diverged) comes from the numpy back end and says so: ``
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -190,6 +191,11 @@ class GPdPHSForecaster:
         The state estimator, linearised about the posterior-mean model's equilibrium.
     export_info_ : dict or None
         The CasADi back end's approximation report (the manifest's ``forecast.approximation``).
+    export_ : casadi.Function or None
+        The CasADi back end's ``forecast`` (None with the numpy back end or without a horizon).
+    compile_s_ : float or None
+        Seconds :meth:`compile` took to make ``export_`` compiled C (None: not compiled, CasADi's
+        virtual machine runs it).
     process_noise_ : ProcessNoise or None
         The model error learned by :meth:`learn_process_noise` (None: not learned, no such term).
 
@@ -298,13 +304,47 @@ class GPdPHSForecaster:
         members = [model.mean_] + list(model.sample(cfg.samples, seed=cfg.seed))
         self.grad_ = EnsembleGrad(members)
         self.pde_ = model.pde(n, density=self.grad_)
-        self.export_, self.export_info_ = None, None
+        self.export_, self.export_info_, self.compile_s_ = None, None, None
         if cfg.backend == "casadi" and self.horizon is not None:
             from ..export import ExportConfig, forecast_function
 
             self.export_, self.export_info_ = forecast_function(
                 model, ExportConfig(horizon=int(self.horizon), dt=float(self.dt), grid=n, samples=cfg.samples,
                                     seed=cfg.seed, sample_form=cfg.sample_form, cheb_tol=cfg.cheb_tol))
+        return self
+
+    def compile(self, *, cflags: tuple[str, ...] | None = None, compiler: str = "gcc") -> GPdPHSForecaster:
+        """Run the CasADi back end's ``forecast`` as compiled C from now on; returns self.
+
+        The exported function is generated as C, compiled and loaded into this process
+        (:func:`piml_casadi.export.compile_function`): the same forecasts to rounding, several times faster
+        than CasADi's virtual machine. The seconds it took are in :attr:`compile_s_`.
+
+        Parameters
+        ----------
+        cflags : tuple of str, optional
+            Compiler flags; default :data:`piml_casadi.export.NATIVE_CFLAGS`, since the library never
+            leaves this process and so may use this processor's vector instructions.
+        compiler : str
+            The C compiler on PATH.
+
+        Raises
+        ------
+        ConfigError
+            If the forecaster is not fitted, has no CasADi ``forecast`` (the numpy back end, or no
+            ``horizon``), or the compiler is missing or fails.
+        """
+        if not hasattr(self, "model_"):
+            raise ConfigError("Call fit(train_field) or from_model(model) before compile() on GPdPHSForecaster.")
+        if self.export_ is None:
+            raise ConfigError("compile() needs the CasADi back end's forecast: build the forecaster with "
+                              "backend='casadi' and a horizon.")
+        from ..export import NATIVE_CFLAGS, compile_function
+
+        t0 = time.perf_counter()
+        self.export_ = compile_function(self.export_, cflags=NATIVE_CFLAGS if cflags is None else tuple(cflags),
+                                        compiler=compiler)
+        self.compile_s_ = time.perf_counter() - t0
         return self
 
     def _state(self, history: DeflectionField, at: float | None = None) -> StateEstimate:
