@@ -102,6 +102,9 @@ class PlannerConfig:
         the speed limit within 0.1 %, the fallback flown otherwise).
     rti_iterations : int
         SQP iterations per control step of ``sqp-rti``.
+    rti_retry : bool
+        When ``sqp-rti``'s iterate exceeds the speed limit, take one more SQP step from it in the same
+        control step before falling back (about twice the solve in those steps).
     rti_qp : {"hpipm", "osqp", "qrqp"}
         QP solver of ``sqp-rti``. HPIPM (default): a structure-exploiting interior point for optimal
         control QPs, which finds the stages of the problem's layout; it solves each QP to its tolerance,
@@ -136,6 +139,7 @@ class PlannerConfig:
     solver: str = "ipopt"
     rti_iterations: int = 1
     rti_qp: str = "hpipm"
+    rti_retry: bool = True
     jit: bool = False
     max_iter: int = 30
 
@@ -159,8 +163,9 @@ class PlannerConfig:
                 raise ConfigError(f"`{name}` must be an integer >= 1; got {v!r}.")
         if self.rti_qp not in RTI_QPS:
             raise ConfigError(f"`rti_qp` must be one of {', '.join(RTI_QPS)}; got {self.rti_qp!r}.")
-        if not isinstance(self.jit, bool):
-            raise ConfigError(f"`jit` must be True or False; got {self.jit!r}.")
+        for name in ("jit", "rti_retry"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"`{name}` must be True or False; got {getattr(self, name)!r}.")
         if self.solver not in SOLVERS:
             raise ConfigError(f"`solver` must be one of {', '.join(SOLVERS)}; got {self.solver!r}.")
 
@@ -523,30 +528,21 @@ class MPCPlanner:
         try:
             par, lbg, ubg = self._data(self._reach, x0, mean, std, float(kappa))
             out = self._nlp(x0=guess, p=par, lbg=lbg, ubg=ubg, lam_g0=lam0)
+            z = np.asarray(out["x"], dtype=float).ravel()
+            lam = np.asarray(out["lam_g"], dtype=float).ravel()
+            ok, message, finite = self._verdict(z, lam, mean, std, float(kappa))
+            if rti and finite and not ok and cfg.rti_retry and message.startswith("rti_rejected: the speed"):
+                # One more SQP step from the rejected iterate, at once: linearised about it, the speed limit's
+                # excess shrinks about quadratically (measured: 9 % -> 0.9 % -> 0.1 %).
+                out = self._nlp(x0=z, p=par, lbg=lbg, ubg=ubg, lam_g0=lam)
+                z = np.asarray(out["x"], dtype=float).ravel()
+                lam = np.asarray(out["lam_g"], dtype=float).ravel()
+                ok, message, finite = self._verdict(z, lam, mean, std, float(kappa))
         except RuntimeError as exc:  # a back end that failed before it returned an iterate
             msg = str(exc).strip().splitlines()
             return self._fallback(x0, msg[-1] if msg else "solver error", check_ms + 1e3 * (time.perf_counter() - t0))
         solve_ms = check_ms + 1e3 * (time.perf_counter() - t0)
-        stats = self._nlp.stats()
-        ok = bool(stats.get("success", False))
-        message = str(stats.get("return_status", "unknown"))
-        z = np.asarray(out["x"], dtype=float).ravel()
-        lam = np.asarray(out["lam_g"], dtype=float).ravel()
         Xs, Us = z[self._ix], z[self._iu]
-        finite = True
-        if rti:
-            # A real-time iteration stops at its iteration limit by design: its iterate is what it has,
-            # and it is flown if it clears every collision constraint and keeps the speed limit (whose
-            # linearisation, unlike the distances', bounds the convex speed from below, so one step may
-            # exceed it by a term second order in the step).
-            finite = bool(np.all(np.isfinite(z)) and np.all(np.isfinite(lam)))
-            gap = self._collision_gap(Xs[:3, 1:], mean, std, float(kappa)) if finite else -np.inf
-            speed = float(np.max(np.linalg.norm(Xs[3:6, 1:], axis=0))) if finite else np.inf
-            over = speed / self.scenario.robot.v_max - 1.0
-            ok = gap >= -1e-4 and over <= 1e-3
-            message = (f"rti_accepted ({message})" if ok
-                       else f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})" if gap < -1e-4
-                       else f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})")
         if ok:
             self._prev = (Xs, Us, lam)
             self._plan_left = Us.T.copy()
@@ -557,6 +553,31 @@ class MPCPlanner:
             # plan it left, the next step is a further SQP step instead of a first one from the same guess.
             self._prev = (Xs, Us, lam)
         return res
+
+    def _verdict(self, z: np.ndarray, lam: np.ndarray, mean: np.ndarray, std: np.ndarray,
+                 kappa: float) -> tuple[bool, str, bool]:
+        """Whether the back end's result ``z`` (multipliers ``lam``) may be flown, the message, and whether
+        it is finite.
+
+        A real-time iteration stops at its iteration limit by design: its iterate is what it has, and it
+        is flown if it clears every collision constraint within 0.1 mm and keeps the speed limit within
+        0.1 % (the speed's linearisation, unlike the distances', bounds the convex speed from below, so a
+        step may exceed it by a term second order in the step). The other back ends' results are flown
+        when the solver reports success.
+        """
+        stats = self._nlp.stats()
+        message = str(stats.get("return_status", "unknown"))
+        if self.config.solver != "sqp-rti":
+            return bool(stats.get("success", False)), message, True
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
+            return False, f"rti_rejected: the iterate is not finite ({message})", False
+        gap = self._collision_gap(z[self._ix][:3, 1:], mean, std, kappa)
+        over = float(np.max(np.linalg.norm(z[self._ix][3:6, 1:], axis=0))) / self.scenario.robot.v_max - 1.0
+        if gap < -1e-4:
+            return False, f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})", True
+        if over > 1e-3:
+            return False, f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})", True
+        return True, f"rti_accepted ({message})", True
 
     def _collision_gap(self, positions: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> float:
         """Smallest distance beyond the required one between planned positions (3, N) and the collision

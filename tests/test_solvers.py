@@ -101,10 +101,12 @@ def test_a_real_time_iterate_over_the_speed_limit_is_not_flown_and_the_iteration
     # step climbs over the string and, the speed limit being linearised, exceeds it (measured: by 8.9 %).
     # The planner does not fly it; each later step on the same problem is a further SQP step from the
     # last iterate (measured: 0.9 %, then 0.1 %), and it is flown once it keeps the limit within 0.1 %.
-    # Run to convergence (IPOPT) the same problem has a plan.
+    # Run to convergence (IPOPT) the same problem has a plan. With the retry (the default) a control step
+    # takes the second of those steps at once.
     x0 = np.array([0.08, -0.12, 0.0, 0.0, 0.8, 0.0])
     mean, std = _sag(0.02), np.zeros((GRID, HORIZON))
-    planner = _planner("sqp-rti")
+    retried = _planner("sqp-rti").solve(x0, mean, std, 0.0)
+    planner = _planner("sqp-rti", rti_retry=False)
     res = planner.solve(x0, mean, std, 0.0)
     assert not res.success and res.solved and res.message.startswith("rti_rejected: the speed limit")
     assert res.fallback in ("shifted", "retreat")
@@ -116,6 +118,8 @@ def test_a_real_time_iterate_over_the_speed_limit_is_not_flown_and_the_iteration
         excess.append(float(res.message.split("by ")[1].split("%")[0]))
     assert res.success and res.message.startswith("rti_accepted")
     assert all(b < a for a, b in zip(excess, excess[1:]))  # each further step gets closer
+    assert retried.message.startswith("rti_rejected: the speed limit")
+    assert float(retried.message.split("by ")[1].split("%")[0]) < 0.2 * excess[0]  # measured: 0.99 % against 8.9 %
     assert np.linalg.norm(res.states[1:, 3:], axis=1).max() <= SCENARIO.robot.v_max * (1 + 1e-3)
     assert _planner("ipopt").solve(x0, mean, std, 0.0).success
 
