@@ -27,7 +27,10 @@ stay at the top of each source's block, every back end's are under ``"solvers"``
 ``"solver_comparison"`` sets each against the first for the ``gp-dphs`` planner: collisions, time to
 goal (window by window against the first's), solve and whole-control-step median / p95 / max, failed
 steps, and the real-time targets (zero collisions, paired time ratio within 2 %, solve median <= 2 ms and
-p95 <= 5 ms, control step p95 <= 10 ms and max <= 20 ms).
+p95 <= 5 ms, control step p95 <= 10 ms and max <= 20 ms), with each back end's build seconds.
+``--compile`` builds every back end's problem functions and each episode's GP-dPHS forecast as C
+(:attr:`mpc_demo.PlannerConfig.jit`, :attr:`mpc_demo.ClosedLoopConfig.compile_forecast`); the builds are
+reported apart from the control steps.
 
 Run: ``.venv/bin/python benchmarks/closed_loop.py [--episodes 100] [--recording-episodes 20]``.
 """

@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
             "nominal LSTM with its calibrated band while its conformal monitor says in distribution, a safe "
             "hold from the monitor's declaration until GP-dPHS is fitted and calibrated, GP-dPHS after that. "
             "Prints a table, writes JSON "
-            '{"episodes", "solver", "planner_build_s", "forecast_build_s_median", "planners": {NAME: {"collisions", "min_clearance_m", "time_to_goal_s", '
+            '{"episodes", "solver", "planner_build_s", "forecast_build_s_median", "planners": {NAME: {"collisions", '
+            '"min_clearance_m", "time_to_goal_s", '
             '"solve_ms_median", "solve_ms_p95", "solve_ms_max", "step_ms_median", "step_ms_p95", "step_ms_max", '
             '"failed_solves"}}} (gp-dphs and pnp also "band": {"delta", '
             '"forecasts", "forecast_miss_rate", "entry_miss_rate", "kappa_median", "longest_miss_run", ...}; pnp '

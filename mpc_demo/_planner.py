@@ -348,9 +348,19 @@ class MPCPlanner:
         # Opti builds the problem; each step calls the solver itself (an nlpsol of Opti's x, p, f and g):
         # Opti's own solve adds its bookkeeping to every call, as much as a warm IPOPT solve takes.
         plugin, opts, plugin_opts = _solver_options(cfg)
-        # Opti moves parameters into the bounds (x_0 == x0 becomes x_0 in [x0, x0]): they are computed
-        # with the parameters of each step, by one call (Opti's parameter vector is made of these symbols).
-        self._data = ca.Function("data", [reach, x0, mean, std, kappa], [opti.p, opti.lbg, opti.ubg])
+        # Opti moves parameters into the bounds (x_0 == x0 becomes x_0 in [x0, x0]). They depend on the
+        # initial state alone, affinely, so each step computes them as c + A x0 in numpy, and the
+        # parameter vector as the parameters laid end to end: no CasADi call before the solver's.
+        bounds = ca.vertcat(opti.lbg, opti.ubg)
+        if ca.depends_on(bounds, ca.vertcat(reach, ca.vec(mean), ca.vec(std), kappa)):
+            raise RuntimeError("The problem's constraint bounds depend on more than the initial state.")
+        self._bounds_A = np.asarray(ca.evalf(ca.jacobian(bounds, x0)), dtype=float)
+        self._bounds_c = np.asarray(ca.evalf(ca.substitute(bounds, x0, ca.DM.zeros(6))), dtype=float).ravel()
+        layout = ca.Function("parameters", [reach, x0, mean, std, kappa], [opti.p])
+        probe = [np.arange(P) + 0.5, np.arange(6) + 0.25, np.arange(J * N).reshape(N, J).T + 0.125,
+                 -np.arange(J * N).reshape(N, J).T, 3.0]
+        if not np.array_equal(np.asarray(layout(*probe)).ravel(), self._parameters(*probe)):
+            raise RuntimeError("Opti's parameter vector is not laid out as MPCPlanner._parameters assumes.")
         opts = {**opts, "error_on_fail": False, **({plugin: plugin_opts} if plugin_opts else {})}
         if cfg.jit:
             cc = shutil.which("gcc")
@@ -363,7 +373,7 @@ class MPCPlanner:
                          "jit_options": {"compiler": cc, "flags": ["-O1"], "verbose": False}})
         t_build = time.perf_counter()
         if plugin == "fatrop":
-            _, lbg, ubg = self._data(np.zeros(P), np.zeros(6), np.zeros((J, N)), np.zeros((J, N)), 0.0)
+            lbg, ubg = self._bounds(np.zeros(6))
             opts["equality"] = [bool(v) for v in np.asarray(ca.DM(lbg == ubg), dtype=bool).ravel()]
         self._nlp = ca.nlpsol("planner", plugin, {"x": opti.x, "p": opti.p, "f": opti.f, "g": opti.g}, opts)
         #: Seconds the back end took to build (with ``jit``: mostly the C compiler's).
@@ -526,7 +536,8 @@ class MPCPlanner:
         rti = cfg.solver == "sqp-rti"
         t0 = time.perf_counter()
         try:
-            par, lbg, ubg = self._data(self._reach, x0, mean, std, float(kappa))
+            par = self._parameters(self._reach, x0, mean, std, float(kappa))
+            lbg, ubg = self._bounds(x0)
             out = self._nlp(x0=guess, p=par, lbg=lbg, ubg=ubg, lam_g0=lam0)
             z = np.asarray(out["x"], dtype=float).ravel()
             lam = np.asarray(out["lam_g"], dtype=float).ravel()
@@ -578,6 +589,17 @@ class MPCPlanner:
         if over > 1e-3:
             return False, f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})", True
         return True, f"rti_accepted ({message})", True
+
+    @staticmethod
+    def _parameters(reach: np.ndarray, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> np.ndarray:
+        """The problem's parameter vector: the parameters in declaration order, matrices by column."""
+        return np.concatenate([reach, x0, mean.ravel(order="F"), std.ravel(order="F"), [kappa]])
+
+    def _bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``lbg`` and ``ubg`` of the problem for initial state ``x0``."""
+        b = self._bounds_c + self._bounds_A @ x0
+        n = b.size // 2
+        return b[:n], b[n:]
 
     def _collision_gap(self, positions: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> float:
         """Smallest distance beyond the required one between planned positions (3, N) and the collision
