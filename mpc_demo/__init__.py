@@ -25,7 +25,8 @@ from ._forecasters import (
     OracleForecaster as OracleForecaster,
     nominal_branch as nominal_branch,
 )
-from ._planner import SOLVERS as SOLVERS, MPCPlanner as MPCPlanner, PlannerConfig as PlannerConfig, PlanResult as PlanResult
+from ._backends import SOLVERS as SOLVERS
+from ._planner import MPCPlanner as MPCPlanner, PlannerConfig as PlannerConfig, PlanResult as PlanResult
 from ._report import (
     band_coverage as band_coverage,
     details as details,

@@ -20,7 +20,8 @@ from piml_casadi.forecast import GPdPHSForecastConfig
 
 from ._closed_loop import PLANNERS, ClosedLoopConfig, EpisodeResult, run_episode
 from ._forecasters import nominal_branch
-from ._planner import SOLVERS, MPCPlanner, PlannerConfig
+from ._backends import SOLVERS
+from ._planner import MPCPlanner, PlannerConfig
 from ._report import details, summarise
 from ._scenario import OBSTACLES, ScenarioConfig, recording_episode, recording_windows, simulated_episode, stick_episode
 

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,15 +43,10 @@ import numpy as np
 
 from piml_casadi import ConfigError, DataError
 
+from ._backends import RTI_QPS, SOLVERS, jit_options, solver_options
 from ._scenario import ScenarioConfig, obstacle_world_points
 
 __all__ = ["PlannerConfig", "PlanResult", "MPCPlanner", "double_integrator_step"]
-
-
-#: The planner's back ends (:attr:`PlannerConfig.solver`).
-SOLVERS = ("ipopt", "fatrop", "sqp-rti")
-#: The QP solvers of the real-time iteration (:attr:`PlannerConfig.rti_qp`).
-RTI_QPS = ("hpipm", "osqp", "qrqp")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,36 +170,6 @@ def double_integrator_step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarra
     u = np.asarray(u, dtype=float)
     p, v = x[:3], x[3:]
     return np.concatenate([p + v * dt + 0.5 * u * dt * dt, v + u * dt])
-
-
-def _solver_options(cfg: PlannerConfig) -> tuple[str, dict, dict]:
-    """``Opti.solver`` arguments of a back end (:attr:`PlannerConfig.solver`)."""
-    if cfg.solver == "ipopt":
-        # Bounds on single variables (the accelerations, the corridor slacks) go to IPOPT as bounds, not as
-        # constraint rows (measured: median solve 14 -> 7 ms on a rightdown window). Warm start from the
-        # shifted previous primal-dual point (measured: median 13 -> 9 iterations, 20 % less solve time on
-        # the default scenario).
-        return ("ipopt", {"expand": True, "print_time": False, "detect_simple_bounds": True},
-                {"print_level": 0, "sb": "yes", "max_iter": cfg.max_iter, "tol": 1e-6,
-                 "acceptable_tol": 1e-4, "mu_strategy": "adaptive", "warm_start_init_point": "yes",
-                 "warm_start_bound_push": 1e-6, "warm_start_mult_bound_push": 1e-6, "mu_init": 1e-3})
-    if cfg.solver == "fatrop":
-        return ("fatrop", {"expand": True, "print_time": False, "structure_detection": "auto",
-                           "debug": False, "fatrop": {"print_level": 0, "max_iter": cfg.max_iter, "tol": 1e-6,
-                                                      "mu_init": 1e-3}}, {})
-    # The collision constraints make the Lagrangian's Hessian indefinite, and a convex QP solver needs it
-    # convex: each Hessian block has its negative eigenvalues clipped. Bounds on single variables (the
-    # accelerations, the slacks) go to the QP as bounds, not rows; no line search: a real-time iteration
-    # takes the QP's step, which keeps the collision constraints (``PlannerConfig.rti_qp``).
-    qp = {"hpipm": {"error_on_fail": False, "hpipm": {"mode": "speed_abs"}},
-          "osqp": {"error_on_fail": False, "warm_start_primal": True,
-                   "osqp": {"verbose": False, "max_iter": 1000, "eps_abs": 1e-5, "eps_rel": 1e-5, "polish": True}},
-          "qrqp": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
-                   "max_iter": 100}}[cfg.rti_qp]
-    return ("sqpmethod", {"expand": True, "print_time": False, "qpsol": cfg.rti_qp, "max_iter": cfg.rti_iterations,
-                          "convexify_strategy": "eigen-clip", "print_header": False, "print_iteration": False,
-                          "print_status": False, "detect_simple_bounds": True, "max_iter_ls": 0,
-                          "qpsol_options": qp}, {})
 
 
 @dataclass(frozen=True, eq=False)
@@ -347,7 +311,7 @@ class MPCPlanner:
         opti.minimize(cost)
         # Opti builds the problem; each step calls the solver itself (an nlpsol of Opti's x, p, f and g):
         # Opti's own solve adds its bookkeeping to every call, as much as a warm IPOPT solve takes.
-        plugin, opts, plugin_opts = _solver_options(cfg)
+        plugin, opts, plugin_opts = solver_options(cfg)
         # Opti moves parameters into the bounds (x_0 == x0 becomes x_0 in [x0, x0]). They depend on the
         # initial state alone, affinely, so each step computes them as c + A x0 in numpy, and the
         # parameter vector as the parameters laid end to end: no CasADi call before the solver's.
@@ -363,14 +327,7 @@ class MPCPlanner:
             raise RuntimeError("Opti's parameter vector is not laid out as MPCPlanner._parameters assumes.")
         opts = {**opts, "error_on_fail": False, **({plugin: plugin_opts} if plugin_opts else {})}
         if cfg.jit:
-            cc = shutil.which("gcc")
-            if cc is None:
-                raise ConfigError("`jit` compiles the problem's functions with gcc, which is not on PATH; install it "
-                                  "or set jit=False.")
-            # -O1: the functions are small and straight-line; higher levels take several times as long to
-            # compile for no measurable gain in the solve.
-            opts.update({"jit": True, "compiler": "shell", "jit_cleanup": True, "jit_temp_suffix": True,
-                         "jit_options": {"compiler": cc, "flags": ["-O1"], "verbose": False}})
+            opts.update(jit_options())
         t_build = time.perf_counter()
         if plugin == "fatrop":
             lbg, ubg = self._bounds(np.zeros(6))
