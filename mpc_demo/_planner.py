@@ -495,17 +495,17 @@ class MPCPlanner:
         try:
             par = self._parameters(self._reach, x0, mean, std, float(kappa))
             lbg, ubg = self._bounds(x0)
-            out = self._nlp(x0=guess, p=par, lbg=lbg, ubg=ubg, lam_g0=lam0)
-            z = np.asarray(out["x"], dtype=float).ravel()
-            lam = np.asarray(out["lam_g"], dtype=float).ravel()
-            ok, message, finite = self._verdict(z, lam, mean, std, float(kappa))
-            if rti and finite and not ok and cfg.rti_retry and message.startswith("rti_rejected: the speed"):
-                # One more SQP step from the rejected iterate, at once: linearised about it, the speed limit's
-                # excess shrinks about quadratically (measured: 9 % -> 0.9 % -> 0.1 %).
-                out = self._nlp(x0=z, p=par, lbg=lbg, ubg=ubg, lam_g0=lam)
+            start, duals = guess, lam0
+            for _ in range(1 + (rti and cfg.rti_retry)):
+                out = self._nlp(x0=start, p=par, lbg=lbg, ubg=ubg, lam_g0=duals)
                 z = np.asarray(out["x"], dtype=float).ravel()
                 lam = np.asarray(out["lam_g"], dtype=float).ravel()
-                ok, message, finite = self._verdict(z, lam, mean, std, float(kappa))
+                ok, message, finite, over_speed = self._verdict(z, lam, mean, std, float(kappa))
+                if not over_speed:
+                    break
+                # One more SQP step from the rejected iterate, at once: linearised about it, the speed limit's
+                # excess shrinks about quadratically (measured: 9 % -> 0.9 % -> 0.1 %).
+                start, duals = z, lam
         except RuntimeError as exc:  # a back end that failed before it returned an iterate
             msg = str(exc).strip().splitlines()
             return self._fallback(x0, msg[-1] if msg else "solver error", check_ms + 1e3 * (time.perf_counter() - t0))
@@ -523,9 +523,9 @@ class MPCPlanner:
         return res
 
     def _verdict(self, z: np.ndarray, lam: np.ndarray, mean: np.ndarray, std: np.ndarray,
-                 kappa: float) -> tuple[bool, str, bool]:
-        """Whether the back end's result ``z`` (multipliers ``lam``) may be flown, the message, and whether
-        it is finite.
+                 kappa: float) -> tuple[bool, str, bool, bool]:
+        """Whether the back end's result ``z`` (multipliers ``lam``) may be flown, the message, whether it is
+        finite, and whether it was rejected for the speed limit alone.
 
         A real-time iteration stops at its iteration limit by design: its iterate is what it has, and it
         is flown if it clears every collision constraint within 0.1 mm and keeps the speed limit within
@@ -536,16 +536,16 @@ class MPCPlanner:
         stats = self._nlp.stats()
         message = str(stats.get("return_status", "unknown"))
         if self.config.solver != "sqp-rti":
-            return bool(stats.get("success", False)), message, True
+            return bool(stats.get("success", False)), message, True, False
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
-            return False, f"rti_rejected: the iterate is not finite ({message})", False
+            return False, f"rti_rejected: the iterate is not finite ({message})", False, False
         gap = self._collision_gap(z[self._ix][:3, 1:], mean, std, kappa)
         over = float(np.max(np.linalg.norm(z[self._ix][3:6, 1:], axis=0))) / self.scenario.robot.v_max - 1.0
         if gap < -1e-4:
-            return False, f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})", True
+            return False, f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})", True, False
         if over > 1e-3:
-            return False, f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})", True
-        return True, f"rti_accepted ({message})", True
+            return False, f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})", True, True
+        return True, f"rti_accepted ({message})", True, False
 
     @staticmethod
     def _parameters(reach: np.ndarray, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> np.ndarray:
