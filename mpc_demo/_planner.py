@@ -270,6 +270,7 @@ class MPCPlanner:
         # velocity and the corridor slack e of that state; the control is the acceleration and the next
         # state's slack (so the slack of x_N exists although the last stage has no control).
         X, U = [opti.variable(7)], []
+        collision_rows = []  # rows of g of the collision constraints, one (P,) block per horizon step
         for _ in range(N):
             U.append(opti.variable(4))
             X.append(opti.variable(7))
@@ -305,7 +306,9 @@ class MPCPlanner:
                 cz = ca.DM(base[2]) + up[2] * mean_p[:, k - 1]
                 d2 = (p[0] - cx) ** 2 + (p[1] - cy) ** 2 + (p[2] - cz) ** 2
                 need = (kappa * std_p[:, k - 1] + reach) ** 2
+                first = opti.ng
                 opti.subject_to(d2 - need >= 0)
+                collision_rows.append(np.arange(first, opti.ng))
                 cost += cfg.w_goal * ca.sumsqr(p - goal) + cfg.w_box * (e + e * e)
         cost += cfg.w_terminal * ca.sumsqr(X[N][:3] - goal) + cfg.w_terminal * 0.01 * ca.sumsqr(X[N][3:6])
         opti.minimize(cost)
@@ -313,13 +316,13 @@ class MPCPlanner:
         # Opti's own solve adds its bookkeeping to every call, as much as a warm IPOPT solve takes.
         plugin, opts, plugin_opts = solver_options(cfg)
         # Opti moves parameters into the bounds (x_0 == x0 becomes x_0 in [x0, x0]). They depend on the
-        # initial state alone, affinely, so each step computes them as c + A x0 in numpy, and the
-        # parameter vector as the parameters laid end to end: no CasADi call before the solver's.
+        # initial state alone, affinely, so the step function computes them as c + A x0 from the parameter
+        # vector, which each step lays out in numpy (the parameters end to end).
         bounds = ca.vertcat(opti.lbg, opti.ubg)
         if ca.depends_on(bounds, ca.vertcat(reach, ca.vec(mean), ca.vec(std), kappa)):
             raise RuntimeError("The problem's constraint bounds depend on more than the initial state.")
-        self._bounds_A = np.asarray(ca.evalf(ca.jacobian(bounds, x0)), dtype=float)
-        self._bounds_c = np.asarray(ca.evalf(ca.substitute(bounds, x0, ca.DM.zeros(6))), dtype=float).ravel()
+        bounds_A = np.asarray(ca.evalf(ca.jacobian(bounds, x0)), dtype=float)
+        bounds_c = np.asarray(ca.evalf(ca.substitute(bounds, x0, ca.DM.zeros(6))), dtype=float).ravel()
         layout = ca.Function("parameters", [reach, x0, mean, std, kappa], [opti.p])
         probe = [np.arange(P) + 0.5, np.arange(6) + 0.25, np.arange(J * N).reshape(N, J).T + 0.125,
                  -np.arange(J * N).reshape(N, J).T, 3.0]
@@ -330,11 +333,23 @@ class MPCPlanner:
             opts.update(jit_options())
         t_build = time.perf_counter()
         if plugin == "fatrop":
-            lbg, ubg = self._bounds(np.zeros(6))
-            opts["equality"] = [bool(v) for v in np.asarray(ca.DM(lbg == ubg), dtype=bool).ravel()]
+            n = bounds_c.size // 2  # a row is an equality if its bounds are equal for every x0
+            equal = (bounds_c[:n] == bounds_c[n:]) & np.all(bounds_A[:n] == bounds_A[n:], axis=1)
+            opts["equality"] = [bool(v) for v in equal]
         self._nlp = ca.nlpsol("planner", plugin, {"x": opti.x, "p": opti.p, "f": opti.f, "g": opti.g}, opts)
+        # Each step calls one function of the guess, the parameters and the multipliers' guess, which
+        # computes the bounds from the parameters' initial state and returns the iterate, the constraints at
+        # it and its multipliers. Every number passed from numpy into CasADi is converted one at a time
+        # (about 0.08 us each), and the bounds are twice as many numbers as there are constraints; the
+        # multipliers stay CasADi's from one step to the next.
+        guess_s, par_s, lam_s = (ca.MX.sym(name, self._nlp.size1_in(name)) for name in ("x0", "p", "lam_g0"))
+        ng = self._nlp.size1_in("lbg")
+        b = ca.DM(bounds_c) + ca.mtimes(ca.sparsify(ca.DM(bounds_A)), par_s[P:P + 6])
+        sol = self._nlp(x0=guess_s, p=par_s, lbg=b[:ng], ubg=b[ng:], lam_g0=lam_s)
+        self._step = ca.Function("planner_step", [guess_s, par_s, lam_s], [sol["x"], sol["g"], sol["lam_g"]])
         #: Seconds the back end took to build (with ``jit``: mostly the C compiler's).
         self.build_s = time.perf_counter() - t_build
+        self._collision_rows = np.array(collision_rows)  # (N, P)
         # Where each state, acceleration and slack sits in the decision vector (declaration order: x_k at
         # 11 k, its slack at 11 k + 6, u_k at 11 k + 7, the next slack at 11 k + 10).
         self._ix = 11 * np.arange(N + 1)[None, :] + np.arange(6)[:, None]
@@ -475,7 +490,9 @@ class MPCPlanner:
         if not (math.isfinite(kappa) and kappa >= 0):
             raise DataError(f"`kappa` must be a finite number >= 0; got {kappa}.")
         t0 = time.perf_counter()
-        blocked = self._blocked_step(x0, mean, std, float(kappa))
+        kappa = float(kappa)
+        points, need = self._collision_points_at(mean, std, kappa)
+        blocked = self._blocked_step(x0, points, need)
         check_ms = 1e3 * (time.perf_counter() - t0)
         if blocked is not None:  # provably infeasible: no solver run to its iteration limit
             return self._fallback(x0, f"Infeasible: no reachable position clears the band at step {blocked}",
@@ -493,19 +510,17 @@ class MPCPlanner:
         rti = cfg.solver == "sqp-rti"
         t0 = time.perf_counter()
         try:
-            par = self._parameters(self._reach, x0, mean, std, float(kappa))
-            lbg, ubg = self._bounds(x0)
+            par = ca.DM(self._parameters(self._reach, x0, mean, std, kappa))  # converted once for every call
             start, duals = guess, lam0
             for _ in range(1 + (rti and cfg.rti_retry)):
-                out = self._nlp(x0=start, p=par, lbg=lbg, ubg=ubg, lam_g0=duals)
-                z = np.asarray(out["x"], dtype=float).ravel()
-                lam = np.asarray(out["lam_g"], dtype=float).ravel()
-                ok, message, finite, over_speed = self._verdict(z, lam, mean, std, float(kappa))
+                z_dm, g_dm, lam = self._step(start, par, duals)
+                z = np.asarray(z_dm, dtype=float).ravel()
+                ok, message, finite, over_speed = self._verdict(z, np.asarray(g_dm, dtype=float).ravel(), lam, need)
                 if not over_speed:
                     break
                 # One more SQP step from the rejected iterate, at once: linearised about it, the speed limit's
                 # excess shrinks about quadratically (measured: 9 % -> 0.9 % -> 0.1 %).
-                start, duals = z, lam
+                start, duals = z_dm, lam
         except RuntimeError as exc:  # a back end that failed before it returned an iterate
             msg = str(exc).strip().splitlines()
             return self._fallback(x0, msg[-1] if msg else "solver error", check_ms + 1e3 * (time.perf_counter() - t0))
@@ -522,24 +537,24 @@ class MPCPlanner:
             self._prev = (Xs, Us, lam)
         return res
 
-    def _verdict(self, z: np.ndarray, lam: np.ndarray, mean: np.ndarray, std: np.ndarray,
-                 kappa: float) -> tuple[bool, str, bool, bool]:
-        """Whether the back end's result ``z`` (multipliers ``lam``) may be flown, the message, whether it is
-        finite, and whether it was rejected for the speed limit alone.
+    def _verdict(self, z: np.ndarray, g: np.ndarray, lam: ca.DM, need: np.ndarray) -> tuple[bool, str, bool, bool]:
+        """Whether the back end's result ``z`` (constraints ``g`` at it, multipliers ``lam``) may be flown, the
+        message, whether it is finite, and whether it was rejected for the speed limit alone.
 
         A real-time iteration stops at its iteration limit by design: its iterate is what it has, and it
         is flown if it clears every collision constraint within 0.1 mm and keeps the speed limit within
         0.1 % (the speed's linearisation, unlike the distances', bounds the convex speed from below, so a
         step may exceed it by a term second order in the step). The other back ends' results are flown
-        when the solver reports success.
+        when the solver reports success. ``need`` (P, N) is each collision point's required distance
+        (:meth:`_collision_gap`).
         """
-        stats = self._nlp.stats()
+        stats = self._step.stats()  # the solver's, which the step function called
         message = str(stats.get("return_status", "unknown"))
         if self.config.solver != "sqp-rti":
             return bool(stats.get("success", False)), message, True, False
-        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(lam))):
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(g)) and lam.is_regular()):
             return False, f"rti_rejected: the iterate is not finite ({message})", False, False
-        gap = self._collision_gap(z[self._ix][:3, 1:], mean, std, kappa)
+        gap = self._collision_gap(g, need)
         over = float(np.max(np.linalg.norm(z[self._ix][3:6, 1:], axis=0))) / self.scenario.robot.v_max - 1.0
         if gap < -1e-4:
             return False, f"rti_rejected: a collision constraint is missed by {-gap:.2e} m ({message})", True, False
@@ -547,22 +562,16 @@ class MPCPlanner:
             return False, f"rti_rejected: the speed limit is exceeded by {over:.2%} ({message})", True, True
         return True, f"rti_accepted ({message})", True, False
 
+    def _collision_gap(self, g: np.ndarray, need: np.ndarray) -> float:
+        """Smallest distance beyond the required one [m] (negative where a constraint is violated) from the
+        problem's constraint values ``g``, whose collision rows hold ``d^2 - need^2`` (``need`` (P, N))."""
+        need_t = need.T  # (N, P), the rows' order
+        return float(np.min(np.sqrt(np.maximum(g[self._collision_rows] + need_t**2, 0.0)) - need_t))
+
     @staticmethod
     def _parameters(reach: np.ndarray, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> np.ndarray:
         """The problem's parameter vector: the parameters in declaration order, matrices by column."""
         return np.concatenate([reach, x0, mean.ravel(order="F"), std.ravel(order="F"), [kappa]])
-
-    def _bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``lbg`` and ``ubg`` of the problem for initial state ``x0``."""
-        b = self._bounds_c + self._bounds_A @ x0
-        n = b.size // 2
-        return b[:n], b[n:]
-
-    def _collision_gap(self, positions: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> float:
-        """Smallest distance beyond the required one between planned positions (3, N) and the collision
-        points of the forecast at the same steps [m]; negative where a constraint is violated."""
-        pts, need = self._collision_points_at(mean, std, kappa)
-        return float(np.min(np.linalg.norm(pts - positions.T[None], axis=-1) - need))
 
     def _collision_points_at(self, mean: np.ndarray, std: np.ndarray, kappa: float) -> tuple[np.ndarray, np.ndarray]:
         """World positions (P, N, 3) of the collision points from the forecast mean, and the distance each
@@ -572,21 +581,22 @@ class MPCPlanner:
         pts = obstacle_world_points(self.scenario, np.broadcast_to(self.z_points[:, None], s.shape), s)
         return pts, kappa * (W @ std) + self._reach[:, None]
 
-    def _blocked_step(self, x0: np.ndarray, mean: np.ndarray, std: np.ndarray, kappa: float) -> int | None:
+    def _blocked_step(self, x0: np.ndarray, points: np.ndarray, need: np.ndarray) -> int | None:
         """First horizon step at which every position the robot can reach violates a collision constraint.
 
-        At step ``k`` the robot is within ``sqrt(3) a_max t_k^2 / 2`` of ``p0 + v0 t_k`` (each acceleration
-        component is bounded; the speed bound and the soft corridor only shrink or do not limit that set).
-        If that ball lies inside a point's padded band, no plan exists: a solver would run to its iteration
-        limit. 0.1 mm of slack keeps a problem a solver can still solve within its tolerance from being
-        called infeasible. ``None`` if no step is blocked this way (the problem may still be infeasible).
+        ``points`` (P, N, 3) and ``need`` (P, N) are the collision points and their required distances
+        (:meth:`_collision_points_at`). At step ``k`` the robot is within ``sqrt(3) a_max t_k^2 / 2`` of
+        ``p0 + v0 t_k`` (each acceleration component is bounded; the speed bound and the soft corridor only
+        shrink or do not limit that set). If that ball lies inside a point's padded band, no plan exists: a
+        solver would run to its iteration limit. 0.1 mm of slack keeps a problem a solver can still solve
+        within its tolerance from being called infeasible. ``None`` if no step is blocked this way (the
+        problem may still be infeasible).
         """
         cfg, sc = self.config, self.scenario
         t = cfg.dt * np.arange(1, cfg.horizon + 1)
         centre = x0[:3, None] + x0[3:, None] * t[None, :]  # (3, N)
         ball = math.sqrt(3.0) * sc.robot.a_max * t**2 / 2
-        pts, need = self._collision_points_at(mean, std, kappa)
-        dist = np.linalg.norm(pts - centre.T[None], axis=-1)  # (P, N)
+        dist = np.linalg.norm(points - centre.T[None], axis=-1)  # (P, N)
         hit = np.any(dist + ball[None, :] < need - 1e-4, axis=0)
         return int(np.argmax(hit)) + 1 if hit.any() else None
 

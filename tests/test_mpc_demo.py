@@ -262,7 +262,7 @@ def test_infeasibility_check_agrees_with_ipopt():
         mean = np.repeat((rng.uniform(-0.03, 0.03) * np.sin(np.pi * z / sc.length))[:, None], 10, axis=1)
         std = np.full_like(mean, 1e-3)
         kappa = float(rng.uniform(0.0, 10.0))
-        step = planner._blocked_step(x, mean, std, kappa)
+        step = planner._blocked_step(x, *planner._collision_points_at(mean, std, kappa))
         planner.reset()
         planner._blocked_step = lambda *a: None  # IPOPT's own verdict (an instance attribute, deleted below)
         try:

@@ -124,6 +124,13 @@ def test_a_real_time_iterate_over_the_speed_limit_is_not_flown_and_the_iteration
     assert _planner("ipopt").solve(x0, mean, std, 0.0).success
 
 
+def _position_gap(planner, positions, mean, std, kappa):
+    """Smallest distance beyond the required one between planned positions (3, N) and the planner's collision
+    points of the forecast at the same steps [m], computed apart from the solver's constraint values."""
+    points, need = planner._collision_points_at(mean, std, kappa)
+    return float(np.min(np.linalg.norm(points - positions.T[None], axis=-1) - need))
+
+
 def test_a_real_time_step_on_hpipm_keeps_the_collision_constraints():
     # Each squared distance is convex in the robot's position, so its linearisation bounds it from below:
     # a QP step that keeps the linearised constraints keeps the nonlinear ones. Random strings (depth,
@@ -146,13 +153,39 @@ def test_a_real_time_step_on_hpipm_keeps_the_collision_constraints():
         converged = reference.solve(x0, mean, std, 2.0)
         if not converged.success:
             continue
-        binding += reference._collision_gap(converged.states[1:, :3].T, mean, std, 2.0) < 1e-4
+        binding += _position_gap(reference, converged.states[1:, :3].T, mean, std, 2.0) < 1e-4
         planner = _planner("sqp-rti")
         planner.solve(x0, mean, std, 2.0)
         states = planner._prev[0]  # the iterate, flown or not (the iteration goes on from it)
-        gaps.append(planner._collision_gap(states[:3, 1:], mean, std, 2.0))
+        gaps.append(_position_gap(planner, states[:3, 1:], mean, std, 2.0))
     assert len(gaps) >= 8 and min(gaps) >= -1e-6, gaps
     assert binding >= 3  # the optimum is held at a collision constraint: the obstacle is in the way
+
+
+def test_the_real_time_verdict_reads_the_collision_gap_from_the_constraint_values():
+    # The verdict reads each collision point's distance from the constraint rows the step returns
+    # (d^2 - need^2) instead of recomputing the points: on the iterates of one SQP step from random
+    # guesses about a swinging string it must give the distances computed from the positions. 1e-12 m:
+    # the square root of a difference of squares of 0.05-0.5 m loses about 1e-16 / 0.05 relative.
+    rng = np.random.default_rng(11)
+    planner = _planner("sqp-rti")
+    z = np.linspace(0.0, SCENARIO.length, GRID)
+    t = 0.01 * np.arange(1, HORIZON + 1)
+    gaps = []
+    for _ in range(20):
+        mean = -np.sin(np.pi * z / SCENARIO.length)[:, None] * (rng.uniform(0.0, 0.03) * np.cos(7.0 * t))[None, :]
+        std = rng.uniform(0.0, 4e-3, mean.shape)  # every point and step its own, so a row read wrong shows
+        kappa = float(rng.uniform(0.0, 3.0))
+        x0 = np.array([0.08, rng.uniform(-0.1, -0.02), rng.uniform(-0.02, 0.02), 0.0, rng.uniform(0.0, 1.0), 0.0])
+        guess = rng.normal(0.0, 0.02, planner._n_dec)
+        guess[planner._ix[:3]] += x0[:3, None]
+        iterate, g, _ = planner._step(guess, planner._parameters(planner._reach, x0, mean, std, kappa), 0.0)
+        _, need = planner._collision_points_at(mean, std, kappa)
+        positions = np.asarray(iterate).ravel()[planner._ix][:3, 1:]
+        expected = _position_gap(planner, positions, mean, std, kappa)
+        assert planner._collision_gap(np.asarray(g).ravel(), need) == pytest.approx(expected, abs=1e-12)
+        gaps.append(expected)
+    assert max(gaps) - min(gaps) > 0.01, gaps  # iterates at different distances
 
 
 def test_an_unknown_back_end_is_a_config_error():
