@@ -24,10 +24,12 @@ per forecaster and control step and shared by the planners that use the same for
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import gc
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -380,6 +382,23 @@ def run_episode(
                             {} if shared is None else shared)
 
 
+@contextlib.contextmanager
+def _cyclic_gc_paused() -> Iterator[None]:
+    """Pause Python's cyclic garbage collector for the block (reference counting still frees memory).
+
+    A full collection walks every tracked object of the process, which with torch, CasADi and the fits
+    loaded takes tens of milliseconds: several control periods, at a step no one chose. A flight creates
+    few reference cycles, and they are collected when it ends.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
 def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nominal, progress, clock,
                  shared) -> EpisodeResult:
     cfg = config or ClosedLoopConfig()
@@ -491,68 +510,69 @@ def _run_episode(episode, scenario, config, planner, lstm_model, monitor, nomina
         band_gp = gp if name == "gp-dphs" else None  # the GP-dPHS forecaster whose band the rules adapt
         motion_of = None  # the motion the rules score against, once band_gp is known
         flown, modes, held, step_ms = [], [], 0, []
-        for k in range(n_steps):
-            t_now = episode.t_start + k * pc.dt
-            if pnp is not None and name == "pnp":
-                mode = pnp.mode(t_now)  # the monitor and the switch: timed by the switch's record
-                modes.append(mode)
-                if mode == "hold":  # no model may be trusted: a safe state, no forecast
-                    t_step = time.perf_counter()
-                    res = planner.hold(x, "waiting for a planner-ready GP-dPHS")
-                    step_ms.append(1e3 * (time.perf_counter() - t_step))
-                    held += 1
-                    flown.append(np.full(pc.horizon, np.nan))
-                    plans.append(res.states[:, :3])
-                    x = double_integrator_step(x, res.u0, pc.dt)
-                    controls.append(res.u0)
-                    times.append(t_now + pc.dt)
-                    states.append(x.copy())
-                    continue
-                if mode == "physics" and band_gp is None:
-                    band_gp, kappas[name] = pnp.physics_, float(pnp.kappa_)
-                    rules, first_record = copy.deepcopy(pnp.rules_), k
-            # The control step: the forecast (its own time, once per forecaster even where two planners
-            # share it), the band's update and the solve or fallback.
-            t_step = time.perf_counter()
-            mean, std, f_ms = forecast(name, k, t_now)
-            t_step += time.perf_counter() - t_step - 1e-3 * f_ms  # counts the forecast's own time once
-            finite = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
-            band = np.full(pc.horizon, kappas[name])
-            if rules is not None:
-                lag = cfg.online_lag
-                if k - lag >= first_record:  # the motion `lag` steps ago, from the frames seen: scores earlier forecasts
-                    if motion_of is None:
-                        motion_of = RecentMotion(band_gp.model_.field_gp_, z_nodes)
-                    n_seen = int(np.searchsorted(obs.t, t_now + 1e-9, side="right"))
-                    seen = obs.select_frames(max(0, n_seen - motion_of.window), n_seen)
-                    motion, motion_var = motion_of(seen, t_now - lag * pc.dt, return_var=True)
-                    rules.observe(k - lag, motion, motion_var if cfg.online_target_var else None)
-                band = rules.kappa
-                if finite:
-                    rules.record(k, mean.T, std.T)
-            flown.append(band)
-            if finite and not np.all(np.isfinite(band)):
-                res = planner.fallback(x, "band infinite")
-            elif finite:  # the per-lead multipliers scale the std; kappa 1 then is the same constraint
-                res = planner.solve(x, mean, std * band[None, :], 1.0)
-                if res.solved:
-                    solve_ms.append(res.solve_ms)
-                else:
-                    infeasible += 1
-            else:  # a diverged forecast: no solve, the fallback plan is flown and the step counts as failed
-                res = planner.fallback(x, "forecast not finite")
-            if not res.success:
-                failed += 1
-                fallbacks[res.fallback] += 1
-            step_ms.append(1e3 * (time.perf_counter() - t_step))
-            plans.append(res.states[:, :3])
-            x = double_integrator_step(x, res.u0, pc.dt)
-            controls.append(res.u0)
-            times.append(t_now + pc.dt)
-            states.append(x.copy())
-            if np.linalg.norm(x[:3] - goal) <= scenario.goal_tolerance:
-                reached_at = t_now + pc.dt - episode.t_start
-                break
+        with _cyclic_gc_paused():  # the flight: a real-time loop
+            for k in range(n_steps):
+                t_now = episode.t_start + k * pc.dt
+                if pnp is not None and name == "pnp":
+                    mode = pnp.mode(t_now)  # the monitor and the switch: timed by the switch's record
+                    modes.append(mode)
+                    if mode == "hold":  # no model may be trusted: a safe state, no forecast
+                        t_step = time.perf_counter()
+                        res = planner.hold(x, "waiting for a planner-ready GP-dPHS")
+                        step_ms.append(1e3 * (time.perf_counter() - t_step))
+                        held += 1
+                        flown.append(np.full(pc.horizon, np.nan))
+                        plans.append(res.states[:, :3])
+                        x = double_integrator_step(x, res.u0, pc.dt)
+                        controls.append(res.u0)
+                        times.append(t_now + pc.dt)
+                        states.append(x.copy())
+                        continue
+                    if mode == "physics" and band_gp is None:
+                        band_gp, kappas[name] = pnp.physics_, float(pnp.kappa_)
+                        rules, first_record = copy.deepcopy(pnp.rules_), k
+                # The control step: the forecast (its own time, once per forecaster even where two planners
+                # share it), the band's update and the solve or fallback.
+                t_step = time.perf_counter()
+                mean, std, f_ms = forecast(name, k, t_now)
+                t_step += time.perf_counter() - t_step - 1e-3 * f_ms  # counts the forecast's own time once
+                finite = bool(np.all(np.isfinite(mean)) and np.all(np.isfinite(std)))
+                band = np.full(pc.horizon, kappas[name])
+                if rules is not None:
+                    lag = cfg.online_lag
+                    if k - lag >= first_record:  # the motion `lag` steps ago, from the frames seen: scores earlier forecasts
+                        if motion_of is None:
+                            motion_of = RecentMotion(band_gp.model_.field_gp_, z_nodes)
+                        n_seen = int(np.searchsorted(obs.t, t_now + 1e-9, side="right"))
+                        seen = obs.select_frames(max(0, n_seen - motion_of.window), n_seen)
+                        motion, motion_var = motion_of(seen, t_now - lag * pc.dt, return_var=True)
+                        rules.observe(k - lag, motion, motion_var if cfg.online_target_var else None)
+                    band = rules.kappa
+                    if finite:
+                        rules.record(k, mean.T, std.T)
+                flown.append(band)
+                if finite and not np.all(np.isfinite(band)):
+                    res = planner.fallback(x, "band infinite")
+                elif finite:  # the per-lead multipliers scale the std; kappa 1 then is the same constraint
+                    res = planner.solve(x, mean, std * band[None, :], 1.0)
+                    if res.solved:
+                        solve_ms.append(res.solve_ms)
+                    else:
+                        infeasible += 1
+                else:  # a diverged forecast: no solve, the fallback plan is flown and the step counts as failed
+                    res = planner.fallback(x, "forecast not finite")
+                if not res.success:
+                    failed += 1
+                    fallbacks[res.fallback] += 1
+                step_ms.append(1e3 * (time.perf_counter() - t_step))
+                plans.append(res.states[:, :3])
+                x = double_integrator_step(x, res.u0, pc.dt)
+                controls.append(res.u0)
+                times.append(t_now + pc.dt)
+                states.append(x.copy())
+                if np.linalg.norm(x[:3] - goal) <= scenario.goal_tolerance:
+                    reached_at = t_now + pc.dt - episode.t_start
+                    break
         times_a, states_a, controls_a = np.array(times), np.array(states), np.array(controls)
         tf, pf = _fine_path(times_a, states_a, controls_a, cfg.fine_dt)
         tz = episode.truth.field.z
