@@ -386,9 +386,9 @@ def run_episode(
 def _cyclic_gc_paused() -> Iterator[None]:
     """Pause Python's cyclic garbage collector for the block (reference counting still frees memory).
 
-    A full collection walks every tracked object of the process, which with torch, CasADi and the fits
-    loaded takes tens of milliseconds: several control periods, at a step no one chose. A flight creates
-    few reference cycles, and they are collected when it ends.
+    A full collection walks every tracked object of the process: with torch, CasADi and the fits loaded
+    (measured: 200 000 objects after three episodes) it takes about 85 ms, eight control periods, at a
+    step no one chose. A flight creates few reference cycles, and they are collected when it ends.
     """
     was_enabled = gc.isenabled()
     gc.disable()
