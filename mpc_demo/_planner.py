@@ -328,7 +328,8 @@ class MPCPlanner:
                  -np.arange(J * N).reshape(N, J).T, 3.0]
         if not np.array_equal(np.asarray(layout(*probe)).ravel(), self._parameters(*probe)):
             raise RuntimeError("Opti's parameter vector is not laid out as MPCPlanner._parameters assumes.")
-        opts = {**opts, "error_on_fail": False, **({plugin: plugin_opts} if plugin_opts else {})}
+        # The parameters' multipliers are never read: not computing them takes 0.1 ms off each real-time step.
+        opts = {**opts, "error_on_fail": False, "calc_lam_p": False, **({plugin: plugin_opts} if plugin_opts else {})}
         if cfg.jit:
             opts.update(jit_options())
         t_build = time.perf_counter()
