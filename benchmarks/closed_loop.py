@@ -248,9 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stick-episodes", type=int, default=100, help="episodes past the nominal model's stick (default 100)")
     ap.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--planners", default=",".join(PLANNERS), help="comma-separated planners (default all)")
-    ap.add_argument("--solvers", default="ipopt",
+    ap.add_argument("--solvers", default=PlannerConfig().solver,
                     help="comma-separated planner back ends (ipopt, fatrop, sqp-rti), each flying the same episodes "
-                         "and forecasts; the first is the reference (default ipopt)")
+                         f"and forecasts; the first is the reference (default {PlannerConfig().solver})")
     ap.add_argument("--compile", action="store_true",
                     help="every back end's problem functions and each episode's GP-dPHS forecast as compiled C "
                          "(PlannerConfig.jit, ClosedLoopConfig.compile_forecast); the builds' seconds are reported "

@@ -303,7 +303,7 @@ class EpisodeResult:
     delta: float = math.nan
     level: float | None = None
     switch: SwitchRecord | None = None
-    solver: str = "ipopt"
+    solver: str = "sqp-rti"
     forecast_build_s: float | None = None
 
     def forecast_times(self, step: int, horizon: int) -> np.ndarray:

@@ -93,7 +93,10 @@ class PlannerConfig:
         optimal control, which finds the stages of the problem's layout) or a real-time iteration
         (``sqp-rti``: ``rti_iterations`` full steps of CasADi's ``sqpmethod``, each one QP on
         ``rti_qp``, its iterate accepted when it clears every collision constraint within 0.1 mm and keeps
-        the speed limit within 0.1 %, the fallback flown otherwise).
+        the speed limit within 0.1 %, the fallback flown otherwise). ``sqp-rti`` by default: on the
+        closed-loop benchmark it is the fastest back end (a solve median under 2 ms, the whole control
+        step's 95th percentile under 10 ms with the problem and the forecast compiled) with no collision
+        and the same times to goal as IPOPT.
     rti_iterations : int
         SQP iterations per control step of ``sqp-rti``.
     rti_retry : bool
@@ -130,7 +133,7 @@ class PlannerConfig:
     w_control: float = 1e-4
     w_box: float = 1e3
     retreat_speed: float = 0.2
-    solver: str = "ipopt"
+    solver: str = "sqp-rti"
     rti_iterations: int = 1
     rti_qp: str = "hpipm"
     rti_retry: bool = True

@@ -417,20 +417,58 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode, tmp_path):
         assert run.solve_ms.size + run.infeasible <= len(run.controls)
 
 
-def test_closed_loop_on_static_obstacle_keeps_clearance():
+@pytest.mark.parametrize("solver", ["ipopt", "sqp-rti"])
+def test_closed_loop_on_static_obstacle_keeps_clearance(solver):
     t = np.arange(0.0, 1.3, 1 / 226)
     z = np.linspace(0.0, 0.4191, 11)
     s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
     field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
     ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
     sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
-    cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8, planner=PlannerConfig(horizon=10, grid=8))
+    cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8,
+                           planner=PlannerConfig(horizon=10, grid=8, solver=solver))
     res = run_episode(ep, sc, cfg)
     # The denoised static field moves by the field GP's rounding only (2e-6 m/s measured; 1e-4 m/s would pad by
     # half a micrometre); the slope bound is that of the 5 mm sine times the speed factor.
     assert np.all(res.obstacle_speed <= 1e-4) and res.obstacle_slope <= 1.2 * 0.005 * np.pi / 0.4191 * 1.01
     for run in res.runs.values():
-        assert run.reached and not run.collided and run.min_clearance >= 0.0 and run.failed == 0
+        assert run.reached and not run.collided and run.min_clearance >= 0.0
+        # IPOPT converges at every step. The real-time iteration may end a step slightly over the speed
+        # limit at full speed, and that iterate is not flown (measured: 0.13 % over, at 1 of 58 steps);
+        # the fallback flies the rest of the previous plan instead.
+        assert run.failed == 0 if solver == "ipopt" else run.failed <= 0.05 * run.controls.shape[0]
+
+
+def test_the_garbage_collector_is_paused_in_flight_and_restored_after():
+    # A full collection of the process's heap takes several control periods, so none runs at a control
+    # step: the collector is off while a planner flies, back on after the flight, and left off after it if
+    # the caller had turned it off.
+    import gc
+
+    t = np.arange(0.0, 1.0, 1 / 226)
+    z = np.linspace(0.0, 0.4191, 11)
+    s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
+    field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
+    ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
+    sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+    cfg = ClosedLoopConfig(planners=("oracle",), t_run=0.3, planner=PlannerConfig(horizon=10, grid=8))
+    planner = MPCPlanner(sc, cfg.planner)
+    solve, in_flight = planner.solve, []
+
+    def watched(*args):
+        in_flight.append(gc.isenabled())
+        return solve(*args)
+
+    planner.solve = watched
+    assert gc.isenabled()
+    run_episode(ep, sc, cfg, planner=planner)
+    assert in_flight and not any(in_flight) and gc.isenabled()
+    gc.disable()
+    try:
+        run_episode(ep, sc, cfg, planner=planner)
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
 
 
 @pytest.mark.parametrize("subdivide", [1, 2])
