@@ -417,14 +417,20 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode, tmp_path):
         assert run.solve_ms.size + run.infeasible <= len(run.controls)
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "sqp-rti"])
-def test_closed_loop_on_static_obstacle_keeps_clearance(solver):
-    t = np.arange(0.0, 1.3, 1 / 226)
+def _static_string(duration: float) -> tuple[Episode, ScenarioConfig]:
+    """A string at rest, sagging 5 mm in a sine, seen at 226 fps for ``duration`` s (the robot starts at
+    0.3 s), and a corridor 10 cm tall across it."""
+    t = np.arange(0.0, duration, 1 / 226)
     z = np.linspace(0.0, 0.4191, 11)
     s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
     field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
     ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
-    sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+    return ep, ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "sqp-rti"])
+def test_closed_loop_on_static_obstacle_keeps_clearance(solver):
+    ep, sc = _static_string(1.3)
     cfg = ClosedLoopConfig(planners=("oracle", "hold-last"), t_run=0.8,
                            planner=PlannerConfig(horizon=10, grid=8, solver=solver))
     res = run_episode(ep, sc, cfg)
@@ -445,12 +451,7 @@ def test_the_garbage_collector_is_paused_in_flight_and_restored_after():
     # the caller had turned it off.
     import gc
 
-    t = np.arange(0.0, 1.0, 1 / 226)
-    z = np.linspace(0.0, 0.4191, 11)
-    s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
-    field = DeflectionField(t=t, z=z, s=s, meta={"fps": 226.0})
-    ep = Episode(observed=field, truth=ObstacleTruth(field), t_start=0.3, t_end=float(t[-1]), label="static")
-    sc = ScenarioConfig(box_lower=(0.0, -0.3, -0.1), box_upper=(0.16, 0.3, 0.1))
+    ep, sc = _static_string(1.0)
     cfg = ClosedLoopConfig(planners=("oracle",), t_run=0.3, planner=PlannerConfig(horizon=10, grid=8))
     planner = MPCPlanner(sc, cfg.planner)
     solve, in_flight = planner.solve, []
