@@ -519,7 +519,7 @@ class MPCPlanner:
             for _ in range(1 + (rti and cfg.rti_retry)):
                 z_dm, g_dm, lam = self._step(start, par, duals)
                 z = np.asarray(z_dm, dtype=float).ravel()
-                ok, message, finite, over_speed = self._verdict(z, np.asarray(g_dm, dtype=float).ravel(), lam, need)
+                ok, message, finite, over_speed = self._verdict(z, g_dm, lam, need)
                 if not over_speed:
                     break
                 # One more SQP step from the rejected iterate, at once: linearised about it, the speed limit's
@@ -541,7 +541,7 @@ class MPCPlanner:
             self._prev = (Xs, Us, lam)
         return res
 
-    def _verdict(self, z: np.ndarray, g: np.ndarray, lam: ca.DM, need: np.ndarray) -> tuple[bool, str, bool, bool]:
+    def _verdict(self, z: np.ndarray, g: ca.DM, lam: ca.DM, need: np.ndarray) -> tuple[bool, str, bool, bool]:
         """Whether the back end's result ``z`` (constraints ``g`` at it, multipliers ``lam``) may be flown, the
         message, whether it is finite, and whether it was rejected for the speed limit alone.
 
@@ -556,6 +556,7 @@ class MPCPlanner:
         message = str(stats.get("return_status", "unknown"))
         if self.config.solver != "sqp-rti":
             return bool(stats.get("success", False)), message, True, False
+        g = np.asarray(g, dtype=float).ravel()  # read by the real-time iteration alone
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(g)) and lam.is_regular()):
             return False, f"rti_rejected: the iterate is not finite ({message})", False, False
         gap = self._collision_gap(g, need)

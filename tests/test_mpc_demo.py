@@ -419,7 +419,7 @@ def test_closed_loop_gp_dphs_episode_end_to_end(sim_episode, tmp_path):
 
 def _static_string(duration: float) -> tuple[Episode, ScenarioConfig]:
     """A string at rest, sagging 5 mm in a sine, seen at 226 fps for ``duration`` s (the robot starts at
-    0.3 s), and a corridor 10 cm tall across it."""
+    0.3 s), and the corridor across it widened to +-0.1 m in z."""
     t = np.arange(0.0, duration, 1 / 226)
     z = np.linspace(0.0, 0.4191, 11)
     s = np.repeat((0.005 * np.sin(np.pi * z / 0.4191))[None], t.size, axis=0)
